@@ -1,0 +1,83 @@
+"""Cheap input checks shared by the whole package.
+
+Each check raises an error that names the offending argument and states what was expected and
+what was received. Checks that need the tensor's values (finiteness) sync the GPU once; they are
+still on by default because a silent NaN is worse than a sync.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
+
+
+def as_tensor(name: str, value, like: torch.Tensor | None = None) -> torch.Tensor:
+    """Return ``value`` as a floating tensor (on ``like``'s device/dtype when given)."""
+    if isinstance(value, torch.Tensor):
+        t = value
+    else:
+        try:
+            t = torch.as_tensor(value)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise TypeError(f"`{name}` must be a tensor or a number, got {type(value)!r}") from exc
+    if like is not None:
+        if isinstance(value, torch.Tensor):
+            check_same_device_dtype(name, t, "points", like)
+        else:
+            t = t.to(device=like.device, dtype=like.dtype)
+    elif not t.is_floating_point():
+        t = t.to(torch.get_default_dtype())
+    return t
+
+
+def check_floating(name: str, t: torch.Tensor) -> None:
+    """Raise ``TypeError`` unless ``t`` is a floating-point tensor."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"`{name}` must be a torch.Tensor, got {type(t)!r}")
+    if not t.is_floating_point():
+        raise TypeError(f"`{name}` must be a floating-point tensor, got dtype {t.dtype}")
+
+
+def check_finite(name: str, t: torch.Tensor) -> None:
+    """Raise :class:`InputDataError` if ``t`` holds NaN or inf."""
+    if not bool(torch.isfinite(t).all()):
+        bad = int((~torch.isfinite(t)).sum())
+        raise InputDataError(f"`{name}` holds {bad} non-finite value(s) (NaN or inf)")
+
+
+def check_min_dim(name: str, t: torch.Tensor, ndim: int, shape_doc: str) -> None:
+    """Raise :class:`ShapeError` unless ``t.dim() >= ndim``."""
+    if t.dim() < ndim:
+        raise ShapeError(f"`{name}` must have shape {shape_doc}, got {tuple(t.shape)}")
+
+
+def check_same_device_dtype(name: str, t: torch.Tensor, ref_name: str, ref: torch.Tensor) -> None:
+    """Raise :class:`DeviceDtypeError` unless ``t`` and ``ref`` share device and dtype."""
+    if t.device != ref.device:
+        raise DeviceDtypeError(
+            f"`{name}` is on {t.device} but `{ref_name}` is on {ref.device}; move them together"
+        )
+    if t.dtype != ref.dtype:
+        raise DeviceDtypeError(f"`{name}` has dtype {t.dtype} but `{ref_name}` has {ref.dtype}")
+
+
+def check_positive(name: str, value: float | torch.Tensor) -> None:
+    """Raise :class:`InputDataError` unless every entry of ``value`` is finite and > 0."""
+    t = torch.as_tensor(value)
+    if not bool(torch.isfinite(t).all()) or not bool((t > 0).all()):
+        raise InputDataError(f"`{name}` must be finite and > 0, got {value}")
+
+
+def check_points(name: str, points: torch.Tensor, d: int | None = None) -> torch.Tensor:
+    """Validate a point tensor of shape ``(..., N, d)`` and return it."""
+    check_floating(name, points)
+    check_min_dim(name, points, 2, "(..., N, d)")
+    if d is not None and points.shape[-1] != d:
+        raise ShapeError(
+            f"`{name}` must have last dimension d={d}, got shape {tuple(points.shape)}"
+        )
+    if points.shape[-1] < 1:
+        raise ShapeError(f"`{name}` must have d >= 1, got shape {tuple(points.shape)}")
+    check_finite(name, points)
+    return points

@@ -1,0 +1,1 @@
+"""Command-line experiments; each module registers one ``torch-gpis`` subcommand."""
