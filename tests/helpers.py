@@ -41,3 +41,86 @@ def autograd_grad_hess(fn, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
         (h,) = torch.autograd.grad(g[..., a].sum(), x, retain_graph=True)
         rows.append(h)
     return f.detach(), g.detach(), torch.stack(rows, dim=-2)
+
+
+def dense_posterior(kernel, prior_mean, x, normals, sv2, Sg, xq, values=None, normal_scale=1.0):
+    """Straightforward GP-with-gradients reference for one object (no batch, no masks).
+
+    Builds the joint covariance element by element with torch.func derivatives of the scalar
+    kernel, solves with ``torch.linalg.solve`` and returns mean, grad and variance at ``xq``.
+
+    Args:
+        kernel: Kernel callable on ``(M, d), (N, d)``.
+        prior_mean: Float bias.
+        x: `(N, d)` points; normals `(N, d)` or None (then no gradient observations).
+        sv2: `(N,)` value noise; Sg: `(N, d, d)` gradient noise.
+        xq: `(M, d)` queries.
+
+    Returns:
+        mean `(M,)`, grad `(M, d)`, variance `(M,)`, log marginal likelihood (scalar).
+    """
+    from torch.func import grad, jacfwd
+
+    k = lambda a, b: kernel(a[None], b[None])[0, 0]  # noqa: E731
+    N, d = x.shape
+    obs = [("v", i, None) for i in range(N)]
+    if normals is not None:
+        obs += [("g", i, a) for i in range(N) for a in range(d)]
+
+    def cov(o1, o2):
+        (k1, i, a), (k2, j, b) = o1, o2
+        if k1 == "v" and k2 == "v":
+            return k(x[i], x[j])
+        if k1 == "v":
+            return grad(k, 1)(x[i], x[j])[b]
+        if k2 == "v":
+            return grad(k, 0)(x[i], x[j])[a]
+        return jacfwd(grad(k, 0), 1)(x[i], x[j])[a, b]
+
+    n = len(obs)
+    K = torch.stack([torch.stack([cov(o1, o2) for o2 in obs]) for o1 in obs])
+    noise = torch.zeros(n, n, dtype=x.dtype)
+    noise[:N, :N] = torch.diag(sv2)
+    for i in range(N if normals is not None else 0):
+        s = N + i * d
+        noise[s : s + d, s : s + d] = Sg[i]
+    K = K + noise
+    yv = torch.zeros(N, dtype=x.dtype) if values is None else values
+    y = yv - prior_mean
+    if normals is not None:
+        y = torch.cat([y, (normal_scale * normals).flatten()])
+    alpha = torch.linalg.solve(K, y)
+
+    def kstar(q):
+        return torch.stack([_kq(q, o) for o in obs])
+
+    def _kq(q, o):
+        kind, j, b = o
+        if kind == "v":
+            return k(q, x[j])
+        return grad(k, 1)(q, x[j])[b]
+
+    def mean_fn(q):
+        return prior_mean + kstar(q) @ alpha
+
+    means = torch.stack([mean_fn(q) for q in xq])
+    grads = torch.stack([grad(mean_fn)(q) for q in xq])
+    ks = torch.stack([kstar(q) for q in xq])  # (M, n)
+    var = torch.stack([k(q, q) for q in xq]) - (ks * torch.linalg.solve(K, ks.T).T).sum(-1)
+    lml = torch.distributions.MultivariateNormal(torch.zeros(n, dtype=x.dtype), K).log_prob(y)
+    return means, grads, var, lml
+
+
+def unit(v: torch.Tensor) -> torch.Tensor:
+    """Normalise the last dimension."""
+    return v / v.norm(dim=-1, keepdim=True)
+
+
+def fibonacci_sphere(n: int, dtype=torch.float64) -> torch.Tensor:
+    """`(n, 3)` nearly uniform unit vectors."""
+    i = torch.arange(n, dtype=dtype) + 0.5
+    phi = torch.acos(1 - 2 * i / n)
+    theta = torch.pi * (1 + 5**0.5) * i
+    return torch.stack(
+        [torch.cos(theta) * torch.sin(phi), torch.sin(theta) * torch.sin(phi), torch.cos(phi)], -1
+    )

@@ -8,10 +8,20 @@ from torch_gpis.errors import (
     NumericalWarning,
     ShapeError,
 )
+from torch_gpis.fit import FitResult, fit_hyperparameters
+from torch_gpis.gp import GPIS, Posterior
+from torch_gpis.kernels import Matern52, SquaredExponential, StationaryKernel
 from torch_gpis.potential import Potential
 
 __all__ = [
+    "GPIS",
     "DeviceDtypeError",
+    "FitResult",
+    "Matern52",
+    "Posterior",
+    "SquaredExponential",
+    "StationaryKernel",
+    "fit_hyperparameters",
     "GPISError",
     "InputDataError",
     "NotPSDError",

@@ -13,22 +13,23 @@ from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 
 
 def as_tensor(name: str, value, like: torch.Tensor | None = None) -> torch.Tensor:
-    """Return ``value`` as a floating tensor (on ``like``'s device/dtype when given)."""
+    """Return ``value`` as a floating tensor (on ``like``'s device/dtype when given).
+
+    Python numbers are converted straight to ``like``'s dtype (never through float32, which
+    would round e.g. ``1e-2``); tensors must already match ``like``.
+    """
     if isinstance(value, torch.Tensor):
-        t = value
-    else:
-        try:
-            t = torch.as_tensor(value)
-        except (TypeError, ValueError, RuntimeError) as exc:
-            raise TypeError(f"`{name}` must be a tensor or a number, got {type(value)!r}") from exc
-    if like is not None:
-        if isinstance(value, torch.Tensor):
-            check_same_device_dtype(name, t, "points", like)
-        else:
-            t = t.to(device=like.device, dtype=like.dtype)
-    elif not t.is_floating_point():
-        t = t.to(torch.get_default_dtype())
-    return t
+        if like is not None:
+            check_same_device_dtype(name, value, "points", like)
+        elif not value.is_floating_point():
+            return value.to(torch.get_default_dtype())
+        return value
+    opts = {} if like is None else {"dtype": like.dtype, "device": like.device}
+    try:
+        t = torch.as_tensor(value, **opts)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise TypeError(f"`{name}` must be a tensor or a number, got {type(value)!r}") from exc
+    return t if t.is_floating_point() else t.to(torch.get_default_dtype())
 
 
 def check_floating(name: str, t: torch.Tensor) -> None:

@@ -1,0 +1,134 @@
+import pytest
+import torch
+from torch.func import grad, hessian, jacfwd, vmap
+
+from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.kernels import Matern52, SquaredExponential
+
+from .helpers import TOL, randn
+
+KERNELS = (
+    lambda: SquaredExponential(length_scale=0.7, variance=1.3),
+    lambda: Matern52(length_scale=0.9, variance=0.8),
+)
+
+
+def pairwise(fn, x1, x2):
+    """Apply a per-pair function over all (m, n) pairs: (M, d), (N, d) -> (M, N, ...)."""
+    return vmap(lambda a: vmap(lambda b: fn(a, b))(x2))(x1)
+
+
+def scalar(kernel):
+    return lambda a, b: kernel(a[None], b[None])[0, 0]
+
+
+@pytest.mark.parametrize("make", KERNELS)
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_blocks_match_autograd(make, d):
+    kernel = make()
+    x1, x2 = randn(5, d, seed=1), randn(4, d, seed=2)
+    k = scalar(kernel)
+    tol = TOL[torch.float64]
+    torch.testing.assert_close(kernel(x1, x2), pairwise(k, x1, x2), **tol)
+    torch.testing.assert_close(
+        kernel.value_grad(x1, x2), pairwise(lambda a, b: grad(k, 1)(a, b), x1, x2), **tol
+    )
+    torch.testing.assert_close(
+        kernel.grad_value(x1, x2), pairwise(lambda a, b: grad(k, 0)(a, b), x1, x2), **tol
+    )
+    gg = pairwise(lambda a, b: jacfwd(grad(k, 0), 1)(a, b), x1, x2)
+    torch.testing.assert_close(kernel.grad_grad(x1, x2), gg, **tol)
+    hv = pairwise(lambda a, b: hessian(k, 0)(a, b), x1, x2)
+    torch.testing.assert_close(kernel.hess_value(x1, x2), hv, **tol)
+    hg = pairwise(lambda a, b: jacfwd(hessian(k, 0), 1)(a, b), x1, x2)
+    torch.testing.assert_close(kernel.hess_grad(x1, x2), hg, **tol)
+
+
+@pytest.mark.parametrize("make", KERNELS)
+def test_prior_variances_at_zero_distance(make):
+    kernel = make()
+    x = randn(1, 3, seed=3)
+    k = scalar(kernel)
+    torch.testing.assert_close(kernel.prior_variance(x), kernel(x, x)[0, 0])
+    gg = jacfwd(grad(k, 0), 1)(x[0], x[0] + 1e-9)
+    torch.testing.assert_close(
+        kernel.prior_grad_variance(x) * torch.eye(3, dtype=x.dtype), gg, atol=1e-6, rtol=1e-6
+    )
+
+
+@pytest.mark.parametrize("make", KERNELS)
+def test_cov_block_layout(make):
+    """cov() = [[K, value_grad], [grad_value, grad_grad]] with gradients point-major."""
+    kernel = make()
+    d = 3
+    xa, xb, xc = randn(4, d, seed=4), randn(3, d, seed=5), randn(2, d, seed=6)
+    full = kernel.cov(xa, xb, xc, xc)
+    M, Ng, N = 4, 3, 2
+    assert full.shape == (M + Ng * d, N + N * d)
+    torch.testing.assert_close(full[:M, :N], kernel(xa, xc))
+    torch.testing.assert_close(full[:M, N:], kernel.value_grad(xa, xc).reshape(M, N * d))
+    gv = kernel.grad_value(xb, xc).permute(0, 2, 1).reshape(Ng * d, N)
+    torch.testing.assert_close(full[M:, :N], gv)
+    gg = kernel.grad_grad(xb, xc).permute(0, 2, 1, 3).reshape(Ng * d, N * d)
+    torch.testing.assert_close(full[M:, N:], gg)
+    # symmetric when both sides are the same set
+    sym = kernel.cov(xa, xa, xa, xa)
+    torch.testing.assert_close(sym, sym.mT)
+    assert torch.linalg.eigvalsh(sym).min() > -1e-10
+
+
+@pytest.mark.parametrize("make", KERNELS)
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_mean_terms_equal_dense_contraction(make, d):
+    kernel = make()
+    xq, xv, xg = randn(6, d, seed=7), randn(5, d, seed=8), randn(4, d, seed=9)
+    av, ag = randn(5, seed=10), randn(4, d, seed=11)
+    f, g, h = kernel.mean_terms(xq, xv, av, xg, ag, 2)
+    w = torch.cat([av, ag.flatten()])
+
+    def mean_fn(z):
+        return kernel.cov(z[None], None, xv, xg)[0] @ w
+
+    torch.testing.assert_close(f, vmap(mean_fn)(xq), **TOL[torch.float64])
+    torch.testing.assert_close(g, vmap(grad(mean_fn))(xq), **TOL[torch.float64])
+    torch.testing.assert_close(h, vmap(hessian(mean_fn))(xq), **TOL[torch.float64])
+
+
+def test_batched_hyperparameters_broadcast():
+    ls = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
+    kernel = SquaredExponential(length_scale=ls, variance=2.0)
+    x1, x2 = randn(3, 4, 2, seed=12), randn(3, 5, 2, seed=13)
+    out = kernel(x1, x2)
+    for b in range(3):
+        single = SquaredExponential(length_scale=float(ls[b]), variance=2.0)
+        torch.testing.assert_close(out[b], single(x1[b], x2[b]))
+    assert kernel.batch_shape == (3,)
+
+
+def test_float32_matches_float64():
+    kernel = SquaredExponential(0.8, 1.1)
+    x1, x2 = randn(7, 3, seed=14), randn(6, 3, seed=15)
+    ref = kernel.cov(x1, x1, x2, x2)
+    out = kernel.cov(x1.float(), x1.float(), x2.float(), x2.float())
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out.double(), ref, **TOL[torch.float32])
+
+
+def test_matern_finite_at_zero_distance():
+    kernel = Matern52(0.5, 1.0)
+    x = randn(3, 3, seed=16)
+    for block in (kernel.grad_grad(x, x), kernel.hess_grad(x, x)):
+        assert torch.isfinite(block).all()
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
+def test_bad_hyperparameters(bad):
+    with pytest.raises(InputDataError, match="length_scale"):
+        SquaredExponential(length_scale=bad)
+    with pytest.raises(InputDataError, match="variance"):
+        Matern52(variance=bad)
+
+
+def test_mismatched_dimensions():
+    with pytest.raises(ShapeError, match="share d"):
+        SquaredExponential()(randn(3, 2), randn(3, 3))

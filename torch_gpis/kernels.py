@@ -1,0 +1,341 @@
+"""Stationary isotropic kernels and their analytic derivative blocks.
+
+A kernel here is a function of the squared distance only, ``k(x, x') = psi(s)`` with
+``s = |r|^2`` and ``r = x - x'``. Every covariance between values and derivatives of ``f`` then
+follows from the first few derivatives of ``psi`` with respect to ``s`` (``psi_n = d^n psi/ds^n``)
+by the chain rule. Writing ``D^n k`` for the n-th derivative of ``k`` with respect to ``r``:
+
+- ``D1_a   = 2 psi_1 r_a``
+- ``D2_ab  = 4 psi_2 r_a r_b + 2 psi_1 delta_ab``
+- ``D3_abc = 8 psi_3 r_a r_b r_c + 4 psi_2 (delta_ab r_c + delta_ac r_b + delta_bc r_a)``
+
+and, since ``d/dx' = -d/dr``, ``cov(d^A f(x), d^B f(x')) = (-1)^|B| D^(|A|+|B|) k(r)``:
+
+- ``cov(f(x), f(x'))`` = ``k``
+- ``cov(f(x), df(x')/dx'_b)`` = ``-D1_b`` = ``(r_b / l^2) k`` for the squared exponential
+- ``cov(df(x)/dx_a, f(x'))`` = ``D1_a``
+- ``cov(df(x)/dx_a, df(x')/dx'_b)`` = ``-D2_ab`` = ``(delta_ab / l^2 - r_a r_b / l^4) k`` (SE)
+- ``cov(d2f(x)/dx_a dx_b, f(x'))`` = ``D2_ab``
+- ``cov(d2f(x)/dx_a dx_b, df(x')/dx'_c)`` = ``-D3_abc``
+
+A new stationary kernel is one subclass implementing :meth:`StationaryKernel.radial`.
+
+Hyperparameters are tensors (or floats) of shape ``batch_shape`` (``()`` for one shared value),
+broadcast against the leading dimensions of the data; pass tensors with ``requires_grad`` to learn
+them. They are cast to the inputs' device and dtype at use.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+
+from torch_gpis._validation import check_positive
+from torch_gpis.errors import ShapeError
+
+
+class StationaryKernel(ABC):
+    """Base class of isotropic kernels ``k(x, x') = variance * psi(|x - x'|^2 / length_scale^2)``.
+
+    Args:
+        length_scale: Length scale ``l`` (``sigma_w`` of the paper), a positive float or a tensor of
+            shape ``batch_shape``.
+        variance: Signal variance ``s2`` (``sigma_p^2`` of the paper), same rules.
+    """
+
+    def __init__(
+        self, length_scale: float | torch.Tensor = 1.0, variance: float | torch.Tensor = 1.0
+    ):
+        check_positive(
+            "length_scale", length_scale.detach() if torch.is_tensor(length_scale) else length_scale
+        )
+        check_positive("variance", variance.detach() if torch.is_tensor(variance) else variance)
+        self.length_scale = length_scale
+        self.variance = variance
+
+    def __repr__(self) -> str:
+        def fmt(v):
+            return (
+                f"{float(v):.4g}"
+                if not torch.is_tensor(v) or v.numel() == 1
+                else f"tensor{tuple(v.shape)}"
+            )
+
+        ls, s2 = fmt(self.length_scale), fmt(self.variance)
+        return f"{type(self).__name__}(length_scale={ls}, variance={s2})"
+
+    # ----------------------------------------------------------------------------------------
+    # what a subclass provides
+    @abstractmethod
+    def radial(self, s: torch.Tensor, ls: torch.Tensor, order: int) -> list[torch.Tensor]:
+        """Unit-variance radial function and its derivatives in the squared distance.
+
+        Args:
+            s: Squared distances ``|r|^2``, any shape, >= 0.
+            ls: Length scale broadcastable to ``s``.
+            order: Highest derivative wanted (0 to 3).
+
+        Returns:
+            ``[psi, psi_1, ..., psi_order]``, ``psi_n = d^n psi / ds^n``, each shaped like ``s``.
+        """
+
+    # ----------------------------------------------------------------------------------------
+    # hyperparameters broadcast to the data
+    def hyper(self, like: torch.Tensor, extra_dims: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Length scale and variance on ``like``'s device/dtype, with ``extra_dims`` trailing ones.
+
+        The trailing singleton dimensions let them broadcast against pairwise tensors.
+        """
+        out = []
+        for v in (self.length_scale, self.variance):
+            t = (
+                v.to(device=like.device, dtype=like.dtype)
+                if torch.is_tensor(v)
+                else torch.tensor(float(v), device=like.device, dtype=like.dtype)
+            )
+            out.append(t.reshape(t.shape + (1,) * extra_dims))
+        return out[0], out[1]
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """Broadcast shape of the hyperparameters."""
+        shapes = [
+            v.shape if torch.is_tensor(v) else torch.Size()
+            for v in (self.length_scale, self.variance)
+        ]
+        return torch.broadcast_shapes(*shapes)
+
+    def psi(self, r: torch.Tensor, order: int) -> list[torch.Tensor]:
+        """``[psi, ..., psi_order]`` (variance included) at differences ``r`` `(..., M, N, d)`."""
+        ls, s2 = self.hyper(r, 2)
+        s = r.square().sum(-1)
+        return [s2 * p for p in self.radial(s, ls, order)]
+
+    def prior_variance(self, like: torch.Tensor) -> torch.Tensor:
+        """``k(x, x)`` as a tensor of shape ``batch_shape`` on ``like``'s device/dtype."""
+        ls, s2 = self.hyper(like, 0)
+        zero = torch.zeros((), device=like.device, dtype=like.dtype)
+        return s2 * self.radial(zero, ls, 0)[0]
+
+    def prior_grad_variance(self, like: torch.Tensor) -> torch.Tensor:
+        """Variance of each gradient component ``-D2_aa(0) = -2 psi_1(0)``, `batch_shape`."""
+        ls, s2 = self.hyper(like, 0)
+        zero = torch.zeros((), device=like.device, dtype=like.dtype)
+        return -2.0 * s2 * self.radial(zero, ls, 1)[1]
+
+    # ----------------------------------------------------------------------------------------
+    # dense blocks (used for the Gram matrix, the variance and in tests)
+    @staticmethod
+    def diff(x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        """Pairwise differences ``r = x1_m - x2_n`` `(..., M, N, d)`.
+
+        Taken directly (not via ``|a|^2 + |b|^2 - 2ab``) so that nearby points lose no precision.
+        """
+        if x1.shape[-1] != x2.shape[-1]:
+            raise ShapeError(
+                f"`x1` and `x2` must share d, got {tuple(x1.shape)} and {tuple(x2.shape)}"
+            )
+        return x1.unsqueeze(-2) - x2.unsqueeze(-3)
+
+    def __call__(self, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        """``cov(f(x1), f(x2))`` `(..., M, N)`."""
+        return self.psi(self.diff(x1, x2), 0)[0]
+
+    def value_grad(self, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        """``cov(f(x1_m), df(x2_n)/dx_b)`` `(..., M, N, d)`."""
+        r = self.diff(x1, x2)
+        _, p1 = self.psi(r, 1)
+        return -2.0 * p1.unsqueeze(-1) * r
+
+    def grad_value(self, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        """``cov(df(x1_m)/dx_a, f(x2_n))`` `(..., M, N, d)`."""
+        return -self.value_grad(x1, x2)
+
+    def grad_grad(self, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        """``cov(df(x1_m)/dx_a, df(x2_n)/dx_b)`` `(..., M, N, d, d)`."""
+        r = self.diff(x1, x2)
+        _, p1, p2 = self.psi(r, 2)
+        eye = torch.eye(r.shape[-1], device=r.device, dtype=r.dtype)
+        return -(
+            4.0 * p2[..., None, None] * r.unsqueeze(-1) * r.unsqueeze(-2)
+            + 2.0 * p1[..., None, None] * eye
+        )
+
+    def hess_value(self, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        """``cov(d2f(x1_m)/dx_a dx_b, f(x2_n))`` `(..., M, N, d, d)`."""
+        return -self.grad_grad(x1, x2)
+
+    def hess_grad(self, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        """``cov(d2f(x1_m)/dx_a dx_b, df(x2_n)/dx_c)`` `(..., M, N, d, d, d)` (big; for tests)."""
+        r = self.diff(x1, x2)
+        _, _, p2, p3 = self.psi(r, 3)
+        eye = torch.eye(r.shape[-1], device=r.device, dtype=r.dtype)
+        rrr = r[..., :, None, None] * r[..., None, :, None] * r[..., None, None, :]
+        sym = (
+            eye[:, :, None] * r[..., None, None, :]
+            + eye[:, None, :] * r[..., None, :, None]
+            + eye[None, :, :] * r[..., :, None, None]
+        )
+        return -(8.0 * p3[..., None, None, None] * rrr + 4.0 * p2[..., None, None, None] * sym)
+
+    def cov(
+        self,
+        x1v: torch.Tensor | None,
+        x1g: torch.Tensor | None,
+        x2v: torch.Tensor | None,
+        x2g: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Dense covariance between two observation sets in the package's block order.
+
+        An observation set holds value observations at points ``xv`` `(..., Nv, d)` and gradient
+        observations at points ``xg`` `(..., Ng, d)` (either may be None). Its rows are ordered
+        ``[f(xv_1), ..., f(xv_Nv), df(xg_1)/dx_1, ..., df(xg_1)/dx_d, df(xg_2)/dx_1, ...]``:
+        all values first, then the gradients point-major. This order is used everywhere.
+
+        Args:
+            x1v: Value points of the first set or None.
+            x1g: Gradient points of the first set or None.
+            x2v: Value points of the second set or None.
+            x2g: Gradient points of the second set or None.
+
+        Returns:
+            `(..., Nv1 + d Ng1, Nv2 + d Ng2)` covariance matrix.
+        """
+        cache: dict[tuple[int, int], torch.Tensor] = {}
+
+        def r_of(a, b):  # the same point tensors often serve as value and gradient sites
+            key = (id(a), id(b))
+            if key not in cache:
+                cache[key] = self.diff(a, b)
+            return cache[key]
+
+        rows = []
+        for xa, ga in ((x1v, False), (x1g, True)):
+            if xa is None:
+                continue
+            blocks = []
+            for xb, gb in ((x2v, False), (x2g, True)):
+                if xb is None:
+                    continue
+                r = r_of(xa, xb)
+                M, N, d = r.shape[-3:]
+                lead = r.shape[:-3]
+                ps = self.psi(r, int(ga) + int(gb))
+                if not ga and not gb:
+                    blk = ps[0]
+                elif not ga:  # cov(f, grad f) = -D1
+                    blk = (-2.0 * ps[1].unsqueeze(-1) * r).reshape(*lead, M, N * d)
+                elif not gb:  # cov(grad f, f) = D1, rows (M, d)
+                    blk = (2.0 * ps[1].unsqueeze(-1) * r).transpose(-1, -2).reshape(*lead, M * d, N)
+                else:  # cov(grad f, grad f) = -D2, rows (M, d), cols (N, d)
+                    eye = torch.eye(d, device=r.device, dtype=r.dtype)
+                    gg = r.unsqueeze(-1) * r.unsqueeze(-2) * (-4.0 * ps[2])[..., None, None]
+                    gg = gg - 2.0 * ps[1][..., None, None] * eye
+                    blk = gg.transpose(-3, -2).reshape(*lead, M * d, N * d)
+                blocks.append(blk)
+            if blocks:
+                rows.append(torch.cat(blocks, -1))
+        return torch.cat(rows, -2) if len(rows) > 1 else rows[0]
+
+    # ----------------------------------------------------------------------------------------
+    # contracted blocks: the posterior mean and its derivatives without materialising
+    # (M, N, d, d, d) tensors
+    def mean_terms(
+        self,
+        xq: torch.Tensor,
+        xv: torch.Tensor | None,
+        av: torch.Tensor | None,
+        xg: torch.Tensor | None,
+        ag: torch.Tensor | None,
+        order: int,
+    ) -> list[torch.Tensor]:
+        """``sum_n cov(d^k f(xq), obs_n) * weight_n`` for k = 0..order.
+
+        Args:
+            xq: Queries `(..., M, d)`.
+            xv: Value-observation points `(..., Nv, d)` or None.
+            av: Their weights `(..., Nv)`.
+            xg: Gradient-observation points `(..., Ng, d)` or None.
+            ag: Their weights `(..., Ng, d)`.
+            order: 0 (value), 1 (and gradient) or 2 (and Hessian).
+
+        Returns:
+            ``[value (..., M)]`` plus ``grad (..., M, d)`` and ``hess (..., M, d, d)`` as asked.
+        """
+        out: list[torch.Tensor | None] = [None] * (order + 1)
+
+        def acc(k, t):
+            out[k] = t if out[k] is None else out[k] + t
+
+        if xv is not None:
+            r = self.diff(xq, xv)
+            ps = self.psi(r, order)
+            w = av.unsqueeze(-2)  # (..., 1, Nv)
+            acc(0, (ps[0] * w).sum(-1))
+            if order >= 1:
+                acc(1, 2.0 * torch.einsum("...mn,...mnd->...md", ps[1] * w, r))
+            if order >= 2:
+                eye = torch.eye(r.shape[-1], device=r.device, dtype=r.dtype)
+                h = 4.0 * torch.einsum("...mn,...mna,...mnb->...mab", ps[2] * w, r, r)
+                acc(2, h + 2.0 * (ps[1] * w).sum(-1)[..., None, None] * eye)
+        if xg is not None:
+            r = self.diff(xq, xg)
+            ps = self.psi(r, order + 1)
+            ra = (r * ag.unsqueeze(-3)).sum(-1)  # r . alpha  (..., M, Ng)
+            acc(0, -2.0 * (ps[1] * ra).sum(-1))
+            if order >= 1:
+                g = 4.0 * torch.einsum("...mn,...mnd->...md", ps[2] * ra, r)
+                acc(1, -(g + 2.0 * torch.einsum("...mn,...nd->...md", ps[1], ag)))
+            if order >= 2:
+                eye = torch.eye(r.shape[-1], device=r.device, dtype=r.dtype)
+                h = 8.0 * torch.einsum("...mn,...mna,...mnb->...mab", ps[3] * ra, r, r)
+                h = h + 4.0 * (ps[2] * ra).sum(-1)[..., None, None] * eye
+                ra_ = torch.einsum("...mn,...mna,...nb->...mab", ps[2], r, ag)
+                acc(2, -(h + 4.0 * (ra_ + ra_.transpose(-1, -2))))
+        return out
+
+
+class SquaredExponential(StationaryKernel):
+    """The paper's Gaussian kernel ``k = s2 exp(-|x - x'|^2 / (2 l^2))`` (infinitely smooth)."""
+
+    def radial(self, s: torch.Tensor, ls: torch.Tensor, order: int) -> list[torch.Tensor]:
+        """``psi_n = (-1 / (2 l^2))^n exp(-s / (2 l^2))``."""
+        c = -0.5 / ls.square()
+        e = torch.exp(c * s)
+        out = [e]
+        for _ in range(order):
+            out.append(out[-1] * c)
+        return out
+
+
+class Matern52(StationaryKernel):
+    """Matérn 5/2 kernel ``s2 (1 + rho + rho^2/3) exp(-rho)``, ``rho = sqrt(5) |r| / l``.
+
+    Twice mean-square differentiable, so value and gradient observations and the posterior
+    mean's gradient are well defined; the mean's Hessian exists everywhere but is only
+    continuous away from gradient-observation sites (``psi_3`` diverges like ``1/rho`` at
+    ``rho = 0`` and is multiplied by terms that vanish like ``rho^3``; ``rho`` is clamped from
+    below so the product stays finite).
+    """
+
+    _rho_min = 1e-9
+
+    def radial(self, s: torch.Tensor, ls: torch.Tensor, order: int) -> list[torch.Tensor]:
+        """Closed forms of ``d^n/ds^n`` of the Matérn 5/2 profile."""
+        c2 = 5.0 / ls.square()
+        rho = torch.sqrt(c2 * s.clamp_min(0.0) + self._rho_min**2)
+        e = torch.exp(-rho)
+        out = [(1.0 + rho + rho.square() / 3.0) * e]
+        if order >= 1:
+            out.append(-(c2 / 6.0) * (1.0 + rho) * e)
+        if order >= 2:
+            out.append((c2.square() / 12.0) * e)
+        if order >= 3:
+            out.append(-(c2**3 / 24.0) * e / rho)
+        if order >= 4:
+            raise ValueError("Matern52 provides derivatives up to order 3")
+        return out
+
+
+__all__ = ["Matern52", "SquaredExponential", "StationaryKernel"]
