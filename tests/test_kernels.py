@@ -79,12 +79,15 @@ def test_cov_block_layout(make):
 
 @pytest.mark.parametrize("make", KERNELS)
 @pytest.mark.parametrize("d", [1, 2, 3])
-def test_mean_terms_equal_dense_contraction(make, d):
+@pytest.mark.parametrize("which", ["both", "values", "grads"])
+def test_mean_terms_equal_dense_contraction(make, d, which):
     kernel = make()
-    xq, xv, xg = randn(6, d, seed=7), randn(5, d, seed=8), randn(4, d, seed=9)
-    av, ag = randn(5, seed=10), randn(4, d, seed=11)
-    f, g, h = kernel.mean_terms(xq, xv, av, xg, ag, 2)
-    w = torch.cat([av, ag.flatten()])
+    xq, x = randn(6, d, seed=7), randn(5, d, seed=8)
+    av = randn(5, seed=10) if which != "grads" else None
+    ag = randn(5, d, seed=11) if which != "values" else None
+    f, g, h = kernel.mean_terms(xq, x, av, ag, 2)
+    w = torch.cat([t.flatten() for t in (av, ag) if t is not None])
+    xv, xg = (x if av is not None else None), (x if ag is not None else None)
 
     def mean_fn(z):
         return kernel.cov(z[None], None, xv, xg)[0] @ w
@@ -92,6 +95,16 @@ def test_mean_terms_equal_dense_contraction(make, d):
     torch.testing.assert_close(f, vmap(mean_fn)(xq), **TOL[torch.float64])
     torch.testing.assert_close(g, vmap(grad(mean_fn))(xq), **TOL[torch.float64])
     torch.testing.assert_close(h, vmap(hessian(mean_fn))(xq), **TOL[torch.float64])
+
+
+def test_cov_fast_path_equals_autograd_path():
+    """The in-place path (no autograd) and the concatenating path give the same matrix."""
+    x1 = randn(2, 4, 3, seed=30)
+    x2 = randn(2, 5, 3, seed=31)
+    kernel = SquaredExponential(0.8, 1.1)
+    fast = kernel.cov(x1, x1, x2, x2)
+    slow = kernel.cov(x1.clone().requires_grad_(True), x1, x2, x2)
+    torch.testing.assert_close(fast, slow.detach(), rtol=0, atol=0)
 
 
 def test_batched_hyperparameters_broadcast():

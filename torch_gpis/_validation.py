@@ -7,6 +7,7 @@ still on by default because a silent NaN is worse than a sync.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
@@ -82,3 +83,8 @@ def check_points(name: str, points: torch.Tensor, d: int | None = None) -> torch
         raise ShapeError(f"`{name}` must have d >= 1, got shape {tuple(points.shape)}")
     check_finite(name, points)
     return points
+
+
+def broadcast_shapes(*shapes) -> torch.Size:
+    """Broadcast shapes (``torch.broadcast_shapes`` imports sympy on first use: ~1 s)."""
+    return torch.Size(np.broadcast_shapes(*[tuple(s) for s in shapes]))

@@ -25,6 +25,7 @@ import torch
 
 from torch_gpis._validation import (
     as_tensor,
+    broadcast_shapes,
     check_floating,
     check_min_dim,
     check_positive,
@@ -32,7 +33,7 @@ from torch_gpis._validation import (
 )
 from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.kernels import StationaryKernel
-from torch_gpis.linalg import robust_cholesky
+from torch_gpis.linalg import BlockCholesky, robust_cholesky
 from torch_gpis.potential import Potential
 
 # normals whose length differs from 1 by more than this (relative) are rejected, not normalised:
@@ -56,6 +57,8 @@ class _Obs:
     def __init__(self, xv, yv, nv, mv, xg, yg, ng, mg):
         self.xv, self.yv, self.nv, self.mv = xv, yv, nv, mv
         self.xg, self.yg, self.ng, self.mg = xg, yg, ng, mg
+        # nothing masked: lets the hot paths skip multiplying n x n matrices by masks
+        self.full = bool(mv.all()) and (mg is None or bool(mg.all()))
 
     @property
     def d(self) -> int:
@@ -82,7 +85,7 @@ class _Obs:
         Masked rows and columns become those of the identity. ``K`` must be a tensor this module
         just made (in-place edits keep autograd valid because no op saved it for backward).
         """
-        if not bool(self.mv.all()) or (self.xg is not None and not bool(self.mg.all())):
+        if not self.full:
             m = self.row_mask
             K.mul_(m.unsqueeze(-1)).mul_(m.unsqueeze(-2))
         nv = self.xv.shape[-2]
@@ -106,22 +109,24 @@ class Posterior(Potential):
     broadcast of the observations' and the kernel hyperparameters' leading dimensions.
     """
 
-    def __init__(self, kernel: StationaryKernel, prior_mean, blocks: list[_Obs], L: torch.Tensor):
+    def __init__(
+        self, kernel: StationaryKernel, prior_mean, blocks: list[_Obs], chol: BlockCholesky
+    ):
         self.kernel = kernel
         self.prior_mean = prior_mean
         self.blocks = blocks
-        self.L = L
+        self.chol = chol
         self.dim = blocks[0].d
         y = torch.cat([b.residual for b in blocks], -1)
-        y = y.expand(L.shape[:-1])
+        y = y.expand(chol.batch_shape + (chol.n,))
         self._y = y
-        self.alpha = torch.cholesky_solve(y.unsqueeze(-1), L).squeeze(-1)
+        self.alpha = chol.cholesky_solve(y)
         self._split_alpha()
 
     # ------------------------------------------------------------------------------------
     # bookkeeping
     def _split_alpha(self) -> None:
-        """Per-block weights for the value and gradient sites (mean prediction)."""
+        """Per-block value and gradient weights (both at the block's sites) for the mean."""
         self._terms = []
         i = 0
         for b in self.blocks:
@@ -129,16 +134,16 @@ class Posterior(Potential):
             av = self.alpha[..., i : i + nv]
             i += nv
             ag = None
-            if b.xg is not None:
+            if b.xg is not None:  # gradient sites are the value sites (see _make_obs)
                 ng = b.xg.shape[-2] * b.d
                 ag = self.alpha[..., i : i + ng].unflatten(-1, (b.xg.shape[-2], b.d))
                 i += ng
-            self._terms.append((b.xv, av, b.xg, ag))
+            self._terms.append((b.xv, av, ag))
 
     @property
     def batch_shape(self) -> torch.Size:
         """Leading (batch) dimensions of the posterior."""
-        return self.L.shape[:-2]
+        return self.chol.batch_shape
 
     @property
     def num_observations(self) -> torch.Tensor:
@@ -156,13 +161,13 @@ class Posterior(Potential):
         check_min_dim("x", x, 2, "(..., M, d)")
         if x.shape[-1] != self.dim:
             raise ShapeError(f"`x` must have shape (..., M, {self.dim}), got {tuple(x.shape)}")
-        check_same_device_dtype("x", x, "the posterior's points", self.L)
+        check_same_device_dtype("x", x, "the posterior's points", self.blocks[0].xv)
         if not bool(torch.isfinite(x).all()):
             raise InputDataError("`x` holds NaN or inf")
 
     def _chunks(self, x: torch.Tensor, per_query: int):
         M = x.shape[-2]
-        n = self.L.shape[-1] * per_query * max(1, math.prod(self.batch_shape))
+        n = self.chol.n * per_query * max(1, math.prod(self.batch_shape))
         step = max(1, MAX_CHUNK_ELEMENTS // max(n, 1))
         for s in range(0, M, step):
             yield x[..., s : s + step, :]
@@ -174,8 +179,8 @@ class Posterior(Potential):
         outs = []
         for xc in self._chunks(x, self.dim * self.dim):
             acc = None
-            for xv, av, xg, ag in self._terms:
-                t = self.kernel.mean_terms(xc, xv, av, xg, ag, order)
+            for xv, av, ag in self._terms:
+                t = self.kernel.mean_terms(xc, xv, av, ag, order)
                 acc = t if acc is None else [a + b for a, b in zip(acc, t, strict=True)]
             acc[0] = acc[0] + self._mu(acc[0])
             outs.append(acc)
@@ -199,13 +204,15 @@ class Posterior(Potential):
     # variances
     def _cross(self, xv: torch.Tensor | None, xg: torch.Tensor | None) -> torch.Tensor:
         """cov(query observations, training rows) `(..., rows_q, n)` in factor order, masked."""
-        ks = [self.kernel.cov(xv, xg, b.xv, b.xg) * b.row_mask.unsqueeze(-2) for b in self.blocks]
+        ks = [
+            k if b.full else k * b.row_mask.unsqueeze(-2)
+            for b, k in ((b, self.kernel.cov(xv, xg, b.xv, b.xg)) for b in self.blocks)
+        ]
         return torch.cat(ks, -1) if len(ks) > 1 else ks[0]
 
     def _explained(self, k: torch.Tensor) -> torch.Tensor:
         """``k L^-T`` for ``k`` `(..., R, n)`: rows of ``(L^-1 k^T)^T``."""
-        L = self.L.expand(k.shape[:-2] + self.L.shape[-2:])
-        return torch.linalg.solve_triangular(L.mT, k, upper=True, left=False)
+        return self.chol.solve_rows(k)
 
     def variance(self, x: torch.Tensor) -> torch.Tensor:
         """Posterior variance of ``f(x)`` `(..., M)` (clamped at 0 against round-off)."""
@@ -248,7 +255,7 @@ class Posterior(Potential):
         Differentiable with respect to points, normals, noise and kernel hyperparameters.
         """
         fit = -0.5 * (self._y * self.alpha).sum(-1)
-        logdet = torch.log(self.L.diagonal(dim1=-2, dim2=-1)).sum(-1)
+        logdet = self.chol.logdet_half()
         return fit - logdet - 0.5 * self.num_observations * math.log(2 * math.pi)
 
     # ------------------------------------------------------------------------------------
@@ -273,19 +280,20 @@ class Posterior(Potential):
         blk = _make_obs(points, normals, prior_mean=self.prior_mean, **kwargs)
         if blk.d != self.dim:
             raise ShapeError(f"`points` must have d={self.dim}, got shape {tuple(points.shape)}")
-        check_same_device_dtype("points", points, "the posterior's points", self.L)
+        check_same_device_dtype("points", points, "the posterior's points", self.blocks[0].xv)
         m_new = blk.row_mask
-        K12 = self._cross(blk.xv, blk.xg) * m_new.unsqueeze(-1)  # (..., k, n)
+        K12 = self._cross(blk.xv, blk.xg)  # (..., k, n)
+        if not blk.full:
+            K12 = K12 * m_new.unsqueeze(-1)
         K22 = blk.add_noise(self.kernel.cov(blk.xv, blk.xg, blk.xv, blk.xg))
-        batch = torch.broadcast_shapes(self.L.shape[:-2], K12.shape[:-2], K22.shape[:-2])
-        L11 = self.L.expand(batch + self.L.shape[-2:])
-        K12 = K12.expand(batch + K12.shape[-2:])
-        L21 = torch.linalg.solve_triangular(L11, K12.mT, upper=False).mT  # (..., k, n)
+        L21 = self.chol.solve(K12.mT).mT  # (..., k, n): O(n^2 k)
         S = K22 - L21 @ L21.mT
         L22 = robust_cholesky(0.5 * (S + S.mT), name="update's Schur complement")
-        top = torch.cat([L11, torch.zeros_like(L21.mT)], -1)
-        L = torch.cat([top, torch.cat([L21, L22], -1)], -2)
-        return Posterior(self.kernel, self.prior_mean, self.blocks + [blk], L)
+        batch = broadcast_shapes(L21.shape[:-2], L22.shape[:-2])
+        L21 = L21.expand(batch + L21.shape[-2:])
+        L22 = L22.expand(batch + L22.shape[-2:])
+        chol = self.chol.extend(torch.cat([L21, L22], -1))
+        return Posterior(self.kernel, self.prior_mean, self.blocks + [blk], chol)
 
 
 def _noise(name: str, value, shape: torch.Size, like: torch.Tensor) -> torch.Tensor:
@@ -470,4 +478,4 @@ class GPIS:
         )
         K = blk.add_noise(self.kernel.cov(blk.xv, blk.xg, blk.xv, blk.xg))
         L = robust_cholesky(K, name="Gram matrix")
-        return Posterior(self.kernel, self.prior_mean, [blk], L)
+        return Posterior(self.kernel, self.prior_mean, [blk], BlockCholesky([L]))

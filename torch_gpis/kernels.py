@@ -31,7 +31,7 @@ from abc import ABC, abstractmethod
 
 import torch
 
-from torch_gpis._validation import check_positive
+from torch_gpis._validation import broadcast_shapes, check_positive
 from torch_gpis.errors import ShapeError
 
 
@@ -104,7 +104,7 @@ class StationaryKernel(ABC):
             v.shape if torch.is_tensor(v) else torch.Size()
             for v in (self.length_scale, self.variance)
         ]
-        return torch.broadcast_shapes(*shapes)
+        return broadcast_shapes(*shapes)
 
     def psi(self, r: torch.Tensor, order: int) -> list[torch.Tensor]:
         """``[psi, ..., psi_order]`` (variance included) at differences ``r`` `(..., M, N, d)`."""
@@ -202,41 +202,100 @@ class StationaryKernel(ABC):
         Returns:
             `(..., Nv1 + d Ng1, Nv2 + d Ng2)` covariance matrix.
         """
-        cache: dict[tuple[int, int], torch.Tensor] = {}
+        sets1 = [(x, g) for x, g in ((x1v, False), (x1g, True)) if x is not None]
+        sets2 = [(x, g) for x, g in ((x2v, False), (x2g, True)) if x is not None]
+        if not sets1 or not sets2:
+            raise ShapeError("`cov` needs at least one point set on each side")
+        d = sets1[0][0].shape[-1]
+        # The same point tensors usually serve as value and gradient sites: share r and psi.
+        pairs: dict[tuple[int, int], tuple[torch.Tensor, list[torch.Tensor]]] = {}
+        for xa, _ in sets1:
+            for xb, _ in sets2:
+                key = (id(xa), id(xb))
+                if key not in pairs:
+                    order = max(
+                        int(ga) + int(gb)
+                        for a, ga in sets1
+                        if a is xa
+                        for b, gb in sets2
+                        if b is xb
+                    )
+                    r = self.diff(xa, xb)
+                    pairs[key] = (r, self.psi(r, order))
+        r0 = next(iter(pairs.values()))[0]
+        lead = r0.shape[:-3]
+        # in-place writes are impossible under autograd or torch.func transforms (vmap, grad)
+        tracked = torch._C._are_functorch_transforms_active() or (
+            torch.is_grad_enabled()
+            and any(
+                torch.is_tensor(t) and t.requires_grad
+                for t in (x1v, x1g, x2v, x2g, self.length_scale, self.variance)
+            )
+        )
 
-        def r_of(a, b):  # the same point tensors often serve as value and gradient sites
-            key = (id(a), id(b))
-            if key not in cache:
-                cache[key] = self.diff(a, b)
-            return cache[key]
+        def size(x, g):
+            return x.shape[-2] * (d if g else 1)
 
-        rows = []
-        for xa, ga in ((x1v, False), (x1g, True)):
-            if xa is None:
-                continue
-            blocks = []
-            for xb, gb in ((x2v, False), (x2g, True)):
-                if xb is None:
-                    continue
-                r = r_of(xa, xb)
-                M, N, d = r.shape[-3:]
-                lead = r.shape[:-3]
-                ps = self.psi(r, int(ga) + int(gb))
-                if not ga and not gb:
-                    blk = ps[0]
-                elif not ga:  # cov(f, grad f) = -D1
-                    blk = (-2.0 * ps[1].unsqueeze(-1) * r).reshape(*lead, M, N * d)
-                elif not gb:  # cov(grad f, f) = D1, rows (M, d)
-                    blk = (2.0 * ps[1].unsqueeze(-1) * r).transpose(-1, -2).reshape(*lead, M * d, N)
-                else:  # cov(grad f, grad f) = -D2, rows (M, d), cols (N, d)
-                    eye = torch.eye(d, device=r.device, dtype=r.dtype)
-                    gg = r.unsqueeze(-1) * r.unsqueeze(-2) * (-4.0 * ps[2])[..., None, None]
-                    gg = gg - 2.0 * ps[1][..., None, None] * eye
-                    blk = gg.transpose(-3, -2).reshape(*lead, M * d, N * d)
-                blocks.append(blk)
-            if blocks:
-                rows.append(torch.cat(blocks, -1))
-        return torch.cat(rows, -2) if len(rows) > 1 else rows[0]
+        if tracked:  # autograd path: build blocks and concatenate (out= is not differentiable)
+            rows = []
+            for xa, ga in sets1:
+                cols = []
+                for xb, gb in sets2:
+                    r, ps = pairs[(id(xa), id(xb))]
+                    blk = self._block(r, ps, ga, gb, None)
+                    cols.append(
+                        blk.reshape(
+                            *blk.shape[: -4 if ga and gb else -3 if ga or gb else -2],
+                            size(xa, ga),
+                            size(xb, gb),
+                        )
+                    )
+                rows.append(torch.cat(cols, -1) if len(cols) > 1 else cols[0])
+            return torch.cat(rows, -2) if len(rows) > 1 else rows[0]
+
+        # fast path: every block is written once, straight into its place in K (memory-bound
+        # work dominates this at large N, so passes over the n x n matrix are what we save)
+        R = sum(size(x, g) for x, g in sets1)
+        C = sum(size(x, g) for x, g in sets2)
+        K = torch.empty(*lead, R, C, device=r0.device, dtype=r0.dtype)
+        i = 0
+        for xa, ga in sets1:
+            j = 0
+            for xb, gb in sets2:
+                r, ps = pairs[(id(xa), id(xb))]
+                view = K[..., i : i + size(xa, ga), j : j + size(xb, gb)]
+                M, N = xa.shape[-2], xb.shape[-2]
+                if ga:
+                    view = view.unflatten(-2, (M, d))
+                if gb:
+                    view = view.unflatten(-1, (N, d))
+                self._block(r, ps, ga, gb, view)
+                j += size(xb, gb)
+            i += size(xa, ga)
+        return K
+
+    @staticmethod
+    def _block(r, ps, ga: bool, gb: bool, out: torch.Tensor | None) -> torch.Tensor:
+        """One covariance block from ``r`` `(..., M, N, d)` and ``psi``; written into ``out``.
+
+        Shapes: value/value `(..., M, N)`, value/grad `(..., M, N, d)`, grad/value
+        `(..., M, d, N)`, grad/grad `(..., M, d, N, d)`.
+        """
+        if not ga and not gb:
+            return ps[0] if out is None else out.copy_(ps[0])
+        if not ga:  # cov(f, grad f) = -D1
+            return torch.mul((-2.0 * ps[1]).unsqueeze(-1), r, out=out)
+        if not gb:  # cov(grad f, f) = D1
+            return torch.mul((2.0 * ps[1]).unsqueeze(-2), r.transpose(-1, -2), out=out)
+        # cov(grad f, grad f) = -D2 = -4 psi_2 r_a r_b - 2 psi_1 delta_ab
+        a = ((-4.0 * ps[2]).unsqueeze(-1) * r).transpose(-1, -2).unsqueeze(-1)  # (..., M, d, N, 1)
+        blk = torch.mul(a, r.unsqueeze(-3), out=out)  # (..., M, d, N, d)
+        diag = blk.diagonal(dim1=-3, dim2=-1)  # (..., M, N, d) view of the delta_ab entries
+        if out is None:
+            eye = torch.eye(r.shape[-1], device=r.device, dtype=r.dtype)
+            return blk - 2.0 * ps[1][..., None, :, None] * eye[:, None, :]
+        diag.sub_((2.0 * ps[1]).unsqueeze(-1))
+        return blk
 
     # ----------------------------------------------------------------------------------------
     # contracted blocks: the posterior mean and its derivatives without materialising
@@ -244,55 +303,63 @@ class StationaryKernel(ABC):
     def mean_terms(
         self,
         xq: torch.Tensor,
-        xv: torch.Tensor | None,
+        x: torch.Tensor,
         av: torch.Tensor | None,
-        xg: torch.Tensor | None,
         ag: torch.Tensor | None,
         order: int,
     ) -> list[torch.Tensor]:
-        """``sum_n cov(d^k f(xq), obs_n) * weight_n`` for k = 0..order.
+        """``sum_n cov(d^k f(xq), obs_n) * weight_n`` for k = 0..order, values and gradients fused.
+
+        With ``r = xq - x_n``, value weights ``a`` and gradient weights ``b``:
+
+        - ``f    = sum psi a - 2 psi_1 (r.b)``
+        - ``grad = sum w1 r - 2 psi_1 b``, with ``w1 = 2 psi_1 a - 4 psi_2 (r.b)``
+        - ``hess = sum w2 r r^T + (sum w1) I - 4 psi_2 (r b^T + b r^T)``, with
+          ``w2 = 4 psi_2 a - 8 psi_3 (r.b)``
 
         Args:
             xq: Queries `(..., M, d)`.
-            xv: Value-observation points `(..., Nv, d)` or None.
-            av: Their weights `(..., Nv)`.
-            xg: Gradient-observation points `(..., Ng, d)` or None.
-            ag: Their weights `(..., Ng, d)`.
+            x: Observation sites `(..., N, d)`.
+            av: Value weights `(..., N)` or None.
+            ag: Gradient weights `(..., N, d)` (at the same sites) or None.
             order: 0 (value), 1 (and gradient) or 2 (and Hessian).
 
         Returns:
             ``[value (..., M)]`` plus ``grad (..., M, d)`` and ``hess (..., M, d, d)`` as asked.
         """
-        out: list[torch.Tensor | None] = [None] * (order + 1)
+        if order not in (0, 1, 2):
+            raise ValueError(f"`order` must be 0, 1 or 2, got {order}")
+        r = self.diff(xq, x)
+        ps = self.psi(r, order + (ag is not None))
+        a = av.unsqueeze(-2) if av is not None else None  # (..., 1, N)
+        rb = (r * ag.unsqueeze(-3)).sum(-1) if ag is not None else None  # r . b  (..., M, N)
 
-        def acc(k, t):
-            out[k] = t if out[k] is None else out[k] + t
+        def comb(ka, kb, ca, cb):  # ca psi_ka a + cb psi_kb (r.b)
+            t = None
+            if a is not None:
+                t = ca * ps[ka] * a
+            if rb is not None:
+                u = cb * ps[kb] * rb
+                t = u if t is None else t + u
+            return t
 
-        if xv is not None:
-            r = self.diff(xq, xv)
-            ps = self.psi(r, order)
-            w = av.unsqueeze(-2)  # (..., 1, Nv)
-            acc(0, (ps[0] * w).sum(-1))
-            if order >= 1:
-                acc(1, 2.0 * torch.einsum("...mn,...mnd->...md", ps[1] * w, r))
-            if order >= 2:
-                eye = torch.eye(r.shape[-1], device=r.device, dtype=r.dtype)
-                h = 4.0 * torch.einsum("...mn,...mna,...mnb->...mab", ps[2] * w, r, r)
-                acc(2, h + 2.0 * (ps[1] * w).sum(-1)[..., None, None] * eye)
-        if xg is not None:
-            r = self.diff(xq, xg)
-            ps = self.psi(r, order + 1)
-            ra = (r * ag.unsqueeze(-3)).sum(-1)  # r . alpha  (..., M, Ng)
-            acc(0, -2.0 * (ps[1] * ra).sum(-1))
-            if order >= 1:
-                g = 4.0 * torch.einsum("...mn,...mnd->...md", ps[2] * ra, r)
-                acc(1, -(g + 2.0 * torch.einsum("...mn,...nd->...md", ps[1], ag)))
-            if order >= 2:
-                eye = torch.eye(r.shape[-1], device=r.device, dtype=r.dtype)
-                h = 8.0 * torch.einsum("...mn,...mna,...mnb->...mab", ps[3] * ra, r, r)
-                h = h + 4.0 * (ps[2] * ra).sum(-1)[..., None, None] * eye
-                ra_ = torch.einsum("...mn,...mna,...nb->...mab", ps[2], r, ag)
-                acc(2, -(h + 4.0 * (ra_ + ra_.transpose(-1, -2))))
+        out = [comb(0, 1, 1.0, -2.0).sum(-1)]
+        if order >= 1:
+            w1 = comb(1, 2, 2.0, -4.0)
+            g = (w1.unsqueeze(-2) @ r).squeeze(-2)
+            if ag is not None:
+                g = g - 2.0 * ps[1] @ ag
+            out.append(g)
+        if order >= 2:
+            w2 = comb(2, 3, 4.0, -8.0)
+            eye = torch.eye(r.shape[-1], device=r.device, dtype=r.dtype)
+            h = (r * w2.unsqueeze(-1)).mT @ r + w1.sum(-1)[..., None, None] * eye
+            if ag is not None:
+                c = (r * ps[2].unsqueeze(-1)).mT @ ag.unsqueeze(
+                    -3
+                )  # sum psi_2 r b^T (..., M, d, d)
+                h = h - 4.0 * (c + c.mT)
+            out.append(h)
         return out
 
 

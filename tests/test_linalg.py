@@ -1,0 +1,72 @@
+import pytest
+import torch
+
+from torch_gpis.errors import NotPSDError, NumericalWarning
+from torch_gpis.linalg import BlockCholesky, robust_cholesky, solve_lower
+
+from .helpers import TOL, randn
+
+
+def spd(n, seed, batch=()):
+    A = randn(*batch, n, n, seed=seed)
+    return A @ A.mT / n + torch.eye(n, dtype=A.dtype)
+
+
+def blocked(A, sizes):
+    """BlockCholesky of A built block row by block row, as Posterior.update does."""
+    n0 = sizes[0]
+    chol = BlockCholesky([torch.linalg.cholesky(A[..., :n0, :n0])])
+    for k in sizes[1:]:
+        o = chol.n
+        L21 = chol.solve(A[..., :o, o : o + k]).mT
+        L22 = torch.linalg.cholesky(A[..., o : o + k, o : o + k] - L21 @ L21.mT)
+        chol = chol.extend(torch.cat([L21, L22], -1))
+    return chol
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_block_cholesky_solves_equal_dense(batch):
+    A = spd(12, 0, batch)
+    chol = blocked(A, [5, 4, 1, 2])
+    L = torch.linalg.cholesky(A)
+    tol = TOL[torch.float64]
+    torch.testing.assert_close(chol.dense(), L, **tol)
+    B = randn(*batch, 12, 3, seed=1)
+    torch.testing.assert_close(
+        chol.solve(B), torch.linalg.solve_triangular(L, B, upper=False), **tol
+    )
+    torch.testing.assert_close(
+        chol.solve_t(B), torch.linalg.solve_triangular(L.mT, B, upper=True), **tol
+    )
+    K = randn(*batch, 7, 12, seed=2)
+    torch.testing.assert_close(chol.solve_rows(K), chol.solve(K.mT).mT, **tol)
+    b = randn(*batch, 12, seed=3)
+    torch.testing.assert_close(chol.cholesky_solve(b), torch.linalg.solve(A, b), **tol)
+    torch.testing.assert_close(chol.logdet_half(), 0.5 * torch.logdet(A), **tol)
+
+
+def test_solve_lower_single_rhs_padding():
+    L = torch.linalg.cholesky(spd(20, 4))
+    b = randn(20, 1, seed=5)
+    torch.testing.assert_close(solve_lower(L, b), torch.linalg.solve_triangular(L, b, upper=False))
+    torch.testing.assert_close(
+        solve_lower(L, b, transpose=True), torch.linalg.solve_triangular(L.mT, b, upper=True)
+    )
+
+
+def test_robust_cholesky_jitters_only_failing_members():
+    good = spd(4, 6)
+    bad = torch.ones(4, 4, dtype=torch.float64)  # rank one
+    A = torch.stack([good, bad])
+    with pytest.warns(NumericalWarning, match="1 batch member"):
+        L = robust_cholesky(A)
+    torch.testing.assert_close(L[0], torch.linalg.cholesky(good), rtol=0, atol=0)
+    assert torch.isfinite(L[1]).all()
+    rec = L[1] @ L[1].mT
+    torch.testing.assert_close(rec, bad, atol=1e-3, rtol=0)
+
+
+def test_robust_cholesky_gives_up_on_indefinite():
+    A = -torch.eye(3, dtype=torch.float64)
+    with pytest.warns(NumericalWarning), pytest.raises(NotPSDError, match="not positive definite"):
+        robust_cholesky(A, max_tries=3)
