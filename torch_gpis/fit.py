@@ -9,6 +9,7 @@ import torch
 from torch_gpis._validation import check_positive
 from torch_gpis.gp import GPIS, Posterior
 from torch_gpis.kernels import SquaredExponential, StationaryKernel
+from torch_gpis.potential import Potential
 
 
 @dataclass
@@ -37,7 +38,7 @@ def fit_hyperparameters(
     normals: torch.Tensor | None = None,
     *,
     kernel_class: type[StationaryKernel] = SquaredExponential,
-    prior_mean: float = 1.0,
+    prior_mean: float | torch.Tensor | Potential = 1.0,
     length_scale: float = 1.0,
     variance: float = 1.0,
     point_noise: float = 1e-3,
@@ -58,7 +59,7 @@ def fit_hyperparameters(
         points: `(..., N, d)` observation sites.
         normals: `(..., N, d)` unit normals or None.
         kernel_class: Kernel to fit (a :class:`StationaryKernel` subclass).
-        prior_mean: Fixed prior mean (the bias).
+        prior_mean: Fixed prior mean: the bias, or a shaped mean (a Potential).
         length_scale: Initial length scale.
         variance: Initial signal variance.
         point_noise: Initial (or fixed, with ``fit_noise=False``) value-noise variance.
@@ -111,7 +112,7 @@ def fit_hyperparameters(
         loss = -build(raw).log_marginal_likelihood().sum()
         loss.backward()
         opt.step()
-        history.append(float(loss))
+        history.append(float(loss.detach()))
     with torch.no_grad():
         final = {k: v.detach() for k, v in raw.items()}
         post = build(final)

@@ -44,6 +44,32 @@ NORMAL_TOL = {torch.float64: 1e-6, torch.float32: 1e-4}
 MAX_CHUNK_ELEMENTS = 2**26
 
 
+def _prior_terms(prior_mean, x: torch.Tensor, order: int) -> list[torch.Tensor]:
+    """Prior mean and its derivatives at ``x`` `(..., M, d)`: ``[m, grad m, hess m][:order+1]``.
+
+    ``prior_mean`` is a float, a `batch_shape` tensor (constant per batch member) or a
+    :class:`Potential` (a shaped prior mean, e.g. a parametric shape fitted to the data).
+    """
+    if isinstance(prior_mean, Potential):
+        if order == 0:
+            return [prior_mean.mean(x)]
+        if order == 1:
+            return list(prior_mean.mean_and_grad(x))
+        return list(prior_mean.mean_grad_hess(x))
+    if torch.is_tensor(prior_mean):
+        m = prior_mean.to(device=x.device, dtype=x.dtype).reshape(prior_mean.shape + (1,))
+    else:
+        m = torch.tensor(float(prior_mean), device=x.device, dtype=x.dtype)
+    m = m.expand(broadcast_shapes(m.shape, x.shape[:-1]))
+    d = x.shape[-1]
+    out = [m]
+    if order >= 1:
+        out.append(torch.zeros((), device=x.device, dtype=x.dtype).expand(m.shape + (d,)))
+    if order >= 2:
+        out.append(torch.zeros((), device=x.device, dtype=x.dtype).expand(m.shape + (d, d)))
+    return out
+
+
 class _Obs:
     """One validated block of observations (the rows one condition/update call adds).
 
@@ -150,12 +176,6 @@ class Posterior(Potential):
         """Number of scalar observations actually used (masked rows excluded), `batch_shape`."""
         return torch.cat([b.row_mask for b in self.blocks], -1).expand(self._y.shape).sum(-1)
 
-    def _mu(self, like: torch.Tensor) -> torch.Tensor:
-        mu = self.prior_mean
-        if torch.is_tensor(mu):
-            return mu.to(device=like.device, dtype=like.dtype).reshape(mu.shape + (1,))
-        return torch.tensor(float(mu), device=like.device, dtype=like.dtype)
-
     def _check_query(self, x: torch.Tensor) -> None:
         check_floating("x", x)
         check_min_dim("x", x, 2, "(..., M, d)")
@@ -182,8 +202,8 @@ class Posterior(Potential):
             for xv, av, ag in self._terms:
                 t = self.kernel.mean_terms(xc, xv, av, ag, order)
                 acc = t if acc is None else [a + b for a, b in zip(acc, t, strict=True)]
-            acc[0] = acc[0] + self._mu(acc[0])
-            outs.append(acc)
+            prior = _prior_terms(self.prior_mean, xc, order)
+            outs.append([a + p for a, p in zip(acc, prior, strict=True)])
         return [torch.cat([o[k] for o in outs], -1 if k == 0 else -1 - k) for k in range(order + 1)]
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:
@@ -226,7 +246,9 @@ class Posterior(Potential):
         prior = prior.reshape(prior.shape + (1,))
         for xc in self._chunks(x, 2):
             k = self._cross(xc, None)  # (..., M, n)
-            fs.append((k * self.alpha.unsqueeze(-2)).sum(-1) + self._mu(xc))
+            fs.append(
+                (k * self.alpha.unsqueeze(-2)).sum(-1) + _prior_terms(self.prior_mean, xc, 0)[0]
+            )
             v = self._explained(k)
             vs.append((prior - v.square().sum(-1)).clamp_min(0.0))
         return torch.cat(fs, -1), torch.cat(vs, -1)
@@ -342,9 +364,10 @@ def _make_obs(
     if not bool(torch.isfinite(points).logical_or(~mk).all()):
         raise InputDataError("`points` holds NaN or inf at unmasked entries")
     xv = torch.where(mk, points, torch.zeros((), dtype=points.dtype, device=points.device))
-    mu = prior_mean
-    if torch.is_tensor(mu):
-        mu = mu.to(points).reshape(mu.shape + (1,))
+    if isinstance(prior_mean, Potential) and getattr(prior_mean, "dim", d) != d:
+        raise ShapeError(f"`prior_mean` is a {prior_mean.dim}-D potential but points have d={d}")
+    prior = _prior_terms(prior_mean, xv, 0 if normals is None else 1)
+    mu = prior[0]
     if values is None:
         yv = torch.zeros(lead, dtype=points.dtype, device=points.device) - mu
     else:
@@ -396,7 +419,7 @@ def _make_obs(
     scale = as_tensor("normal_scale", normal_scale, points)
     check_positive("normal_scale", scale.detach())
     scale = scale.reshape(scale.shape + (1, 1))
-    yg = torch.where(mgk, n * scale, torch.zeros((), dtype=n.dtype, device=n.device))
+    yg = torch.where(mgk, n * scale - prior[1], torch.zeros((), dtype=n.dtype, device=n.device))
     nn = as_tensor("normal_noise", normal_noise, points)
     # full covariances are recognised by a trailing (N or 1, d, d); anything else is one variance
     # per normal (times I) broadcast to (..., N)
@@ -421,15 +444,21 @@ class GPIS:
 
     Args:
         kernel: A :class:`~torch_gpis.kernels.StationaryKernel`.
-        prior_mean: The bias far from any object (1 by convention), a float or `batch_shape`.
+        prior_mean: The bias far from any object (1 by convention), a float or `batch_shape`;
+            or a :class:`~torch_gpis.potential.Potential` used as a shaped prior mean (e.g. a
+            parametric shape fitted to the data, which keeps the interior of objects larger
+            than the length scale negative: the GP then only models the residual).
     """
 
-    def __init__(self, kernel: StationaryKernel, prior_mean: float | torch.Tensor = 1.0):
+    def __init__(
+        self, kernel: StationaryKernel, prior_mean: float | torch.Tensor | Potential = 1.0
+    ):
         if not isinstance(kernel, StationaryKernel):
             raise TypeError(f"`kernel` must be a StationaryKernel, got {type(kernel)!r}")
-        pm = prior_mean.detach() if torch.is_tensor(prior_mean) else torch.as_tensor(prior_mean)
-        if not bool(torch.isfinite(pm).all()):
-            raise InputDataError(f"`prior_mean` must be finite, got {prior_mean}")
+        if not isinstance(prior_mean, Potential):
+            pm = prior_mean.detach() if torch.is_tensor(prior_mean) else torch.as_tensor(prior_mean)
+            if not bool(torch.isfinite(pm).all()):
+                raise InputDataError(f"`prior_mean` must be finite, got {prior_mean}")
         self.kernel = kernel
         self.prior_mean = prior_mean
 
