@@ -3,6 +3,7 @@ import warnings
 import pytest
 import torch
 
+import torch_gpis
 from torch_gpis import GPIS, Matern52, NumericalWarning, SquaredExponential
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 
@@ -395,3 +396,65 @@ def test_bad_queries_and_updates():
         GPIS("rbf")
     with pytest.raises(InputDataError, match="prior_mean"):
         GPIS(SquaredExponential(), prior_mean=float("nan"))
+
+
+class Bowl(torch_gpis.Potential):
+    """m(x) = c |x - x0|^2 - 1 with analytic derivatives (a shaped prior mean for tests)."""
+
+    def __init__(self, x0, c=0.5):
+        self.x0, self.c, self.dim = x0, c, x0.shape[-1]
+
+    def mean_grad_hess(self, x):
+        r = x - self.x0
+        eye = torch.eye(self.dim, dtype=x.dtype).expand(*r.shape[:-1], self.dim, self.dim)
+        return self.c * r.square().sum(-1) - 1.0, 2 * self.c * r, 2 * self.c * eye
+
+
+def test_shaped_prior_mean_matches_dense_and_autograd():
+    d = 3
+    x, n = problem(d, N=6, seed=40)
+    prior = Bowl(torch.full((d,), 0.1, dtype=torch.float64))
+    kernel = SquaredExponential(0.8, 1.0)
+    post = GPIS(kernel, prior_mean=prior).condition(x, n, point_noise=1e-3, normal_noise=1e-2)
+    K = kernel.cov(x, x, x, x) + torch.diag(
+        torch.cat([torch.full((6,), 1e-3), torch.full((18,), 1e-2)]).double()
+    )
+    m, gm, _ = prior.mean_grad_hess(x)
+    y = torch.cat([-m, (n - gm).flatten()])
+    xq = randn(5, d, seed=41)
+    ref = prior.mean(xq) + kernel.cov(xq, None, x, x) @ torch.linalg.solve(K, y)
+    torch.testing.assert_close(post.mean(xq), ref, **F64)
+    f, g, h = post.mean_grad_hess(xq)
+    fa, ga, ha = autograd_grad_hess(post.mean, xq)
+    torch.testing.assert_close(g, ga, **F64)
+    torch.testing.assert_close(h, ha, atol=1e-8, rtol=1e-7)
+    torch.testing.assert_close(post.mean_and_variance(xq)[0], f, **F64)
+    # an update keeps using the shaped mean
+    p2 = GPIS(kernel, prior).condition(x[:3], n[:3], point_noise=1e-3, normal_noise=1e-2)
+    p2 = p2.update(x[3:], n[3:], point_noise=1e-3, normal_noise=1e-2)
+    torch.testing.assert_close(p2.mean(xq), ref, atol=1e-8, rtol=0)
+
+
+def test_shaped_prior_mean_keeps_long_object_solid():
+    """A rod longer than the length scale: the constant bias turns its middle positive
+    (hollow); a crude shaped prior mean (a sphere around the data) keeps it negative."""
+    from torch_gpis.shapes import Box, Sphere
+
+    half = torch.tensor([0.02, 0.02, 0.08], dtype=torch.float64)
+    box = Box(torch.zeros(3, dtype=torch.float64), half)
+    pts, nrm = box.sample_surface(150, generator=torch.Generator().manual_seed(0))
+    kernel = SquaredExponential(length_scale=0.02, variance=1.0)
+    kw = {"point_noise": 1e-6, "normal_noise": 1e-2, "normal_scale": 50.0}
+    centre = torch.zeros(1, 3, dtype=torch.float64)
+    hollow = GPIS(kernel, 1.0).condition(pts, nrm, **kw)
+    assert float(hollow.mean(centre)) > 0  # the failure the remedy is for
+    c = pts.mean(0)
+    crude = Sphere(c, radius=float((pts - c).norm(dim=-1).mean()), decay=0.02)
+    solid = GPIS(kernel, crude).condition(pts, nrm, **kw)
+    assert float(solid.mean(centre)) < -0.5
+    # the surface stays where it was observed as well as with the constant bias (3 mm inside
+    # negative, 3 mm outside positive; the few misses sit at the box's sharp edges)
+    for post in (hollow, solid):
+        assert bool((post.mean(pts + 0.003 * nrm) > 0).all())
+    inner = [float((p.mean(pts - 0.003 * nrm) < 0).double().mean()) for p in (hollow, solid)]
+    assert inner[1] >= inner[0] >= 0.9

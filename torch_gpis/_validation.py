@@ -13,7 +13,9 @@ import torch
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 
 
-def as_tensor(name: str, value, like: torch.Tensor | None = None) -> torch.Tensor:
+def as_tensor(
+    name: str, value, like: torch.Tensor | None = None, like_name: str = "points"
+) -> torch.Tensor:
     """Return ``value`` as a floating tensor (on ``like``'s device/dtype when given).
 
     Python numbers are converted straight to ``like``'s dtype (never through float32, which
@@ -21,7 +23,7 @@ def as_tensor(name: str, value, like: torch.Tensor | None = None) -> torch.Tenso
     """
     if isinstance(value, torch.Tensor):
         if like is not None:
-            check_same_device_dtype(name, value, "points", like)
+            check_same_device_dtype(name, value, like_name, like)
         elif not value.is_floating_point():
             return value.to(torch.get_default_dtype())
         return value
