@@ -14,10 +14,11 @@ import sys
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo-shape": (
-        "torch_gpis.experiments.demo_shape",
-        "headless shape-estimation demo: GP from points+normals, figures and summary",
+    "demo": (
+        "torch_gpis.experiments.demo",
+        "headless main demo: estimate the paper's objects, write results and pictures",
     ),
+    "reach": ("torch_gpis.experiments.reach", "kinematic reach-and-grasp rollout on one object"),
 }
 
 
