@@ -33,7 +33,7 @@ from torch_gpis._validation import (
 )
 from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.kernels import StationaryKernel
-from torch_gpis.linalg import BlockCholesky, robust_cholesky
+from torch_gpis.linalg import BlockCholesky, robust_cholesky, solve_lower
 from torch_gpis.potential import Potential
 
 # normals whose length differs from 1 by more than this (relative) are rejected, not normalised:
@@ -136,7 +136,12 @@ class Posterior(Potential):
     """
 
     def __init__(
-        self, kernel: StationaryKernel, prior_mean, blocks: list[_Obs], chol: BlockCholesky
+        self,
+        kernel: StationaryKernel,
+        prior_mean,
+        blocks: list[_Obs],
+        chol: BlockCholesky,
+        whitened: torch.Tensor | None = None,
     ):
         self.kernel = kernel
         self.prior_mean = prior_mean
@@ -146,7 +151,11 @@ class Posterior(Potential):
         y = torch.cat([b.residual for b in blocks], -1)
         y = y.expand(chol.batch_shape + (chol.n,))
         self._y = y
-        self.alpha = chol.cholesky_solve(y)
+        # whitened residual w = L^-1 y (an update extends it in O(n k)); alpha = L^-T w
+        if whitened is None:
+            whitened = chol.solve(y.unsqueeze(-1)).squeeze(-1)
+        self._w = whitened
+        self.alpha = chol.solve_t(whitened.unsqueeze(-1)).squeeze(-1)
         self._split_alpha()
 
     # ------------------------------------------------------------------------------------
@@ -276,7 +285,7 @@ class Posterior(Potential):
 
         Differentiable with respect to points, normals, noise and kernel hyperparameters.
         """
-        fit = -0.5 * (self._y * self.alpha).sum(-1)
+        fit = -0.5 * self._w.square().sum(-1)
         logdet = self.chol.logdet_half()
         return fit - logdet - 0.5 * self.num_observations * math.log(2 * math.pi)
 
@@ -315,7 +324,11 @@ class Posterior(Potential):
         L21 = L21.expand(batch + L21.shape[-2:])
         L22 = L22.expand(batch + L22.shape[-2:])
         chol = self.chol.extend(torch.cat([L21, L22], -1))
-        return Posterior(self.kernel, self.prior_mean, self.blocks + [blk], chol)
+        y2 = blk.residual.expand(batch + blk.residual.shape[-1:])
+        w_old = self._w.expand(batch + self._w.shape[-1:])
+        w2 = solve_lower(L22, (y2 - (L21 @ w_old.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1))
+        whitened = torch.cat([w_old, w2.squeeze(-1)], -1)
+        return Posterior(self.kernel, self.prior_mean, self.blocks + [blk], chol, whitened)
 
 
 def _noise(name: str, value, shape: torch.Size, like: torch.Tensor) -> torch.Tensor:
