@@ -1,0 +1,152 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from torch_gpis.errors import InputDataError
+from torch_gpis.evaluation import load_episodes, make_specs, run_evaluation, summarize
+from torch_gpis.evaluation.synthetic import outcome
+
+FN = "torch_gpis.evaluation.synthetic:run_batch"
+REGION = ((0.4, 0.7), (-0.25, 0.25))
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def specs(n_place=4, extra=None):
+    return make_specs(
+        ["box", "cylinder", "ball"], n_place, ["parametric", "gp"], 1, REGION, extra=extra
+    )
+
+
+def outcomes(records):
+    return {r["episode_id"]: r["success"] for r in records}
+
+
+def test_local_two_workers_runs_every_episode_once(tmp_path):
+    sp = specs()
+    recs = run_evaluation(sp, FN, tmp_path, batch_size=4, workers=2, progress=False)
+    assert len(recs) == len(sp) == 24
+    assert outcomes(recs) == {s.episode_id: outcome(s.to_dict()) for s in sp}
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 24 and len({json.loads(x)["episode_id"] for x in lines}) == 24
+    with pytest.raises(InputDataError, match="resume"):
+        run_evaluation(sp, FN, tmp_path, progress=False)
+    again = run_evaluation(sp, FN, tmp_path, resume=True, progress=False)  # nothing left to do
+    assert outcomes(again) == outcomes(recs)
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 24
+
+
+def test_failing_batch_is_retried_then_recorded(tmp_path):
+    sp = specs(1, extra={"raise": True})
+    recs = run_evaluation(sp, FN, tmp_path, batch_size=3, workers=1, retries=1, progress=False)
+    assert all(not r["success"] for r in recs)
+    assert all("synthetic failure" in r["failure_reason"] and r["attempts"] == 2 for r in recs)
+
+
+def test_hanging_batch_times_out_and_retry_succeeds(tmp_path):
+    sp = specs(1, extra={"hang_marker": str(tmp_path / "marker"), "hang": 60})
+    t = time.perf_counter()
+    recs = run_evaluation(
+        sp, FN, tmp_path / "out", batch_size=6, workers=1, timeout=4.0, progress=False
+    )
+    assert time.perf_counter() - t < 50
+    assert outcomes(recs) == {s.episode_id: outcome(s.to_dict()) for s in sp}
+    assert {r["attempts"] for r in recs} == {2}
+
+
+def test_killed_worker_costs_only_its_batch(tmp_path):
+    marker = tmp_path / "marker"
+    sp = specs(2, extra={"hang_marker": str(marker), "hang": 60})
+
+    def killer():
+        for _ in range(600):
+            if marker.exists() and marker.read_text():
+                os.kill(int(marker.read_text()), signal.SIGKILL)
+                return
+            time.sleep(0.05)
+
+    import threading
+
+    th = threading.Thread(target=killer)
+    th.start()
+    recs = run_evaluation(
+        sp, FN, tmp_path / "out", batch_size=4, workers=2, timeout=120, progress=False
+    )
+    th.join()
+    assert outcomes(recs) == {s.episode_id: outcome(s.to_dict()) for s in sp}
+    assert sorted(r["attempts"] for r in recs).count(2) == 4  # exactly the killed batch again
+
+
+def cli(out, *extra):
+    return [
+        sys.executable,
+        "-m",
+        "torch_gpis.cli",
+        "evaluate",
+        "--episode-fn",
+        FN,
+        "--out",
+        str(out),
+        "--region",
+        "0.4",
+        "0.7",
+        "-0.25",
+        "0.25",
+        "--placements",
+        "4",
+        "--batch",
+        "2",
+        "--no-progress",
+        *extra,
+    ]
+
+
+def test_sigkill_parent_then_resume_equals_uninterrupted(tmp_path):
+    ref_out, out = tmp_path / "ref", tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    subprocess.run(cli(ref_out), check=True, env=env, capture_output=True)
+    # a slow run (0.3 s per episode) killed once some batches are on disk
+    slow = cli(out, "--workers", "1")
+    proc = subprocess.Popen(
+        slow,
+        env=env | {"TORCH_GPIS_SYNTHETIC_SECONDS": "0.3"},
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    results = out / "episodes.jsonl"
+    for _ in range(600):
+        if results.exists() and len(results.read_text().splitlines()) >= 4:
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = len(results.read_text().splitlines())
+    assert 4 <= partial < 24
+    subprocess.run(cli(out, "--resume"), check=True, env=env, capture_output=True)
+    recs = load_episodes(out)
+    lines = results.read_text().splitlines()
+    assert len(lines) == 24 == len({json.loads(x)["episode_id"] for x in lines})
+    drop = ("seconds_per_episode", "parameters")
+    got = {k: v for k, v in json.loads((out / "summary.json").read_text()).items() if k not in drop}
+    ref = {
+        k: v for k, v in json.loads((ref_out / "summary.json").read_text()).items() if k not in drop
+    }
+    assert got == ref
+    assert outcomes(recs) == outcomes(load_episodes(ref_out))
+
+
+def test_ray_backend_matches_local(tmp_path):
+    pytest.importorskip("ray")
+    sp = specs(2)
+    local = run_evaluation(sp, FN, tmp_path / "local", batch_size=4, workers=2, progress=False)
+    ray_ = run_evaluation(
+        sp, FN, tmp_path / "ray", batch_size=4, workers=2, backend="ray", progress=False
+    )
+    assert outcomes(ray_) == outcomes(local)
+    assert summarize(ray_)["per_object"] == summarize(local)["per_object"]

@@ -1,0 +1,250 @@
+"""Run many episodes in batches on worker processes (local) or Ray, resumably.
+
+Work is split into batches of ``batch_size`` episodes; one worker runs one batch with a single
+call of the *batch function* (for grasping: one PyBullet client per episode stepped by one
+batched controller call per tick). The batch function is named by ``"module:function"`` so
+that spawned processes and Ray workers import it themselves; it takes a list of episode dicts
+(:meth:`EpisodeSpec.to_dict`) and returns one result dict per episode, in order, each with at
+least ``"success"`` (bool). Per-episode failures (a simulator that dies, an object thrown off
+the table) are the batch function's to record; a batch that crashes its worker, raises or runs
+past ``timeout`` is retried ``retries`` times and then recorded as failed, episode by episode,
+with the reason.
+
+Batches are formed in spec order from the episodes still missing, so a resumed run may batch
+differently: the batch function must make each episode's outcome independent of its batch
+mates (true for independent simulators and a row-wise batched controller).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import socket
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import TimeoutError as FutureTimeout
+from pathlib import Path
+
+from torch_gpis.errors import InputDataError
+from torch_gpis.evaluation.results import ResultsFile
+from torch_gpis.evaluation.specs import EpisodeSpec
+
+RESULTS_NAME = "episodes.jsonl"
+
+
+def load_function(path: str) -> Callable:
+    """Import ``"package.module:function"``."""
+    if ":" not in path:
+        raise InputDataError(f"`batch_fn` must be 'module:function', got {path!r}")
+    mod, name = path.split(":", 1)
+    try:
+        return getattr(importlib.import_module(mod), name)
+    except (ImportError, AttributeError) as exc:
+        raise InputDataError(f"cannot import batch function {path!r}: {exc}") from exc
+
+
+def run_batch(batch_fn: str, episodes: list[dict]) -> list[dict]:
+    """Worker entry point: run one batch and check the batch function's answer."""
+    t = time.perf_counter()
+    results = load_function(batch_fn)(episodes)
+    if len(results) != len(episodes):
+        raise RuntimeError(f"batch function returned {len(results)} results for {len(episodes)}")
+    wall = time.perf_counter() - t
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+    out = []
+    for ep, res in zip(episodes, results, strict=True):
+        if "success" not in res:
+            raise RuntimeError("batch function result lacks 'success'")
+        out.append(
+            {**ep, **res, "batch_wall_s": wall, "batch_size": len(episodes), "worker": worker}
+        )
+    return out
+
+
+def _failed(batch: list[dict], reason: str, attempts: int) -> list[dict]:
+    return [
+        {
+            **ep,
+            "success": False,
+            "failure_reason": reason,
+            "attempts": attempts,
+            "batch_size": len(batch),
+        }
+        for ep in batch
+    ]
+
+
+def _batches(todo: list[dict], size: int) -> list[list[dict]]:
+    return [todo[i : i + size] for i in range(0, len(todo), size)]
+
+
+def _local(
+    batch_fn: str, batches: list[list[dict]], workers: int, timeout: float, retries: int
+) -> Iterator[list[dict]]:
+    """Pebble process pool: per-batch timeouts and crash isolation (a dead worker is replaced)."""
+    import multiprocessing
+
+    from pebble import ProcessExpired, ProcessPool
+
+    queue = [(b, 1) for b in batches]
+    with ProcessPool(max_workers=workers, context=multiprocessing.get_context("spawn")) as pool:
+        running = {}
+        while queue or running:
+            while queue and len(running) < workers:
+                b, attempt = queue.pop(0)
+                running[pool.schedule(run_batch, args=(batch_fn, b), timeout=timeout)] = (
+                    b,
+                    attempt,
+                )
+            done = next(iter(_wait_any(running)))
+            b, attempt = running.pop(done)
+            try:
+                recs = done.result()
+                yield [{**r, "attempts": attempt} for r in recs]
+                continue
+            except FutureTimeout:
+                reason = f"batch timed out after {timeout:g} s"
+            except ProcessExpired as exc:
+                reason = f"worker died ({exc})"
+            except Exception as exc:  # the batch function raised: recorded, never fatal
+                reason = f"batch raised {type(exc).__name__}: {exc}"
+            if attempt <= retries:
+                queue.append((b, attempt + 1))
+            else:
+                yield _failed(b, reason, attempt)
+
+
+def _wait_any(futures):
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
+    return done
+
+
+def _ray(
+    batch_fn: str,
+    batches: list[list[dict]],
+    workers: int,
+    timeout: float,
+    retries: int,
+    address: str | None,
+) -> Iterator[list[dict]]:
+    """The same batches as Ray tasks (a local instance with ``workers`` CPUs, or a cluster)."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise InputDataError(
+            "backend 'ray' needs the ray extra: pip install 'torch_gpis[ray]'"
+        ) from exc
+    started_here = not ray.is_initialized()
+    if started_here:
+        kw = {"address": address} if address else {"num_cpus": workers}
+        ray.init(include_dashboard=False, log_to_driver=False, **kw)
+    task = ray.remote(max_retries=0, num_cpus=1)(run_batch)
+    queue = [(b, 1) for b in batches]
+    running: dict = {}
+    try:
+        while queue or running:
+            while queue and len(running) < workers:
+                b, attempt = queue.pop(0)
+                running[task.remote(batch_fn, b)] = (b, attempt, time.monotonic())
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=1.0)
+            reason = None
+            if ready:
+                ref = ready[0]
+                b, attempt, _ = running.pop(ref)
+                try:
+                    yield [{**r, "attempts": attempt} for r in ray.get(ref)]
+                    continue
+                except Exception as exc:  # worker crash or the batch function raised
+                    reason = (
+                        f"batch failed on Ray: {type(exc).__name__}: {str(exc).splitlines()[0]}"
+                    )
+            else:
+                late = [r for r, (_, _, t0) in running.items() if time.monotonic() - t0 > timeout]
+                if not late:
+                    continue
+                ref = late[0]
+                b, attempt, _ = running.pop(ref)
+                ray.cancel(ref, force=True)
+                reason = f"batch timed out after {timeout:g} s"
+            if attempt <= retries:
+                queue.append((b, attempt + 1))
+            else:
+                yield _failed(b, reason, attempt)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def run_evaluation(
+    specs: list[EpisodeSpec],
+    batch_fn: str,
+    out: str | os.PathLike,
+    batch_size: int = 8,
+    workers: int = 1,
+    backend: str = "local",
+    ray_address: str | None = None,
+    resume: bool = False,
+    timeout: float = 1800.0,
+    retries: int = 1,
+    progress: bool = True,
+) -> list[dict]:
+    """Run the episodes that are not yet in ``out/episodes.jsonl`` and return all records.
+
+    Args:
+        specs: The episodes (duplicates by id are run once).
+        batch_fn: ``"module:function"`` running a list of episode dicts.
+        out: Output folder.
+        batch_size: Episodes per batch (environments per worker call).
+        workers: Parallel batches (processes, or Ray CPUs).
+        backend: ``"local"`` or ``"ray"``.
+        ray_address: Cluster address for the Ray backend (default: start a local instance).
+        resume: Continue an existing results file; without it an existing file is an error.
+        timeout: Seconds one batch may take before it is killed and retried.
+        retries: Retries of a failed batch before its episodes are recorded as failed.
+        progress: Show a tqdm progress bar (episodes/s, success rate).
+
+    Returns:
+        One record per spec, in spec order.
+    """
+    if batch_size < 1 or workers < 1:
+        raise InputDataError(
+            f"`batch_size` and `workers` must be >= 1, got {batch_size}, {workers}"
+        )
+    if backend not in ("local", "ray"):
+        raise InputDataError(f"`backend` must be 'local' or 'ray', got {backend!r}")
+    load_function(batch_fn)  # fail early and clearly, not in a worker
+    out = Path(out)
+    results = ResultsFile(out / RESULTS_NAME)
+    if results.path.exists() and not resume:
+        raise InputDataError(f"{results.path} exists: pass resume=True (--resume) or another --out")
+    done = results.load()
+    unique = {s.episode_id: s for s in specs}
+    todo = [s.to_dict() for i, s in unique.items() if i not in done]
+    batches = _batches(todo, batch_size)
+    if backend == "local":
+        stream = _local(batch_fn, batches, workers, timeout, retries)
+    else:
+        stream = _ray(batch_fn, batches, workers, timeout, retries, ray_address)
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(unique), initial=len(unique) - len(todo), disable=not progress, unit="ep")
+    t0, n_new, n_ok = (
+        time.perf_counter(),
+        0,
+        sum(bool(r["success"]) for r in done.values() if r["episode_id"] in unique),
+    )
+    for recs in stream:
+        results.append(recs)
+        for r in recs:
+            done[r["episode_id"]] = r
+        n_new += len(recs)
+        n_ok += sum(bool(r["success"]) for r in recs)
+        bar.update(len(recs))
+        bar.set_postfix(
+            eps=f"{n_new / max(time.perf_counter() - t0, 1e-9):.2f}/s",
+            success=f"{n_ok / max(bar.n, 1):.2f}",
+        )
+    bar.close()
+    return [done[i] for i in unique]

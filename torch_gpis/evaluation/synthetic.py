@@ -1,0 +1,51 @@
+"""A synthetic episode function with known outcomes, for testing and benchmarking the runner.
+
+Each episode "succeeds" with a probability that falls off with its distance from the middle of
+the table, decided by a hash of its parameters (so it is deterministic and independent of its
+batch mates), after sleeping ``extra["seconds"]``. Options in ``extra`` make a batch misbehave
+the way real workers do, to exercise the runner's recovery:
+
+- ``"raise": True`` - the batch raises;
+- ``"hang_marker": PATH`` - the first attempt writes its pid to PATH and sleeps ``extra["hang"]``
+  seconds (long enough to be killed or time out); later attempts (PATH exists) run normally.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+
+def outcome(episode: dict) -> bool:
+    """Deterministic success of one synthetic episode."""
+    x, y = episode["position"]
+    p = math.exp(-((x - 0.55) ** 2 + y**2) / (2 * 0.15**2))
+    key = json.dumps(
+        {k: episode[k] for k in ("object", "position", "yaw", "shape_source", "seed")},
+        sort_keys=True,
+    )
+    u = int(hashlib.sha256(key.encode()).hexdigest()[:8], 16) / 16**8
+    return u < p
+
+
+def run_batch(episodes: list[dict]) -> list[dict]:
+    """Synthetic batch function (see the module docs)."""
+    extra = episodes[0].get("extra", {}) if episodes else {}
+    if extra.get("raise"):
+        raise RuntimeError("synthetic failure")
+    marker = extra.get("hang_marker")
+    if marker and not Path(marker).exists():
+        Path(marker).write_text(str(os.getpid()))
+        time.sleep(float(extra.get("hang", 60.0)))
+    # TORCH_GPIS_SYNTHETIC_SECONDS slows episodes down from outside (tests that kill a run)
+    seconds = float(os.environ.get("TORCH_GPIS_SYNTHETIC_SECONDS", extra.get("seconds", 0.0)))
+    time.sleep(seconds * len(episodes))
+    out = []
+    for ep in episodes:
+        ok = outcome(ep)
+        out.append({"success": ok, "failure_reason": None if ok else "synthetic miss"})
+    return out
