@@ -18,7 +18,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "torch_gpis.experiments.demo",
         "headless main demo: estimate the paper's objects, write results and pictures",
     ),
+    "evaluate": (
+        "torch_gpis.experiments.evaluate",
+        "many grasp episodes, batched and resumable, on local workers or Ray",
+    ),
     "reach": ("torch_gpis.experiments.reach", "kinematic reach-and-grasp rollout on one object"),
+    "grasp": ("torch_gpis.experiments.grasp", "PyBullet grasp-and-lift episodes (camera, touch)"),
 }
 
 
