@@ -25,9 +25,7 @@ class Potential(ABC):
     dim: int
 
     @abstractmethod
-    def mean_grad_hess(
-        self, x: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def mean_grad_hess(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Value, gradient and Hessian of the potential.
 
         Args:
