@@ -138,10 +138,12 @@ def bench_update(N: int):
     return t_update, t_fresh
 
 
-def bench_batch(B: int, N: int, M: int = 256):
+def bench_batch(B: int, N: int, M: int = 256, normals: bool = True):
     x, n = data(N, seed=4, batch=(B,))
+    n = n if normals else None
     xq = queries(M).expand(B, M, 3)
     gp = GPIS(KERNEL)
+    gp.condition(x[:1], None if n is None else n[:1]).variance(xq[:1])  # warm-up
     t = time.perf_counter()
     post = gp.condition(x, n)
     post.mean_and_grad(xq)
@@ -149,7 +151,7 @@ def bench_batch(B: int, N: int, M: int = 256):
     t_batch = time.perf_counter() - t
     t = time.perf_counter()
     for b in range(B):
-        p = gp.condition(x[b], n[b])
+        p = gp.condition(x[b], None if n is None else n[b])
         p.mean_and_grad(xq[b])
         p.variance(xq[b])
     t_loop = time.perf_counter() - t
@@ -188,11 +190,13 @@ def main() -> None:
         f"\n2) update with 4 new points on N = {N}: {tu * 1e3:.1f} ms vs fresh condition "
         f"{tfresh * 1e3:.0f} ms -> {tfresh / tu:.1f}x faster"
     )
-    tb, tl = bench_batch(64, 200)
-    print(
-        f"\n3) B = 64 objects x N = 200 (condition + predict at 256 queries): batched {tb:.2f} s, "
-        f"loop {tl:.2f} s -> {tl / tb:.1f}x faster"
-    )
+    for normals in (True, False):
+        tb, tl = bench_batch(64, 200, normals=normals)
+        what = "points + normals (800 x 800 Gram)" if normals else "points only (200 x 200 Gram)"
+        print(
+            f"\n3) B = 64 objects x N = 200, {what}, condition + predict at 256 queries: "
+            f"batched {tb:.2f} s, loop {tl:.2f} s -> {tl / tb:.1f}x faster"
+        )
 
 
 if __name__ == "__main__":
