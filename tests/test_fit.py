@@ -20,7 +20,7 @@ def test_fit_recovers_length_scale_batched():
     ls_true = torch.tensor([0.3, 0.8], dtype=torch.float64)
     y = torch.stack([sample_prior(x[i], float(ls_true[i]), 1.0, 1e-4, seed=i) for i in range(2)])
     res = fit_hyperparameters(
-        x, values=y, length_scale=0.5, variance=0.5, point_noise=1e-2, steps=200, lr=0.05
+        x, values=y, length_scale=0.5, variance=0.5, point_noise=1e-2, steps=80, lr=0.1
     )
     assert res.length_scale.shape == (2,)
     torch.testing.assert_close(res.length_scale, ls_true, rtol=0.2, atol=0)
