@@ -36,3 +36,13 @@ def test_bad_spec_arguments():
         make_specs(["box"], 0, ["gp"], 1, REGION)
     with pytest.raises(InputDataError, match="region"):
         make_specs(["box"], 1, ["gp"], 1, ((0.7, 0.4), (0, 1)))
+
+
+def test_batches_never_mix_the_group_key():
+    from torch_gpis.evaluation.runner import _batches
+
+    sp = [s.to_dict() for s in make_specs(["box", "ball"], 3, ["parametric", "gp"], 1, REGION)]
+    batches = _batches(sp, 4, "shape_source")
+    assert all(len({e["shape_source"] for e in b}) == 1 for b in batches)
+    assert sorted(e["episode_id"] for b in batches for e in b) == sorted(e["episode_id"] for e in sp)
+    assert [len(b) for b in _batches(sp, 5, None)] == [5, 5, 2]

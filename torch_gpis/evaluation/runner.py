@@ -74,8 +74,12 @@ def _failed(batch: list[dict], reason: str, attempts: int) -> list[dict]:
     ]
 
 
-def _batches(todo: list[dict], size: int) -> list[list[dict]]:
-    return [todo[i : i + size] for i in range(0, len(todo), size)]
+def _batches(todo: list[dict], size: int, group_key: str | None) -> list[list[dict]]:
+    """Chunks of ``size`` in spec order; with ``group_key`` a batch never mixes its values."""
+    groups: dict = {}
+    for ep in todo:
+        groups.setdefault(ep.get(group_key) if group_key else None, []).append(ep)
+    return [g[i : i + size] for g in groups.values() for i in range(0, len(g), size)]
 
 
 def _local(
@@ -189,6 +193,7 @@ def run_evaluation(
     timeout: float = 1800.0,
     retries: int = 1,
     progress: bool = True,
+    group_key: str | None = "shape_source",
 ) -> list[dict]:
     """Run the episodes that are not yet in ``out/episodes.jsonl`` and return all records.
 
@@ -204,6 +209,8 @@ def run_evaluation(
         timeout: Seconds one batch may take before it is killed and retried.
         retries: Retries of a failed batch before its episodes are recorded as failed.
         progress: Show a tqdm progress bar (episodes/s, success rate).
+        group_key: Episode field a batch must not mix (one shape source per batched
+            controller call); None batches purely in spec order.
 
     Returns:
         One record per spec, in spec order.
@@ -222,7 +229,7 @@ def run_evaluation(
     done = results.load()
     unique = {s.episode_id: s for s in specs}
     todo = [s.to_dict() for i, s in unique.items() if i not in done]
-    batches = _batches(todo, batch_size)
+    batches = _batches(todo, batch_size, group_key)
     if backend == "local":
         stream = _local(batch_fn, batches, workers, timeout, retries)
     else:
