@@ -90,3 +90,19 @@ def check_points(name: str, points: torch.Tensor, d: int | None = None) -> torch
 def broadcast_shapes(*shapes) -> torch.Size:
     """Broadcast shapes (``torch.broadcast_shapes`` imports sympy on first use: ~1 s)."""
     return torch.Size(np.broadcast_shapes(*[tuple(s) for s in shapes]))
+
+
+def check_mask(name: str, mask, lead: torch.Size, like: torch.Tensor) -> torch.Tensor:
+    """A bool mask broadcast to ``lead`` on ``like``'s device (all True when ``mask`` is None)."""
+    if mask is None:
+        return torch.ones(lead, dtype=torch.bool, device=like.device)
+    if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
+        raise TypeError(f"`{name}` must be a bool tensor of shape {tuple(lead)}")
+    if mask.device != like.device:
+        raise DeviceDtypeError(f"`{name}` is on {mask.device} but the data is on {like.device}")
+    try:
+        return torch.broadcast_to(mask, lead)
+    except RuntimeError as exc:
+        raise ShapeError(
+            f"`{name}` of shape {tuple(mask.shape)} does not fit {tuple(lead)}"
+        ) from exc

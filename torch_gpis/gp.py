@@ -27,6 +27,7 @@ from torch_gpis._validation import (
     as_tensor,
     broadcast_shapes,
     check_floating,
+    check_mask,
     check_min_dim,
     check_positive,
     check_same_device_dtype,
@@ -363,16 +364,7 @@ def _make_obs(
     if d == 0:
         raise ShapeError(f"`points` must have d >= 1, got shape {tuple(points.shape)}")
     lead = points.shape[:-1]
-    if mask is None:
-        m = torch.ones(lead, dtype=torch.bool, device=points.device)
-    else:
-        if not torch.is_tensor(mask) or mask.dtype != torch.bool:
-            raise TypeError("`mask` must be a bool tensor of shape (..., N)")
-        if mask.shape != lead:
-            raise ShapeError(f"`mask` must have shape {tuple(lead)}, got {tuple(mask.shape)}")
-        if mask.device != points.device:
-            raise InputDataError(f"`mask` is on {mask.device} but `points` is on {points.device}")
-        m = mask
+    m = check_mask("mask", mask, lead, points)
     mk = m.unsqueeze(-1)
     if not bool(torch.isfinite(points).logical_or(~mk).all()):
         raise InputDataError("`points` holds NaN or inf at unmasked entries")
@@ -404,16 +396,7 @@ def _make_obs(
             f"`normals` must have the shape of `points` {tuple(points.shape)}, "
             f"got {tuple(normals.shape)}"
         )
-    if normal_mask is None:
-        mg = m
-    else:
-        if not torch.is_tensor(normal_mask) or normal_mask.dtype != torch.bool:
-            raise TypeError("`normal_mask` must be a bool tensor of shape (..., N)")
-        if normal_mask.shape != lead:
-            raise ShapeError(
-                f"`normal_mask` must have shape {tuple(lead)}, got {tuple(normal_mask.shape)}"
-            )
-        mg = normal_mask & m
+    mg = check_mask("normal_mask", normal_mask, lead, points) & m
     mgk = mg.unsqueeze(-1)
     if not bool(torch.isfinite(normals).logical_or(~mgk).all()):
         raise InputDataError("`normals` holds NaN or inf at unmasked entries")

@@ -33,7 +33,12 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from torch_gpis._validation import check_floating, check_min_dim, check_same_device_dtype
+from torch_gpis._validation import (
+    check_floating,
+    check_mask,
+    check_min_dim,
+    check_same_device_dtype,
+)
 from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.potential import Potential
 
@@ -208,19 +213,6 @@ def input_noise_variance(point_cov: torch.Tensor, gradient: torch.Tensor) -> tor
 
 # ------------------------------------------------------------------------------------------------
 # validation helpers
-
-
-def _mask_for(name: str, mask: torch.Tensor | None, lead: torch.Size, like: torch.Tensor):
-    if mask is None:
-        return torch.ones(lead, dtype=torch.bool, device=like.device)
-    if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
-        raise TypeError(f"`{name}` must be a bool tensor of shape (..., N)")
-    try:
-        return torch.broadcast_to(mask, lead)
-    except RuntimeError as exc:
-        raise ShapeError(
-            f"`{name}` of shape {tuple(mask.shape)} does not fit {tuple(lead)}"
-        ) from exc
 
 
 def _finite_where(name: str, t: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -426,7 +418,7 @@ def stereo(
     check_same_device_dtype("points", points, "camera.position", camera.position)
     lead = torch.broadcast_shapes(points.shape[:-1], camera.position.shape[:-1] + (1,))
     points = points.expand(lead + (3,))
-    m = _mask_for("mask", mask, lead, points)
+    m = check_mask("mask", mask, lead, points)
     points = _finite_where("points", points, m)
     depth = camera.to_camera(points)[..., 2]
     behind = (depth <= 0) & m
@@ -500,7 +492,7 @@ def laser(
     d = directions.shape[-1]
     if origins.shape[-1] != d:
         raise ShapeError(f"`origins` must have last dimension {d}, got {tuple(origins.shape)}")
-    m = _mask_for("mask", mask, lead, directions)
+    m = check_mask("mask", mask, lead, directions)
     o = _finite_where("origins", origins.expand(lead + (d,)), m)
     u = _unit("directions", _finite_where("directions", directions.expand(lead + (d,)), m), m)
     r = _finite_where("ranges", ranges.expand(lead), m)
@@ -559,7 +551,7 @@ def tactile(
             f"got {tuple(normals.shape)}"
         )
     lead, d = points.shape[:-1], points.shape[-1]
-    m = _mask_for("mask", mask, lead, points)
+    m = check_mask("mask", mask, lead, points)
     points = _finite_where("points", points, m)
     n = _unit("normals", _finite_where("normals", normals, m), m)
     eye = torch.eye(d, dtype=points.dtype, device=points.device)
