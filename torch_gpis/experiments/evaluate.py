@@ -99,9 +99,9 @@ def _region(args) -> tuple[tuple[float, float], tuple[float, float]]:
     if args.region is not None:
         x0, x1, y0, y1 = args.region
         return (x0, x1), (y0, y1)
-    from torch_gpis.sim.scene import TABLE_REGION
+    from torch_gpis.sim.scene import REACHABLE_X, REACHABLE_Y
 
-    return TABLE_REGION
+    return REACHABLE_X, REACHABLE_Y
 
 
 def run(args: argparse.Namespace) -> int:

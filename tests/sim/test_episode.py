@@ -1,0 +1,114 @@
+"""Tests of torch_gpis.sim.episode: short closed-loop episodes, determinism, failures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+pb = pytest.importorskip("pybullet")
+
+from torch_gpis.errors import InputDataError  # noqa: E402
+from torch_gpis.robot import Robot  # noqa: E402
+from torch_gpis.sim.camera import CameraConfig  # noqa: E402
+from torch_gpis.sim.episode import EpisodeConfig, GraspEpisodes, run_episodes  # noqa: E402
+from torch_gpis.sim.scene import ObjectSpec  # noqa: E402
+
+# Short episodes: a brief hold keeps the suite fast; the lift is the full 10 cm.
+SHORT = {"hold_time": 0.5, "max_reach_ticks": 80, "max_close_ticks": 20}
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return Robot()
+
+
+@pytest.fixture(scope="module")
+def ball_episode(robot):
+    cfg = EpisodeConfig(seed=3, **SHORT)
+    return run_episodes([ObjectSpec("ball", position=(0.55, 0.0))], cfg, robot=robot)
+
+
+def test_parametric_ball_is_grasped_lifted_and_held(ball_episode):
+    o = ball_episode.outcomes[0]
+    assert o.success and o.reason is None
+    assert o.lift == pytest.approx(0.10, abs=0.02)  # lifted by the commanded 10 cm
+    assert o.slip < 0.01  # stays in the hand
+    assert min(o.finger_pressure) >= 3000.0  # every finger passed the threshold
+    assert o.time_to_contact is not None and o.contact_count > 0
+    tr = ball_episode.trajectory
+    T = len(tr["time"])
+    assert tr["q"].shape == (T, 1, 14) and tr["pressure"].shape == (T, 1, 6)
+    assert tr["tip_f"].shape == (T, 1, 3) and tr["object"].shape == (T, 1, 3)
+    # Phases run in order and the object ends 10 cm up.
+    assert (np.diff(tr["phase"][:, 0]) >= 0).all()
+    assert tr["object"][-1, 0, 2] - tr["object"][0, 0, 2] == pytest.approx(0.10, abs=0.02)
+
+
+def test_episode_is_deterministic_for_a_seed(robot, ball_episode):
+    again = run_episodes(
+        [ObjectSpec("ball", position=(0.55, 0.0))], EpisodeConfig(seed=3, **SHORT), robot=robot
+    )
+    for k, v in ball_episode.trajectory.items():
+        np.testing.assert_array_equal(again.trajectory[k], v, err_msg=k)
+    assert again.outcomes[0].final_pressure == ball_episode.outcomes[0].final_pressure
+
+
+def test_a_failing_environment_does_not_stop_the_batch(robot):
+    def fault(tick, scenes):
+        if tick == 3:
+            pb.disconnect(scenes[0].client)  # environment 0 loses its simulator
+        if tick == 5:
+            # environment 1's object is thrown off the table
+            s = scenes[1]
+            pb.resetBasePositionAndOrientation(
+                s.object_id, [2.0, 0.0, 0.5], [0, 0, 0, 1], physicsClientId=s.client
+            )
+
+    specs = [ObjectSpec("ball", position=(0.55, 0.0))] * 3
+    cfg = EpisodeConfig(**{**SHORT, "hold_time": 0.2})
+    res = GraspEpisodes(specs, cfg, robot=robot, fault=fault).run()
+    a, b, c = res.outcomes
+    assert not a.success and "lost connection" in a.reason
+    assert not b.success and b.reason == "object thrown off the table"
+    assert c.success, c.reason  # the third environment finished its episode normally
+    assert np.isnan(res.trajectory["object"][-1, 0]).all()
+
+
+def test_nan_state_is_a_recorded_failure(robot):
+    def fault(tick, scenes):
+        if tick == 2:
+            # A NaN pushed into the physics state poisons the object's pose.
+            pb.resetBaseVelocity(scenes[0].object_id, [float("nan")] * 3,
+                                 physicsClientId=scenes[0].client)  # fmt: skip
+
+    cfg = EpisodeConfig(**{**SHORT, "hold_time": 0.2})
+    res = GraspEpisodes([ObjectSpec("box")], cfg, robot=robot, fault=fault).run()
+    assert not res.outcomes[0].success
+    assert res.outcomes[0].reason == "NaN in the simulated state"
+
+
+def test_bad_config_names_the_argument():
+    with pytest.raises(InputDataError, match="shape_source"):
+        EpisodeConfig(shape_source="lidar")
+    with pytest.raises(InputDataError, match="objects"):
+        GraspEpisodes([])
+
+
+def test_camera_gp_source_runs_batched(robot):
+    specs = [ObjectSpec("cylinder", position=(0.55, 0.0)), ObjectSpec("box", position=(0.5, 0.1))]
+    # Fewer camera points and a shorter reach keep the GP small and the test quick.
+    cfg = EpisodeConfig(
+        shape_source="camera+touch", camera=CameraConfig(max_points=60),
+        **{**SHORT, "hold_time": 0.2, "max_reach_ticks": 50},
+    )  # fmt: skip
+    ep = GraspEpisodes(specs, cfg, robot=robot)
+    res = ep.run()
+    assert len(res.outcomes) == 2
+    for o in res.outcomes:
+        assert o.shape_source == "camera+touch"
+        assert o.success or o.reason  # every failure has a reason
+    assert sum(o.touch_observations for o in res.outcomes) > 0
+    torch.testing.assert_close(
+        torch.tensor(res.trajectory["time"][:3]), torch.tensor([0.0, 0.05, 0.1]).double()
+    )

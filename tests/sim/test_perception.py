@@ -1,0 +1,130 @@
+"""Tests of torch_gpis.sim.perception: shape fits, interior points, batching wrappers."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+pytest.importorskip("pybullet")
+
+from tests.helpers import gen  # noqa: E402
+from torch_gpis.shapes import Box, Cylinder, Sphere  # noqa: E402
+from torch_gpis.sim.perception import (  # noqa: E402
+    ConcatPotential,
+    OffsetPotential,
+    concat_shapes,
+    fit_shape,
+    gp_from_camera,
+    inflate,
+    interior_points,
+)
+
+EYE = torch.tensor([1.25, 0.55, 0.6], dtype=torch.float64)
+D = torch.float64
+
+
+def seen(shape, n=3000, noise=1e-3, seed=0):
+    """Surface points facing the camera at EYE, with isotropic noise (a one-sided view)."""
+    p, nrm = shape.sample_surface(n, generator=gen(seed))
+    p, nrm = p.reshape(-1, 3), nrm.reshape(-1, 3)
+    keep = ((EYE - p) * nrm).sum(-1) > 0
+    p, nrm = p[keep], nrm[keep]
+    return p + noise * torch.randn(p.shape, generator=gen(seed + 1), dtype=D), nrm
+
+
+def test_fit_box_recovers_pose_and_size():
+    true = Box(torch.tensor([0.52, -0.08, 0.05], dtype=D), torch.tensor([0.03, 0.025, 0.05],
+               dtype=D), yaw=torch.tensor(0.4, dtype=D))  # fmt: skip
+    p, n = seen(true)
+    fit = fit_shape("box", p, n, table_height=0.0)
+    torch.testing.assert_close(fit.center[0], true.center, atol=4e-3, rtol=0)
+    torch.testing.assert_close(fit.half_extents[0], true.half_extents, atol=4e-3, rtol=0)
+    torch.testing.assert_close(fit.yaw[0], true.yaw, atol=0.05, rtol=0)
+
+
+def test_fit_cylinder_and_ball_on_the_table():
+    can = Cylinder(torch.tensor([0.6, 0.1, 0.06], dtype=D), 0.035, 0.06)
+    p, n = seen(can)
+    fit = fit_shape("cylinder", p, n, table_height=0.0)
+    torch.testing.assert_close(fit.center[0], can.center, atol=3e-3, rtol=0)
+    torch.testing.assert_close(fit.radius[0], torch.tensor(0.035, dtype=D), atol=2e-3, rtol=0)
+    ball = Sphere(torch.tensor([0.47, -0.12, 0.04], dtype=D), 0.04)
+    p, n = seen(ball)
+    fit = fit_shape("ball", p, n, table_height=0.0)
+    torch.testing.assert_close(fit.center[0], ball.center, atol=2e-3, rtol=0)
+    torch.testing.assert_close(fit.radius[0], torch.tensor(0.04, dtype=D), atol=2e-3, rtol=0)
+
+
+def test_interior_points_are_inside_and_inflate_moves_the_surface():
+    box = Box(torch.tensor([[0.5, 0.0, 0.05]], dtype=D), torch.tensor([[0.03, 0.02, 0.05]],
+              dtype=D), yaw=torch.tensor([0.7], dtype=D))  # fmt: skip
+    can = Cylinder(box.center, torch.tensor([0.03], dtype=D), torch.tensor([0.05], dtype=D))
+    for shape in (box, can, Sphere(box.center, 0.04)):
+        pts = interior_points(shape)
+        assert pts.shape == (1, 7, 3)
+        assert bool((shape.signed_distance(pts) < 0).all())
+    # A point 1 cm outside the +x face of the box sits on the 1 cm inflated box.
+    big = inflate(Box(torch.tensor([[0.5, 0.0, 0.05]], dtype=D),
+                      torch.tensor([[0.03, 0.02, 0.05]], dtype=D)), 0.01)  # fmt: skip
+    x = torch.tensor([[[0.54, 0.0, 0.05], [0.5, 0.0, 0.11]]], dtype=D)
+    torch.testing.assert_close(big.signed_distance(x), torch.zeros(1, 2, dtype=D), atol=1e-12,
+                               rtol=0)  # fmt: skip
+
+
+def test_concat_potential_equals_its_parts():
+    a = Sphere(torch.tensor([[0.5, 0.0, 0.04]], dtype=D), 0.04)
+    b = Box(torch.tensor([[0.6, 0.1, 0.05]], dtype=D), torch.tensor([[0.03, 0.02, 0.05]], dtype=D),
+            yaw=torch.tensor([0.2], dtype=D))  # fmt: skip
+    both = concat_shapes([a, b])
+    assert isinstance(both, ConcatPotential) and both.batch_shape == (2,)
+    x = 0.5 + 0.1 * torch.randn(2, 5, 3, generator=gen(2), dtype=D)
+    f, g, h = both.mean_grad_hess(x)
+    for i, part in enumerate((a, b)):
+        fi, gi, hi = part.mean_grad_hess(x[i : i + 1])
+        torch.testing.assert_close(f[i], fi[0])
+        torch.testing.assert_close(g[i], gi[0])
+        torch.testing.assert_close(h[i], hi[0])
+    # Same classes batch into one parametric shape instead.
+    assert isinstance(concat_shapes([a, a]), Sphere)
+    shifted = OffsetPotential(a, 0.25)
+    torch.testing.assert_close(shifted.mean(x[:1]), a.mean(x[:1]) - 0.25)
+
+
+def test_camera_gp_is_negative_inside_and_zero_on_the_seen_surface():
+    from torch_gpis.sensors import stereo
+    from torch_gpis.sim.camera import CameraConfig
+
+    ball = Sphere(torch.tensor([0.55, 0.0, 0.04], dtype=D), 0.04)
+    p, n = seen(ball, n=400, noise=0.0)
+    cam = CameraConfig().stereo_camera()
+    obs = stereo(p, cam, with_normals=True)
+    obs.normals = n  # exact normals: this tests the GP assembly, not the normal estimate
+    fit = fit_shape("ball", p, n, 0.0)
+    post = gp_from_camera([obs], interior_points(fit))
+    assert post.batch_shape == (1,)
+    assert float(post.mean(ball.center.reshape(1, 1, 3))) < -0.05
+    f_surface = post.mean(p[None, ::10])
+    assert float(f_surface.abs().max()) < 0.02
+
+
+def test_mirror_completion_puts_the_seen_side_on_the_unseen_one():
+    from torch_gpis.sensors import stereo
+    from torch_gpis.sim.camera import CameraConfig
+    from torch_gpis.sim.perception import mirror_completion
+
+    can = Cylinder(torch.tensor([[0.6, 0.1, 0.06]], dtype=D), 0.035, 0.06)
+    p, n = seen(can, n=500, noise=0.0)
+    obs = stereo(p, CameraConfig().stereo_camera(), with_normals=True)
+    obs.normals = n
+    back = mirror_completion(obs, can)
+    # On the surface, facing away from the camera, normals still outward and unit.
+    torch.testing.assert_close(can.signed_distance(back.points[None])[0],
+                               torch.zeros(p.shape[0], dtype=D), atol=1e-12, rtol=0)  # fmt: skip
+    side = back.normals[:, 2].abs() < 0.5  # the top cap faces the camera either way
+    assert bool((((EYE - back.points) * back.normals).sum(-1)[side] < 0).all())
+    _, g = can.mean_and_grad(back.points[None])
+    cos = (g[0] / g[0].norm(dim=-1, keepdim=True) * back.normals).sum(-1)
+    assert float(cos.median()) > 0.999  # (the potential's rims are rounded, hence the median)
+    # Less trusted than the seen points.
+    assert bool((torch.linalg.eigvalsh(back.point_cov)[:, 0] > torch.linalg.eigvalsh(
+        obs.point_cov)[:, 0]).all())  # fmt: skip

@@ -1,0 +1,104 @@
+"""Tests of torch_gpis.sim.scene: FK agreement with PyBullet, coupling, placement, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("pybullet")
+
+from tests.helpers import gen  # noqa: E402
+from torch_gpis.errors import InputDataError  # noqa: E402
+from torch_gpis.robot import Robot  # noqa: E402
+from torch_gpis.sim.scene import ObjectSpec, Scene, SceneConfig  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return Robot()
+
+
+@pytest.fixture(scope="module")
+def scene(robot):
+    s = Scene(ObjectSpec("box"), robot=robot)
+    yield s
+    s.close()
+
+
+def test_fk_matches_pybullet_link_states(robot, scene):
+    lo, hi = robot.limits()
+    q = lo + (hi - lo) * torch.rand(12, robot.n_joints, generator=gen(3), dtype=torch.float64)
+    frames = robot.frames(q)  # (F, B, 4, 4)
+    chain = robot._chain(torch.float64, torch.device("cpu"))
+    links = [n for n in scene.link_ids if n in chain.frame_to_idx]
+    assert len(links) == len(scene.link_ids)  # every PyBullet link is a kinematic frame
+    for b in range(q.shape[0]):
+        scene.reset_robot(q[b])
+        for name in links:
+            pos, rot = scene.link_frame(name)
+            t = frames[chain.frame_to_idx[name], b]
+            torch.testing.assert_close(t[:3, 3], torch.from_numpy(pos), atol=1e-6, rtol=0)
+            torch.testing.assert_close(t[:3, :3], torch.from_numpy(rot), atol=1e-6, rtol=0)
+
+
+def test_coupled_knuckle_is_commanded_with_the_mimic_multiplier(robot, scene):
+    q = robot.home()
+    scene.reset_robot(q)
+    q[robot.joint_index("knuckle_joint")] = 0.8
+    scene.command(q)
+    scene.step(240)
+    import pybullet as pb
+
+    j2 = scene.joint_ids[robot.urdf_joint_names.index("f2_knuckle_joint")]
+    angle = pb.getJointState(scene.robot_id, j2, physicsClientId=scene.client)[0]
+    torch.testing.assert_close(torch.tensor(angle), torch.tensor(-0.8), atol=5e-3, rtol=0)
+    # Position control tracks the whole posture (arm under gravity included) to a few mrad.
+    torch.testing.assert_close(scene.joint_positions(), q, atol=5e-3, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["box", "cylinder", "ball"])
+def test_paper_objects_rest_on_a_raised_table(robot, kind):
+    s = Scene(ObjectSpec(kind, position=(0.5, 0.1)), SceneConfig(table_height=0.1), robot=robot)
+    try:
+        pos, _ = s.object_pose()
+        half = {"box": 0.05, "cylinder": 0.06, "ball": 0.04}[kind]
+        torch.testing.assert_close(
+            torch.from_numpy(pos), torch.tensor([0.5, 0.1, 0.1 + half], dtype=torch.float64),
+            atol=1e-3, rtol=0,
+        )  # fmt: skip
+        import pybullet as pb
+
+        mass = pb.getDynamicsInfo(s.object_id, -1, physicsClientId=s.client)[0]
+        assert mass == pytest.approx({"box": 0.2, "cylinder": 0.3, "ball": 0.1}[kind])
+    finally:
+        s.close()
+
+
+def test_pybullet_data_urdf_object_is_dropped_onto_the_table(robot):
+    s = Scene(ObjectSpec("duck_vhacd.urdf", position=(0.55, 0.0)), robot=robot)
+    try:
+        import pybullet as pb
+
+        s.step(240)
+        # At rest on the table: touching it, not moving, not sunk (the AABB includes Bullet's
+        # collision margin, hence the centimetre).
+        assert pb.getContactPoints(s.object_id, s.table_id, physicsClientId=s.client)
+        v, _ = pb.getBaseVelocity(s.object_id, physicsClientId=s.client)
+        assert np.linalg.norm(v) < 1e-2
+        lo, _ = pb.getAABB(s.object_id, -1, physicsClientId=s.client)
+        assert -0.02 < lo[2] < 0.005
+        torch.testing.assert_close(torch.from_numpy(s.object_pose()[0][:2]),
+                                   torch.tensor([0.55, 0.0], dtype=torch.float64),
+                                   atol=0.02, rtol=0)  # fmt: skip
+    finally:
+        s.close()
+
+
+def test_bad_object_specs_name_the_argument():
+    with pytest.raises(InputDataError, match="kind"):
+        ObjectSpec("no_such_object.urdf")
+    with pytest.raises(InputDataError, match="size"):
+        ObjectSpec("box", size=(0.1, 0.1))
+    with pytest.raises(InputDataError, match="position"):
+        ObjectSpec("ball", position=(0.5, float("nan")))

@@ -1,0 +1,88 @@
+"""Tests of torch_gpis.sim.tactile: pressure = weight / area on a horizontal pad, cells, normals."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+pb = pytest.importorskip("pybullet")
+
+from torch_gpis.robot import PADS, Robot  # noqa: E402
+from torch_gpis.sensors import tactile  # noqa: E402
+from torch_gpis.sim.scene import ObjectSpec, Scene  # noqa: E402
+from torch_gpis.sim.tactile import TactileReading, pad_geometry, read_tactile  # noqa: E402
+
+MASS = 0.05  # kg
+
+
+@pytest.fixture(scope="module")
+def loaded_pad():
+    """Arm upright, thumb's distal phalanx bent to horizontal, a 2 cm cube resting on its pad."""
+    robot = Robot()
+    s = Scene(ObjectSpec("box", position=(0.9, 0.4)), robot=robot)
+    q = torch.zeros(robot.n_joints, dtype=torch.float64)
+    # Turning the distal joint by -pi/2 points the pad normal (the finger's +x) straight up.
+    q[robot.joint_index("f3_distal_joint")] = -math.pi / 2
+    q[robot.joint_index("f1_proximal_joint")] = 1.2  # other fingers out of the way
+    q[robot.joint_index("f2_proximal_joint")] = 1.2
+    s.reset_robot(q)
+    s.command(q)
+    pos, rot = s.link_frame("f3_distal_pad")
+    col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.01] * 3, physicsClientId=s.client)
+    cube = pb.createMultiBody(baseMass=MASS, baseCollisionShapeIndex=col,
+                              basePosition=[pos[0], pos[1], pos[2] + 0.0101],
+                              physicsClientId=s.client)  # fmt: skip
+    s.object_id = cube  # the pads now read contacts with the cube
+    s.step(480)
+    yield robot, s, rot
+    s.close()
+
+
+def test_pad_is_horizontal_and_sizes_come_from_the_urdf(loaded_pad):
+    robot, s, rot = loaded_pad
+    torch.testing.assert_close(torch.from_numpy(rot[:, 2]), torch.tensor([0.0, 0.0, 1.0],
+                               dtype=torch.float64), atol=1e-9, rtol=0)  # fmt: skip
+    sizes = pad_geometry(s)
+    assert sizes[PADS.index("f3_distal_pad")] == pytest.approx((0.05, 0.03))
+    assert sizes[PADS.index("f3_proximal_pad")] == pytest.approx((0.06, 0.03))
+
+
+def test_pressure_of_a_resting_weight_is_weight_over_area(loaded_pad):
+    _, s, _ = loaded_pad
+    r = read_tactile(s)
+    k = PADS.index("f3_distal_pad")
+    weight = MASS * s.config.gravity
+    expected = torch.zeros(1, 6, dtype=torch.float64)
+    expected[0, k] = weight / (0.05 * 0.03)  # 327 Pa
+    torch.testing.assert_close(r.pressure, expected, rtol=1e-3, atol=1e-6)
+    torch.testing.assert_close(r.force[0, k], torch.tensor(weight, dtype=torch.float64),
+                               rtol=1e-3, atol=0)  # fmt: skip
+    # The cell map distributes the same force: sum(cell pressure * cell area) = force.
+    cell_area = 0.05 * 0.03 / (r.cells.shape[-2] * r.cells.shape[-1])
+    torch.testing.assert_close(r.cells[0, k].sum() * cell_area, r.force[0, k], rtol=1e-9, atol=0)
+    assert r.finger_pressure()[0, 2] == r.pressure[0, k]
+
+
+def test_contacts_become_tactile_observations(loaded_pad):
+    _, s, _ = loaded_pad
+    r = read_tactile(s)
+    k = PADS.index("f3_distal_pad")
+    assert r.mask[0].tolist() == [i == k for i in range(6)]
+    # The cube's outward normal at its bottom face points down; the contact lies on the pad.
+    torch.testing.assert_close(r.normals[0, k], torch.tensor([0.0, 0.0, -1.0],
+                               dtype=torch.float64), atol=1e-5, rtol=0)  # fmt: skip
+    pos, _ = s.link_frame("f3_distal_pad")
+    torch.testing.assert_close(r.points[0, k, 2], torch.tensor(pos[2], dtype=torch.float64),
+                               atol=1e-3, rtol=0)  # fmt: skip
+    obs = tactile(r.points, r.normals, mask=r.mask)
+    assert obs.mask.tolist() == r.mask.tolist() and obs.normal_mask.tolist() == r.mask.tolist()
+
+
+def test_stack_batches_readings(loaded_pad):
+    _, s, _ = loaded_pad
+    r = read_tactile(s)
+    both = TactileReading.stack([r, r])
+    assert both.pressure.shape == (2, 6) and both.cells.shape[:2] == (2, 6)
+    torch.testing.assert_close(both.pressure[1], r.pressure[0])

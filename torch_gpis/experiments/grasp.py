@@ -1,0 +1,170 @@
+"""``torch-gpis grasp``: simulated grasp-and-lift episodes in PyBullet (the paper's Sec. IV-B).
+
+World frame: the arm base at the origin, x pointing at the table, z up; the table top at
+``--table-height`` (default 0 m). Reachable table region (object centres): x in [0.45, 0.65] m,
+|y| <= 0.15 m; the default position is its middle, (0.55, 0).
+
+The stereo camera looks at the table from (1.25, 0.55, 0.6) m; the shape estimate comes from it
+(``--shape-source parametric``: the paper's fitted parametric ISP; ``camera``: a GP from the
+stereo points; ``camera+touch``: that GP updated with every new touch while the hand closes).
+The hand closes until every finger's pad pressure passes ``--pressure-threshold``, lifts the
+object 10 cm and holds it 2 s.
+
+``--object paper`` runs the box, the can and the ball side by side (one batched episode) and
+prints a results table. ``--object PATH`` loads any ``.urdf``/``.obj``/``.stl`` (relative paths
+are also looked up in ``pybullet_data``, e.g. ``duck_vhacd.urdf``).
+
+Outputs in ``--out``: ``summary.json`` (per episode: ``success``, ``reason`` (None on
+success), ``final_pressure`` (six pads, Pa), ``finger_pressure``, ``contact_count``, ``slip``
+(m), ``lift`` (m), ``time_to_contact`` (s), phase ticks and the episode's parameters),
+``trajectory.npz`` (joints, phases, pad pressures, f at the fingertips, object position, task
+costs per tick), ``frame_*.png`` (camera view at perception, contact, grasp and end of hold) and
+``plot.png`` (pressures, f at the fingertips and task costs over time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import warnings
+from dataclasses import asdict
+from pathlib import Path
+
+PAPER = ("box", "cylinder", "ball")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the ``grasp`` options."""
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.description = __doc__
+    parser.add_argument(
+        "--object", default="box", metavar="{box,cylinder,ball,paper,PATH}",
+        help="object to grasp (default box); 'paper' runs all three paper objects",
+    )  # fmt: skip
+    parser.add_argument(
+        "--position", type=float, nargs=2, metavar=("X", "Y"), default=(0.55, 0.0),
+        help="object centre on the table, metres (default 0.55 0: middle of the region "
+        "x in [0.45, 0.65], |y| <= 0.15)",
+    )  # fmt: skip
+    parser.add_argument("--yaw", type=float, default=0.0, help="rotation about z (radians)")
+    parser.add_argument(
+        "--shape-source", choices=["parametric", "camera", "camera+touch"], default="parametric",
+        help="shape estimate driving the controller (default parametric)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--size", type=float, nargs="+", default=None,
+        help="box: x y z; cylinder: radius height; ball: radius (metres)",
+    )  # fmt: skip
+    parser.add_argument("--mass", type=float, default=None, help="object mass (kg)")
+    parser.add_argument("--friction", type=float, default=0.8, help="object friction")
+    parser.add_argument("--table-height", type=float, default=0.0, help="table top (m)")
+    parser.add_argument("--pressure-threshold", type=float, default=3000.0,
+                        help="per-finger pad pressure that ends the closing (Pa)")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0, help="camera noise seed")
+    parser.add_argument("--gui", action="store_true", help="show the (first) scene in a GUI")
+    parser.add_argument("--out", type=Path, default=Path("out/grasp"),
+                        help="output folder (default out/grasp)")  # fmt: skip
+
+
+def _plot(out: Path, result, labels: list[str], threshold: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tr = result.trajectory
+    t = tr["time"]
+    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    for b, lab in enumerate(labels):
+        fingers = tr["pressure"][:, b].reshape(len(t), 3, 2).max(-1)
+        axes[0].plot(t, fingers.max(-1) / 1000, label=lab)
+        axes[1].plot(t, tr["tip_f"][:, b].mean(-1), label=lab)
+    axes[0].axhline(threshold / 1000, color="k", ls=":", lw=1)
+    axes[0].set_ylabel("largest finger pressure (kPa)")
+    axes[1].set_ylabel("mean f at the fingertips")
+    for k in sorted(k for k in tr if k.startswith("cost_")):
+        with warnings.catch_warnings():  # all-NaN ticks: no episode was reaching
+            warnings.simplefilter("ignore", RuntimeWarning)
+            c = np.nanmean(tr[k], axis=1)
+        axes[2].semilogy(t, np.clip(c, 1e-12, None), label=k[5:])
+    axes[2].set_ylabel("task cost (mean over episodes)")
+    axes[2].set_xlabel("time (s)")
+    axes[0].legend(fontsize=8)
+    axes[2].legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    fig.savefig(out / "plot.png", dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the episode(s), write the outputs, print a table; exit code 0 if all succeeded."""
+    import numpy as np
+
+    from torch_gpis.sim.episode import EpisodeConfig, run_episodes
+    from torch_gpis.sim.scene import ObjectSpec, SceneConfig
+
+    kinds = list(PAPER) if args.object == "paper" else [args.object]
+    size = tuple(args.size) if args.size else None
+    specs = [
+        ObjectSpec(
+            k,
+            position=tuple(args.position),
+            yaw=args.yaw,
+            size=size if args.object != "paper" else None,
+            mass=args.mass,
+            friction=args.friction,
+        )  # fmt: skip
+        for k in kinds
+    ]
+    config = EpisodeConfig(
+        shape_source=args.shape_source,
+        seed=args.seed,
+        pressure_threshold=args.pressure_threshold,
+        record_frames=True,
+        scene=SceneConfig(table_height=args.table_height),
+    )
+    result = run_episodes(specs, config, gui=args.gui)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    episodes = [asdict(o) for o in result.outcomes]
+    summary = {
+        "success": all(o.success for o in result.outcomes),
+        "reason": next((o.reason for o in result.outcomes if o.reason), None),
+        "final_pressure": result.outcomes[0].final_pressure,
+        "parameters": {
+            "object": args.object,
+            "position": list(args.position),
+            "yaw": args.yaw,
+            "shape_source": args.shape_source,
+            "seed": args.seed,
+            "table_height": args.table_height,
+            "pressure_threshold": args.pressure_threshold,
+            "lift_height": config.lift_height,
+            "hold_time": config.hold_time,
+            "control_dt": config.control_dt,
+            "time_step": config.scene.time_step,
+            "solver_iterations": config.scene.solver_iterations,
+        },
+        "episodes": episodes,
+        "wall_time_per_tick": float(np.mean(result.tick_wall)) if result.tick_wall else None,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if result.trajectory:
+        np.savez_compressed(out / "trajectory.npz", **result.trajectory)
+        _plot(out, result, kinds, args.pressure_threshold)
+    from PIL import Image
+
+    for i, (label, frame) in enumerate(result.frames):
+        Image.fromarray(frame.rgb).save(out / f"frame_{i}_{label}.png")
+    print(f"{'object':>10} {'success':>8} {'lift cm':>8} {'slip mm':>8} {'contact s':>9} "
+          f"{'pressures kPa (f1 f2 f3)':>26}  reason")  # fmt: skip
+    for o in result.outcomes:
+        p = " ".join(f"{v / 1000:6.1f}" for v in o.finger_pressure)
+        lift = f"{o.lift * 100:8.1f}" if o.lift is not None else f"{'-':>8}"
+        slip = f"{o.slip * 1000:8.1f}" if o.slip is not None else f"{'-':>8}"
+        ttc = f"{o.time_to_contact:9.2f}" if o.time_to_contact is not None else f"{'-':>9}"
+        print(f"{Path(o.object).name:>10} {str(o.success):>8} {lift} {slip} {ttc} {p:>26}  "
+              f"{o.reason or ''}")  # fmt: skip
+    print(f"wrote {out / 'summary.json'}")
+    return 0 if summary["success"] else 1

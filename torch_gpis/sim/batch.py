@@ -1,0 +1,54 @@
+"""Evaluation batch function: grasp episodes given as plain dicts (one batch, one call).
+
+:func:`run_episodes` is what ``torch-gpis evaluate`` runs on its workers (named
+``"torch_gpis.sim.batch:run_episodes"``): it turns episode dicts
+(:meth:`torch_gpis.evaluation.EpisodeSpec.to_dict`) into one batched
+:class:`~torch_gpis.sim.episode.GraspEpisodes` (B PyBullet clients, one controller call per
+tick) and returns one JSON-ready outcome per episode. All episodes of a batch share a shape
+source (the runner groups them so); each keeps its own seed, so its outcome does not depend on
+its batch mates. Per-episode options may be given in ``extra``: ``size``, ``mass``, ``friction``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from torch_gpis.errors import InputDataError
+from torch_gpis.sim.episode import EpisodeConfig, GraspEpisodes
+from torch_gpis.sim.scene import ObjectSpec
+
+# the shape source names of the evaluation, as the episodes call them
+SOURCE_ALIASES = {"gp": "camera+touch", "gp_touch": "camera+touch", "gp_camera": "camera"}
+
+
+def run_episodes(episodes: list[dict]) -> list[dict]:
+    """Run one batch of grasp episodes; returns one outcome dict per episode, in order."""
+    if not episodes:
+        return []
+    sources = {SOURCE_ALIASES.get(e["shape_source"], e["shape_source"]) for e in episodes}
+    if len(sources) != 1:
+        raise InputDataError(f"a batch must share one shape source, got {sorted(sources)}")
+    objects = []
+    for e in episodes:
+        extra = e.get("extra", {})
+        objects.append(
+            ObjectSpec(
+                kind=e["object"],
+                position=tuple(e["position"]),
+                yaw=float(e["yaw"]),
+                size=tuple(extra["size"]) if "size" in extra else None,
+                mass=extra.get("mass"),
+                friction=float(extra.get("friction", 0.8)),
+            )
+        )
+    config = EpisodeConfig(shape_source=sources.pop())
+    result = GraspEpisodes(objects, config, seeds=[int(e["seed"]) for e in episodes]).run()
+    out = []
+    for o in result.outcomes:
+        d = dataclasses.asdict(o)
+        d["failure_reason"] = d.pop("reason")
+        # the spec's own fields (object, position, ...) stay authoritative in the record
+        for k in ("object", "position", "yaw", "shape_source", "seed"):
+            d.pop(k, None)
+        out.append(d)
+    return out

@@ -1,0 +1,643 @@
+"""Closed-loop grasp-and-lift episodes: perception -> shape estimate -> controller -> PyBullet.
+
+``B`` environments (one :class:`~torch_gpis.sim.scene.Scene`, i.e. one DIRECT client, each) run
+in lock step: every control tick reads all joint states and pads, makes **one** batched
+:meth:`ReachGraspController.step` call for all environments, sends the new joints as position
+targets and advances every world by ``control_dt``. Phases per environment:
+
+1. *perceive*: the stereo camera renders the scene (the arm parked upright, out of the view,
+   as a robot looks before it reaches; the arm is then placed at its start posture) and the
+   shape source builds the potential (:mod:`torch_gpis.sim.perception`).
+2. *reach*: the paper's controller (Algorithm 1) from the measured joints, driven on the
+   estimate inflated by ``standoff`` (``round_standoff`` for a ball): a phalanx is thicker than
+   its tip point, and a fingertip that lands on the object and slides along it (the
+   controller's way on a kinematic model) tips a box over or rolls a ball away. With the
+   ``camera+touch`` source, every pad contact that moved more than ``touch_spacing`` since the
+   pad's last observation is added to that environment's GP (:meth:`Posterior.update`).
+   Reach ends when the controller has converged on the estimate (fingertips within
+   ``converge_tip`` of its surface and joints at rest), when the hand touches the object with
+   ``contact_force`` or has moved it by 1 cm (reaching further would push it away), or after
+   ``max_reach_ticks``.
+3. *close*: the arm holds; each finger whose pressure is still below ``pressure_threshold``
+   flexes its proximal joint by ``close_rate`` per tick (touch updates continue). A finger that
+   passes the threshold keeps its target ``grip_lead`` beyond that posture, so its motor goes
+   on squeezing up to its force limit (a position motor pushes only while its target leads).
+   Closing ends when every finger passed the threshold or is blocked by a link contact (or
+   after ``max_close_ticks``; ``closing_timed_out`` records that no finger passed).
+4. *lift*: the hand rises ``lift_height`` (a cosine profile over ``lift_time``; arm joints from
+   damped least squares on three hand points, so the hand translates without turning), the
+   fingers keep their targets.
+5. *hold*: ``hold_time`` with constant targets. Success: the object is at least
+   ``0.8 lift_height`` above its start and does not touch the table.
+
+A simulator failure of one environment (lost connection, NaN state, object thrown off the
+table) ends that environment's episode with a recorded reason; the others go on. Episodes are
+deterministic for a seed: the camera noise of environment ``b`` is drawn from a generator
+seeded with its own ``seeds[b]`` when given (so an episode's outcome does not depend on its
+batch mates), else with ``seed + 1000 b``, and the physics is deterministic
+(``deterministicOverlappingPairs``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as pb
+import torch
+
+from torch_gpis.control import ControllerConfig, ReachGraspController
+from torch_gpis.errors import InputDataError
+from torch_gpis.robot import FINGERS, Robot
+from torch_gpis.sensors import fuse, tactile
+from torch_gpis.shapes import Sphere
+from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
+from torch_gpis.sim.perception import (
+    GP_SLOPE,
+    SHAPE_SOURCES,
+    OffsetPotential,
+    concat_shapes,
+    fit_shape,
+    gp_from_camera,
+    inflate,
+    interior_points,
+    mirror_completion,
+)
+from torch_gpis.sim.scene import TABLE_X, TABLE_Y, ObjectSpec, Scene, SceneConfig
+from torch_gpis.sim.tactile import read_tactile
+
+REACH, CLOSE, LIFT, HOLD, DONE = range(5)
+PHASES = ("reach", "close", "lift", "hold", "done")
+
+
+@dataclass
+class EpisodeConfig:
+    """Settings of a batch of grasp-and-lift episodes.
+
+    Attributes:
+        shape_source: ``"parametric"``, ``"camera"`` or ``"camera+touch"``.
+        seed: Base seed of the camera noise.
+        control_dt: Control period (s); the physics takes ``control_dt / time_step`` steps.
+        max_reach_ticks: Tick limit of the reach phase.
+        converge_tip: Fingertip distance (on the estimate, metres) that counts as arrived.
+        converge_rest: Largest controller step (radians) that counts as at rest.
+        max_close_ticks: Tick limit of the closing phase.
+        close_rate: Finger flexion per closing tick (radians).
+        distal_ratio: Distal joint motion per unit of proximal motion while closing; -1 keeps
+            the distal pad's orientation (it then approaches a face flat), 0 flexes only the
+            proximal joint, +1 curls the finger (its tip, not its pad, touches first).
+        grip_lead: Lead of a finger's proximal target over its posture when it passed the
+            threshold (radians): the motor keeps squeezing with up to its force limit.
+        max_lead: Largest lead of a finger target over the measured joint (radians).
+        pressure_threshold: Per-finger pressure that ends the closing (Pa).
+        lift_height: Lift distance (metres).
+        lift_time: Duration of the lift (s).
+        hold_time: Duration of the hold (s).
+        touch_spacing: New tactile observation when a pad's contact moved this far (metres).
+        contact_force: Hand-object force (N, any link) that ends the reach: the hand is at
+            the object, and reaching further would push it away.
+        standoff: The reach aims the fingertips this far off the estimated surface (metres);
+            the closing makes the contact.
+        round_standoff: The standoff when the fitted shape is a ball.
+        gp_standoff: The standoff on a GP estimate (of a non-round object).
+        mirror: GP sources: add the symmetric guess of the unseen back
+            (:func:`~torch_gpis.sim.perception.mirror_completion`).
+        record_frames: Render RGB frames at the phase changes (environment 0 only).
+        scene: Physics settings.
+        camera: Camera settings.
+        controller: Controller settings (its ``table_height`` is set from the scene).
+    """
+
+    shape_source: str = "parametric"
+    seed: int = 0
+    control_dt: float = 0.05
+    max_reach_ticks: int = 160
+    converge_tip: float = 0.004
+    converge_rest: float = 0.004
+    max_close_ticks: int = 40
+    close_rate: float = 0.03
+    max_lead: float = 0.15
+    pressure_threshold: float = 3000.0
+    lift_height: float = 0.10
+    lift_time: float = 1.5
+    hold_time: float = 2.0
+    distal_ratio: float = 0.0
+    grip_lead: float = 0.1
+    touch_spacing: float = 0.003
+    standoff: float = 0.015
+    round_standoff: float = 0.025
+    gp_standoff: float = 0.025
+    mirror: bool = True
+    contact_force: float = 0.1
+    record_frames: bool = False
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    controller: ControllerConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.shape_source not in SHAPE_SOURCES:
+            raise InputDataError(
+                f"`shape_source` must be one of {SHAPE_SOURCES}, got {self.shape_source!r}"
+            )
+        for name in ("control_dt", "lift_time", "pressure_threshold", "close_rate"):
+            if not getattr(self, name) > 0:
+                raise InputDataError(f"`{name}` must be > 0, got {getattr(self, name)!r}")
+        if self.hold_time < 0 or self.lift_height < 0:
+            raise InputDataError("`hold_time` and `lift_height` must be >= 0")
+
+
+@dataclass
+class Outcome:
+    """Result of one environment's episode (JSON-ready plain values).
+
+    Attributes:
+        success: Object lifted (at least ``0.8 lift_height``) and held off the table.
+        reason: Why it failed (None on success).
+        object, position, yaw, shape_source, seed: The episode's parameters.
+        final_pressure: Pad pressures at the end of the hold `(6,)`, Pa (``PADS`` order).
+        finger_pressure: Largest pad pressure per finger `(3,)`, Pa.
+        contact_count: Hand-object contact points at the end.
+        slip: Object displacement in the palm frame from the start of the lift to the end of
+            the hold (metres); None if the episode never lifted.
+        lift: Height the object rose (metres); None if the episode never lifted.
+        time_to_contact: Simulated time of the first hand-object contact (s), or None.
+        ticks: Control ticks spent in each phase.
+        closing_timed_out: No finger passed the pressure threshold while closing.
+        touch_observations: Tactile observations added to the GP (``camera+touch``).
+        wall_time: Wall time of the ticks this environment was running in (s; shared with
+            the batch it ran in).
+    """
+
+    success: bool
+    reason: str | None
+    object: str
+    position: list[float]
+    yaw: float
+    shape_source: str
+    seed: int
+    final_pressure: list[float]
+    finger_pressure: list[float]
+    contact_count: int
+    slip: float | None
+    lift: float | None
+    time_to_contact: float | None
+    ticks: dict[str, int]
+    closing_timed_out: bool = False
+    touch_observations: int = 0
+    wall_time: float = 0.0
+
+
+@dataclass
+class EpisodeResult:
+    """Outcomes and the trajectory of a batch.
+
+    Attributes:
+        outcomes: One :class:`Outcome` per environment.
+        trajectory: Arrays over ticks ``T`` for the environments that passed perception (all
+            of them unless one failed there), in order: ``q`` `(T, B, Q)`, ``phase`` `(T, B)`,
+            ``pressure`` `(T, B, 6)` (NaN once an environment is done), ``tip_f`` `(T, B, 3)`
+            (the estimate's potential at the fingertips), ``object`` `(T, B, 3)`, ``time``
+            `(T,)`, and ``cost_<task>`` `(T, B)`.
+        frames: ``(label, Frame)`` pairs rendered for environment 0 when requested.
+        tick_wall: Wall time of every tick (s).
+    """
+
+    outcomes: list[Outcome]
+    trajectory: dict[str, np.ndarray]
+    frames: list[tuple[str, Frame]]
+    tick_wall: list[float]
+
+
+class _Env:
+    """Bookkeeping of one environment."""
+
+    def __init__(self, scene: Scene | None, spec: ObjectSpec) -> None:
+        self.scene = scene
+        self.spec = spec
+        self.phase = REACH
+        self.reason: str | None = None
+        self.ticks = {p: 0 for p in PHASES[:4]}
+        self.first_contact: float | None = None
+        self.closing_timed_out = False
+        self.touches = 0
+        self.gripped: set[int] = set()
+        self.last_touch: dict[int, np.ndarray] = {}
+        self.lift_start: tuple | None = None
+        self.object_z0 = 0.0
+        self.wall = 0.0
+        self.success = False
+        self.lifted: float | None = None
+        self.slip: float | None = None
+        self.final = None  # the TactileReading at the end of the hold
+
+    def fail(self, reason: str) -> None:
+        self.phase, self.reason = DONE, reason
+        if self.scene is not None:
+            self.scene.close()
+
+
+def _finger_joints(robot: Robot) -> list[list[int]]:
+    return [[robot.joint_index(f"{f}_proximal_joint"), robot.joint_index(f"{f}_distal_joint")]
+            for f in FINGERS]  # fmt: skip
+
+
+def _object_in_palm(scene: Scene) -> np.ndarray:
+    """Object position in the palm frame (metres)."""
+    p, rot = scene.link_frame("palm_center")
+    return (scene.object_pose()[0] - p) @ rot
+
+
+class GraspEpisodes:
+    """A batch of grasp-and-lift episodes, one PyBullet client per environment.
+
+    Args:
+        objects: One :class:`ObjectSpec` per environment (``B`` of them).
+        config: Episode settings.
+        robot: Kinematics (default a new :class:`~torch_gpis.robot.Robot`).
+        gui: Show environment 0 in a PyBullet GUI (only one GUI client can exist).
+        fault: Optional ``fault(tick, scenes)`` hook called before every tick, used by tests
+            to inject simulator failures.
+    """
+
+    def __init__(
+        self,
+        objects: list[ObjectSpec],
+        config: EpisodeConfig | None = None,
+        robot: Robot | None = None,
+        gui: bool = False,
+        fault=None,
+        seeds: list[int] | None = None,
+    ) -> None:
+        if not objects:
+            raise InputDataError("`objects` must hold at least one ObjectSpec")
+        if seeds is not None and len(seeds) != len(objects):
+            raise InputDataError(f"`seeds` must give one seed per object, got {len(seeds)}")
+        self.config = config if config is not None else EpisodeConfig()
+        self.robot = robot if robot is not None else Robot()
+        cc = self.config.controller or ControllerConfig()
+        cc.table_height = self.config.scene.table_height
+        self.controller = ReachGraspController(self.robot, cc)
+        self.envs = []
+        for b, spec in enumerate(objects):
+            try:
+                scene = Scene(spec, self.config.scene, robot=self.robot, gui=gui and b == 0)
+                self.envs.append(_Env(scene, spec))
+            except pb.error as exc:
+                env = _Env(None, spec)
+                env.fail(f"simulator failed to build the scene: {exc}")
+                self.envs.append(env)
+        self.fault = fault
+        base = self.config.seed
+        self.seeds = (
+            list(seeds) if seeds is not None else [base + 1000 * b for b in range(len(objects))]
+        )
+        self.fingers = _finger_joints(self.robot)
+        self.frames: list[tuple[str, Frame]] = []
+
+    # -------------------------------------------------------------------------- perception
+    def _perceive(self):
+        cfg, robot = self.config, self.robot
+        home = robot.home()
+        park = home.clone()
+        park[:7] = 0.0  # arm upright, out of the camera's view
+        obs, shapes, alive = [], [], []
+        for b, env in enumerate(self.envs):
+            if env.phase == DONE:
+                continue
+            try:
+                env.scene.reset_robot(park)
+                gen = torch.Generator().manual_seed(self.seeds[b])
+                o, frame = observe(env.scene, cfg.camera, gen)
+                if b == 0 and cfg.record_frames:
+                    self.frames.append(("camera", frame))
+                env.scene.reset_robot(home)
+                env.scene.command(home)
+                kind = env.spec.kind if env.spec.is_primitive else "box"
+                shapes.append(fit_shape(kind, o.points, o.normals, cfg.scene.table_height))
+                obs.append(o)
+                alive.append(b)
+            except (pb.error, InputDataError) as exc:
+                env.fail(f"perception failed: {exc}")
+        return obs, shapes, alive
+
+    def _standoff(self, shape) -> float:
+        # A ball rolls away at the lightest touch of a phalanx's edge, so the hand keeps
+        # further off a round estimate; a one-view GP is off by a centimetre or so.
+        cfg = self.config
+        if isinstance(shape, Sphere):
+            return cfg.round_standoff
+        return cfg.standoff if cfg.shape_source == "parametric" else cfg.gp_standoff
+
+    def _potential(self, obs, shapes):
+        self.offsets = torch.tensor([self._standoff(s) for s in shapes], dtype=torch.float64)
+        if self.config.shape_source == "parametric":
+            return concat_shapes([inflate(s, self._standoff(s)) for s in shapes])
+        if self.config.mirror:
+            obs = [fuse(o, mirror_completion(o, s)) for o, s in zip(obs, shapes, strict=True)]
+        interiors = [interior_points(s) for s in shapes]
+        pairs = zip(shapes, interiors, strict=True)
+        values = torch.cat([GP_SLOPE * s.signed_distance(p) for s, p in pairs])
+        return gp_from_camera(obs, torch.cat(interiors), values)
+
+    def _drive(self, potential):
+        """What the controller sees: GPs shifted so that the tips stop the standoff short."""
+        if self.config.shape_source == "parametric":
+            return potential
+        return OffsetPotential(potential, (self.offsets * GP_SLOPE)[:, None])
+
+    # -------------------------------------------------------------------------------- run
+    def run(self) -> EpisodeResult:
+        """Run all episodes to the end; never raises for a simulator failure."""
+        cfg, robot = self.config, self.robot
+        obs, shapes, alive = self._perceive()
+        if not alive:
+            return self._result({}, [])
+        # Environments that failed in perception are dropped from the controller's batch.
+        potential = self._potential(obs, shapes)
+        approach = torch.stack([s.center[0] for s in shapes])
+        n = len(alive)
+        substeps = max(1, round(cfg.control_dt / cfg.scene.time_step))
+        q_cmd = robot.home(n)
+        velocity = torch.zeros_like(q_cmd)
+        damping = None
+        for b in alive:
+            env = self.envs[b]
+            env.object_z0 = float(env.scene.object_start[0][2])
+        traj: dict[str, list] = {"q": [], "phase": [], "pressure": [], "tip_f": [], "object": []}
+        costs: dict[str, list] = {}
+        tick_wall: list[float] = []
+        lo, hi = robot.limits()
+        lift_ticks = max(1, round(cfg.lift_time / cfg.control_dt))
+        hold_ticks = round(cfg.hold_time / cfg.control_dt)
+        tick = 0
+        last_costs: dict[str, torch.Tensor] = {}
+        while any(self.envs[b].phase != DONE for b in alive):
+            t0 = time.perf_counter()
+            reaching = False
+            running = [b for b in alive if self.envs[b].phase != DONE]
+            if self.fault is not None:
+                self.fault(tick, [self.envs[b].scene for b in alive])
+            q_meas = q_cmd.clone()
+            readings = [None] * n
+            pos_now = np.zeros((n, 3))
+            for i, b in enumerate(alive):
+                env = self.envs[b]
+                if env.phase == DONE:
+                    continue
+                try:
+                    q_i = env.scene.joint_positions()
+                    readings[i] = read_tactile(env.scene)
+                    pos, _ = env.scene.object_pose()
+                    pos_now[i] = pos
+                    if not (torch.isfinite(q_i).all() and np.isfinite(pos).all()):
+                        # q_meas keeps the last command, so the batched step stays finite.
+                        env.fail("NaN in the simulated state")
+                    elif (
+                        not (
+                            TABLE_X[0] <= pos[0] <= TABLE_X[1]
+                            and TABLE_Y[0] <= pos[1] <= TABLE_Y[1]
+                        )
+                        or pos[2] < cfg.scene.table_height - 0.02
+                    ):
+                        lifted = env.phase in (LIFT, HOLD)
+                        env.fail(
+                            "object dropped and fell off the table"
+                            if lifted
+                            else "object thrown off the table"
+                        )
+                    else:
+                        q_meas[i] = q_i
+                except pb.error as exc:
+                    env.fail(f"lost connection to the simulator: {exc}")
+                except Exception as exc:  # noqa: BLE001 - one bad world must not end the batch
+                    env.fail(f"simulator error: {type(exc).__name__}: {exc}")
+                if env.phase == DONE:
+                    readings[i] = None
+            # Touch updates of the GP (one batched update for all environments).
+            if cfg.shape_source == "camera+touch":
+                potential = self._touch_update(potential, readings, alive)
+            # One batched controller call per tick while any environment still reaches (the
+            # closing, lift and hold phases do not use it).
+            if any(self.envs[b].phase == REACH for b in alive):
+                res = self.controller.step(self._drive(potential), q_meas, velocity,
+                                           approach=approach, damping_scale=damping)  # fmt: skip
+                velocity, damping = res.dq, res.damping_scale
+                last_costs, reaching = res.costs, True
+            for i, b in enumerate(alive):
+                env = self.envs[b]
+                if env.phase == DONE:
+                    continue
+                rd = readings[i]
+                if env.first_contact is None and int(rd.contacts[0]) > 0:
+                    env.first_contact = tick * cfg.control_dt
+                fp = rd.finger_pressure()[0]
+                passed = fp >= cfg.pressure_threshold
+                env.ticks[PHASES[env.phase]] += 1
+                if env.phase == REACH:
+                    q_cmd[i] = res.q[i]
+                    arrived = bool(res.tip_distance[i].abs().max() < cfg.converge_tip) and bool(
+                        res.dq[i].abs().max() < cfg.converge_rest
+                    )
+                    moved = np.linalg.norm(pos_now[i] - env.scene.object_start[0]) > 0.01
+                    touched = float(rd.hand_force[0]) >= cfg.contact_force or moved
+                    if arrived or touched or env.ticks["reach"] >= cfg.max_reach_ticks:
+                        env.phase = CLOSE
+                        q_cmd[i] = q_meas[i]
+                        self._frame(b, "contact")
+                elif env.phase == CLOSE:
+                    for k, joints in enumerate(self.fingers):
+                        if bool(passed[k]) and k not in env.gripped:
+                            # Keep squeezing: a position motor pushes only while its target
+                            # leads, so the target stays grip_lead beyond the contact posture
+                            # (the 5 N m force limit then sets the grip force).
+                            env.gripped.add(k)
+                            q_cmd[i, joints[0]] = q_meas[i, joints[0]] + cfg.grip_lead
+                        if not bool(passed[k]) and k not in env.gripped:
+                            for j, rate in zip(joints, (1.0, cfg.distal_ratio), strict=True):
+                                q_cmd[i, j] = torch.clamp(
+                                    q_cmd[i, j] + rate * cfg.close_rate,
+                                    q_meas[i, j] - cfg.max_lead,
+                                    q_meas[i, j] + cfg.max_lead,
+                                )
+                    q_cmd[i] = torch.minimum(torch.maximum(q_cmd[i], lo), hi)
+                    # A finger that is stopped (its target leads by the full max_lead, or it
+                    # is at its limit) without pad pressure is blocked by a link contact.
+                    prox = [j[0] for j in self.fingers]
+                    lead = q_cmd[i, prox] - q_meas[i, prox]
+                    blocked = (lead >= 0.9 * cfg.max_lead) | (q_cmd[i, prox] >= hi[prox] - 1e-6)
+                    gripped = torch.tensor([k in env.gripped for k in range(3)])
+                    settled = passed | blocked | gripped
+                    timeout = env.ticks["close"] >= cfg.max_close_ticks
+                    if bool(settled.all()) or timeout:
+                        env.closing_timed_out = not bool(passed.any())
+                        env.phase = LIFT
+                        env.lift_start = (q_cmd[i].clone(), _object_in_palm(env.scene))
+                        self._frame(b, "grasp")
+                elif env.phase == LIFT:
+                    s = min(1.0, env.ticks["lift"] / lift_ticks)
+                    dz = cfg.lift_height * 0.5 * (1 - math.cos(math.pi * s))
+                    q_cmd[i] = self._lift_ik(env.lift_start[0], q_cmd[i], dz)
+                    if env.ticks["lift"] >= lift_ticks:
+                        env.phase = HOLD
+                elif env.phase == HOLD and env.ticks["hold"] >= hold_ticks:
+                    self._finish(env)
+                    self._frame(b, "hold")
+                    continue
+                try:
+                    env.scene.command(q_cmd[i])
+                    env.scene.step(substeps)
+                except pb.error as exc:
+                    env.fail(f"lost connection to the simulator: {exc}")
+                except Exception as exc:  # noqa: BLE001 - one bad world must not end the batch
+                    env.fail(f"simulator error: {type(exc).__name__}: {exc}")
+            traj["q"].append(q_meas.numpy().copy())
+            traj["phase"].append(np.array([self.envs[b].phase for b in alive]))
+            traj["pressure"].append(
+                np.stack(
+                    [
+                        r.pressure[0].numpy() if r is not None else np.full(6, np.nan)
+                        for r in readings
+                    ]
+                )  # fmt: skip
+            )
+            kin = self.robot.forward(q_meas, jacobian=False)
+            tip_pos = kin.pos[:, self.robot.index(*[f"{f}_tip" for f in FINGERS])]
+            traj["tip_f"].append(potential.mean(tip_pos).detach().numpy())
+            traj["object"].append(np.stack([self._object_pos(b) for b in alive]))
+            for k, c in last_costs.items():
+                costs.setdefault(k, []).append(c.numpy().copy() if reaching else np.full(n, np.nan))
+            dt = time.perf_counter() - t0
+            tick_wall.append(dt)
+            for b in running:
+                self.envs[b].wall += dt
+            tick += 1
+        trajectory = {k: np.stack(v) for k, v in traj.items()}
+        trajectory["time"] = np.arange(tick) * cfg.control_dt
+        for k, v in costs.items():
+            trajectory[f"cost_{k}"] = np.stack(v)
+        return self._result(trajectory, tick_wall)
+
+    # ---------------------------------------------------------------------------- helpers
+    def _object_pos(self, b: int) -> np.ndarray:
+        env = self.envs[b]
+        if env.scene is None or env.reason is not None:
+            return np.full(3, np.nan)
+        try:
+            return env.scene.object_pose()[0]
+        except pb.error:
+            return np.full(3, np.nan)
+
+    def _frame(self, b: int, label: str) -> None:
+        if b == 0 and self.config.record_frames and self.envs[0].reason is None:
+            try:
+                self.frames.append((label, render(self.envs[0].scene, self.config.camera)))
+            except pb.error:
+                pass
+
+    def _touch_update(self, potential, readings, alive):
+        cfg = self.config
+        new: list[list[tuple[np.ndarray, np.ndarray]]] = []
+        for i, b in enumerate(alive):
+            env, rd, rows = self.envs[b], readings[i], []
+            if rd is not None and env.phase in (REACH, CLOSE):
+                for k in range(rd.mask.shape[1]):
+                    if not bool(rd.mask[0, k]):
+                        continue
+                    p = rd.points[0, k].numpy()
+                    last = env.last_touch.get(k)
+                    if last is None or np.linalg.norm(p - last) > cfg.touch_spacing:
+                        env.last_touch[k] = p
+                        rows.append((p, rd.normals[0, k].numpy()))
+                env.touches += len(rows)
+            new.append(rows)
+        kmax = max(len(r) for r in new)
+        if kmax == 0:
+            return potential
+        pts = torch.zeros(len(alive), kmax, 3, dtype=torch.float64)
+        nrm = torch.zeros_like(pts)
+        nrm[..., 2] = 1.0
+        mask = torch.zeros(len(alive), kmax, dtype=torch.bool)
+        for i, rows in enumerate(new):
+            for k, (p, nv) in enumerate(rows):
+                pts[i, k], nrm[i, k], mask[i, k] = torch.from_numpy(p), torch.from_numpy(nv), True
+        kw = tactile(pts, nrm, mask=mask).as_kwargs(normal_scale=GP_SLOPE)
+        return potential.update(kw.pop("points"), kw.pop("normals"), **kw)
+
+    def _lift_ik(self, q_start: torch.Tensor, q: torch.Tensor, dz: float) -> torch.Tensor:
+        """Arm joints that put three hand points ``dz`` above where they were at ``q_start``."""
+        names = ["palm", "palm_corner_0", "palm_corner_1"]
+        idx = self.robot.index(*names)
+        target = self.robot.forward(q_start[None], jacobian=False).pos[0, idx].clone()
+        target[:, 2] += dz
+        q = q.clone()
+        for _ in range(3):
+            kin = self.robot.forward(q[None])
+            err = (target - kin.pos[0, idx]).reshape(-1)
+            jac = kin.jac_pos[0, idx][..., :7].reshape(-1, 7)
+            dq = jac.T @ torch.linalg.solve(jac @ jac.T + 1e-4 * torch.eye(9, dtype=q.dtype), err)
+            q[:7] = q[:7] + dq
+        return q
+
+    def _finish(self, env: _Env) -> None:
+        cfg = self.config
+        try:
+            pos, _ = env.scene.object_pose()
+            rise = float(pos[2] - env.object_z0)
+            table = pb.getContactPoints(env.scene.object_id, env.scene.table_id,
+                                        physicsClientId=env.scene.client)  # fmt: skip
+            env.lifted = rise
+            env.slip = float(np.linalg.norm(_object_in_palm(env.scene) - env.lift_start[1]))
+            ok = rise >= 0.8 * cfg.lift_height and not table
+            if not ok:
+                env.reason = (
+                    "object not lifted"
+                    + ("; no finger passed the pressure threshold" if env.closing_timed_out else "")
+                    + f" (rose {rise * 100:.1f} cm)"
+                )
+            env.success = ok
+            env.final = read_tactile(env.scene)
+        except pb.error as exc:
+            env.fail(f"lost connection to the simulator: {exc}")
+            return
+        env.phase = DONE
+
+    def _result(self, trajectory, tick_wall) -> EpisodeResult:
+        cfg = self.config
+        outcomes = []
+        for b, env in enumerate(self.envs):
+            final = env.final
+            outcomes.append(
+                Outcome(
+                    success=env.success and env.reason is None,
+                    reason=env.reason,
+                    object=env.spec.kind,
+                    position=[float(v) for v in env.spec.position],
+                    yaw=float(env.spec.yaw),
+                    shape_source=cfg.shape_source,
+                    seed=self.seeds[b],
+                    final_pressure=final.pressure[0].tolist() if final is not None else [0.0] * 6,
+                    finger_pressure=(
+                        final.finger_pressure()[0].tolist() if final is not None else [0.0] * 3
+                    ),
+                    contact_count=int(final.contacts[0]) if final is not None else 0,
+                    slip=env.slip,
+                    lift=env.lifted,
+                    time_to_contact=env.first_contact,
+                    ticks=dict(env.ticks),
+                    closing_timed_out=env.closing_timed_out,
+                    touch_observations=env.touches,
+                    wall_time=env.wall,
+                )
+            )
+            if env.scene is not None:
+                env.scene.close()
+        return EpisodeResult(outcomes, trajectory, self.frames, tick_wall)
+
+
+def run_episodes(
+    objects: list[ObjectSpec], config: EpisodeConfig | None = None, **kwargs
+) -> EpisodeResult:
+    """Build and run a batch of episodes (see :class:`GraspEpisodes`)."""
+    return GraspEpisodes(objects, config, **kwargs).run()

@@ -1,0 +1,362 @@
+"""PyBullet scenes: a table, the arm-and-hand robot and one object, one DIRECT client each.
+
+World frame (DESIGN.md, ``urdf/lwa_sdh.urdf``): the arm base at the origin, x pointing at the
+table, z up. The table top is at ``table_height`` (default 0, the height of the arm base); the
+table spans x in [0.22, 1.02] m, y in [-0.5, 0.5] m, clear of the arm's base.
+
+Reachable region (where objects may be placed, checked by the episode tests and the grasp
+benchmark): object centres with x in [0.45, 0.65] m and |y| <= 0.15 m. It is the reach
+controller's region (x in [0.40, 0.70], |y| <= 0.20) shrunk by a few centimetres, because a
+physical hand also has to clear the object while it closes.
+
+Physics settings and why:
+
+* time step ``1/240`` s (PyBullet's default) with 150 solver iterations: the phalanges are 2 cm
+  thick and move at most 1 rad/s, i.e. under 0.5 mm per step, so nothing tunnels; 150 iterations
+  (the default 50 lets a 5 N·m finger motor sink a few millimetres into a held object and
+  jitter) keep the contact forces of a three-finger grasp converged. ``numSubSteps`` stays 0:
+  a smaller step would not change the outcome and cost time.
+* ``deterministicOverlappingPairs=1`` so that a seeded episode repeats bit for bit.
+* Joints are driven by PyBullet's position motors with the URDF's force limits (arm 100 N·m,
+  fingers 5 N·m) and velocity limits (1.5 and 1 rad/s). The URDF's knuckle coupling
+  (``f2_knuckle_joint`` mimics ``knuckle_joint`` with multiplier -1) is ignored by PyBullet, so
+  both joints are commanded explicitly from the one independent knuckle angle
+  (:meth:`Scene.command` maps the ``Q = 14`` independent joints through the robot's coupling
+  matrix, as :class:`~torch_gpis.robot.Robot` does); a gear constraint would add a second
+  constraint fighting the motors for no benefit.
+* Friction: pads 1.0 (rubber on the SDH's tactile pads), other hand links 0.5, table 0.5,
+  objects their own (``ObjectSpec.friction``, default 0.8). The URDF carries no contact
+  parameters, so the scene sets them with ``changeDynamics``. Rolling and spinning friction
+  are set on the ball so that it comes to rest instead of rolling forever.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+import torch
+
+from torch_gpis.errors import InputDataError
+from torch_gpis.robot import DEFAULT_URDF, PADS, Robot
+
+#: The paper's objects (Sec. IV-B): a box, a cylindrical can and a ball. Sizes in metres,
+#: masses in kg (a snack box, a food can, a toy ball).
+PAPER_OBJECTS: dict[str, dict] = {
+    "box": {"size": (0.06, 0.05, 0.10), "mass": 0.20},
+    "cylinder": {"size": (0.035, 0.12), "mass": 0.30},
+    "ball": {"size": (0.04,), "mass": 0.10},
+}
+#: Table extent in x and y (metres, world frame).
+TABLE_X = (0.22, 1.02)
+TABLE_Y = (-0.5, 0.5)
+#: Region of object centres the robot can grasp (x range, y range), metres.
+REACHABLE_X = (0.45, 0.65)
+REACHABLE_Y = (-0.15, 0.15)
+TABLE_THICKNESS = 0.04
+
+
+@dataclass
+class ObjectSpec:
+    """An object placed upright on the table.
+
+    Attributes:
+        kind: ``"box"``, ``"cylinder"``, ``"ball"`` or a path to a ``.urdf``, ``.obj`` or
+            ``.stl`` file (a relative path is also looked up in ``pybullet_data``).
+        position: Centre ``(x, y)`` on the table, metres; the height follows from the size.
+        yaw: Rotation about z, radians.
+        size: Box ``(x, y, z)`` side lengths, cylinder ``(radius, height)``, ball ``(radius,)``;
+            default the paper object's. For a mesh: a uniform scale ``(s,)``.
+        mass: kg (default the paper object's; 0.2 kg for a mesh; a URDF keeps its own).
+        friction: Lateral friction coefficient.
+    """
+
+    kind: str = "box"
+    position: tuple[float, float] = (0.55, 0.0)
+    yaw: float = 0.0
+    size: tuple[float, ...] | None = None
+    mass: float | None = None
+    friction: float = 0.8
+
+    def __post_init__(self) -> None:
+        if len(self.position) != 2 or not all(math.isfinite(v) for v in self.position):
+            raise InputDataError(f"`position` must be two finite numbers, got {self.position!r}")
+        if not math.isfinite(self.yaw):
+            raise InputDataError(f"`yaw` must be finite, got {self.yaw!r}")
+        if self.is_primitive:
+            size = PAPER_OBJECTS[self.kind]["size"] if self.size is None else tuple(self.size)
+            if len(size) != len(PAPER_OBJECTS[self.kind]["size"]) or min(size) <= 0:
+                raise InputDataError(
+                    f"`size` of a {self.kind} must be {len(PAPER_OBJECTS[self.kind]['size'])} "
+                    f"positive numbers, got {size!r}"
+                )
+            self.size = tuple(float(s) for s in size)
+            if self.mass is None:
+                self.mass = PAPER_OBJECTS[self.kind]["mass"]
+        elif self.resolve_path() is None:
+            raise InputDataError(
+                f"`kind` must be box, cylinder, ball or an existing .urdf/.obj/.stl file, got "
+                f"{self.kind!r}"
+            )
+        if self.mass is not None and not self.mass > 0:
+            raise InputDataError(f"`mass` must be > 0, got {self.mass!r}")
+        if not self.friction >= 0:
+            raise InputDataError(f"`friction` must be >= 0, got {self.friction!r}")
+
+    @property
+    def is_primitive(self) -> bool:
+        """Whether this is one of the paper's parametric objects."""
+        return self.kind in PAPER_OBJECTS
+
+    def resolve_path(self) -> Path | None:
+        """The object file, looked up as given and then in ``pybullet_data``; None if missing."""
+        for p in (Path(self.kind), Path(pybullet_data.getDataPath()) / self.kind):
+            if p.is_file() and p.suffix.lower() in (".urdf", ".obj", ".stl"):
+                return p
+        return None
+
+    @property
+    def height(self) -> float:
+        """Height of a primitive (metres)."""
+        if self.kind == "box":
+            return self.size[2]
+        if self.kind == "cylinder":
+            return self.size[1]
+        return 2 * self.size[0]
+
+
+@dataclass
+class SceneConfig:
+    """Simulation settings (see the module notes for the choices).
+
+    Attributes:
+        table_height: Height of the table top (world z, metres).
+        time_step: Physics time step (s).
+        solver_iterations: Constraint solver iterations per step.
+        pad_friction: Lateral friction of the tactile pads.
+        hand_friction: Lateral friction of the other robot links.
+        table_friction: Lateral friction of the table.
+        position_gain: Position-motor gain (PyBullet's ``positionGain``).
+        gravity: Gravity along -z (m/s^2).
+    """
+
+    table_height: float = 0.0
+    time_step: float = 1.0 / 240.0
+    solver_iterations: int = 150
+    pad_friction: float = 1.0
+    hand_friction: float = 0.5
+    table_friction: float = 0.5
+    position_gain: float = 0.3
+    gravity: float = 9.81
+
+
+def _quat_yaw(yaw: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+
+
+class Scene:
+    """One PyBullet world (its own client) with the table, the robot and an object.
+
+    Args:
+        obj: The object to place.
+        config: Simulation settings.
+        robot: Kinematics whose joint order :meth:`command` and :meth:`joint_positions` use
+            (default a new :class:`~torch_gpis.robot.Robot` of ``urdf_path``).
+        urdf_path: Robot URDF (default the repository's ``urdf/lwa_sdh.urdf``).
+        gui: Open a GUI window instead of a DIRECT client.
+
+    Attributes:
+        client: The PyBullet client id.
+        robot_id, table_id, object_id: Body ids.
+        joint_ids: PyBullet joint index of every URDF joint in ``robot.urdf_joint_names`` order.
+        link_ids: Link name -> PyBullet link index.
+        pad_links: PyBullet link indices of the six tactile pads (``robot.PADS`` order).
+    """
+
+    def __init__(
+        self,
+        obj: ObjectSpec,
+        config: SceneConfig | None = None,
+        robot: Robot | None = None,
+        urdf_path: str | Path | None = None,
+        gui: bool = False,
+    ) -> None:
+        self.obj = obj
+        self.config = config if config is not None else SceneConfig()
+        self.robot = robot if robot is not None else Robot(urdf_path)
+        path = Path(urdf_path) if urdf_path is not None else self.robot.urdf_path or DEFAULT_URDF
+        self.client = pb.connect(pb.GUI if gui else pb.DIRECT)
+        if self.client < 0:
+            raise RuntimeError("PyBullet could not connect (is a GUI already open?)")
+        try:
+            self._build(path)
+        except Exception:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------------------- building
+    def _call(self, fn, *args, **kwargs):
+        return fn(*args, **kwargs, physicsClientId=self.client)
+
+    def _build(self, urdf: Path) -> None:
+        cfg, c = self.config, self.client
+        pb.resetSimulation(physicsClientId=c)
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=cfg.time_step,
+            numSolverIterations=cfg.solver_iterations,
+            deterministicOverlappingPairs=1,
+            physicsClientId=c,
+        )
+        pb.setGravity(0, 0, -cfg.gravity, physicsClientId=c)
+        self.robot_id = self._call(
+            pb.loadURDF, str(urdf), useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE
+        )
+        names, links = {}, {}
+        for j in range(self._call(pb.getNumJoints, self.robot_id)):
+            info = self._call(pb.getJointInfo, self.robot_id, j)
+            names[info[1].decode()] = j
+            links[info[12].decode()] = j
+        self.link_ids = links
+        try:
+            self.joint_ids = [names[n] for n in self.robot.urdf_joint_names]
+            self.pad_links = [links[p] for p in PADS]
+        except KeyError as exc:
+            raise InputDataError(f"the robot URDF lacks joint or link {exc}") from exc
+        info = [self._call(pb.getJointInfo, self.robot_id, j) for j in self.joint_ids]
+        self.max_force = [float(i[10]) for i in info]
+        self.max_velocity = [float(i[11]) for i in info]
+        for j, v in zip(self.joint_ids, self.max_velocity, strict=True):
+            self._call(pb.changeDynamics, self.robot_id, j, maxJointVelocity=v)
+        for j in range(-1, self._call(pb.getNumJoints, self.robot_id)):
+            mu = cfg.pad_friction if j in self.pad_links else cfg.hand_friction
+            self._call(pb.changeDynamics, self.robot_id, j, lateralFriction=mu)
+        self._build_table()
+        self.object_id = self._build_object()
+        self.reset_robot(self.robot.home(like=torch.zeros((), dtype=torch.float64)))
+        self.command(self.robot.home(like=torch.zeros((), dtype=torch.float64)))
+        # Let the object settle on the table before anything looks at it.
+        for _ in range(int(0.25 / cfg.time_step)):
+            self._call(pb.stepSimulation)
+        self.object_start = self.object_pose()
+
+    def _build_table(self) -> None:
+        cfg = self.config
+        half = [(TABLE_X[1] - TABLE_X[0]) / 2, (TABLE_Y[1] - TABLE_Y[0]) / 2, TABLE_THICKNESS / 2]
+        centre = [sum(TABLE_X) / 2, sum(TABLE_Y) / 2, cfg.table_height - TABLE_THICKNESS / 2]
+        col = self._call(pb.createCollisionShape, pb.GEOM_BOX, halfExtents=half)
+        vis = self._call(pb.createVisualShape, pb.GEOM_BOX, halfExtents=half,
+                         rgbaColor=[0.6, 0.45, 0.3, 1])  # fmt: skip
+        self.table_id = self._call(
+            pb.createMultiBody, baseMass=0, baseCollisionShapeIndex=col,
+            baseVisualShapeIndex=vis, basePosition=centre,
+        )  # fmt: skip
+        self._call(pb.changeDynamics, self.table_id, -1, lateralFriction=cfg.table_friction)
+
+    def _build_object(self) -> int:
+        o, top = self.obj, self.config.table_height
+        x, y = o.position
+        quat = _quat_yaw(o.yaw)
+        colour = {"box": [0.1, 0.7, 0.2, 1], "cylinder": [0.85, 0.1, 0.1, 1]}
+        if o.is_primitive:
+            if o.kind == "box":
+                geom = {"shapeType": pb.GEOM_BOX, "halfExtents": [s / 2 for s in o.size]}
+                vgeom = geom
+            elif o.kind == "cylinder":
+                geom = {"shapeType": pb.GEOM_CYLINDER, "radius": o.size[0], "height": o.size[1]}
+                vgeom = {"shapeType": pb.GEOM_CYLINDER, "radius": o.size[0], "length": o.size[1]}
+            else:
+                geom = {"shapeType": pb.GEOM_SPHERE, "radius": o.size[0]}
+                vgeom = geom
+            col = self._call(pb.createCollisionShape, **geom)
+            vis = self._call(pb.createVisualShape, **vgeom,
+                             rgbaColor=colour.get(o.kind, [0.2, 0.3, 0.9, 1]))  # fmt: skip
+            body = self._call(
+                pb.createMultiBody, baseMass=o.mass, baseCollisionShapeIndex=col,
+                baseVisualShapeIndex=vis, basePosition=[x, y, top + o.height / 2 + 1e-4],
+                baseOrientation=quat,
+            )  # fmt: skip
+            if o.kind == "ball":
+                self._call(pb.changeDynamics, body, -1, rollingFriction=2e-3,
+                           spinningFriction=2e-3)  # fmt: skip
+        else:
+            path = o.resolve_path()
+            if path.suffix.lower() == ".urdf":
+                body = self._call(pb.loadURDF, str(path), basePosition=[x, y, top + 0.5],
+                                  baseOrientation=quat)  # fmt: skip
+                if o.mass is not None:
+                    self._call(pb.changeDynamics, body, -1, mass=o.mass)
+            else:
+                scale = [o.size[0]] * 3 if o.size else [1.0] * 3
+                col = self._call(pb.createCollisionShape, pb.GEOM_MESH, fileName=str(path),
+                                 meshScale=scale)  # fmt: skip
+                vis = self._call(pb.createVisualShape, pb.GEOM_MESH, fileName=str(path),
+                                 meshScale=scale, rgbaColor=[0.2, 0.3, 0.9, 1])  # fmt: skip
+                body = self._call(
+                    pb.createMultiBody, baseMass=o.mass or 0.2, baseCollisionShapeIndex=col,
+                    baseVisualShapeIndex=vis, basePosition=[x, y, top + 0.5],
+                    baseOrientation=quat,
+                )  # fmt: skip
+            # Drop it onto the table: shift so that its lowest point touches the top.
+            lo, _ = self._call(pb.getAABB, body, -1)
+            pos, orn = self._call(pb.getBasePositionAndOrientation, body)
+            self._call(pb.resetBasePositionAndOrientation, body,
+                       [pos[0], pos[1], pos[2] - (lo[2] - top) + 1e-4], orn)  # fmt: skip
+        self._call(pb.changeDynamics, body, -1, lateralFriction=o.friction)
+        return body
+
+    # ------------------------------------------------------------------------------ joints
+    def _urdf_angles(self, q: torch.Tensor) -> list[float]:
+        theta = self.robot.to_urdf(q.reshape(1, -1).to(torch.float64))[0]
+        return theta.tolist()
+
+    def reset_robot(self, q: torch.Tensor) -> None:
+        """Teleport the robot to independent joints ``q`` `(Q,)` (zero velocity)."""
+        for j, a in zip(self.joint_ids, self._urdf_angles(q), strict=True):
+            self._call(pb.resetJointState, self.robot_id, j, a, 0.0)
+
+    def command(self, q: torch.Tensor) -> None:
+        """Position targets: independent joints ``q`` `(Q,)`, coupled joints filled in."""
+        self._call(
+            pb.setJointMotorControlArray, self.robot_id, self.joint_ids, pb.POSITION_CONTROL,
+            targetPositions=self._urdf_angles(q), forces=self.max_force,
+            positionGains=[self.config.position_gain] * len(self.joint_ids),
+        )  # fmt: skip
+
+    def joint_positions(self) -> torch.Tensor:
+        """Measured independent joints `(Q,)` float64 (the mimic joint is read, not used)."""
+        states = self._call(pb.getJointStates, self.robot_id, self.joint_ids)
+        theta = torch.tensor([s[0] for s in states], dtype=torch.float64)
+        c, c0 = self.robot.coupling(theta)
+        # Each independent joint is the URDF joint it maps to with coefficient 1.
+        rows = [int((c[:, k] == 1).nonzero()[0]) for k in range(c.shape[1])]
+        return theta[rows]
+
+    def step(self, n: int = 1) -> None:
+        """Advance the physics ``n`` steps."""
+        for _ in range(n):
+            self._call(pb.stepSimulation)
+
+    # ------------------------------------------------------------------------------ state
+    def link_frame(self, link: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position `(3,)` and rotation matrix `(3, 3)` of a URDF link's frame."""
+        s = self._call(pb.getLinkState, self.robot_id, self.link_ids[link],
+                       computeForwardKinematics=True)  # fmt: skip
+        rot = np.array(pb.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+        return np.array(s[4]), rot
+
+    def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Object position `(3,)` and quaternion `(4,)` (x, y, z, w)."""
+        pos, orn = self._call(pb.getBasePositionAndOrientation, self.object_id)
+        return np.array(pos), np.array(orn)
+
+    def close(self) -> None:
+        """Disconnect the client (safe to call twice)."""
+        try:
+            if pb.isConnected(self.client):
+                pb.disconnect(self.client)
+        except pb.error:
+            pass
