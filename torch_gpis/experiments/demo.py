@@ -1,10 +1,16 @@
 """``torch-gpis demo``: the headless main demo.
 
-Estimates the paper's three objects (a box, a can and a ball, hand-sized, in metres) from a
-few noisy surface points and touches, batched in one GP, and reports how well the estimate
-matches the truth. Writes ``summary.json``, ``shapes.png`` (slices of the estimated potential,
-its uncertainty and the true outline) and one ``estimate_<object>.ply`` mesh per object to
-``--out``; prints a results table.
+1. Grasping (PyBullet, headless): the paper's box, can and ball, each seen by the simulated
+   stereo camera, grasped until the pad pressure passes the threshold, lifted 10 cm and held
+   2 s, once with the paper's parametric shape fitted to the camera points and once with the
+   GP estimate from the camera updated online by touch. Outputs of ``torch-gpis grasp`` in
+   ``grasp_parametric/`` and ``grasp_camera_touch/`` (summary, trajectory, frames, plots).
+2. Shape estimation: the same objects estimated from a few surface points with normals
+   (touches), batched in one GP, with a constant bias and with a shaped prior mean; similarity
+   to the truth, ``shapes.png`` (slices of the estimate, its uncertainty and the true outline)
+   and ``estimate_<object>.ply`` meshes in ``shapes/``.
+
+``summary.json`` in ``--out`` collects both; a results table is printed.
 """
 
 from __future__ import annotations
@@ -27,10 +33,11 @@ OBJECTS = ("box", "can", "ball")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``torch-gpis demo``."""
     parser.add_argument("--out", type=Path, default=Path("results/demo"), help="output folder")
-    parser.add_argument("--points", type=int, default=60, help="surface points per object")
-    parser.add_argument("--touches", type=int, default=6, help="touches (point+normal) per object")
+    parser.add_argument("--points", type=int, default=0, help="camera points per object")
+    parser.add_argument("--touches", type=int, default=40, help="touches (point+normal) per object")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resolution", type=int, default=48, help="grid cells per axis")
+    parser.add_argument("--skip-grasp", action="store_true", help="only the shape estimation")
 
 
 def make_objects(dtype=torch.float64):
@@ -48,11 +55,11 @@ def observe(objects, n_points: int, n_touch: int, gen: torch.Generator):
     camera = torch.tensor([0.0, 0.0, 0.6], dtype=torch.float64)
     pts, nrm, nnoise, noise = [], [], [], []
     for obj in objects:
-        p, n = obj.sample_surface(8 * n_points, generator=gen)
+        p, n = obj.sample_surface(8 * max(n_points, 1), generator=gen)
         ray = p - camera
         ray = ray / ray.norm(dim=-1, keepdim=True)
         seen = (n * ray).sum(-1) < -0.2  # surfaces facing the camera
-        p, ray = p[seen][:n_points], ray[seen][:n_points]
+        p, ray = p[seen][:n_points], ray[seen][:n_points]  # n_points = 0: touches only
         p = p + 0.002 * torch.randn(p.shape, generator=gen, dtype=p.dtype)  # ~2 mm stereo noise
         tp, tn = obj.sample_surface(n_touch, generator=gen)
         pts.append(torch.cat([p, tp]))
@@ -69,11 +76,36 @@ def observe(objects, n_points: int, n_touch: int, gen: torch.Generator):
     )
 
 
+GRASP_SOURCES = ("parametric", "camera+touch")
+
+
+def grasp_part(out: Path, seed: int) -> dict:
+    """Run ``torch-gpis grasp --object paper`` for each shape source; their summaries."""
+    from torch_gpis.experiments import grasp
+
+    results = {}
+    for src in GRASP_SOURCES:
+        parser = argparse.ArgumentParser()
+        grasp.add_arguments(parser)
+        folder = out / f"grasp_{src.replace('+', '_')}"
+        gargs = parser.parse_args(
+            ["--object", "paper", "--shape-source", src, "--seed", str(seed), "--out", str(folder)]
+        )
+        print(f"== grasping the paper's objects, shape source: {src}")
+        grasp.run(gargs)  # its exit code says whether all succeeded; the demo goes on
+        results[src] = json.loads((folder / "summary.json").read_text())
+    return results
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the demo; returns the process exit code."""
     t0 = time.perf_counter()
-    out = Path(args.out)
+    root = Path(args.out)
+    root.mkdir(parents=True, exist_ok=True)
+    grasps = {} if args.skip_grasp else grasp_part(root, args.seed)
+    out = root / "shapes"
     out.mkdir(parents=True, exist_ok=True)
+    print("== shape estimation from touches")
     gen = torch.Generator().manual_seed(args.seed)
     centers, objects = make_objects()
     x, n, normal_noise, noise = observe(objects, args.points, args.touches, gen)
@@ -107,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
     _meshes(out, post, centers)
     summary["seconds"] = time.perf_counter() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    total = {"shape_estimation": summary, "grasp": grasps, "seconds": summary["seconds"]}
+    (root / "summary.json").write_text(json.dumps(total, indent=2))
     print(
         f"{'object':8} {'similarity (bias)':>18} {'similarity (shaped)':>20} {'IoU (shaped)':>13}"
     )
@@ -115,7 +149,15 @@ def run(args: argparse.Namespace) -> int:
             f"{name:8} {r['constant bias']['similarity']:18.3f} "
             f"{r['shaped prior mean']['similarity']:20.3f} {r['shaped prior mean']['iou']:13.3f}"
         )
-    print(f"wrote {out}/summary.json, shapes.png and meshes in {summary['seconds']:.1f} s")
+    if grasps:
+        print(f"\n{'grasp':8} " + " ".join(f"{s:>14}" for s in GRASP_SOURCES))
+        for i, name in enumerate(("box", "can", "ball")):
+            cells = []
+            for src in GRASP_SOURCES:
+                ep = grasps[src]["episodes"][i]
+                cells.append(f"{'lifted' if ep['success'] else 'failed':>14}")
+            print(f"{name:8} " + " ".join(cells))
+    print(f"wrote {root}/summary.json and pictures in {summary['seconds']:.1f} s")
     return 0
 
 
