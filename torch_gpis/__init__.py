@@ -8,6 +8,7 @@ from torch_gpis.errors import (
     NumericalWarning,
     ShapeError,
 )
+from torch_gpis.estimator import fit_shape
 from torch_gpis.fit import FitResult, fit_hyperparameters
 from torch_gpis.gp import GPIS, Posterior
 from torch_gpis.kernels import Matern52, SquaredExponential, StationaryKernel
@@ -22,6 +23,7 @@ __all__ = [
     "SquaredExponential",
     "StationaryKernel",
     "fit_hyperparameters",
+    "fit_shape",
     "GPISError",
     "InputDataError",
     "NotPSDError",

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "torch_gpis.experiments.evaluate",
         "many grasp episodes, batched and resumable, on local workers or Ray",
     ),
+    "estimate": ("torch_gpis.experiments.estimate", "the paper's shape-estimation experiment"),
     "reach": ("torch_gpis.experiments.reach", "kinematic reach-and-grasp rollout on one object"),
     "grasp": ("torch_gpis.experiments.grasp", "PyBullet grasp-and-lift episodes (camera, touch)"),
 }

@@ -1,0 +1,97 @@
+"""fit_shape on pybullet_data meshes: similarity and time per remedy and number of points.
+
+Usage: python scripts/bench_estimate.py [--meshes bunny duck] [--counts 50 100 200] [--size 0.1]
+       python scripts/bench_estimate.py --update   (Posterior.update vs condition per count)
+Prints one row per (mesh, count, remedy): similarity, IoU and seconds (fit + condition), the
+median over --repeats random point draws (batched: all draws are one batch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from torch_gpis.estimator import REMEDIES, estimate_shape
+from torch_gpis.mesh import load_pybullet_mesh, sample_mesh_surface
+from torch_gpis.metrics import grid_points, inside, iou_from_inside, similarity_from_inside
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--meshes", nargs="+", default=["bunny", "duck"])
+    ap.add_argument("--counts", nargs="+", type=int, default=[50, 100, 200])
+    ap.add_argument("--remedies", nargs="+", default=list(REMEDIES))
+    ap.add_argument("--size", type=float, default=0.1)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--resolution", type=int, default=48)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--update", action="store_true", help="only time update vs condition")
+    args = ap.parse_args()
+    if args.update:
+        update_vs_condition(objects=args.repeats)
+        return
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(1)
+    print(f"{'mesh':6} {'N':>4} {'remedy':10} {'similarity':>10} {'IoU':>6} {'seconds':>8}")
+    for name in args.meshes:
+        mesh = load_pybullet_mesh(name, size=args.size)
+        half = 0.6 * args.size
+        grid, _, _ = grid_points(-half, half, args.resolution, dim=3)
+        truth = inside(mesh, grid)
+        for n in args.counts:
+            gen = torch.Generator().manual_seed(args.seed + n)
+            pts, nrm = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
+            for remedy in args.remedies:
+                t0 = time.perf_counter()
+                fit = estimate_shape(pts, nrm, remedy=remedy)
+                dt = (time.perf_counter() - t0) / args.repeats
+                est = inside(fit.posterior, grid)
+                sim = similarity_from_inside(est, truth).median()
+                iou = iou_from_inside(est, truth).median()
+                print(
+                    f"{name:6} {n:4d} {remedy:10} {float(sim):10.3f} {float(iou):6.3f} "
+                    f"{dt:8.2f}   l={fit.length_scale.median():.4f} "
+                    f"c={fit.normal_scale.median():.1f} ps={fit.point_std.median():.2e} "
+                    f"ns={fit.normal_std.median():.3f} s2={fit.variance.median():.2f}",
+                    flush=True,
+                )
+
+
+def update_vs_condition(objects: int = 300, counts: int = 30, dim: int = 2) -> None:
+    """Time the per-count loop: Posterior.update by one touch vs condition from scratch."""
+    from torch_gpis.estimator import mean_slope
+    from torch_gpis.gp import GPIS
+    from torch_gpis.kernels import SquaredExponential
+    from torch_gpis.mesh import sample_potential_surface
+    from torch_gpis.shapes import RandomShape
+
+    torch.set_num_threads(1)
+    gen = torch.Generator().manual_seed(0)
+    shapes = RandomShape(objects, dim, 0.3, num_features=256, generator=gen, dtype=torch.float64)
+    p, n = sample_potential_surface(
+        shapes, counts, -1.0, 1.0, resolution=96, dim=dim, generator=gen
+    )
+    c = mean_slope(dim) / 0.3
+    gp = GPIS(SquaredExponential(length_scale=0.3), 1.0)
+    kw = {"point_noise": 1e-4, "normal_noise": 1e-2, "normal_scale": c}
+    t0 = time.perf_counter()
+    post = gp.condition(p[:, :1], n[:, :1], **kw)
+    for k in range(2, counts + 1):
+        post = post.update(p[:, k - 1 : k], n[:, k - 1 : k], **kw)
+    t_update = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for k in range(1, counts + 1):
+        ref = gp.condition(p[:, :k], n[:, :k], **kw)
+    t_condition = time.perf_counter() - t0
+    q = torch.rand(objects, 50, dim, generator=gen, dtype=torch.float64) * 2 - 1
+    err = float((post.mean(q) - ref.mean(q)).abs().max())
+    print(
+        f"{objects} objects, {counts} counts, {dim}-D: update {t_update:.2f} s, "
+        f"condition {t_condition:.2f} s, ratio {t_condition / t_update:.1f}, max diff {err:.1e}"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""fit_shape / estimate_shape and the ellipsoid prior mean."""
+
+import pytest
+import torch
+
+from tests.helpers import TOL, autograd_grad_hess, gen
+from torch_gpis import fit_shape
+from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.estimator import estimate_shape
+from torch_gpis.prior_mean import EllipsoidMean, fit_ellipsoid
+from torch_gpis.shapes import Sphere
+
+
+def _ellipsoid_points(n: int, dtype=torch.float64, seed: int = 1):
+    """Points and (approximate, unit) normals on an ellipsoid with half-axes 1, 0.7, 0.5."""
+    u = torch.randn(n, 3, generator=gen(seed), dtype=dtype)
+    u = u / u.norm(dim=-1, keepdim=True)
+    axes = torch.tensor([1.0, 0.7, 0.5], dtype=dtype)
+    nrm = u / axes
+    return u * axes, nrm / nrm.norm(dim=-1, keepdim=True)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_ellipsoid_mean_derivatives_match_autograd(dtype):
+    pts, _ = _ellipsoid_points(40, dtype)
+    pts = torch.stack([pts, 0.5 * pts + 0.1])  # batch of 2
+    mask = torch.ones(2, 40, dtype=torch.bool)
+    prior = fit_ellipsoid(pts, mask, torch.tensor([0.3, 0.2], dtype=dtype))
+    x = torch.randn(2, 7, 3, generator=gen(3), dtype=dtype)
+    f, g, h = prior.mean_grad_hess(x)
+    f_ref, g_ref, h_ref = autograd_grad_hess(prior.mean, x)
+    tol = TOL[dtype] if dtype == torch.float64 else {"atol": 1e-4, "rtol": 1e-3}
+    torch.testing.assert_close(f, f_ref, **tol)
+    torch.testing.assert_close(g, g_ref, **tol)
+    torch.testing.assert_close(h, h_ref, **tol)
+    # bounded: towards -1 inside (tanh(-2) at these centres), +1 far away
+    c = prior.center.unsqueeze(-2)
+    assert bool((prior.mean(c) < -0.9).all())
+    assert bool((prior.mean(c + 50.0) > 0.99).all())
+
+
+def test_ellipsoid_of_sphere_points_is_the_sphere():
+    sph = Sphere(torch.zeros(3, dtype=torch.float64), 0.04)
+    pts, nrm = sph.sample_surface(4000, generator=gen(0))
+    prior = fit_ellipsoid(pts, torch.ones(4000, dtype=torch.bool), torch.tensor(0.01).double())
+    # surface points lie on the prior's zero set to within the sampling error of the moments
+    assert float(prior.mean(pts).abs().max()) < 0.15
+    assert isinstance(prior, EllipsoidMean)
+
+
+def test_same_answer_up_to_scale():
+    """Metres vs units: the potential at scaled queries is the same number."""
+    p, n = _ellipsoid_points(60)
+    q = torch.randn(25, 3, generator=gen(4), dtype=torch.float64)
+    shift = torch.tensor([0.5, -0.2, 0.1], dtype=torch.float64)
+    for remedy in ("ellipsoid", "pseudo"):
+        a = fit_shape(p, n, remedy=remedy, steps=15)
+        b = fit_shape(0.05 * p + shift, n, remedy=remedy, steps=15)
+        torch.testing.assert_close(b.mean(0.05 * q + shift), a.mean(q), atol=1e-8, rtol=1e-6)
+    fa, fb = estimate_shape(p, n, steps=15), estimate_shape(0.05 * p, n, steps=15)
+    torch.testing.assert_close(fb.length_scale, 0.05 * fa.length_scale)
+    torch.testing.assert_close(fb.normal_scale, fa.normal_scale / 0.05)
+
+
+def test_constant_bias_is_hollow_and_the_ellipsoid_prior_keeps_it_solid():
+    """A 5 cm ball with a length scale a fifth of its radius: the remedy decides the inside."""
+    sph = Sphere(torch.zeros(3, dtype=torch.float64), 0.05)
+    p, n = sph.sample_surface(200, generator=gen(1))
+    u = torch.randn(300, 3, generator=gen(2), dtype=torch.float64)
+    u = u / u.norm(dim=-1, keepdim=True)
+    inner = 0.05 * torch.cat([0.3 * u, 0.5 * u, torch.zeros(1, 3, dtype=torch.float64)])
+    f = {
+        r: estimate_shape(p, n, remedy=r, steps=0, length_scale=0.2).posterior.mean
+        for r in ("none", "pseudo", "ellipsoid")
+    }
+    assert float((f["none"](inner) < 0).double().mean()) == 0.0  # a hollow shell
+    assert float(f["pseudo"](torch.zeros(1, 3, dtype=torch.float64))) < 0  # only the centroid
+    assert float((f["pseudo"](inner) < 0).double().mean()) < 0.2
+    assert bool((f["ellipsoid"](inner) < 0).all())
+    # and the remedy does not move the surface: 2 mm outside positive, far away positive
+    for r in ("none", "ellipsoid"):
+        assert bool((f[r](p + 0.002 * n) > 0).all())
+        assert bool((f[r](0.075 * u) > 0).all())
+
+
+def test_batched_equals_loop_and_mask_equals_unpadded():
+    p1, n1 = _ellipsoid_points(30, seed=1)
+    p2, n2 = _ellipsoid_points(30, seed=2)
+    p2, n2 = 0.5 * p2, n2
+    q = torch.randn(10, 3, generator=gen(5), dtype=torch.float64)
+    kw = {"steps": 10, "fit_points": 24}
+    pts, nrm = torch.stack([p1, p2]), torch.stack([n1, n2])
+    batched = fit_shape(pts, nrm, **kw).mean(q.expand(2, -1, -1))
+    loop = torch.stack([fit_shape(p1, n1, **kw).mean(q), fit_shape(p2, n2, **kw).mean(q)])
+    torch.testing.assert_close(batched, loop, atol=1e-8, rtol=1e-6)
+    # member 1 padded with 6 junk rows (NaN) behind a mask
+    junk = torch.full((6, 3), float("nan"), dtype=torch.float64)
+    pad_p = torch.stack([torch.cat([p1[:24], junk]), p2[:30]])
+    pad_n = torch.stack([torch.cat([n1[:24], junk]), n2[:30]])
+    mask = torch.ones(2, 30, dtype=torch.bool)
+    mask[0, 24:] = False
+    padded = fit_shape(pad_p, pad_n, mask=mask, **kw).mean(q.expand(2, -1, -1))
+    torch.testing.assert_close(padded[0], fit_shape(p1[:24], n1[:24], **kw).mean(q))
+
+
+def test_points_only_and_float32():
+    p, n = _ellipsoid_points(50)
+    q = torch.cat([torch.zeros(1, 3, dtype=torch.float64), 2.0 * p[:5]])
+    f64 = fit_shape(p, None, steps=20).mean(q)
+    assert float(f64[0]) < 0 and bool((f64[1:] > 0).all())
+    f32 = fit_shape(p.float(), n.float(), steps=20)
+    f64n = fit_shape(p, n, steps=20)
+    assert f32.mean(q.float()).dtype == torch.float32
+    torch.testing.assert_close(f32.mean(q.float()).double(), f64n.mean(q), atol=2e-3, rtol=1e-3)
+
+
+def test_bad_input_names_the_argument():
+    p, n = _ellipsoid_points(10)
+    with pytest.raises(ValueError, match="remedy"):
+        fit_shape(p, n, remedy="magic")
+    with pytest.raises(ShapeError, match="normals"):
+        fit_shape(p, n[:5])
+    with pytest.raises(ShapeError, match="mask"):
+        fit_shape(p, n, mask=torch.ones(9, dtype=torch.bool))
+    with pytest.raises(InputDataError, match="points"):
+        fit_shape(p[:1], n[:1])
+    with pytest.raises(InputDataError, match="noise"):
+        fit_shape(p, n, point_std=-1.0)

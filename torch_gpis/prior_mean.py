@@ -1,0 +1,127 @@
+"""A shaped prior mean fitted to surface points: a bounded ellipsoid potential.
+
+A GP with a constant bias and a length scale shorter than the object pulls the interior back to
+the bias: the estimate turns into a hollow shell (DESIGN.md section 1). A prior mean that is
+already negative inside the observed points fixes that; the GP then only models the residual.
+
+:class:`EllipsoidMean` is such a prior:
+
+    ``m(x) = tanh(s(x) / tau)``,  ``s(x) = R (sqrt(rho^2 + eps^2) - sqrt(1 + eps^2))``,
+    ``rho^2 = (x - c)^T A (x - c)``
+
+with ``c`` the points' centroid and ``A = (d Sigma)^-1`` from their covariance ``Sigma`` (exact
+for points uniform on a sphere's surface, a fair ellipsoid for other blobs; ``R`` is its
+geometric-mean radius so that ``s`` is a distance near the surface). ``tanh`` rather than the
+parametric shapes' ``1 - exp(-s / tau)`` because it is *bounded*: ``-1`` deep inside (the
+interior value Williams & Fitzgibbon give their pseudo-observations) and ``1`` far outside (the
+bias), so where the true object is concave and the ellipsoid too fat the GP residual (variance
+``~1``) can still lift the mean above zero from a few observations. Its slope on the ellipsoid
+is ``1 / tau``, which the estimator ties to the gradient a unit normal implies. ``eps = 0.1``
+smooths the centre (as for :class:`~torch_gpis.shapes.Sphere`).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torch_gpis._validation import check_points, check_same_device_dtype
+from torch_gpis.errors import ShapeError
+from torch_gpis.potential import Potential
+
+_EPS = 0.1  # core smoothing of rho, relative to the ellipsoid's size
+
+
+class EllipsoidMean(Potential):
+    """Bounded ellipsoid potential ``tanh(s(x) / tau)`` with analytic gradient and Hessian.
+
+    Args:
+        center: Centres `(..., d)`.
+        shape: SPD matrices ``A`` `(..., d, d)`; the ellipsoid is ``(x-c)^T A (x-c) = 1``.
+        radius: Geometric-mean radius ``R`` `(...)` that turns ``rho - 1`` into a length.
+        tau: Slope length `(...)`: ``|grad m| = 1 / tau`` on the surface (for a sphere).
+    """
+
+    def __init__(
+        self, center: torch.Tensor, shape: torch.Tensor, radius: torch.Tensor, tau: torch.Tensor
+    ) -> None:
+        if center.dim() < 1 or shape.shape[-2:] != (center.shape[-1],) * 2:
+            raise ShapeError(
+                f"`shape` must be (..., d, d) for `center` (..., d); got {tuple(shape.shape)} "
+                f"and {tuple(center.shape)}"
+            )
+        for name, t in (("shape", shape), ("radius", radius), ("tau", tau)):
+            check_same_device_dtype(name, t, "center", center)
+        self.center, self.shape, self.radius, self.tau = center, shape, radius, tau
+        self.dim = center.shape[-1]
+
+    def _terms(self, x: torch.Tensor, order: int):
+        check_points("x", x, d=self.dim)
+        check_same_device_dtype("x", x, "center", self.center)
+        q = x - self.center.unsqueeze(-2)  # (..., M, d)
+        aq = q @ self.shape  # A symmetric: (A q)^T row form
+        w = ((q * aq).sum(-1) + _EPS**2).sqrt()  # (..., M)
+        R, tau = self.radius.unsqueeze(-1), self.tau.unsqueeze(-1)
+        s = R * (w - (1.0 + _EPS**2) ** 0.5)
+        t = torch.tanh(s / tau)
+        out = [t]
+        if order == 0:
+            return out
+        sech2 = 1.0 - t * t
+        gs = (R / w).unsqueeze(-1) * aq  # grad s
+        d1 = sech2 / tau  # dm/ds
+        out.append(d1.unsqueeze(-1) * gs)
+        if order == 1:
+            return out
+        hs = (R / w)[..., None, None] * (
+            self.shape.unsqueeze(-3)
+            - aq.unsqueeze(-1) * aq.unsqueeze(-2) / (w * w)[..., None, None]
+        )
+        d2 = -2.0 * t * sech2 / (tau * tau)  # d2m/ds2
+        out.append(
+            d1[..., None, None] * hs + d2[..., None, None] * gs.unsqueeze(-1) * gs.unsqueeze(-2)
+        )
+        return out
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        """Value `(..., M)` at queries `(..., M, d)`."""
+        return self._terms(x, 0)[0]
+
+    def mean_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Value `(..., M)` and gradient `(..., M, d)`."""
+        f, g = self._terms(x, 1)
+        return f, g
+
+    def mean_grad_hess(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Value `(..., M)`, gradient `(..., M, d)` and Hessian `(..., M, d, d)`."""
+        f, g, h = self._terms(x, 2)
+        return f, g, h
+
+
+def fit_ellipsoid(
+    points: torch.Tensor, mask: torch.Tensor, tau: torch.Tensor, shrink: float = 1.0
+) -> EllipsoidMean:
+    """The :class:`EllipsoidMean` of the points' first two moments.
+
+    Args:
+        points: Surface points `(..., N, d)`.
+        mask: `(..., N)` bool, True for real points.
+        tau: Slope length `(...)` of the prior (the GP's ``1 / normal_scale``).
+        shrink: Scale of the ellipsoid's axes (< 1 keeps it inside non-convex objects).
+
+    Returns:
+        The fitted prior mean (differentiable in ``tau``).
+    """
+    d = points.shape[-1]
+    w = mask.to(points.dtype)
+    n = w.sum(-1).clamp_min(1.0)
+    c = (points * w.unsqueeze(-1)).sum(-2) / n.unsqueeze(-1)
+    q = (points - c.unsqueeze(-2)) * w.unsqueeze(-1)
+    cov = q.mT @ q / n[..., None, None]
+    # a floor on the smallest axis keeps flat or collinear point sets (few touches) well posed
+    scale = cov.diagonal(dim1=-2, dim2=-1).sum(-1) / d
+    eye = torch.eye(d, dtype=points.dtype, device=points.device)
+    cov = cov + 1e-2 * scale[..., None, None] * eye
+    axes2 = d * shrink**2 * cov
+    shape = torch.linalg.inv(axes2)
+    radius = torch.linalg.det(axes2).clamp_min(torch.finfo(points.dtype).tiny) ** (0.5 / d)
+    return EllipsoidMean(c, 0.5 * (shape + shape.mT), radius, tau)
