@@ -44,7 +44,15 @@ def load_function(path: str) -> Callable:
 
 
 def run_batch(batch_fn: str, episodes: list[dict]) -> list[dict]:
-    """Worker entry point: run one batch and check the batch function's answer."""
+    """Worker entry point: run one batch and check the batch function's answer.
+
+    Torch runs single-threaded in every worker, on both backends (Ray sets that for its
+    workers anyway): W workers then share the cores without oversubscription, and the same
+    reduction order on both backends keeps contact-rich episodes bit-identical.
+    """
+    import torch
+
+    torch.set_num_threads(1)
     t = time.perf_counter()
     results = load_function(batch_fn)(episodes)
     if len(results) != len(episodes):

@@ -67,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--shape-source",
         nargs="+",
-        default=["parametric", "gp_touch"],
+        default=["parametric", "camera+touch"],
         help="shape sources to compare",
     )
     parser.add_argument("--seeds", type=int, default=1, help="seeds per placement and source")
