@@ -41,7 +41,10 @@ from torch_gpis.potential import Potential
 # a wrong-length normal usually means a sensor bug, and silently rescaling would hide it.
 NORMAL_TOL = {torch.float64: 1e-6, torch.float32: 1e-4}
 
-# Elements of the largest temporary (queries x observations) made per prediction chunk.
+# Elements of the largest temporary (queries x observations) made per prediction chunk. The
+# mean and its derivatives are memory-bound elementwise work: small chunks stay in cache. The
+# variances stream the Cholesky factor once per chunk (a triangular solve): large chunks.
+MEAN_CHUNK_ELEMENTS = 2**19
 MAX_CHUNK_ELEMENTS = 2**26
 
 
@@ -195,10 +198,10 @@ class Posterior(Potential):
         if not bool(torch.isfinite(x).all()):
             raise InputDataError("`x` holds NaN or inf")
 
-    def _chunks(self, x: torch.Tensor, per_query: int):
+    def _chunks(self, x: torch.Tensor, per_query: int, budget: int = MAX_CHUNK_ELEMENTS):
         M = x.shape[-2]
         n = self.chol.n * per_query * max(1, math.prod(self.batch_shape))
-        step = max(1, MAX_CHUNK_ELEMENTS // max(n, 1))
+        step = max(1, budget // max(n, 1))
         for s in range(0, M, step):
             yield x[..., s : s + step, :]
 
@@ -207,7 +210,7 @@ class Posterior(Potential):
     def _mean_terms(self, x: torch.Tensor, order: int) -> list[torch.Tensor]:
         self._check_query(x)
         outs = []
-        for xc in self._chunks(x, self.dim * self.dim):
+        for xc in self._chunks(x, self.dim * self.dim, MEAN_CHUNK_ELEMENTS):
             acc = None
             for xv, av, ag in self._terms:
                 t = self.kernel.mean_terms(xc, xv, av, ag, order)
