@@ -325,16 +325,20 @@ class JointLimits(TaskVariable):
         return TaskEval(y, torch.zeros_like(y), torch.full_like(y, self.weight), jac)
 
 
-class TableCollision(TaskVariable):
-    """Hand probes above the table: ``y = h(z - r - table - m)`` (soft hinge), target 0."""
-
-    name = "table"
+class _ProbeHinge(TaskVariable):
+    """Base of the collision variables: a soft hinge on a clearance of named hand probes."""
 
     def __init__(self, weight: float, margin: float, width: float, points: list[str]) -> None:
         super().__init__(weight)
         self.margin = float(margin)
         self.width = float(width)
         self.points = points
+
+
+class TableCollision(_ProbeHinge):
+    """Hand probes above the table: ``y = h(z - r - table - m)`` (soft hinge), target 0."""
+
+    name = "table"
 
     def evaluate(self, ctx, robot):
         """Value, target, precision and Jacobian for the batch (see the class docstring)."""
@@ -346,16 +350,10 @@ class TableCollision(TaskVariable):
         return TaskEval(y, torch.zeros_like(y), torch.full_like(y, self.weight), jac)
 
 
-class ObjectCollision(TaskVariable):
+class ObjectCollision(_ProbeHinge):
     """Non-tip probes outside the object: ``y = h(f/sigma - r - m)`` (soft hinge), target 0."""
 
     name = "object"
-
-    def __init__(self, weight: float, margin: float, width: float, points: list[str]) -> None:
-        super().__init__(weight)
-        self.margin = float(margin)
-        self.width = float(width)
-        self.points = points
 
     def evaluate(self, ctx, robot):
         """Value, target, precision and Jacobian for the batch (see the class docstring)."""
