@@ -44,5 +44,7 @@ def test_batches_never_mix_the_group_key():
     sp = [s.to_dict() for s in make_specs(["box", "ball"], 3, ["parametric", "gp"], 1, REGION)]
     batches = _batches(sp, 4, "shape_source")
     assert all(len({e["shape_source"] for e in b}) == 1 for b in batches)
-    assert sorted(e["episode_id"] for b in batches for e in b) == sorted(e["episode_id"] for e in sp)
+    assert sorted(e["episode_id"] for b in batches for e in b) == sorted(
+        e["episode_id"] for e in sp
+    )
     assert [len(b) for b in _batches(sp, 5, None)] == [5, 5, 2]
