@@ -56,7 +56,8 @@ def test_hanging_batch_times_out_and_retry_succeeds(tmp_path):
     )
     assert time.perf_counter() - t < 50
     assert outcomes(recs) == {s.episode_id: outcome(s.to_dict()) for s in sp}
-    assert {r["attempts"] for r in recs} == {2}
+    # batches never mix shape sources: the hanging batch (3 episodes) ran twice, the other once
+    assert sorted(r["attempts"] for r in recs) == [1, 1, 1, 2, 2, 2]
 
 
 def test_killed_worker_costs_only_its_batch(tmp_path):
