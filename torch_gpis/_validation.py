@@ -106,3 +106,14 @@ def check_mask(name: str, mask, lead: torch.Size, like: torch.Tensor) -> torch.T
         raise ShapeError(
             f"`{name}` of shape {tuple(mask.shape)} does not fit {tuple(lead)}"
         ) from exc
+
+
+def check_normals(normals: torch.Tensor, points: torch.Tensor) -> None:
+    """``normals`` must be a floating tensor shaped, placed and typed like ``points``."""
+    check_floating("normals", normals)
+    check_same_device_dtype("normals", normals, "points", points)
+    if normals.shape != points.shape:
+        raise ShapeError(
+            f"`normals` must have the shape of `points` {tuple(points.shape)}, "
+            f"got {tuple(normals.shape)}"
+        )

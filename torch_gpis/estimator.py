@@ -54,8 +54,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from torch_gpis._validation import check_floating, check_min_dim, check_same_device_dtype
-from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis._validation import check_floating, check_mask, check_min_dim, check_normals
+from torch_gpis.errors import InputDataError
 from torch_gpis.gp import GPIS, Posterior
 from torch_gpis.kernels import SquaredExponential, StationaryKernel
 from torch_gpis.prior_mean import fit_ellipsoid
@@ -123,22 +123,13 @@ def _check(points, normals, mask):
     check_floating("points", points)
     check_min_dim("points", points, 2, "(..., N, d)")
     lead = points.shape[:-1]
-    if mask is None:
-        mask = torch.ones(lead, dtype=torch.bool, device=points.device)
-    elif not (torch.is_tensor(mask) and mask.dtype == torch.bool and mask.shape == lead):
-        raise ShapeError(f"`mask` must be a bool tensor of shape {tuple(lead)}")
+    mask = check_mask("mask", mask, lead, points)
     if bool((mask.sum(-1) < 2).any()):
         raise InputDataError("`points`: every batch member needs at least 2 real points")
     if not bool(torch.isfinite(points).logical_or(~mask.unsqueeze(-1)).all()):
         raise InputDataError("`points` holds NaN or inf at unmasked entries")
     if normals is not None:
-        check_floating("normals", normals)
-        check_same_device_dtype("normals", normals, "points", points)
-        if normals.shape != points.shape:
-            raise ShapeError(
-                f"`normals` must have the shape of `points` {tuple(points.shape)}, "
-                f"got {tuple(normals.shape)}"
-            )
+        check_normals(normals, points)
     return mask
 
 

@@ -29,6 +29,7 @@ from torch_gpis._validation import (
     check_floating,
     check_mask,
     check_min_dim,
+    check_normals,
     check_positive,
     check_same_device_dtype,
 )
@@ -392,13 +393,7 @@ def _make_obs(
             raise ShapeError("`normal_mask` given without `normals`")
         return _Obs(xv, yv, nv, m, None, None, None, None)
 
-    check_floating("normals", normals)
-    check_same_device_dtype("normals", normals, "points", points)
-    if normals.shape != points.shape:
-        raise ShapeError(
-            f"`normals` must have the shape of `points` {tuple(points.shape)}, "
-            f"got {tuple(normals.shape)}"
-        )
+    check_normals(normals, points)
     mg = check_mask("normal_mask", normal_mask, lead, points) & m
     mgk = mg.unsqueeze(-1)
     if not bool(torch.isfinite(normals).logical_or(~mgk).all()):
