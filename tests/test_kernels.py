@@ -97,6 +97,30 @@ def test_mean_terms_equal_dense_contraction(make, d, which):
     torch.testing.assert_close(h, vmap(hessian(mean_fn))(xq), **TOL[torch.float64])
 
 
+@pytest.mark.parametrize("make", KERNELS)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("which", ["both", "values", "grads"])
+def test_mean_terms_expanded_orders_equal_direct_differences(make, dtype, which):
+    """Orders 0/1 (expanded sums as matmuls) match the direct-difference order-2 path.
+
+    Far from the origin (offset 50 length scales) and with queries on the sites, where the
+    expansion ``|q|^2 + |x|^2 - 2 q.x`` would cancel badly without its centring.
+    """
+    kernel = make()
+    kernel.length_scale = torch.tensor([0.7, 1.3], dtype=dtype).reshape(2, 1)
+    x = (randn(2, 3, 7, 3, seed=40) + 50.0).to(dtype)
+    xq = torch.cat([x[..., :2, :], (randn(2, 3, 9, 3, seed=41) + 50.0).to(dtype)], -2)
+    av = randn(2, 3, 7, seed=42).to(dtype) if which != "grads" else None
+    ag = randn(2, 3, 7, 3, seed=43).to(dtype) if which != "values" else None
+    f2, g2, _ = kernel.mean_terms(xq, x, av, ag, 2)
+    (f0,) = kernel.mean_terms(xq, x, av, ag, 0)
+    f1, g1 = kernel.mean_terms(xq, x, av, ag, 1)
+    tol = TOL[dtype]
+    torch.testing.assert_close(f0, f2, **tol)
+    torch.testing.assert_close(f1, f2, **tol)
+    torch.testing.assert_close(g1, g2, **tol)
+
+
 def test_cov_fast_path_equals_autograd_path():
     """The in-place path (no autograd) and the concatenating path give the same matrix."""
     x1 = randn(2, 4, 3, seed=30)

@@ -45,7 +45,7 @@ NORMAL_TOL = {torch.float64: 1e-6, torch.float32: 1e-4}
 # Elements of the largest temporary (queries x observations) made per prediction chunk. The
 # mean and its derivatives are memory-bound elementwise work: small chunks stay in cache. The
 # variances stream the Cholesky factor once per chunk (a triangular solve): large chunks.
-MEAN_CHUNK_ELEMENTS = 2**19
+MEAN_CHUNK_ELEMENTS = 2**21
 MAX_CHUNK_ELEMENTS = 2**26
 
 
@@ -166,19 +166,32 @@ class Posterior(Potential):
     # ------------------------------------------------------------------------------------
     # bookkeeping
     def _split_alpha(self) -> None:
-        """Per-block value and gradient weights (both at the block's sites) for the mean."""
-        self._terms = []
+        """Value and gradient weights at all sites, merged into one term for the mean.
+
+        One merged term (rather than one per update block) keeps the number of kernel calls per
+        query chunk at one: after many small updates the per-call overhead would dominate.
+        Blocks without gradient observations get zero gradient weights.
+        """
+        xs, avs, ags = [], [], []
         i = 0
+        bs = self.batch_shape
+        any_grad = any(b.xg is not None for b in self.blocks)
         for b in self.blocks:
             nv = b.xv.shape[-2]
-            av = self.alpha[..., i : i + nv]
+            xs.append(b.xv.expand(bs + b.xv.shape[-2:]))
+            avs.append(self.alpha[..., i : i + nv])
             i += nv
-            ag = None
             if b.xg is not None:  # gradient sites are the value sites (see _make_obs)
                 ng = b.xg.shape[-2] * b.d
-                ag = self.alpha[..., i : i + ng].unflatten(-1, (b.xg.shape[-2], b.d))
+                ags.append(self.alpha[..., i : i + ng].unflatten(-1, (b.xg.shape[-2], b.d)))
                 i += ng
-            self._terms.append((b.xv, av, ag))
+            elif any_grad:
+                ags.append(self.alpha.new_zeros(bs + (nv, b.d)))
+        if len(xs) == 1:
+            self._terms = [(xs[0], avs[0], ags[0] if any_grad else None)]
+        else:
+            ag = torch.cat(ags, -2) if any_grad else None
+            self._terms = [(torch.cat(xs, -2), torch.cat(avs, -1), ag)]
 
     @property
     def batch_shape(self) -> torch.Size:
@@ -211,7 +224,9 @@ class Posterior(Potential):
     def _mean_terms(self, x: torch.Tensor, order: int) -> list[torch.Tensor]:
         self._check_query(x)
         outs = []
-        for xc in self._chunks(x, self.dim * self.dim, MEAN_CHUNK_ELEMENTS):
+        # orders 0/1 form only (..., m, n) pairwise temporaries; the Hessian (..., m, n, d)
+        per_query = 1 if order < 2 else 4 * self.dim * self.dim
+        for xc in self._chunks(x, per_query, MEAN_CHUNK_ELEMENTS):
             acc = None
             for xv, av, ag in self._terms:
                 t = self.kernel.mean_terms(xc, xv, av, ag, order)

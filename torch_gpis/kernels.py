@@ -329,6 +329,8 @@ class StationaryKernel(ABC):
         """
         if order not in (0, 1, 2):
             raise ValueError(f"`order` must be 0, 1 or 2, got {order}")
+        if order < 2:
+            return self._mean_terms_expanded(xq, x, av, ag, order)
         r = self.diff(xq, x)
         ps = self.psi(r, order + (ag is not None))
         a = av.unsqueeze(-2) if av is not None else None  # (..., 1, N)
@@ -360,6 +362,56 @@ class StationaryKernel(ABC):
                 )  # sum psi_2 r b^T (..., M, d, d)
                 h = h - 4.0 * (c + c.mT)
             out.append(h)
+        return out
+
+    def _mean_terms_expanded(self, xq, x, av, ag, order: int) -> list[torch.Tensor]:
+        """Orders 0 and 1 of :meth:`mean_terms` with every sum over sites as a matmul.
+
+        ``s = |q|^2 + |x|^2 - 2 q.x`` and ``r.b = q.b - x.b`` are expanded, so only ``s``,
+        the profile and ``r.b`` are pairwise `(..., M, N)` tensors and no `(..., M, N, d)`
+        difference is formed: the pairwise work is memory-bound, and this cuts its passes
+        several-fold. Both sets are centred on the sites' mean first (a stationary kernel is
+        translation invariant), so the expansion loses no precision to the objects' offset.
+        The Hessian keeps the direct differences: Matérn's ``psi_3`` diverges at ``r = 0``
+        and would amplify the expansion's rounding there.
+        """
+        if xq.shape[-1] != x.shape[-1]:
+            raise ShapeError(
+                f"`x1` and `x2` must share d, got {tuple(xq.shape)} and {tuple(x.shape)}"
+            )
+        o = x.detach().mean(-2, keepdim=True)  # any point works; the result does not depend on it
+        q, y = xq - o, x - o
+        s = q @ y.mT
+        s = (-2.0 * s + q.square().sum(-1, keepdim=True)) + y.square().sum(-1).unsqueeze(-2)
+        s = s.clamp_min(0.0)
+        ls, s2 = self.hyper(s, 2)
+        ps = self.radial(s, ls, order + (ag is not None))
+        scale = s2.squeeze(-1)  # (..., 1): the variance, applied once to the sums
+        f = (ps[0] @ av.unsqueeze(-1)).squeeze(-1) if av is not None else None
+        rb = None
+        if ag is not None:
+            xb = (y * ag).sum(-1)  # (..., N)
+            if order == 0:
+                # sum_n psi_1 (q.b_n - x_n.b_n) = q . (psi_1 @ b) - psi_1 @ (x.b)
+                t = ps[1] @ torch.cat([ag, xb.unsqueeze(-1)], -1)
+                u = -2.0 * ((q * t[..., :-1]).sum(-1) - t[..., -1])
+            else:
+                rb = q @ ag.mT - xb.unsqueeze(-2)  # r . b  (..., M, N)
+                u = -2.0 * (ps[1] * rb).sum(-1)
+            f = u if f is None else f + u
+        out = [scale * f]
+        if order >= 1:
+            w1 = None
+            if av is not None:
+                w1 = ps[1] * (2.0 * av.unsqueeze(-2))
+            if rb is not None:
+                u = ps[2] * (-4.0 * rb)
+                w1 = u if w1 is None else w1 + u
+            # sum_n w1 (q - x_n) = q sum_n w1 - w1 @ x
+            g = q * w1.sum(-1, keepdim=True) - w1 @ y
+            if ag is not None:
+                g = g - 2.0 * (ps[1] @ ag)
+            out.append(scale.unsqueeze(-1) * g)
         return out
 
 
