@@ -65,12 +65,13 @@ from torch_gpis._validation import (
     check_same_device_dtype,
 )
 from torch_gpis.errors import InputDataError, NotPSDError, NumericalWarning, ShapeError
+from torch_gpis.kernels import SquaredExponential
 from torch_gpis.potential import Potential
 
 __all__ = ["Box", "Cylinder", "ParametricShape", "RandomShape", "Sphere", "smooth_max"]
 
 _CORE = 0.1  # eps / r of the smoothed norm on the axis of spheres and cylinders
-_MAX_ELEMENTS = 2**24  # elements of the largest per-chunk temporary of RandomShape queries
+_MAX_ELEMENTS = 2**22  # elements of the largest per-chunk temporary of RandomShape queries
 
 
 def smooth_max(
@@ -607,6 +608,10 @@ class RandomShape(Potential):
     def _k(self, r: torch.Tensor) -> torch.Tensor:
         return self.variance * torch.exp(-(r * r).sum(-1) / (2 * self.length_scale**2))
 
+    @property
+    def _kernel(self) -> SquaredExponential:
+        return SquaredExponential(self.length_scale, self.variance)
+
     def _boundary_grid(self, res: int) -> torch.Tensor:
         """Points `(P, d)` of a ``res^d`` grid of the domain that lie on its boundary."""
         lo, hi = self.domain
@@ -634,16 +639,21 @@ class RandomShape(Potential):
         return (self.mean(pts.expand(self._batch_shape[0], -1, -1)) <= 0).any(-1)
 
     def _rff(self, x: torch.Tensor, order: int):
-        """Zero-mean RFF sample ``g`` and (order >= 1) gradient, (order 2) Hessian."""
+        """Zero-mean RFF sample ``g`` and (order >= 1) gradient, (order 2) Hessian.
+
+        The sums over features are matmuls against the amplitude-weighted features, so the
+        only `(B, M, D)` work is the argument and its cosine/sine.
+        """
         amp = math.sqrt(2 * self.variance / self.omega.shape[-2])
-        arg = x @ self.omega.transpose(-1, -2) + self.phase.unsqueeze(-2)  # (B, M, D)
-        aw = amp * self.weight.unsqueeze(-2)
-        out = [(aw * torch.cos(arg)).sum(-1)]
+        aw = amp * self.weight  # (B, D)
+        arg = torch.baddbmm(self.phase.unsqueeze(-2), x, self.omega.transpose(-1, -2))
+        cos = torch.cos(arg)
+        out = [(cos @ aw.unsqueeze(-1)).squeeze(-1)]
         if order >= 1:
-            out.append(-(aw * torch.sin(arg)) @ self.omega)
+            out.append(-(torch.sin(arg) @ (aw.unsqueeze(-1) * self.omega)))
         if order >= 2:
             out.append(
-                -torch.einsum("bmk,bki,bkj->bmij", aw * torch.cos(arg), self.omega, self.omega)
+                -torch.einsum("bmk,bki,bkj->bmij", cos * aw.unsqueeze(-2), self.omega, self.omega)
             )
         return out
 
@@ -663,17 +673,11 @@ class RandomShape(Potential):
         return [torch.cat(parts, dim=1) for parts in zip(*chunks, strict=True)]
 
     def _eval_chunk(self, x: torch.Tensor, order: int):
+        # Matheron's correction sum_p k(x, z_p) alpha_p is the kernel's contracted mean term
         parts = self._rff(x, order)
-        r = x.unsqueeze(-2) - self._z.unsqueeze(-3)  # (B, M, P, d)
-        l2 = self.length_scale**2
-        w = self._k(r) * self._alpha.unsqueeze(-2)  # (B, M, P)
-        out = [self.prior_mean + parts[0] + w.sum(-1)]
-        if order >= 1:
-            out.append(parts[1] - torch.einsum("bmp,bmpi->bmi", w, r) / l2)
-        if order >= 2:
-            eye = torch.eye(self.dim, dtype=x.dtype, device=x.device)
-            rr = torch.einsum("bmp,bmpi,bmpj->bmij", w, r, r) / (l2 * l2)
-            out.append(parts[2] + rr - eye * (w.sum(-1) / l2)[..., None, None])
+        corr = self._kernel.mean_terms(x, self._z, self._alpha, None, order)
+        out = [p + c for p, c in zip(parts, corr, strict=True)]
+        out[0] = out[0] + self.prior_mean
         return out
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:
