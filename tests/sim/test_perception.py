@@ -75,11 +75,13 @@ def test_concat_potential_equals_its_parts():
     a = Sphere(torch.tensor([[0.5, 0.0, 0.04]], dtype=D), 0.04)
     b = Box(torch.tensor([[0.6, 0.1, 0.05]], dtype=D), torch.tensor([[0.03, 0.02, 0.05]], dtype=D),
             yaw=torch.tensor([0.2], dtype=D))  # fmt: skip
-    both = concat_shapes([a, b])
-    assert isinstance(both, ConcatPotential) and both.batch_shape == (2,)
-    x = 0.5 + 0.1 * torch.randn(2, 5, 3, generator=gen(2), dtype=D)
+    c = Sphere(torch.tensor([[0.45, -0.1, 0.03]], dtype=D), 0.03)
+    both = concat_shapes([a, b, c])  # interleaved classes: one batched part per class
+    assert isinstance(both, ConcatPotential) and both.batch_shape == (3,)
+    assert [p.batch_shape for p in both.parts] == [(2,), (1,)]
+    x = 0.5 + 0.1 * torch.randn(3, 5, 3, generator=gen(2), dtype=D)
     f, g, h = both.mean_grad_hess(x)
-    for i, part in enumerate((a, b)):
+    for i, part in enumerate((a, b, c)):
         fi, gi, hi = part.mean_grad_hess(x[i : i + 1])
         torch.testing.assert_close(f[i], fi[0])
         torch.testing.assert_close(g[i], gi[0])

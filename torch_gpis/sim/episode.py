@@ -425,6 +425,8 @@ class GraspEpisodes:
                                            approach=approach, damping_scale=damping)  # fmt: skip
                 velocity, damping = res.dq, res.damping_scale
                 last_costs, reaching = res.costs, True
+            actuate: list[int] = []  # rows whose world steps this tick
+            lifting: list[tuple[int, float]] = []  # (row, height): one batched IK below
             for i, b in enumerate(alive):
                 env = self.envs[b]
                 if env.phase == DONE:
@@ -473,18 +475,25 @@ class GraspEpisodes:
                     if bool(settled.all()) or timeout:
                         env.closing_timed_out = not bool(passed.any())
                         env.phase = LIFT
-                        env.lift_start = (q_cmd[i].clone(), _object_in_palm(env.scene))
+                        env.lift_start = (self._hand_points(q_cmd[i]), _object_in_palm(env.scene))
                         self._frame(b, "grasp")
                 elif env.phase == LIFT:
                     s = min(1.0, env.ticks["lift"] / lift_ticks)
-                    dz = cfg.lift_height * 0.5 * (1 - math.cos(math.pi * s))
-                    q_cmd[i] = self._lift_ik(env.lift_start[0], q_cmd[i], dz)
+                    lifting.append((i, cfg.lift_height * 0.5 * (1 - math.cos(math.pi * s))))
                     if env.ticks["lift"] >= lift_ticks:
                         env.phase = HOLD
                 elif env.phase == HOLD and env.ticks["hold"] >= hold_ticks:
                     self._finish(env)
                     self._frame(b, "hold")
                     continue
+                actuate.append(i)
+            if lifting:
+                rows = [i for i, _ in lifting]
+                start = torch.stack([self.envs[alive[i]].lift_start[0] for i in rows])
+                dz = torch.tensor([h for _, h in lifting], dtype=q_cmd.dtype)
+                q_cmd[rows] = self._lift_ik(start, q_cmd[rows], dz)
+            for i in actuate:
+                env = self.envs[alive[i]]
                 try:
                     env.scene.command(q_cmd[i])
                     env.scene.step(substeps)
@@ -565,19 +574,30 @@ class GraspEpisodes:
         kw = tactile(pts, nrm, mask=mask).as_kwargs(normal_scale=GP_SLOPE)
         return potential.update(kw.pop("points"), kw.pop("normals"), **kw)
 
-    def _lift_ik(self, q_start: torch.Tensor, q: torch.Tensor, dz: float) -> torch.Tensor:
-        """Arm joints that put three hand points ``dz`` above where they were at ``q_start``."""
-        names = ["palm", "palm_corner_0", "palm_corner_1"]
-        idx = self.robot.index(*names)
-        target = self.robot.forward(q_start[None], jacobian=False).pos[0, idx].clone()
-        target[:, 2] += dz
+    _LIFT_POINTS = ("palm", "palm_corner_0", "palm_corner_1")
+
+    def _hand_points(self, q: torch.Tensor) -> torch.Tensor:
+        """World positions `(3, 3)` of the three hand points the lift keeps level, at ``q``."""
+        idx = self.robot.index(*self._LIFT_POINTS)
+        return self.robot.forward(q[None], jacobian=False).pos[0, idx].clone()
+
+    def _lift_ik(self, start: torch.Tensor, q: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
+        """Arm joints `(k, Q)` that put the hand points `(k, 3, 3)` ``dz`` `(k,)` higher.
+
+        Damped least squares on the three points, batched over the ``k`` lifting worlds.
+        """
+        idx = self.robot.index(*self._LIFT_POINTS)
+        target = start.clone()
+        target[..., 2] += dz[:, None]
         q = q.clone()
+        k = q.shape[0]
+        damp = 1e-4 * torch.eye(3 * len(idx), dtype=q.dtype)
         for _ in range(3):
-            kin = self.robot.forward(q[None])
-            err = (target - kin.pos[0, idx]).reshape(-1)
-            jac = kin.jac_pos[0, idx][..., :7].reshape(-1, 7)
-            dq = jac.T @ torch.linalg.solve(jac @ jac.T + 1e-4 * torch.eye(9, dtype=q.dtype), err)
-            q[:7] = q[:7] + dq
+            kin = self.robot.forward(q)
+            err = (target - kin.pos[:, idx]).reshape(k, -1, 1)
+            jac = kin.jac_pos[:, idx][..., :7].reshape(k, -1, 7)
+            dq = jac.mT @ torch.linalg.solve(jac @ jac.mT + damp, err)
+            q[:, :7] = q[:, :7] + dq.squeeze(-1)
         return q
 
     def _finish(self, env: _Env) -> None:

@@ -32,6 +32,7 @@ from dataclasses import replace
 
 import torch
 
+from torch_gpis.errors import InputDataError
 from torch_gpis.gp import GPIS, Posterior
 from torch_gpis.kernels import SquaredExponential
 from torch_gpis.potential import Potential
@@ -245,21 +246,34 @@ class ConcatPotential(Potential):
     """Potentials with batch shapes `(b_i,)` seen as one potential of batch `(sum b_i,)`.
 
     Used when the environments of one batch hold different parametric classes (a box next to a
-    ball); each part is evaluated on its slice of the queries.
+    ball); each part is evaluated, batched, on its rows of the queries.
 
     Args:
         parts: Potentials, each with a one-dimensional batch shape.
+        rows: The batch rows each part serves (``rows[i]`` has ``b_i`` entries, all rows
+            together a permutation of ``range(sum b_i)``); default: consecutive slices.
     """
 
-    def __init__(self, parts: list[Potential]) -> None:
+    def __init__(self, parts: list[Potential], rows: list[list[int]] | None = None) -> None:
         self.parts = parts
         self.sizes = [int(p.batch_shape[0]) for p in parts]
         self.dim = parts[0].dim
+        if rows is None:
+            starts = [sum(self.sizes[:i]) for i in range(len(parts))]
+            rows = [list(range(a, a + n)) for a, n in zip(starts, self.sizes, strict=True)]
+        if [len(r) for r in rows] != self.sizes or sorted(sum(rows, [])) != list(
+            range(sum(self.sizes))
+        ):
+            raise InputDataError("`rows` must split range(B) into the parts' batch sizes")
+        self.rows = [torch.tensor(r, dtype=torch.long) for r in rows]
+        self._inverse = torch.argsort(torch.cat(self.rows))
 
     def mean_grad_hess(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Value `(B, M)`, gradient `(B, M, d)`, Hessian `(B, M, d, d)` at `(B, M, d)`."""
-        outs = [p.mean_grad_hess(xi) for p, xi in zip(self.parts, x.split(self.sizes), strict=True)]
-        return tuple(torch.cat(o) for o in zip(*outs, strict=True))
+        inv = self._inverse.to(x.device)
+        outs = [p.mean_grad_hess(x[r.to(x.device)]) for p, r in zip(self.parts, self.rows,
+                                                                      strict=True)]  # fmt: skip
+        return tuple(torch.cat(o)[inv] for o in zip(*outs, strict=True))
 
     @property
     def batch_shape(self) -> torch.Size:
@@ -312,19 +326,36 @@ def inflate(shape: ParametricShape, delta: float) -> ParametricShape:
 
 
 def concat_shapes(shapes: list[ParametricShape]) -> Potential:
-    """One potential for per-environment shapes (batch `(1,)` each), grouping equal classes."""
+    """One potential for per-environment shapes (batch `(1,)` each), grouping equal classes.
 
-    def cat(name: str, shape_of=None) -> torch.Tensor:
+    Shapes of one class merge into one batched shape; mixed classes become a
+    :class:`ConcatPotential` of one batched shape per class (not one part per environment,
+    whose per-call cost would grow with the batch).
+    """
+    groups: dict[type, list[int]] = {}
+    for i, s in enumerate(shapes):
+        groups.setdefault(type(s), []).append(i)
+    merged = [_merge([shapes[i] for i in rows]) for rows in groups.values()]
+    if len(merged) == 1:
+        return merged[0]
+    return ConcatPotential(merged, list(groups.values()))
+
+
+def _merge(shapes: list[ParametricShape]) -> ParametricShape:
+    """Shapes of one class with batch `(1,)` each as one shape of batch `(n,)`."""
+
+    def cat(name: str, vec: bool = False) -> torch.Tensor:
         parts = []
         for s in shapes:
             t = getattr(s, name)
-            parts.append(t.expand(s.batch_shape + (t.shape[-1:] if shape_of == "vec" else ())))
+            parts.append(t.expand(s.batch_shape + (t.shape[-1:] if vec else ())))
         return torch.cat(parts)
 
-    if all(type(s) is Sphere for s in shapes):
-        return Sphere(cat("center", "vec"), cat("radius"))
-    if all(type(s) is Box for s in shapes):
-        return Box(cat("center", "vec"), cat("half_extents", "vec"), yaw=cat("yaw"))
-    if all(type(s) is Cylinder for s in shapes):
-        return Cylinder(cat("center", "vec"), cat("radius"), cat("half_height"), yaw=cat("yaw"))
-    return ConcatPotential(list(shapes))
+    kind = type(shapes[0])
+    if kind is Sphere:
+        return Sphere(cat("center", True), cat("radius"))
+    if kind is Box:
+        return Box(cat("center", True), cat("half_extents", True), yaw=cat("yaw"))
+    if kind is Cylinder:
+        return Cylinder(cat("center", True), cat("radius"), cat("half_height"), yaw=cat("yaw"))
+    raise InputDataError(f"cannot batch shapes of class {kind.__name__}")

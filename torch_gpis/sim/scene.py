@@ -329,11 +329,11 @@ class Scene:
     def joint_positions(self) -> torch.Tensor:
         """Measured independent joints `(Q,)` float64 (the mimic joint is read, not used)."""
         states = self._call(pb.getJointStates, self.robot_id, self.joint_ids)
-        theta = torch.tensor([s[0] for s in states], dtype=torch.float64)
-        c, c0 = self.robot.coupling(theta)
-        # Each independent joint is the URDF joint it maps to with coefficient 1.
-        rows = [int((c[:, k] == 1).nonzero()[0]) for k in range(c.shape[1])]
-        return theta[rows]
+        if not hasattr(self, "_independent_rows"):
+            c, _ = self.robot.coupling()
+            # Each independent joint is the URDF joint it maps to with coefficient 1.
+            self._independent_rows = [int((c[:, k] == 1).nonzero()[0]) for k in range(c.shape[1])]
+        return torch.tensor([states[r][0] for r in self._independent_rows], dtype=torch.float64)
 
     def step(self, n: int = 1) -> None:
         """Advance the physics ``n`` steps."""

@@ -104,6 +104,8 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
         ]
     hand = pb.getContactPoints(scene.robot_id, scene.object_id, physicsClientId=scene.client)
     for i, link in enumerate(scene.pad_links):
+        if not any(c[3] in (link, scene._pad_parent[i]) for c in hand):
+            continue  # no contact on this pad or its phalanx: skip the link-state query
         s = pb.getLinkState(scene.robot_id, link, computeForwardKinematics=True,
                             physicsClientId=scene.client)  # fmt: skip
         rot = np.array(pb.getMatrixFromQuaternion(s[5])).reshape(3, 3)
