@@ -88,8 +88,15 @@ def check_points(name: str, points: torch.Tensor, d: int | None = None) -> torch
 
 
 def broadcast_shapes(*shapes) -> torch.Size:
-    """Broadcast shapes (``torch.broadcast_shapes`` imports sympy on first use: ~1 s)."""
-    return torch.Size(np.broadcast_shapes(*[tuple(s) for s in shapes]))
+    """Broadcast shapes (``torch.broadcast_shapes`` imports sympy on first use: ~1 s).
+
+    Raises:
+        ShapeError: The shapes do not broadcast.
+    """
+    try:
+        return torch.Size(np.broadcast_shapes(*[tuple(s) for s in shapes]))
+    except ValueError as exc:
+        raise ShapeError(f"shapes {[tuple(s) for s in shapes]} do not broadcast") from exc
 
 
 def check_mask(name: str, mask, lead: torch.Size, like: torch.Tensor) -> torch.Tensor:

@@ -21,7 +21,12 @@ from collections.abc import Sequence
 
 import torch
 
-from torch_gpis._validation import check_floating, check_min_dim, check_same_device_dtype
+from torch_gpis._validation import (
+    broadcast_shapes,
+    check_floating,
+    check_min_dim,
+    check_same_device_dtype,
+)
 from torch_gpis.errors import InputDataError, ShapeError
 
 __all__ = [
@@ -295,7 +300,7 @@ def chamfer_distance(
     check_same_device_dtype("b", b, "a", a)
     if a.shape[-1] != b.shape[-1]:
         raise ShapeError(f"`a` and `b` must share d, got {tuple(a.shape)} and {tuple(b.shape)}")
-    batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    batch = broadcast_shapes(a.shape[:-2], b.shape[:-2])
     a = a.expand(batch + a.shape[-2:])
     b = b.expand(batch + b.shape[-2:])
     ma = torch.ones(a.shape[:-1], dtype=torch.bool, device=a.device) if mask_a is None else mask_a

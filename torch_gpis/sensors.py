@@ -34,6 +34,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from torch_gpis._validation import (
+    broadcast_shapes,
     check_floating,
     check_mask,
     check_min_dim,
@@ -416,7 +417,7 @@ def stereo(
     if points.shape[-1] != 3:
         raise ShapeError(f"`points` must have shape (..., N, 3), got {tuple(points.shape)}")
     check_same_device_dtype("points", points, "camera.position", camera.position)
-    lead = torch.broadcast_shapes(points.shape[:-1], camera.position.shape[:-1] + (1,))
+    lead = broadcast_shapes(points.shape[:-1], camera.position.shape[:-1] + (1,))
     points = points.expand(lead + (3,))
     m = check_mask("mask", mask, lead, points)
     points = _finite_where("points", points, m)
@@ -483,8 +484,8 @@ def laser(
     check_same_device_dtype("origins", origins, "directions", directions)
     check_same_device_dtype("ranges", ranges, "directions", directions)
     try:
-        lead = torch.broadcast_shapes(origins.shape[:-1], directions.shape[:-1], ranges.shape)
-    except RuntimeError as exc:
+        lead = broadcast_shapes(origins.shape[:-1], directions.shape[:-1], ranges.shape)
+    except ShapeError as exc:
         raise ShapeError(
             f"`origins` {tuple(origins.shape)}, `directions` {tuple(directions.shape)} and "
             f"`ranges` {tuple(ranges.shape)} do not broadcast to (..., N, d) / (..., N)"
@@ -602,8 +603,8 @@ def fuse(*observation_sets: Observations, compact: bool = False) -> Observations
             )
         check_same_device_dtype(f"argument {i}", o.points, "argument 0", observation_sets[0].points)
     try:
-        batch = torch.broadcast_shapes(*(o.batch_shape for o in observation_sets))
-    except RuntimeError as exc:
+        batch = broadcast_shapes(*(o.batch_shape for o in observation_sets))
+    except ShapeError as exc:
         shapes = [tuple(o.batch_shape) for o in observation_sets]
         raise ShapeError(
             f"observation sets have batch shapes {shapes} that do not broadcast"

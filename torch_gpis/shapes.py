@@ -59,6 +59,7 @@ import torch
 
 from torch_gpis._validation import (
     as_tensor,
+    broadcast_shapes,
     check_finite,
     check_floating,
     check_points,
@@ -314,7 +315,7 @@ class Sphere(ParametricShape):
     def __init__(self, center: torch.Tensor, radius, decay: float = 0.1) -> None:
         super().__init__(center, None, decay)
         self.radius = _positive_param("radius", radius, center)
-        self._batch_shape = torch.broadcast_shapes(center.shape[:-1], self.radius.shape)
+        self._batch_shape = broadcast_shapes(center.shape[:-1], self.radius.shape)
 
     def _local_field(self, p, order):
         return _smooth_norm(p, self.radius.unsqueeze(-1), order)
@@ -361,7 +362,7 @@ class Box(ParametricShape):
         shapes = [center.shape[:-1], self.half_extents.shape[:-1]]
         if self.yaw is not None:
             shapes.append(self.yaw.shape)
-        self._batch_shape = torch.broadcast_shapes(*shapes)
+        self._batch_shape = broadcast_shapes(*shapes)
         if rounding is None:
             self.rounding = 0.1 * self.half_extents.min(-1).values
         else:
@@ -428,7 +429,7 @@ class Cylinder(ParametricShape):
         shapes = [center.shape[:-1], self.radius.shape, self.half_height.shape]
         if self.yaw is not None:
             shapes.append(self.yaw.shape)
-        self._batch_shape = torch.broadcast_shapes(*shapes)
+        self._batch_shape = broadcast_shapes(*shapes)
         if rounding is None:
             self.rounding = 0.1 * torch.minimum(self.radius, self.half_height)
         else:
