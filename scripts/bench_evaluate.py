@@ -2,10 +2,11 @@
 
 - episodes/s with B = 1, 4, 8 environments per worker on 1 worker, and B = 8 on 2 workers;
 - the ratio of batched (B = 8) to unbatched (B = 1) throughput per core;
-- how one B = 8 batch splits its time between PyBullet (stepping and state reads) and the
-  controller (kinematics, potential, task variables, solve), by profiling it in-process.
+- how the same episodes split their time between PyBullet (stepping and state reads), the
+  controller (kinematics, potential, task variables, solve) and the rest, in-process at B = 1
+  and B = 8 (profiled, one thread), and the ceiling that PyBullet alone puts on the ratio.
 
-Usage: python scripts/bench_evaluate.py [--episodes 8] [--shape-source parametric]
+Usage: python scripts/bench_evaluate.py [--episodes 16] [--shape-source parametric]
 """
 
 from __future__ import annotations
@@ -37,12 +38,17 @@ def throughput(sp, batch: int, workers: int) -> tuple[float, float]:
     return len(recs) / dt, sum(r["success"] for r in recs) / len(recs)
 
 
-def split(sp) -> dict[str, float]:
+def split(sp, batch: int) -> dict[str, float]:
+    """Profile the episodes in-process in batches of ``batch``: seconds per part."""
+    import torch
+
+    torch.set_num_threads(1)  # as on the workers
     prof = cProfile.Profile()
     eps = [s.to_dict() for s in sp]
     t = time.perf_counter()
     prof.enable()
-    run_episodes(eps)
+    for i in range(0, len(eps), batch):
+        run_episodes(eps[i : i + batch])
     prof.disable()
     total = time.perf_counter() - t
     stats = pstats.Stats(prof).stats
@@ -61,24 +67,32 @@ def split(sp) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--shape-source", default="parametric")
     args = ap.parse_args()
     sp = specs(args.episodes, args.shape_source)
-    print(f"{len(sp)} episodes ({args.shape_source}), episodes/s (success rate):")
+    print(f"{len(sp)} episodes ({args.shape_source}) through the runner, episodes/s (success):")
     rates = {}
     for b in (1, 4, 8):
         rates[b], ok = throughput(sp, b, 1)
         print(f"  1 worker,  B = {b}: {rates[b]:.3f} ep/s ({ok:.2f})")
     two, ok = throughput(specs(2 * args.episodes, args.shape_source), 8, 2)
-    print(f"  2 workers, B = 8: {two:.3f} ep/s ({ok:.2f})")
+    print(f"  2 workers, B = 8: {two:.3f} ep/s ({ok:.2f}, {2 * args.episodes} episodes)")
     print(f"batched (B = 8) / unbatched (B = 1) per core: {rates[8] / rates[1]:.2f}x")
     print(f"2 workers / 1 worker at B = 8: {two / rates[8]:.2f}x")
-    s = split(sp[:8])
-    pyb, ctrl = 100 * s["pybullet"] / s["total"], 100 * s["controller"] / s["total"]
+    n = min(8, len(sp))
+    parts = {b: split(sp[:n], b) for b in (1, 8)}
+    print(f"the first {n} episodes in-process, seconds per episode:")
+    for b, s in parts.items():
+        other = s["total"] - s["pybullet"] - s["controller"]
+        print(
+            f"  B = {b}: total {s['total'] / n:.3f}, PyBullet {s['pybullet'] / n:.3f} "
+            f"({100 * s['pybullet'] / s['total']:.0f} %), controller {s['controller'] / n:.3f} "
+            f"({100 * s['controller'] / s['total']:.0f} %), other {other / n:.3f}"
+        )
+    t1, t8, p8 = parts[1]["total"], parts[8]["total"], parts[8]["pybullet"]
     print(
-        f"one B = {min(8, len(sp))} batch in-process: {s['total']:.1f} s, "
-        f"PyBullet {pyb:.0f} %, controller {ctrl:.0f} %"
+        f"in-process B = 8 / B = 1: {t1 / t8:.2f}x; ceiling with only PyBullet left: {t1 / p8:.2f}x"
     )
 
 
