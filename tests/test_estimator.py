@@ -114,6 +114,23 @@ def test_points_only_and_float32():
     torch.testing.assert_close(f32.mean(q.float()).double(), f64n.mean(q), atol=2e-3, rtol=1e-3)
 
 
+def test_points_only_fit_of_a_box_is_neither_swollen_nor_hollow():
+    """Without normals the length scale is capped (half the RMS radius): a smooth residual
+    fitted to the all-zero surface values would swell far beyond a flat box's faces."""
+    from torch_gpis.metrics import grid_points, inside, similarity_from_inside
+    from torch_gpis.shapes import Box
+
+    box = Box(torch.zeros(2, 3, dtype=torch.float64),
+              torch.tensor([0.06, 0.03, 0.02], dtype=torch.float64).expand(2, 3))  # fmt: skip
+    p, _ = box.sample_surface(150, generator=torch.Generator().manual_seed(3))
+    fit = estimate_shape(p, None, point_std=1e-3)
+    assert torch.allclose(fit.length_scale, 0.5 * fit.scale)
+    grid, _, _ = grid_points(-0.08, 0.08, 24, dim=3, dtype=torch.float64)
+    grid = grid.expand(2, -1, -1)
+    sim = similarity_from_inside(inside(fit.posterior, grid), box.signed_distance(grid) < 0)
+    assert bool((sim > 0.7).all()), sim
+
+
 def test_bad_input_names_the_argument():
     p, n = _ellipsoid_points(10)
     with pytest.raises(ValueError, match="remedy"):

@@ -40,8 +40,14 @@ What it does, batched over the leading dimensions:
    0.1 m (``scripts/bench_estimate.py``), with 50/100/200 points with normals, ``"ellipsoid"``
    reaches a higher similarity than ``"pseudo"`` and ``"none"``; on the duck, whose fitted
    length scale is about its half-width, all three are within 0.03 of each other.
-   From points without normals the slope is not identified; the fit then caps ``l`` at the RMS
-   radius, which works on convex-ish objects (duck) and not on the bunny.
+   From points without normals the slope is not identified and the likelihood of the all-zero
+   surface values prefers ever longer length scales (a smooth residual that overshoots: the
+   estimate swells beyond the points). The fit then caps ``l`` at half the RMS radius
+   (``_POINTS_ONLY_MAX_L``; the optimum sits at the cap, so this *is* the length scale
+   without normals). Median similarity from 50/100/200 points without normals (5 draws):
+   bunny at 0.1 m .66/.74/.75 with the cap at 0.5 against -1.0/-2.4/-2.6 at 1.0, duck
+   .85/.91/.93 against .77/.86/.83, a 12 x 6 x 4 cm box (200 points) .89 against -3.4; a
+   ball from 20 points .92 against .995.
 
 Scale of noise arguments: ``point_std`` is in the caller's length unit (metres), ``normal_std``
 is per component of the unit normal; each is fitted when given as ``None``.
@@ -69,6 +75,7 @@ _MIN_POINT_STD = 1e-4  # relative to the object's RMS radius
 _MIN_NORMAL_STD = 1e-3
 _MIN_VALUE_NOISE = 1e-4  # value-noise variance floor (f units; the bias is 1)
 _PSEUDO_NOISE = 0.05  # value-noise variance of the invented pseudo-observations
+_POINTS_ONLY_MAX_L = 0.5  # length-scale cap without normals (RMS radii; see the module docs)
 
 
 @dataclass
@@ -228,8 +235,8 @@ def estimate_shape(
     free = [raw["l"], raw["s2"]] + [raw[k] for k, f in (("ps", fit_ps), ("ns", fit_ns)) if f]
 
     # from points alone the likelihood prefers ever longer, smoother fits (nothing fixes the
-    # slope), which extrapolate badly: cap l at the object's RMS radius there
-    log_l = _LOG_L if normals is not None else (_LOG_L[0], 0.0)
+    # slope), which overshoot beyond the points: cap l at half the object's RMS radius there
+    log_l = _LOG_L if normals is not None else (_LOG_L[0], math.log(_POINTS_ONLY_MAX_L))
 
     def hyper(p):
         ls = p["l"].clamp(*log_l).exp()
