@@ -166,7 +166,7 @@ class Posterior(Potential):
     # ------------------------------------------------------------------------------------
     # bookkeeping
     def _split_alpha(self) -> None:
-        """Value and gradient weights at all sites, merged into one term for the mean.
+        """Sites with their value and gradient weights, merged into one term for the mean.
 
         One merged term (rather than one per update block) keeps the number of kernel calls per
         query chunk at one: after many small updates the per-call overhead would dominate.
@@ -187,11 +187,11 @@ class Posterior(Potential):
                 i += ng
             elif any_grad:
                 ags.append(self.alpha.new_zeros(bs + (nv, b.d)))
+        ag = (ags[0] if len(ags) == 1 else torch.cat(ags, -2)) if any_grad else None
         if len(xs) == 1:
-            self._terms = [(xs[0], avs[0], ags[0] if any_grad else None)]
+            self._term = (xs[0], avs[0], ag)
         else:
-            ag = torch.cat(ags, -2) if any_grad else None
-            self._terms = [(torch.cat(xs, -2), torch.cat(avs, -1), ag)]
+            self._term = (torch.cat(xs, -2), torch.cat(avs, -1), ag)
 
     @property
     def batch_shape(self) -> torch.Size:
@@ -227,12 +227,9 @@ class Posterior(Potential):
         # orders 0/1 form only (..., m, n) pairwise temporaries; the Hessian (..., m, n, d)
         per_query = 1 if order < 2 else 4 * self.dim * self.dim
         for xc in self._chunks(x, per_query, MEAN_CHUNK_ELEMENTS):
-            acc = None
-            for xv, av, ag in self._terms:
-                t = self.kernel.mean_terms(xc, xv, av, ag, order)
-                acc = t if acc is None else [a + b for a, b in zip(acc, t, strict=True)]
+            data = self.kernel.mean_terms(xc, *self._term, order)
             prior = _prior_terms(self.prior_mean, xc, order)
-            outs.append([a + p for a, p in zip(acc, prior, strict=True)])
+            outs.append([a + p for a, p in zip(data, prior, strict=True)])
         return [torch.cat([o[k] for o in outs], -1 if k == 0 else -1 - k) for k in range(order + 1)]
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:

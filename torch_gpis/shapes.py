@@ -544,6 +544,7 @@ class RandomShape(Potential):
         if not hi > lo:
             raise InputDataError(f"`domain` must be (low, high) with high > low, got {domain!r}")
         self.dim, self.length_scale, self.variance = dim, float(length_scale), float(variance)
+        self._kernel = SquaredExponential(self.length_scale, self.variance)  # the prior's kernel
         self.prior_mean, self.domain = float(prior_mean), (lo, hi)
         self.center_value = -self.prior_mean if center_value is None else float(center_value)
         if self.center_value >= 0:
@@ -568,7 +569,7 @@ class RandomShape(Potential):
             z = torch.cat([z, zb], dim=-2)
             y = torch.cat([y, torch.full(zb.shape[:-1], float(boundary_value), **opts)], -1)
         self._z, self._y = z, y
-        kzz = self._k(z.unsqueeze(-2) - z.unsqueeze(-3))
+        kzz = self._kernel(z, z)
         jitter = (1e-8 if dtype == torch.float64 else 1e-5) * self.variance
         eye = torch.eye(z.shape[-2], **opts)
         self._chol, info = torch.linalg.cholesky_ex(kzz + jitter * eye)
@@ -605,13 +606,6 @@ class RandomShape(Potential):
     def batch_shape(self) -> torch.Size:
         """``(B,)``."""
         return self._batch_shape
-
-    def _k(self, r: torch.Tensor) -> torch.Tensor:
-        return self.variance * torch.exp(-(r * r).sum(-1) / (2 * self.length_scale**2))
-
-    @property
-    def _kernel(self) -> SquaredExponential:
-        return SquaredExponential(self.length_scale, self.variance)
 
     def _boundary_grid(self, res: int) -> torch.Tensor:
         """Points `(P, d)` of a ``res^d`` grid of the domain that lie on its boundary."""

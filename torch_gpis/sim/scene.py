@@ -226,6 +226,9 @@ class Scene:
             self.pad_links = [links[p] for p in PADS]
         except KeyError as exc:
             raise InputDataError(f"the robot URDF lacks joint or link {exc}") from exc
+        c, _ = self.robot.coupling()
+        # Each independent joint is read from the URDF joint it maps to with coefficient 1.
+        self._independent_rows = [int((c[:, k] == 1).nonzero()[0]) for k in range(c.shape[1])]
         info = [self._call(pb.getJointInfo, self.robot_id, j) for j in self.joint_ids]
         self.max_force = [float(i[10]) for i in info]
         self.max_velocity = [float(i[11]) for i in info]
@@ -329,10 +332,6 @@ class Scene:
     def joint_positions(self) -> torch.Tensor:
         """Measured independent joints `(Q,)` float64 (the mimic joint is read, not used)."""
         states = self._call(pb.getJointStates, self.robot_id, self.joint_ids)
-        if not hasattr(self, "_independent_rows"):
-            c, _ = self.robot.coupling()
-            # Each independent joint is the URDF joint it maps to with coefficient 1.
-            self._independent_rows = [int((c[:, k] == 1).nonzero()[0]) for k in range(c.shape[1])]
         return torch.tensor([states[r][0] for r in self._independent_rows], dtype=torch.float64)
 
     def step(self, n: int = 1) -> None:
