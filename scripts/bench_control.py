@@ -19,9 +19,9 @@ from functools import partial
 import torch
 
 from torch_gpis.control import ReachGraspController
-from torch_gpis.gp import GPIS
-from torch_gpis.kernels import SquaredExponential
-from torch_gpis.robot import Robot
+from torch_gpis.control.robot import Robot
+from torch_gpis.gp.gpis import GPIS
+from torch_gpis.gp.kernels import SquaredExponential
 from torch_gpis.shapes import Sphere
 
 

@@ -13,9 +13,9 @@ import time
 
 import torch
 
-from torch_gpis.estimator import REMEDIES, estimate_shape
-from torch_gpis.mesh import load_pybullet_mesh, sample_mesh_surface
-from torch_gpis.metrics import grid_points, inside, iou_from_inside, similarity_from_inside
+from torch_gpis.geometry import grid_points, inside, iou_from_inside, similarity_from_inside
+from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
+from torch_gpis.gp.estimator import REMEDIES, estimate_shape
 
 
 def main() -> None:
@@ -61,10 +61,10 @@ def main() -> None:
 
 def update_vs_condition(objects: int = 300, counts: int = 30, dim: int = 2) -> None:
     """Time the per-count loop: Posterior.update by one touch vs condition from scratch."""
-    from torch_gpis.estimator import mean_slope
-    from torch_gpis.gp import GPIS
-    from torch_gpis.kernels import SquaredExponential
-    from torch_gpis.mesh import sample_potential_surface
+    from torch_gpis.geometry.mesh import sample_potential_surface
+    from torch_gpis.gp.estimator import mean_slope
+    from torch_gpis.gp.gpis import GPIS
+    from torch_gpis.gp.kernels import SquaredExponential
     from torch_gpis.shapes import RandomShape
 
     torch.set_num_threads(1)

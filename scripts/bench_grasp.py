@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torch_gpis.robot import Robot
+from torch_gpis.control.robot import Robot
 from torch_gpis.sim.episode import EpisodeConfig, run_episodes
 from torch_gpis.sim.scene import ObjectSpec
 

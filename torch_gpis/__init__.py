@@ -8,10 +8,10 @@ from torch_gpis.errors import (
     NumericalWarning,
     ShapeError,
 )
-from torch_gpis.estimator import fit_shape
-from torch_gpis.fit import FitResult, fit_hyperparameters
-from torch_gpis.gp import GPIS, Posterior
-from torch_gpis.kernels import Matern52, SquaredExponential, StationaryKernel
+from torch_gpis.gp.estimator import fit_shape
+from torch_gpis.gp.fit import FitResult, fit_hyperparameters
+from torch_gpis.gp.gpis import GPIS, Posterior
+from torch_gpis.gp.kernels import Matern52, SquaredExponential, StationaryKernel
 from torch_gpis.potential import Potential
 
 __all__ = [

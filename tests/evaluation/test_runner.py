@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
+from tests.evaluation.synthetic import outcome
 from torch_gpis.errors import InputDataError
 from torch_gpis.evaluation import load_episodes, make_specs, run_evaluation, summarize
-from torch_gpis.evaluation.synthetic import outcome
 
-FN = "torch_gpis.evaluation.synthetic:run_batch"
+FN = "tests.evaluation.synthetic:run_batch"
 REGION = ((0.4, 0.7), (-0.25, 0.25))
 ROOT = Path(__file__).resolve().parents[2]
 

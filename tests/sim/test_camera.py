@@ -8,8 +8,8 @@ import torch
 pytest.importorskip("pybullet")
 
 from tests.helpers import gen  # noqa: E402
+from torch_gpis.control.robot import Robot  # noqa: E402
 from torch_gpis.errors import InputDataError  # noqa: E402
-from torch_gpis.robot import Robot  # noqa: E402
 from torch_gpis.shapes import Box  # noqa: E402
 from torch_gpis.sim.camera import CameraConfig, object_points, observe, render  # noqa: E402
 from torch_gpis.sim.scene import ObjectSpec, Scene  # noqa: E402

@@ -8,8 +8,8 @@ import torch
 
 pb = pytest.importorskip("pybullet")
 
+from torch_gpis.control.robot import Robot  # noqa: E402
 from torch_gpis.errors import InputDataError  # noqa: E402
-from torch_gpis.robot import Robot  # noqa: E402
 from torch_gpis.sim.camera import CameraConfig  # noqa: E402
 from torch_gpis.sim.episode import EpisodeConfig, GraspEpisodes, run_episodes  # noqa: E402
 from torch_gpis.sim.scene import ObjectSpec  # noqa: E402

@@ -9,13 +9,15 @@ pytest.importorskip("pybullet")
 
 from tests.helpers import gen  # noqa: E402
 from torch_gpis.shapes import Box, Cylinder, Sphere  # noqa: E402
-from torch_gpis.sim.perception import (  # noqa: E402
+from torch_gpis.shapes.combinators import (  # noqa: E402
     ConcatPotential,
     OffsetPotential,
     concat_shapes,
-    fit_shape,
-    gp_from_camera,
     inflate,
+)
+from torch_gpis.sim.perception import (  # noqa: E402
+    fit_parametric,
+    gp_from_camera,
     interior_points,
 )
 
@@ -36,7 +38,7 @@ def test_fit_box_recovers_pose_and_size():
     true = Box(torch.tensor([0.52, -0.08, 0.05], dtype=D), torch.tensor([0.03, 0.025, 0.05],
                dtype=D), yaw=torch.tensor(0.4, dtype=D))  # fmt: skip
     p, n = seen(true)
-    fit = fit_shape("box", p, n, table_height=0.0)
+    fit = fit_parametric("box", p, n, table_height=0.0)
     torch.testing.assert_close(fit.center[0], true.center, atol=4e-3, rtol=0)
     torch.testing.assert_close(fit.half_extents[0], true.half_extents, atol=4e-3, rtol=0)
     torch.testing.assert_close(fit.yaw[0], true.yaw, atol=0.05, rtol=0)
@@ -45,12 +47,12 @@ def test_fit_box_recovers_pose_and_size():
 def test_fit_cylinder_and_ball_on_the_table():
     can = Cylinder(torch.tensor([0.6, 0.1, 0.06], dtype=D), 0.035, 0.06)
     p, n = seen(can)
-    fit = fit_shape("cylinder", p, n, table_height=0.0)
+    fit = fit_parametric("cylinder", p, n, table_height=0.0)
     torch.testing.assert_close(fit.center[0], can.center, atol=3e-3, rtol=0)
     torch.testing.assert_close(fit.radius[0], torch.tensor(0.035, dtype=D), atol=2e-3, rtol=0)
     ball = Sphere(torch.tensor([0.47, -0.12, 0.04], dtype=D), 0.04)
     p, n = seen(ball)
-    fit = fit_shape("ball", p, n, table_height=0.0)
+    fit = fit_parametric("ball", p, n, table_height=0.0)
     torch.testing.assert_close(fit.center[0], ball.center, atol=2e-3, rtol=0)
     torch.testing.assert_close(fit.radius[0], torch.tensor(0.04, dtype=D), atol=2e-3, rtol=0)
 
@@ -93,7 +95,7 @@ def test_concat_potential_equals_its_parts():
 
 
 def test_camera_gp_is_negative_inside_and_zero_on_the_seen_surface():
-    from torch_gpis.sensors import stereo
+    from torch_gpis.sensing import stereo
     from torch_gpis.sim.camera import CameraConfig
 
     ball = Sphere(torch.tensor([0.55, 0.0, 0.04], dtype=D), 0.04)
@@ -101,7 +103,7 @@ def test_camera_gp_is_negative_inside_and_zero_on_the_seen_surface():
     cam = CameraConfig().stereo_camera()
     obs = stereo(p, cam, with_normals=True)
     obs.normals = n  # exact normals: this tests the GP assembly, not the normal estimate
-    fit = fit_shape("ball", p, n, 0.0)
+    fit = fit_parametric("ball", p, n, 0.0)
     post = gp_from_camera([obs], interior_points(fit))
     assert post.batch_shape == (1,)
     assert float(post.mean(ball.center.reshape(1, 1, 3))) < -0.05
@@ -110,7 +112,7 @@ def test_camera_gp_is_negative_inside_and_zero_on_the_seen_surface():
 
 
 def test_mirror_completion_puts_the_seen_side_on_the_unseen_one():
-    from torch_gpis.sensors import stereo
+    from torch_gpis.sensing import stereo
     from torch_gpis.sim.camera import CameraConfig
     from torch_gpis.sim.perception import mirror_completion
 

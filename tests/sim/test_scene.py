@@ -9,8 +9,8 @@ import torch
 pytest.importorskip("pybullet")
 
 from tests.helpers import gen  # noqa: E402
+from torch_gpis.control.robot import Robot  # noqa: E402
 from torch_gpis.errors import InputDataError  # noqa: E402
-from torch_gpis.robot import Robot  # noqa: E402
 from torch_gpis.sim.scene import ObjectSpec, Scene, SceneConfig  # noqa: E402
 
 

@@ -9,8 +9,8 @@ import torch
 
 pb = pytest.importorskip("pybullet")
 
-from torch_gpis.robot import PADS, Robot  # noqa: E402
-from torch_gpis.sensors import tactile  # noqa: E402
+from torch_gpis.control.robot import PADS, Robot  # noqa: E402
+from torch_gpis.sensing import tactile  # noqa: E402
 from torch_gpis.sim.scene import ObjectSpec, Scene  # noqa: E402
 from torch_gpis.sim.tactile import TactileReading, pad_geometry, read_tactile  # noqa: E402
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torch_gpis._validation import check_same_device_dtype
+from torch_gpis.control.robot import FINGERS, Robot
 from torch_gpis.control.tasks import (
     Field,
     FingerOpposition,
@@ -42,7 +43,6 @@ from torch_gpis.control.tasks import (
 )
 from torch_gpis.errors import ShapeError
 from torch_gpis.potential import Potential
-from torch_gpis.robot import FINGERS, Robot
 
 #: Hand points kept above the table.
 TABLE_POINTS = (

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torch_gpis.robot import Kinematics
+from torch_gpis.control.robot import Kinematics
 
 
 @dataclass

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import torch
 
-from torch_gpis.gp import GPIS
-from torch_gpis.kernels import SquaredExponential
-from torch_gpis.metrics import grid_points, inside, iou_from_inside, similarity_from_inside
+from torch_gpis.geometry import grid_points, inside, iou_from_inside, similarity_from_inside
+from torch_gpis.gp.gpis import GPIS
+from torch_gpis.gp.kernels import SquaredExponential
 from torch_gpis.shapes import Box, Cylinder, Sphere
 
 OBJECTS = ("box", "can", "ball")
@@ -234,7 +234,7 @@ def _figure(path, objects, centers, post, x, has_n) -> None:
 
 
 def _meshes(out: Path, post, centers) -> None:
-    from torch_gpis.mesh import marching_cubes, save_mesh
+    from torch_gpis.geometry.mesh import marching_cubes, save_mesh
 
     meshes = marching_cubes(post, centers - 0.09, centers + 0.09, resolution=40)
     for name, mesh in zip(OBJECTS, meshes, strict=True):

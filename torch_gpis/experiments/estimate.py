@@ -119,8 +119,8 @@ def _touch(points, normals, c: float, point_std: float, normal_std: float):
     The gradient noise is ``c^2 (normal_std^2 I + v n n^T)``: besides the direction noise, the
     true slope differs from ``c`` with relative variance ``v`` (chi-distributed under the prior).
     """
-    from torch_gpis.estimator import mean_slope
-    from torch_gpis.sensors import tactile
+    from torch_gpis.gp.estimator import mean_slope
+    from torch_gpis.sensing import tactile
 
     d = points.shape[-1]
     kw = tactile(points, normals, point_std=point_std, normal_std=normal_std).as_kwargs(c)
@@ -134,10 +134,10 @@ def _touch(points, normals, c: float, point_std: float, normal_std: float):
 def _stereo(points, normals, n_view: int, along: float, across: float, gen):
     """A one-sided view from a camera far along ``-x``: the first ``n_view`` facing points.
 
-    Returns :class:`~torch_gpis.sensors.Observations` (padded with ``mask`` where an object shows
+    Returns :class:`~torch_gpis.sensing.Observations` (padded with ``mask`` where an object shows
     fewer facing points). Occlusion by other parts is ignored (the objects are mostly convex).
     """
-    from torch_gpis.sensors import Observations
+    from torch_gpis.sensing import Observations
 
     d = points.shape[-1]
     facing = normals[..., 0] < -0.2  # (B, P)
@@ -172,8 +172,8 @@ def _stereo(points, normals, n_view: int, along: float, across: float, gen):
 
 
 def _gp_objects(args, opts, gen):
-    from torch_gpis.mesh import sample_potential_surface
-    from torch_gpis.metrics import grid_points
+    from torch_gpis.geometry.grid import grid_points
+    from torch_gpis.geometry.mesh import sample_potential_surface
     from torch_gpis.shapes import RandomShape
 
     d = args.dim
@@ -197,16 +197,16 @@ def _gp_objects(args, opts, gen):
 
 
 def _similarity(post, grid, truth):
-    from torch_gpis.metrics import evaluate_on_grid, similarity_from_inside
+    from torch_gpis.geometry import evaluate_on_grid, similarity_from_inside
 
     f = evaluate_on_grid(post, grid.expand(truth.shape[0], -1, -1) if grid.dim() == 2 else grid)
     return similarity_from_inside(f < 0, truth, torch.float64), f
 
 
 def _run_gp(args, opts, gen, rec: _Recorder, progress) -> dict:
-    from torch_gpis.estimator import mean_slope
-    from torch_gpis.gp import GPIS
-    from torch_gpis.kernels import SquaredExponential
+    from torch_gpis.gp.estimator import mean_slope
+    from torch_gpis.gp.gpis import GPIS
+    from torch_gpis.gp.kernels import SquaredExponential
 
     f_true, grid, res, pool, pool_n = _gp_objects(args, opts, gen)
     truth = f_true < 0
@@ -247,9 +247,9 @@ def _run_gp(args, opts, gen, rec: _Recorder, progress) -> dict:
 
 
 def _run_mesh(args, opts, gen, rec: _Recorder, progress) -> dict:
-    from torch_gpis.estimator import estimate_shape
-    from torch_gpis.mesh import load_pybullet_mesh, mesh_contains, sample_mesh_surface
-    from torch_gpis.metrics import grid_points
+    from torch_gpis.geometry.grid import grid_points
+    from torch_gpis.geometry.mesh import load_pybullet_mesh, mesh_contains, sample_mesh_surface
+    from torch_gpis.gp.estimator import estimate_shape
 
     mesh = load_pybullet_mesh(args.mesh, size=args.size)
     half = 0.6 * args.size

@@ -90,8 +90,8 @@ def gp_potential(shape, n_points: int, length_scale: float, seed: int):
     Returns the posterior and the observed points' centroid (the controller's approach point
     where the posterior has fallen back to its prior mean).
     """
-    from torch_gpis.gp import GPIS
-    from torch_gpis.kernels import SquaredExponential
+    from torch_gpis.gp.gpis import GPIS
+    from torch_gpis.gp.kernels import SquaredExponential
 
     gen = torch.Generator().manual_seed(seed)
     points, normals = shape.sample_surface(n_points, generator=gen)
@@ -128,7 +128,7 @@ def _plots(out: Path, traj, robot, shape, q, table_height: float) -> None:
     pts, _ = shape.sample_surface(600, generator=torch.Generator().manual_seed(1))
     p = pts.reshape(-1, *pts.shape[-2:])[0].cpu().numpy()
     ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=2, color="tab:orange", alpha=0.5)
-    from torch_gpis.robot import TIPS
+    from torch_gpis.control.robot import TIPS
 
     tips = robot.forward(q[:1], jacobian=False).pos[0, robot.index(*TIPS)].cpu().numpy()
     ax.scatter(tips[:, 0], tips[:, 1], tips[:, 2], s=25, color="k")
@@ -153,8 +153,8 @@ def _plots(out: Path, traj, robot, shape, q, table_height: float) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the rollout and write the summary and figures; returns the exit code."""
     from torch_gpis.control import ControllerConfig, ReachGraspController
-    from torch_gpis.robot import Robot
-    from torch_gpis.rollout import grasp_metrics, rollout
+    from torch_gpis.control.robot import Robot
+    from torch_gpis.control.rollout import grasp_metrics, rollout
 
     if args.batch < 1 or args.steps < 1:
         raise ValueError("`--batch` and `--steps` must be positive")

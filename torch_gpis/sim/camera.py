@@ -1,6 +1,6 @@
 """Simulated stereo camera: depth and segmentation rendered by PyBullet, points with stereo noise.
 
-The camera is the left eye of a rectified stereo pair (:class:`torch_gpis.sensors.StereoCamera`:
+The camera is the left eye of a rectified stereo pair (:class:`torch_gpis.sensing.StereoCamera`:
 x right, y down, z forward; pixel coordinates relative to the principal point). PyBullet's CPU
 renderer (``ER_TINY_RENDERER``, the only one available in DIRECT mode) draws a depth buffer and a
 segmentation mask with the same intrinsics (a symmetric pinhole, vertical field of view
@@ -29,7 +29,7 @@ import pybullet as pb
 import torch
 
 from torch_gpis.errors import InputDataError
-from torch_gpis.sensors import Observations, StereoCamera, stereo
+from torch_gpis.sensing import Observations, StereoCamera, stereo
 from torch_gpis.sim.scene import Scene
 
 
@@ -62,7 +62,7 @@ class CameraConfig:
     max_points: int = 150
 
     def stereo_camera(self, dtype: torch.dtype = torch.float64) -> StereoCamera:
-        """The matching :class:`~torch_gpis.sensors.StereoCamera` (sensor model)."""
+        """The matching :class:`~torch_gpis.sensing.StereoCamera` (sensor model)."""
         return StereoCamera.look_at(
             torch.tensor(self.eye, dtype=dtype),
             torch.tensor(self.target, dtype=dtype),
@@ -187,7 +187,7 @@ def observe(
 ) -> tuple[Observations, Frame]:
     """Render the scene and turn the object's pixels into stereo GP observations.
 
-    The sensor model is :func:`torch_gpis.sensors.stereo` (triangulation covariance, large
+    The sensor model is :func:`torch_gpis.sensing.stereo` (triangulation covariance, large
     along the ray); its viewing-direction normals are replaced by the depth-image normals of
     :func:`object_points` and observed as gradients with noise ``normal_std`` per component.
 
@@ -198,7 +198,7 @@ def observe(
         normal_std: Standard deviation of each component of the estimated unit normal.
 
     Returns:
-        The :class:`~torch_gpis.sensors.Observations` `(N, 3)` and the rendered frame.
+        The :class:`~torch_gpis.sensing.Observations` `(N, 3)` and the rendered frame.
     """
     cfg = config if config is not None else CameraConfig()
     frame = render(scene, cfg)

@@ -49,19 +49,17 @@ import pybullet as pb
 import torch
 
 from torch_gpis.control import ControllerConfig, ReachGraspController
+from torch_gpis.control.robot import FINGERS, Robot
 from torch_gpis.errors import InputDataError
-from torch_gpis.robot import FINGERS, Robot
-from torch_gpis.sensors import fuse, tactile
+from torch_gpis.sensing import fuse, tactile
 from torch_gpis.shapes import Sphere
+from torch_gpis.shapes.combinators import OffsetPotential, concat_shapes, inflate
 from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
 from torch_gpis.sim.perception import (
     GP_SLOPE,
     SHAPE_SOURCES,
-    OffsetPotential,
-    concat_shapes,
-    fit_shape,
+    fit_parametric,
     gp_from_camera,
-    inflate,
     interior_points,
     mirror_completion,
 )
@@ -255,7 +253,7 @@ class GraspEpisodes:
     Args:
         objects: One :class:`ObjectSpec` per environment (``B`` of them).
         config: Episode settings.
-        robot: Kinematics (default a new :class:`~torch_gpis.robot.Robot`).
+        robot: Kinematics (default a new :class:`~torch_gpis.control.robot.Robot`).
         gui: Show environment 0 in a PyBullet GUI (only one GUI client can exist).
         fault: Optional ``fault(tick, scenes)`` hook called before every tick, used by tests
             to inject simulator failures.
@@ -315,7 +313,7 @@ class GraspEpisodes:
                 env.scene.reset_robot(home)
                 env.scene.command(home)
                 kind = env.spec.kind if env.spec.is_primitive else "box"
-                shapes.append(fit_shape(kind, o.points, o.normals, cfg.scene.table_height))
+                shapes.append(fit_parametric(kind, o.points, o.normals, cfg.scene.table_height))
                 obs.append(o)
                 alive.append(b)
             except (pb.error, InputDataError) as exc:

@@ -22,7 +22,7 @@ Physics settings and why:
   (``f2_knuckle_joint`` mimics ``knuckle_joint`` with multiplier -1) is ignored by PyBullet, so
   both joints are commanded explicitly from the one independent knuckle angle
   (:meth:`Scene.command` maps the ``Q = 14`` independent joints through the robot's coupling
-  matrix, as :class:`~torch_gpis.robot.Robot` does); a gear constraint would add a second
+  matrix, as :class:`~torch_gpis.control.robot.Robot` does); a gear constraint would add a second
   constraint fighting the motors for no benefit.
 * Friction: pads 1.0 (rubber on the SDH's tactile pads), other hand links 0.5, table 0.5,
   objects their own (``ObjectSpec.friction``, default 0.8). The URDF carries no contact
@@ -41,8 +41,8 @@ import pybullet as pb
 import pybullet_data
 import torch
 
+from torch_gpis.control.robot import DEFAULT_URDF, PADS, Robot
 from torch_gpis.errors import InputDataError
-from torch_gpis.robot import DEFAULT_URDF, PADS, Robot
 
 #: The paper's objects (Sec. IV-B): a box, a cylindrical can and a ball. Sizes in metres,
 #: masses in kg (a snack box, a food can, a toy ball).
@@ -165,8 +165,8 @@ class Scene:
         obj: The object to place.
         config: Simulation settings.
         robot: Kinematics whose joint order :meth:`command` and :meth:`joint_positions` use
-            (default a new :class:`~torch_gpis.robot.Robot` of ``urdf_path``).
-        urdf_path: Robot URDF (default the repository's ``urdf/lwa_sdh.urdf``).
+            (default a new :class:`~torch_gpis.control.robot.Robot` of ``urdf_path``).
+        urdf_path: Robot URDF (default the shipped ``lwa_sdh.urdf``).
         gui: Open a GUI window instead of a DIRECT client.
 
     Attributes:

@@ -1,6 +1,6 @@
 """Simulated tactile pads: pressure per pad, a coarse cell map and contacts as GP observations.
 
-Each of the six pads (``torch_gpis.robot.PADS``: proximal and distal pad of every finger) is a
+Each of the six pads (``control.robot.PADS``: proximal and distal pad of every finger) is a
 thin box on the phalanx's inner face. Its *pressure* is the sum of the normal forces of all
 PyBullet contact points between that pad and the object, divided by the pad's area (the two
 larger sides of its collision box, read from PyBullet, not hard-coded): Pa. Contacts on the
@@ -14,7 +14,7 @@ columns across it), as the SDH's tactile matrices do, each cell's force over its
 Contacts for the GP: per pad in contact, the force-weighted mean contact point on the object
 and the mean contact normal. PyBullet's ``contactNormalOnB`` points from the object (body B)
 towards the pad (body A), i.e. it already is the object's outward normal that
-:func:`torch_gpis.sensors.tactile` expects.
+:func:`torch_gpis.sensing.tactile` expects.
 
 getContactPoints fields used: 5 positionOnA, 6 positionOnB, 7 contactNormalOnB, 9 normalForce.
 """

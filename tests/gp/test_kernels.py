@@ -2,10 +2,9 @@ import pytest
 import torch
 from torch.func import grad, hessian, jacfwd, vmap
 
+from tests.helpers import TOL, randn
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.kernels import Matern52, SquaredExponential
-
-from .helpers import TOL, randn
+from torch_gpis.gp.kernels import Matern52, SquaredExponential
 
 KERNELS = (
     lambda: SquaredExponential(length_scale=0.7, variance=1.3),

@@ -1,10 +1,9 @@
 import pytest
 import torch
 
+from tests.helpers import TOL, randn
 from torch_gpis.errors import NotPSDError, NumericalWarning
-from torch_gpis.linalg import BlockCholesky, robust_cholesky, solve_lower
-
-from .helpers import TOL, randn
+from torch_gpis.gp.linalg import BlockCholesky, robust_cholesky, solve_lower
 
 
 def spd(n, seed, batch=()):

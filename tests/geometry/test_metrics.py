@@ -6,7 +6,7 @@ import trimesh
 
 from tests.helpers import gen
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.metrics import (
+from torch_gpis.geometry import (
     chamfer_distance,
     grid_points,
     iou,

@@ -6,7 +6,8 @@ import trimesh
 
 from tests.helpers import gen
 from torch_gpis.errors import InputDataError
-from torch_gpis.mesh import (
+from torch_gpis.geometry import grid_points
+from torch_gpis.geometry.mesh import (
     contours,
     load_pybullet_mesh,
     marching_cubes,
@@ -16,7 +17,6 @@ from torch_gpis.mesh import (
     sample_potential_surface,
     save_mesh,
 )
-from torch_gpis.metrics import grid_points
 from torch_gpis.shapes import Box, Cylinder, RandomShape, Sphere
 
 F64 = torch.float64

@@ -26,6 +26,7 @@ kinematics are still exactly consistent in float64 (derivatives check to 1e-9).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import pytorch_kinematics as pk
@@ -35,8 +36,19 @@ from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from torch_gpis._validation import check_finite, check_floating
 from torch_gpis.errors import InputDataError, ShapeError
 
+
 #: The repository's robot description.
-DEFAULT_URDF = Path(__file__).resolve().parent.parent / "urdf" / "lwa_sdh.urdf"
+def default_urdf_path() -> Path:
+    """Path of the shipped robot URDF (package data ``torch_gpis.urdf``, top-level ``urdf/``).
+
+    Found with :mod:`importlib.resources`, so it is the same file in a checkout, an editable
+    install and a wheel install.
+    """
+    ref = resources.files("torch_gpis.urdf").joinpath("lwa_sdh.urdf")
+    return Path(str(ref))  # installed packages are directories on disk (no zip imports)
+
+
+DEFAULT_URDF = default_urdf_path()
 
 FINGERS = ("f1", "f2", "f3")
 TIPS = tuple(f"{f}_tip" for f in FINGERS)
@@ -122,7 +134,7 @@ class Robot:
     """Batched kinematics of the arm-and-hand robot with coupled (mimic) joints.
 
     Args:
-        urdf_path: URDF to load; defaults to the repository's ``urdf/lwa_sdh.urdf``.
+        urdf_path: URDF to load; default the shipped ``lwa_sdh.urdf`` (:func:`default_urdf_path`).
         points: Tracked points; defaults to :func:`default_points`.
 
     Attributes:

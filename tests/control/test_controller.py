@@ -9,12 +9,12 @@ import torch
 
 from tests.helpers import gen
 from torch_gpis.control import ControllerConfig, ReachGraspController
+from torch_gpis.control.robot import TIPS, Robot
 from torch_gpis.control.tasks import Field
 from torch_gpis.errors import ShapeError
-from torch_gpis.gp import GPIS
-from torch_gpis.kernels import SquaredExponential
+from torch_gpis.gp.gpis import GPIS
+from torch_gpis.gp.kernels import SquaredExponential
 from torch_gpis.potential import Potential
-from torch_gpis.robot import TIPS, Robot
 from torch_gpis.shapes import Box, Sphere
 
 B = 6

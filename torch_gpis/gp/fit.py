@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 import torch
 
 from torch_gpis._validation import check_positive
-from torch_gpis.gp import GPIS, Posterior
-from torch_gpis.kernels import SquaredExponential, StationaryKernel
+from torch_gpis.gp.gpis import GPIS, Posterior
+from torch_gpis.gp.kernels import SquaredExponential, StationaryKernel
 from torch_gpis.potential import Potential
 
 

@@ -27,7 +27,7 @@ import trimesh
 
 from torch_gpis._validation import check_floating, check_min_dim
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.metrics import CHUNK, _bounds, _infer, evaluate_on_grid, grid_points
+from torch_gpis.geometry.grid import CHUNK, _bounds, _infer, evaluate_on_grid, grid_points
 
 __all__ = [
     "contours",

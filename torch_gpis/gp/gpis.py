@@ -34,8 +34,8 @@ from torch_gpis._validation import (
     check_same_device_dtype,
 )
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.kernels import StationaryKernel
-from torch_gpis.linalg import BlockCholesky, robust_cholesky, solve_lower
+from torch_gpis.gp.kernels import StationaryKernel
+from torch_gpis.gp.linalg import BlockCholesky, robust_cholesky, solve_lower
 from torch_gpis.potential import Potential
 
 # normals whose length differs from 1 by more than this (relative) are rejected, not normalised:
@@ -449,7 +449,7 @@ class GPIS:
     """Gaussian process implicit surface prior ``f ~ GP(prior_mean, kernel)``.
 
     Args:
-        kernel: A :class:`~torch_gpis.kernels.StationaryKernel`.
+        kernel: A :class:`~torch_gpis.gp.kernels.StationaryKernel`.
         prior_mean: The bias far from any object (1 by convention), a float or `batch_shape`;
             or a :class:`~torch_gpis.potential.Potential` used as a shaped prior mean (e.g. a
             parametric shape fitted to the data, which keeps the interior of objects larger

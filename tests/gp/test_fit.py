@@ -1,10 +1,9 @@
 import pytest
 import torch
 
+from tests.helpers import randn
 from torch_gpis import GPIS, SquaredExponential, fit_hyperparameters
 from torch_gpis.errors import InputDataError
-
-from .helpers import randn
 
 
 def sample_prior(x, ls, s2, noise, seed):

@@ -1,4 +1,4 @@
-"""Tests of torch_gpis.robot: URDF, batched kinematics, Jacobians, coupled knuckle, errors."""
+"""Tests of the robot: URDF, batched kinematics, Jacobians, coupled knuckle, errors."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytorch_kinematics as pk
 import torch
 
 from tests.helpers import TOL, gen
+from torch_gpis.control.robot import DEFAULT_URDF, PADS, TIPS, Robot
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.robot import DEFAULT_URDF, PADS, TIPS, Robot
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import torch
 
 from tests.helpers import gen
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.sensors import (
+from torch_gpis.sensing import (
     Observations,
     StereoCamera,
     fuse,

@@ -6,8 +6,8 @@ import torch
 from tests.helpers import TOL, autograd_grad_hess, gen
 from torch_gpis import fit_shape
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.estimator import estimate_shape
-from torch_gpis.prior_mean import EllipsoidMean, fit_ellipsoid
+from torch_gpis.gp.estimator import estimate_shape
+from torch_gpis.gp.prior_mean import EllipsoidMean, fit_ellipsoid
 from torch_gpis.shapes import Sphere
 
 
@@ -117,7 +117,7 @@ def test_points_only_and_float32():
 def test_points_only_fit_of_a_box_is_neither_swollen_nor_hollow():
     """Without normals the length scale is capped (half the RMS radius): a smooth residual
     fitted to the all-zero surface values would swell far beyond a flat box's faces."""
-    from torch_gpis.metrics import grid_points, inside, similarity_from_inside
+    from torch_gpis.geometry import grid_points, inside, similarity_from_inside
     from torch_gpis.shapes import Box
 
     box = Box(torch.zeros(2, 3, dtype=torch.float64),

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import torch
 
-from torch_gpis.control import TABLE_POINTS, ReachGraspController
+from torch_gpis.control.controller import TABLE_POINTS, ReachGraspController
+from torch_gpis.control.robot import TIPS, Robot
 from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.potential import Potential
-from torch_gpis.robot import TIPS, Robot
 
 
 @dataclass
@@ -131,7 +131,7 @@ def grasp_metrics(
     """Geometric quality of final postures against the true object.
 
     Args:
-        robot: The :class:`~torch_gpis.robot.Robot`.
+        robot: The :class:`~torch_gpis.control.robot.Robot`.
         shape: The true object: a potential that also offers ``signed_distance(x)`` (the
             parametric shapes of :mod:`torch_gpis.shapes`), batch shape `(B,)` or `()`.
         q: Joints `(B, Q)`.

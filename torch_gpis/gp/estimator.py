@@ -25,7 +25,7 @@ What it does, batched over the leading dimensions:
    and the baseline:
 
    * ``"ellipsoid"`` (default): the prior mean is a bounded ellipsoid potential fitted to the
-     points' first two moments (:class:`~torch_gpis.prior_mean.EllipsoidMean`, ``-1`` deep
+     points' first two moments (:class:`~torch_gpis.gp.prior_mean.EllipsoidMean`, ``-1`` deep
      inside, ``+1`` far away, slope ``normal_scale`` on its surface); the GP models the
      residual, and its hyperparameters are refitted with this mean (a second Adam stage with
      the ellipsoid's slope frozen at the first stage's ``normal_scale``).
@@ -62,9 +62,9 @@ import torch
 
 from torch_gpis._validation import check_floating, check_mask, check_min_dim, check_normals
 from torch_gpis.errors import InputDataError
-from torch_gpis.gp import GPIS, Posterior
-from torch_gpis.kernels import SquaredExponential, StationaryKernel
-from torch_gpis.prior_mean import fit_ellipsoid
+from torch_gpis.gp.gpis import GPIS, Posterior
+from torch_gpis.gp.kernels import SquaredExponential, StationaryKernel
+from torch_gpis.gp.prior_mean import fit_ellipsoid
 
 REMEDIES = ("ellipsoid", "pseudo", "none")
 

@@ -4,10 +4,7 @@ import pytest
 import torch
 
 import torch_gpis
-from torch_gpis import GPIS, Matern52, NumericalWarning, SquaredExponential
-from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
-
-from .helpers import (
+from tests.helpers import (
     BATCH_SHAPES,
     TOL,
     autograd_grad_hess,
@@ -16,6 +13,8 @@ from .helpers import (
     randn,
     unit,
 )
+from torch_gpis import GPIS, Matern52, NumericalWarning, SquaredExponential
+from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 
 F64 = TOL[torch.float64]
 

@@ -10,10 +10,10 @@ import torch
 from tests.helpers import gen
 from torch_gpis.cli import main
 from torch_gpis.control import ReachGraspController
+from torch_gpis.control.robot import Robot
+from torch_gpis.control.rollout import grasp_metrics, rollout
 from torch_gpis.errors import InputDataError
 from torch_gpis.experiments.reach import DEFAULT_SIZE, gp_potential, make_shape
-from torch_gpis.robot import Robot
-from torch_gpis.rollout import grasp_metrics, rollout
 from torch_gpis.shapes import Sphere
 
 STEPS = 300  # the fixed step budget

@@ -1,0 +1,18 @@
+"""Shapes: parametric potentials, random shapes from the GP prior, potential combinators."""
+
+from torch_gpis.shapes.combinators import ConcatPotential, OffsetPotential, concat_shapes, inflate
+from torch_gpis.shapes.parametric import Box, Cylinder, ParametricShape, Sphere, smooth_max
+from torch_gpis.shapes.random_shape import RandomShape
+
+__all__ = [
+    "Box",
+    "ConcatPotential",
+    "Cylinder",
+    "OffsetPotential",
+    "ParametricShape",
+    "RandomShape",
+    "Sphere",
+    "concat_shapes",
+    "inflate",
+    "smooth_max",
+]

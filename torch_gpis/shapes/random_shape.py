@@ -1,0 +1,225 @@
+"""Random objects drawn from the GP prior (random Fourier features, Matheron's rule)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+
+from torch_gpis._validation import (
+    check_points,
+    check_same_device_dtype,
+)
+from torch_gpis.errors import InputDataError, NotPSDError, NumericalWarning, ShapeError
+from torch_gpis.gp.kernels import SquaredExponential
+from torch_gpis.potential import Potential
+from torch_gpis.shapes.parametric import _MAX_ELEMENTS
+
+
+class RandomShape(Potential):
+    """Random objects drawn from the GP prior, ``f ~ GP(mean, s2 exp(-|r|^2 / (2 l^2)))``.
+
+    Each of ``B`` objects is a random-Fourier-feature prior sample ``g`` conditioned pathwise
+    (Matheron's rule, noise-free) on ``f(center) = center_value < 0`` and, unless
+    ``boundary_value`` is ``None``, on ``f = boundary_value`` at a grid of points on the
+    boundary of the cube ``domain`` (spacing about one length scale):
+    ``f(x) = g(x) + k(x, Z) K(Z, Z)^-1 (y - g(Z))``. That is an exact sample of the GP posterior
+    given those values (up to the finite number of features), so the object always contains
+    ``center`` and rarely reaches the boundary. Samples whose negative region still touches the
+    boundary on a check grid are redrawn, at most ``max_rounds`` times; a
+    :class:`~torch_gpis.errors.NumericalWarning` names those that still fail. Smaller
+    ``length_scale`` gives more complex shapes (the paper's Fig. 4); other negative blobs away
+    from the centre are part of the prior and are kept.
+
+    Args:
+        batch: Number of objects ``B``; the batch shape is ``(B,)``.
+        dim: Dimension ``d``.
+        length_scale: Kernel length scale ``l`` (the paper's ``sigma_w``).
+        variance: Kernel variance ``s2`` (the paper's ``sigma_p^2``).
+        prior_mean: Constant prior mean (1: empty space is likely).
+        num_features: Number of random features ``D``.
+        domain: ``(low, high)`` of the cube ``[low, high]^d`` the objects must lie in.
+        center: `(d,)` or `(B, d)` point forced inside; default the domain centre.
+        center_value: Value forced at ``center`` (negative), default ``-prior_mean``.
+        boundary_value: Value forced on the domain boundary (default 1, the default prior
+            mean: empty space), or ``None`` to leave the boundary free.
+        max_rounds: Redraw rounds for samples that reach the boundary (0 disables the check).
+        check_resolution: Grid points per axis of the containment check.
+        generator: Optional generator for reproducibility.
+        dtype: Floating dtype (default the torch default).
+        device: Device.
+    """
+
+    def __init__(
+        self,
+        batch: int,
+        dim: int,
+        length_scale: float,
+        variance: float = 1.0,
+        prior_mean: float = 1.0,
+        num_features: int = 1024,
+        domain: tuple[float, float] = (-1.0, 1.0),
+        center: torch.Tensor | None = None,
+        center_value: float | None = None,
+        boundary_value: float | None = 1.0,
+        max_rounds: int = 10,
+        check_resolution: int | None = None,
+        generator: torch.Generator | None = None,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        for name, v in (("batch", batch), ("dim", dim), ("num_features", num_features)):
+            if not isinstance(v, int) or v < 1:
+                raise InputDataError(f"`{name}` must be a positive int, got {v!r}")
+        for name, v in (("length_scale", length_scale), ("variance", variance)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputDataError(f"`{name}` must be a finite float > 0, got {v!r}")
+        lo, hi = float(domain[0]), float(domain[1])
+        if not hi > lo:
+            raise InputDataError(f"`domain` must be (low, high) with high > low, got {domain!r}")
+        self.dim, self.length_scale, self.variance = dim, float(length_scale), float(variance)
+        self._kernel = SquaredExponential(self.length_scale, self.variance)  # the prior's kernel
+        self.prior_mean, self.domain = float(prior_mean), (lo, hi)
+        self.center_value = -self.prior_mean if center_value is None else float(center_value)
+        if self.center_value >= 0:
+            raise InputDataError(f"`center_value` must be < 0, got {self.center_value}")
+        dtype = dtype or torch.get_default_dtype()
+        opts = {"dtype": dtype, "device": device}
+        if center is None:
+            center = torch.full((dim,), (lo + hi) / 2, **opts)
+        check_points("center", center.reshape(-1, center.shape[-1]), d=dim)
+        self.center = center.to(**opts).expand(batch, dim).clone()
+        self._batch_shape = torch.Size([batch])
+        self._generator = generator
+
+        # Conditioning set Z (B, P, d) and its values y (B, P): the centre, then the boundary.
+        z, y = self.center.unsqueeze(-2), torch.full((batch, 1), self.center_value, **opts)
+        if boundary_value is not None:
+            # About one point per length scale keeps K(Z, Z) well conditioned; capped in 3-D+
+            # so that the per-object Cholesky stays small.
+            cap = 64 if dim <= 2 else 12
+            res = max(3, min(cap, int(math.ceil((hi - lo) / length_scale)) + 1))
+            zb = self._boundary_grid(res).expand(batch, -1, -1)
+            z = torch.cat([z, zb], dim=-2)
+            y = torch.cat([y, torch.full(zb.shape[:-1], float(boundary_value), **opts)], -1)
+        self._z, self._y = z, y
+        kzz = self._kernel(z, z)
+        jitter = (1e-8 if dtype == torch.float64 else 1e-5) * self.variance
+        eye = torch.eye(z.shape[-2], **opts)
+        self._chol, info = torch.linalg.cholesky_ex(kzz + jitter * eye)
+        if bool((info != 0).any()):
+            raise NotPSDError(
+                "RandomShape: K(Z, Z) of the conditioning set is not positive definite"
+            )
+
+        self.omega = torch.empty(batch, num_features, dim, **opts)
+        self.phase = torch.empty(batch, num_features, **opts)
+        self.weight = torch.empty(batch, num_features, **opts)
+        self._alpha = torch.zeros(batch, z.shape[-2], **opts)
+        self._draw(torch.ones(batch, dtype=torch.bool, device=device))
+        if check_resolution is None:
+            check_resolution = max(
+                8, min(64 if dim <= 2 else 16, int(4 * (hi - lo) / length_scale))
+            )
+        bad = self._leaves_domain(check_resolution) if max_rounds > 0 else None
+        for _ in range(max_rounds):
+            if not bool(bad.any()):
+                break
+            self._draw(bad)
+            bad = bad & self._leaves_domain(check_resolution)
+        if bad is not None and bool(bad.any()):
+            idx = bad.nonzero().flatten().tolist()
+            warnings.warn(
+                f"RandomShape: objects {idx} still reach the domain boundary after "
+                f"{max_rounds} redraws; use a smaller length_scale or a larger domain",
+                NumericalWarning,
+                stacklevel=2,
+            )
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """``(B,)``."""
+        return self._batch_shape
+
+    def _boundary_grid(self, res: int) -> torch.Tensor:
+        """Points `(P, d)` of a ``res^d`` grid of the domain that lie on its boundary."""
+        lo, hi = self.domain
+        ax = torch.linspace(lo, hi, res, dtype=self.center.dtype, device=self.center.device)
+        grid = torch.stack(torch.meshgrid(*[ax] * self.dim, indexing="ij"), -1)
+        grid = grid.reshape(-1, self.dim)
+        return grid[((grid == lo) | (grid == hi)).any(-1)]
+
+    def _draw(self, which: torch.Tensor) -> None:
+        """Redraw the features of the objects selected by the bool mask ``which`` `(B,)`."""
+        k = int(which.sum())
+        shape = (k, *self.omega.shape[1:])
+        opts = {"dtype": self.omega.dtype, "device": self.omega.device}
+        g = self._generator
+        self.omega[which] = torch.randn(shape, generator=g, **opts) / self.length_scale
+        self.phase[which] = 2 * math.pi * torch.rand(shape[:2], generator=g, **opts)
+        self.weight[which] = torch.randn(shape[:2], generator=g, **opts)
+        # Matheron: alpha = K(Z, Z)^-1 (y - prior sample at Z).
+        resid = self._y - self.prior_mean - self._rff(self._z, 0)[0]
+        self._alpha = torch.cholesky_solve(resid.unsqueeze(-1), self._chol).squeeze(-1)
+
+    def _leaves_domain(self, res: int) -> torch.Tensor:
+        """`(B,)` bool: some boundary grid point of the domain has ``f <= 0``."""
+        pts = self._boundary_grid(res)
+        return (self.mean(pts.expand(self._batch_shape[0], -1, -1)) <= 0).any(-1)
+
+    def _rff(self, x: torch.Tensor, order: int):
+        """Zero-mean RFF sample ``g`` and (order >= 1) gradient, (order 2) Hessian.
+
+        The sums over features are matmuls against the amplitude-weighted features, so the
+        only `(B, M, D)` work is the argument and its cosine/sine.
+        """
+        amp = math.sqrt(2 * self.variance / self.omega.shape[-2])
+        aw = amp * self.weight  # (B, D)
+        arg = torch.baddbmm(self.phase.unsqueeze(-2), x, self.omega.transpose(-1, -2))
+        cos = torch.cos(arg)
+        out = [(cos @ aw.unsqueeze(-1)).squeeze(-1)]
+        if order >= 1:
+            out.append(-(torch.sin(arg) @ (aw.unsqueeze(-1) * self.omega)))
+        if order >= 2:
+            out.append(
+                -torch.einsum("bmk,bki,bkj->bmij", cos * aw.unsqueeze(-2), self.omega, self.omega)
+            )
+        return out
+
+    def _eval(self, x: torch.Tensor, order: int):
+        check_points("x", x, d=self.dim)
+        check_same_device_dtype("x", x, "center", self.center)
+        if x.dim() > 3 or (x.dim() == 3 and x.shape[0] not in (1, self._batch_shape[0])):
+            raise ShapeError(
+                f"`x` must have shape (M, d) or (B, M, d) with B={self._batch_shape[0]}, "
+                f"got {tuple(x.shape)}"
+            )
+        x = x.expand(self._batch_shape[0], *x.shape[-2:])
+        # Chunk the queries so the (B, m, D) feature temporaries stay near _MAX_ELEMENTS.
+        per_query = self._batch_shape[0] * max(self.omega.shape[-2], self._z.shape[-2] * self.dim)
+        m = max(1, _MAX_ELEMENTS // per_query)
+        chunks = [self._eval_chunk(x[:, i : i + m], order) for i in range(0, x.shape[1], m)]
+        return [torch.cat(parts, dim=1) for parts in zip(*chunks, strict=True)]
+
+    def _eval_chunk(self, x: torch.Tensor, order: int):
+        # Matheron's correction sum_p k(x, z_p) alpha_p is the kernel's contracted mean term
+        parts = self._rff(x, order)
+        corr = self._kernel.mean_terms(x, self._z, self._alpha, None, order)
+        out = [p + c for p, c in zip(parts, corr, strict=True)]
+        out[0] = out[0] + self.prior_mean
+        return out
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        """Value `(B, M)` at queries `(B, M, d)` or `(M, d)` (shared by all objects)."""
+        return self._eval(x, 0)[0]
+
+    def mean_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Value `(B, M)` and gradient `(B, M, d)` at queries `(B, M, d)` or `(M, d)`."""
+        f, g = self._eval(x, 1)
+        return f, g
+
+    def mean_grad_hess(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Value `(B, M)`, gradient `(B, M, d)` and Hessian `(B, M, d, d)`."""
+        f, g, h = self._eval(x, 2)
+        return f, g, h
