@@ -18,10 +18,10 @@ import tempfile
 import time
 
 from torch_gpis.evaluation import make_specs, run_evaluation
-from torch_gpis.sim.batch import run_episodes
+from torch_gpis.sim.batch import run_episode_records
 from torch_gpis.sim.scene import REACHABLE_X, REACHABLE_Y
 
-FN = "torch_gpis.sim.batch:run_episodes"
+FN = "torch_gpis.sim.batch:run_episode_records"
 
 
 def specs(n: int, source: str):
@@ -48,7 +48,7 @@ def split(sp, batch: int) -> dict[str, float]:
     t = time.perf_counter()
     prof.enable()
     for i in range(0, len(eps), batch):
-        run_episodes(eps[i : i + batch])
+        run_episode_records(eps[i : i + batch])
     prof.disable()
     total = time.perf_counter() - t
     stats = pstats.Stats(prof).stats

@@ -1,6 +1,6 @@
 """The batched reach-and-grasp step: all task variables, one regularised least-squares solve.
 
-Each step solves, for all ``B`` robots at once (DESIGN.md section 1, paper Sec. III-B),
+Each step solves, for all ``B`` robots at once (docs/model.md, paper Sec. III-B),
 
     ``min_dq  sum_i |y_i* - y_i - J_i dq|^2_{rho_i}  +  |dq - v|^2_H  +  |dq|^2_D``
 

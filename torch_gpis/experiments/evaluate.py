@@ -16,7 +16,7 @@ from pathlib import Path
 from torch_gpis.errors import InputDataError
 
 PAPER_OBJECTS = ("box", "cylinder", "ball")
-DEFAULT_EPISODE_FN = "torch_gpis.sim.batch:run_episodes"
+DEFAULT_EPISODE_FN = "torch_gpis.sim.batch:run_episode_records"
 MESH_SUFFIXES = (".urdf", ".obj", ".stl", ".ply")
 
 

@@ -1,6 +1,6 @@
 """The GPIS prior and its posterior: conditioning, prediction, updates, marginal likelihood.
 
-Observations come in two kinds, stacked into one joint Gaussian (DESIGN.md section 1):
+Observations come in two kinds, stacked into one joint Gaussian (docs/model.md):
 
 - value observations ``f(x_i) = y_i`` (surface points: ``y_i = 0``) with noise variance ``sv2_i``;
 - gradient observations ``grad f(x_j) = c * n_j`` with noise covariance ``Sg_j`` `(d, d)`, where

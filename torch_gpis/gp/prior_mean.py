@@ -1,7 +1,7 @@
 """A shaped prior mean fitted to surface points: a bounded ellipsoid potential.
 
 A GP with a constant bias and a length scale shorter than the object pulls the interior back to
-the bias: the estimate turns into a hollow shell (DESIGN.md section 1). A prior mean that is
+the bias: the estimate turns into a hollow shell (docs/model.md). A prior mean that is
 already negative inside the observed points fixes that; the GP then only models the residual.
 
 :class:`EllipsoidMean` is such a prior:

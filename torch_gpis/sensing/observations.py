@@ -3,7 +3,7 @@
 Every builder returns an :class:`Observations` set: surface points with their *location*
 covariance ``Sx`` `(..., N, d, d)`, a small value-noise floor, an expected outward normal per
 point and (optionally) that normal as a gradient observation with its covariance. The
-location covariance enters the GP as the paper's input noise (DESIGN.md section 1, after
+location covariance enters the GP as the paper's input noise (docs/model.md, after
 McHutchon & Rasmussen): a point whose true location is ``x + e``, ``e ~ N(0, Sx)``, reads
 ``f(x + e) ~ f(x) + grad f(x)^T e``, so its value observation gets the extra variance
 

@@ -1,7 +1,7 @@
 """Evaluation batch function: grasp episodes given as plain dicts (one batch, one call).
 
-:func:`run_episodes` is what ``torch-gpis evaluate`` runs on its workers (named
-``"torch_gpis.sim.batch:run_episodes"``): it turns episode dicts
+:func:`run_episode_records` is what ``torch-gpis evaluate`` runs on its workers (named
+``"torch_gpis.sim.batch:run_episode_records"``): it turns episode dicts
 (:meth:`torch_gpis.evaluation.EpisodeSpec.to_dict`) into one batched
 :class:`~torch_gpis.sim.episode.GraspEpisodes` (B PyBullet clients, one controller call per
 tick) and returns one JSON-ready outcome per episode. All episodes of a batch share a shape
@@ -21,7 +21,7 @@ from torch_gpis.sim.scene import ObjectSpec
 SOURCE_ALIASES = {"gp": "camera+touch", "gp_touch": "camera+touch", "gp_camera": "camera"}
 
 
-def run_episodes(episodes: list[dict]) -> list[dict]:
+def run_episode_records(episodes: list[dict]) -> list[dict]:
     """Run one batch of grasp episodes; returns one outcome dict per episode, in order."""
     if not episodes:
         return []

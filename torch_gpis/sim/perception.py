@@ -15,7 +15,7 @@ Three sources, as in the grasp episodes:
   interior pseudo-observations inside the fitted shape (:func:`interior_points`, valued at
   ``GP_SLOPE`` times their signed distance to the fitted surface):
   one view covers only the object's front, and without them the unseen back drifts to the
-  prior (a hollow or too thin estimate, DESIGN.md section 1). The unseen back is also
+  prior (a hollow or too thin estimate, docs/model.md). The unseen back is also
   guessed by symmetry (:func:`mirror_completion`), with inflated noise.
 * ``camera+touch``: the same GP, updated online (:meth:`Posterior.update`) with the pads'
   contacts as tactile observations while the hand closes (done by the episode loop).

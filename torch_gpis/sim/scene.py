@@ -1,6 +1,6 @@
 """PyBullet scenes: a table, the arm-and-hand robot and one object, one DIRECT client each.
 
-World frame (DESIGN.md, ``urdf/lwa_sdh.urdf``): the arm base at the origin, x pointing at the
+World frame (docs/conventions.md): the arm base at the origin, x pointing at the
 table, z up. The table top is at ``table_height`` (default 0, the height of the arm base); the
 table spans x in [0.22, 1.02] m, y in [-0.5, 0.5] m, clear of the arm's base.
 
