@@ -12,6 +12,9 @@ import argparse
 import importlib
 import sys
 
+from torch_gpis._optional import MissingExtraError
+from torch_gpis.errors import InputDataError
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": (
@@ -41,19 +44,41 @@ def build_parser(chosen: str | None = None) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text)
         if name == chosen:
             _load(name).add_arguments(p)
+            parser.set_defaults(_subparser=p)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``torch-gpis`` console script."""
+    """Entry point of the ``torch-gpis`` console script.
+
+    Every option is checked before any work starts: the types at parse time, then the
+    command's ``validate(parser, args)`` (if it has one) for what involves several options. A
+    bad value ends in one ``torch-gpis <command>: error: ...`` line and exit code 2; a missing
+    optional extra in one line naming the extra, exit code 1.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = next((a for a in argv if a in COMMANDS), None)
-    parser = build_parser(chosen)
+    try:
+        parser = build_parser(chosen)
+    except MissingExtraError as exc:
+        print(f"torch-gpis {chosen}: error: {exc}", file=sys.stderr)
+        return 1
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
-    return int(_load(args.command).run(args) or 0)
+    sub = args._subparser
+    del args._subparser
+    module = _load(args.command)
+    try:
+        if hasattr(module, "validate"):
+            module.validate(sub, args)
+        return int(module.run(args) or 0)
+    except MissingExtraError as exc:
+        print(f"{sub.prog}: error: {exc}", file=sys.stderr)
+        return 1
+    except InputDataError as exc:  # an input the option checks could not see in advance
+        sub.error(str(exc))
 
 
 if __name__ == "__main__":

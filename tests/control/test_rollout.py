@@ -120,6 +120,6 @@ def test_cli_reach(tmp_path):
     assert summary["robots"][0]["object_position"] == [0.55, 0.05, 0.06]
     assert (out / "costs.png").stat().st_size > 1000
     assert (out / "posture.png").stat().st_size > 1000
-    with pytest.raises(ValueError, match="size"):
+    with pytest.raises(SystemExit):  # a usage error (tests/experiments/test_cli.py)
         main(["reach", "--object", "box", "--position", "0.5", "0", "0.05", "--size", "0.1",
               "--out", str(out)])  # fmt: skip

@@ -63,3 +63,20 @@ def test_episodes_to_tensors():
     assert t["position"].shape == (12, 2)
     torch.testing.assert_close(t["success"][:3], torch.tensor([0.0, 1.0, 1.0]))
     assert t["pressure"].shape == (12, 2) and torch.isnan(t["pressure"][1]).all()
+
+
+def test_plot_all_successes(tmp_path):
+    # 18 successes in 3 groups of 6: the Wilson upper bound rounds to just below 1.0 at n = 6,
+    # which once gave a negative error bar and crashed the plot
+    from torch_gpis.evaluation.summary import plot
+
+    assert wilson_interval(6, 6)[1] < 1.0
+    recs = [
+        dict(r, object=["box", "cylinder", "ball"][i % 3], shape_source="parametric", success=True)
+        for i, r in enumerate(records() + records()[:6])
+    ]
+    s = summarize(recs)
+    assert s["per_object_and_source"]["box|parametric"]["episodes"] == 6
+    paths = plot(recs, s, tmp_path)
+    assert [p.name for p in paths] == ["success_by_object.png", "success_by_placement.png"]
+    assert all(p.stat().st_size > 1000 for p in paths)

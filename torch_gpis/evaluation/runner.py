@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 
+from torch_gpis._optional import require
 from torch_gpis.errors import InputDataError
 from torch_gpis.evaluation.results import ResultsFile
 from torch_gpis.evaluation.specs import EpisodeSpec
@@ -96,7 +97,8 @@ def _local(
     """Pebble process pool: per-batch timeouts and crash isolation (a dead worker is replaced)."""
     import multiprocessing
 
-    from pebble import ProcessExpired, ProcessPool
+    pebble = require("pebble", extra="eval")
+    ProcessExpired, ProcessPool = pebble.ProcessExpired, pebble.ProcessPool
 
     queue = [(b, 1) for b in batches]
     with ProcessPool(max_workers=workers, context=multiprocessing.get_context("spawn")) as pool:
@@ -143,7 +145,7 @@ def _ray(
 ) -> Iterator[list[dict]]:
     """The same batches as Ray tasks (a local instance with ``workers`` CPUs, or a cluster)."""
     try:
-        import ray
+        ray = require("ray", extra="ray")
     except ImportError as exc:
         raise InputDataError(
             "backend 'ray' needs the ray extra: pip install 'torch_gpis[ray]'"
@@ -242,7 +244,7 @@ def run_evaluation(
         stream = _local(batch_fn, batches, workers, timeout, retries)
     else:
         stream = _ray(batch_fn, batches, workers, timeout, retries, ray_address)
-    from tqdm import tqdm
+    tqdm = require("tqdm", extra="eval").tqdm
 
     bar = tqdm(total=len(unique), initial=len(unique) - len(todo), disable=not progress, unit="ep")
     t0, n_new, n_ok = (

@@ -6,6 +6,8 @@ import math
 from collections import defaultdict
 from pathlib import Path
 
+from torch_gpis._optional import pyplot
+
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """Wilson score interval of a binomial proportion (95 % for z = 1.96); (0, 1) for n = 0."""
@@ -70,11 +72,9 @@ def format_table(summary: dict) -> str:
 
 def plot(records: list[dict], summary: dict, out: str | Path) -> list[Path]:
     """``success_by_object.png`` (bars with intervals) and ``success_by_placement.png``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    plt = pyplot()
 
     out = Path(out)
     paths = []
@@ -89,7 +89,8 @@ def plot(records: list[dict], summary: dict, out: str | Path) -> list[Path]:
             p = r["success_rate"] if r else np.nan
             lo, hi = r["ci95"] if r else (np.nan, np.nan)
             rates.append(p)
-            err.append([p - lo, hi - p])
+            # a Wilson bound can round to just past the rate (e.g. all successes): clip at 0
+            err.append([max(p - lo, 0.0), max(hi - p, 0.0)])
         x = np.arange(len(objects)) + (j - (len(sources) - 1) / 2) * width
         ax.bar(x, rates, width, yerr=np.array(err).T, capsize=3, label=src)
     ax.set_xticks(np.arange(len(objects)), [Path(o).stem for o in objects])

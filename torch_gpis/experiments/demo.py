@@ -22,6 +22,8 @@ from pathlib import Path
 
 import torch
 
+from torch_gpis._optional import pyplot
+from torch_gpis.experiments import _args
 from torch_gpis.geometry import grid_points, inside, iou_from_inside, similarity_from_inside
 from torch_gpis.gp.gpis import GPIS
 from torch_gpis.gp.kernels import SquaredExponential
@@ -33,18 +35,32 @@ OBJECTS = ("box", "can", "ball")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``torch-gpis demo``."""
     parser.add_argument("--out", type=Path, default=Path("results/demo"), help="output folder")
-    parser.add_argument("--points", type=int, default=0, help="camera points per object")
-    parser.add_argument("--touches", type=int, default=40, help="touches (point+normal) per object")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--resolution", type=int, default=48, help="grid cells per axis")
+    parser.add_argument("--points", type=_args.nonnegative_int, default=0,
+                        help="camera points per object")  # fmt: skip
+    parser.add_argument("--touches", type=_args.positive_int, default=40,
+                        help="touches (point+normal) per object")  # fmt: skip
+    parser.add_argument("--seed", type=_args.nonnegative_int, default=0)
+    parser.add_argument("--resolution", type=_resolution, default=48,
+                        help="grid cells per axis (>= 4)")  # fmt: skip
     parser.add_argument("--skip-grasp", action="store_true", help="only the shape estimation")
+    _args.add_device(parser, "shape estimation (the grasp part runs on cpu)")
 
 
-def make_objects(dtype=torch.float64):
+def _resolution(text: str) -> int:
+    return _args.integer(text, 4)
+
+
+def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Checks across options."""
+    _args.check_out(parser, "--out", args.out)
+
+
+def make_objects(dtype=torch.float64, device=None):
     """The paper's objects standing on a table at z = 0, 0.5 m in front of the arm."""
-    c = torch.tensor([[0.5, 0.15, 0.06], [0.5, 0.0, 0.06], [0.5, -0.15, 0.04]], dtype=dtype)
+    opts = {"dtype": dtype, "device": device}
+    c = torch.tensor([[0.5, 0.15, 0.06], [0.5, 0.0, 0.06], [0.5, -0.15, 0.04]], **opts)
     return c, [
-        Box(c[0], torch.tensor([0.03, 0.04, 0.06], dtype=dtype), yaw=0.3),
+        Box(c[0], torch.tensor([0.03, 0.04, 0.06], **opts), yaw=0.3),
         Cylinder(c[1], 0.035, 0.06),
         Sphere(c[2], 0.04),
     ]
@@ -52,22 +68,27 @@ def make_objects(dtype=torch.float64):
 
 def observe(objects, n_points: int, n_touch: int, gen: torch.Generator):
     """Noisy points seen from the camera side (x < object) plus precise touches with normals."""
-    camera = torch.tensor([0.0, 0.0, 0.6], dtype=torch.float64)
     pts, nrm, nnoise, noise = [], [], [], []
     for obj in objects:
         p, n = obj.sample_surface(8 * max(n_points, 1), generator=gen)
+        opts = {"dtype": p.dtype, "device": p.device}
+        camera = torch.tensor([0.0, 0.0, 0.6], **opts)
         ray = p - camera
         ray = ray / ray.norm(dim=-1, keepdim=True)
         seen = (n * ray).sum(-1) < -0.2  # surfaces facing the camera
         p, ray = p[seen][:n_points], ray[seen][:n_points]  # n_points = 0: touches only
-        p = p + 0.002 * torch.randn(p.shape, generator=gen, dtype=p.dtype)  # ~2 mm stereo noise
+        p = p + 0.002 * torch.randn(p.shape, generator=gen, **opts)  # ~2 mm stereo noise
         tp, tn = obj.sample_surface(n_touch, generator=gen)
         pts.append(torch.cat([p, tp]))
         # a camera point's normal is only known to face the camera: the reversed viewing ray,
         # with a large variance; touches give precise normals
         nrm.append(torch.cat([-ray, tn]))
-        nnoise.append(torch.cat([torch.full((len(p),), 0.3), torch.full((n_touch,), 1e-3)]))
-        noise.append(torch.cat([torch.full((len(p),), 4e-6), torch.full((n_touch,), 1e-8)]))
+        nnoise.append(
+            torch.cat([torch.full((len(p),), 0.3, **opts), torch.full((n_touch,), 1e-3, **opts)])
+        )
+        noise.append(
+            torch.cat([torch.full((len(p),), 4e-6, **opts), torch.full((n_touch,), 1e-8, **opts)])
+        )
     return (
         torch.stack(pts),
         torch.stack(nrm),
@@ -106,8 +127,8 @@ def run(args: argparse.Namespace) -> int:
     out = root / "shapes"
     out.mkdir(parents=True, exist_ok=True)
     print("== shape estimation from touches")
-    gen = torch.Generator().manual_seed(args.seed)
-    centers, objects = make_objects()
+    gen = torch.Generator(device=args.device).manual_seed(args.seed)
+    centers, objects = make_objects(device=args.device)
     x, n, normal_noise, noise = observe(objects, args.points, args.touches, gen)
     touched = normal_noise < 0.01
     # hyperparameters from the objects' size (metres): length scale ~ half the object's
@@ -125,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
     }
     grid, res, _ = grid_points(centers - 0.09, centers + 0.09, args.resolution)
     truth = torch.stack([inside(o, grid[i]) for i, o in enumerate(objects)])
-    summary = {"objects": {}, "settings": vars(args) | {"out": str(out)}}
+    settings = vars(args) | {"out": str(out), "device": str(args.device)}
+    summary = {"objects": {}, "settings": settings}
     for i, name in enumerate(OBJECTS):
         summary["objects"][name] = {"length_scale_m": float(ls[i]), "observations": int(x.shape[1])}
     for label, post in estimates.items():
@@ -162,22 +184,21 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _figure(path, objects, centers, post, x, has_n) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    x, has_n = x.cpu(), has_n.cpu()  # matplotlib reads host memory
+    plt = pyplot()
     fig, axes = plt.subplots(2, 3, figsize=(12, 7.5), constrained_layout=True)
-    g = torch.linspace(-0.09, 0.09, 121, dtype=torch.float64)
-    gx, gy = torch.meshgrid(g, g, indexing="ij")
+    g = torch.linspace(-0.09, 0.09, 121, dtype=torch.float64, device=centers.device)
+    gxd, gyd = torch.meshgrid(g, g, indexing="ij")
+    gx, gy = gxd.cpu(), gyd.cpu()
     for i, obj in enumerate(objects):
         plane = torch.stack(
-            [gx + centers[i, 0], gy + centers[i, 1], torch.full_like(gx, float(centers[i, 2]))], -1
+            [gxd + centers[i, 0], gyd + centers[i, 1], torch.full_like(gxd, float(centers[i, 2]))],
+            -1,
         )
         q = plane.reshape(1, -1, 3).expand(len(objects), -1, 3)
         f, v = post.mean_and_variance(q)
-        f, v = f[i].reshape(gx.shape), v[i].reshape(gx.shape)
-        sd = obj.signed_distance(plane.reshape(-1, 3)).reshape(gx.shape)
+        f, v = f[i].reshape(gx.shape).cpu(), v[i].reshape(gx.shape).cpu()
+        sd = obj.signed_distance(plane.reshape(-1, 3)).reshape(gx.shape).cpu()
         ext = [
             float(gx.min() + centers[i, 0]),
             float(gx.max() + centers[i, 0]),
@@ -211,7 +232,7 @@ def _figure(path, objects, centers, post, x, has_n) -> None:
                 colors="lime",
                 linestyles="--",
             )
-            near = (x[i, :, 2] - centers[i, 2]).abs() < 0.01
+            near = (x[i, :, 2] - float(centers[i, 2])).abs() < 0.01
             ax.scatter(
                 x[i, near & ~has_n[i], 0], x[i, near & ~has_n[i], 1], s=6, c="k", label="camera"
             )

@@ -39,36 +39,62 @@ from pathlib import Path
 
 import torch
 
+from torch_gpis._optional import pyplot, require
+from torch_gpis.experiments import _args
+
 QUANTILES = (0.05, 0.5, 0.95)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``torch-gpis estimate``."""
+    pos, pint = _args.positive, _args.positive_int
     parser.add_argument("--source", choices=["gp", "mesh"], default="gp")
     parser.add_argument("--mesh", default="bunny", help="pybullet_data mesh (--source mesh)")
-    parser.add_argument("--size", type=float, default=0.1, help="mesh size in metres")
-    parser.add_argument("--dim", type=int, choices=[2, 3], default=2, help="--source gp only")
-    parser.add_argument("--objects", type=int, default=None, help="default 300 (gp), 20 (mesh)")
+    parser.add_argument("--size", type=pos, default=0.1, help="mesh size in metres")
+    parser.add_argument("--dim", type=int, choices=[2, 3], default=None,
+                        help="--source gp: 2 (default) or 3; --source mesh is 3-D")  # fmt: skip
+    parser.add_argument("--objects", type=pint, default=None, help="default 300 (gp), 20 (mesh)")
     parser.add_argument(
-        "--max-observations", type=int, default=None, help="default 30 (gp), 200 (mesh)"
+        "--max-observations", type=pint, default=None, help="default 30 (gp), 200 (mesh)"
     )
-    parser.add_argument("--length-scale", type=float, default=None, help="GP prior l (gp)")
-    parser.add_argument("--stereo-points", type=int, default=30)
+    parser.add_argument("--length-scale", type=pos, default=None, help="GP prior l (gp)")
+    parser.add_argument("--stereo-points", type=pint, default=30)
     parser.add_argument(
-        "--features", type=int, default=256, help="random Fourier features of the GP objects"
+        "--features", type=pint, default=256, help="random Fourier features of the GP objects"
     )
-    parser.add_argument("--resolution", type=int, default=None, help="grid cells per axis")
-    parser.add_argument("--fit-steps", type=int, default=60, help="fit_shape Adam steps (mesh)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--resolution", type=_resolution, default=None,
+                        help="grid cells per axis (>= 4)")  # fmt: skip
+    parser.add_argument("--fit-steps", type=pint, default=60, help="fit_shape Adam steps (mesh)")
+    parser.add_argument("--seed", type=_args.nonnegative_int, default=0)
+    parser.add_argument("--threads", type=pint, default=None, help="torch CPU threads")
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     parser.add_argument("--out", type=Path, default=Path("results/estimate"))
+    _args.add_device(parser, "GP and grid")
+
+
+def _resolution(text: str) -> int:
+    return _args.integer(text, 4)
+
+
+def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Checks across options; fills in the source-dependent defaults."""
+    if args.source == "mesh":
+        if args.dim == 2:
+            parser.error("argument --dim: --source mesh is 3-D")
+        from torch_gpis._optional import require
+
+        data = Path(require("pybullet_data", extra="sim").getDataPath())
+        name = args.mesh if Path(args.mesh).suffix else f"{args.mesh}.obj"
+        if not (data / name).is_file():
+            parser.error(f"argument --mesh: no mesh {name!r} in pybullet_data")
+    _args.check_out(parser, "--out", args.out)
+    _defaults(args)
 
 
 def _defaults(args: argparse.Namespace) -> None:
     mesh = args.source == "mesh"
-    if mesh:
-        args.dim = 3
+    if args.dim is None or mesh:
+        args.dim = 3 if mesh else 2
     if args.objects is None:
         args.objects = 20 if mesh else 300
     if args.max_observations is None:
@@ -77,9 +103,6 @@ def _defaults(args: argparse.Namespace) -> None:
         args.length_scale = 0.3 if args.dim == 2 else 0.5
     if args.resolution is None:
         args.resolution = 80 if args.dim == 2 else 24
-    for name in ("objects", "max_observations", "resolution", "stereo_points"):
-        if getattr(args, name) < 1:
-            raise ValueError(f"`--{name.replace('_', '-')}` must be >= 1")
 
 
 def _quantiles(sim: torch.Tensor) -> dict[str, float]:
@@ -292,12 +315,7 @@ def _plot_counts(K: int) -> list[int]:
 
 
 def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot()
 
 
 def _slice(values: torch.Tensor, res: tuple[int, ...]) -> torch.Tensor:
@@ -375,16 +393,18 @@ def _figures(out: Path, rec: _Recorder, state: dict, args) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the experiment; returns the process exit code."""
-    from tqdm import tqdm
+    tqdm = require("tqdm", extra="eval").tqdm
 
     _defaults(args)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    opts = {"dtype": getattr(torch, args.dtype), "device": torch.device("cpu")}
-    gen = torch.Generator().manual_seed(args.seed)
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    opts = {"dtype": getattr(torch, args.dtype), "device": args.device}
+    gen = torch.Generator(device=args.device).manual_seed(args.seed)
+    settings = {
+        k: (str(v) if isinstance(v, (Path, torch.device)) else v) for k, v in vars(args).items()
+    }
     rec = _Recorder(out, settings)
 
     def progress(it):

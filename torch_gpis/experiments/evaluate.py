@@ -13,86 +13,95 @@ import argparse
 import json
 from pathlib import Path
 
+from torch_gpis._optional import require
 from torch_gpis.errors import InputDataError
+from torch_gpis.experiments import _args
 
-PAPER_OBJECTS = ("box", "cylinder", "ball")
 DEFAULT_EPISODE_FN = "torch_gpis.sim.batch:run_episode_records"
-MESH_SUFFIXES = (".urdf", ".obj", ".stl", ".ply")
 
 
-def resolve_objects(spec: str) -> list[str]:
-    """Comma-separated paper object names, URDF/mesh files or folders of them.
+def _objects(text: str) -> list[str]:
+    from torch_gpis.sim.objects import resolve_objects
 
-    A folder expands to its object files (sorted); ``pybullet_data/<sub>`` is looked up in the
-    installed ``pybullet_data`` package when it is not a local path.
-    """
-    out: list[str] = []
-    for item in (s.strip() for s in spec.split(",")):
-        if not item:
-            continue
-        if item in PAPER_OBJECTS:
-            out.append(item)
-            continue
-        p = Path(item)
-        if not p.exists() and item.startswith("pybullet_data"):
-            try:
-                import pybullet_data
-            except ImportError as exc:
-                raise InputDataError(f"{item!r} needs pybullet (the sim extra)") from exc
-            p = Path(pybullet_data.getDataPath()) / item.split("/", 1)[-1]
-        if p.is_dir():
-            files = sorted(str(f) for f in p.iterdir() if f.suffix.lower() in MESH_SUFFIXES)
-            if not files:
-                raise InputDataError(f"`--objects` folder {p} holds no {MESH_SUFFIXES} files")
-            out += files
-        elif p.is_file():
-            out.append(str(p))
-        else:
-            raise InputDataError(
-                f"`--objects` item {item!r} is neither one of {PAPER_OBJECTS} nor a file/folder"
-            )
-    if not out:
-        raise InputDataError("`--objects` names no object")
-    return out
+    try:
+        return resolve_objects(text)
+    except InputDataError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``torch-gpis evaluate``."""
+    from torch_gpis.sim.batch import SOURCE_ALIASES
+    from torch_gpis.sim.perception import SHAPE_SOURCES
+
     parser.add_argument(
-        "--objects",
-        default="box,cylinder,ball",
-        help="comma-separated: box, cylinder, ball, URDF/mesh files, folders",
-    )
-    parser.add_argument("--placements", type=int, default=10, help="placements per object")
+        "--objects", type=_objects, default="box,cylinder,ball",
+        help="comma-separated: box, cylinder, ball, paper, .urdf/.obj/.stl files (also relative "
+        "to pybullet_data), folders, ranges FOLDER:A-B such as random_urdfs:000-299",
+    )  # fmt: skip
+    parser.add_argument("--placements", type=_args.positive_int, default=10,
+                        help="placements per object")  # fmt: skip
     parser.add_argument(
-        "--shape-source",
-        nargs="+",
-        default=["parametric", "camera+touch"],
-        help="shape sources to compare",
-    )
-    parser.add_argument("--seeds", type=int, default=1, help="seeds per placement and source")
-    parser.add_argument("--batch", type=int, default=8, help="environments per worker call")
-    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+        "--shape-source", nargs="+", choices=[*SHAPE_SOURCES, *SOURCE_ALIASES],
+        default=["parametric", "camera+touch"], metavar="SOURCE",
+        help=f"shape sources to compare: {', '.join(SHAPE_SOURCES)} (aliases: "
+        f"{', '.join(f'{k}={v}' for k, v in SOURCE_ALIASES.items())})",
+    )  # fmt: skip
+    parser.add_argument("--seeds", type=_args.positive_int, default=1,
+                        help="seeds per placement and source")  # fmt: skip
+    parser.add_argument("--batch", type=_args.positive_int, default=8,
+                        help="environments per worker call")  # fmt: skip
+    parser.add_argument("--workers", type=_args.positive_int, default=1,
+                        help="parallel worker processes")  # fmt: skip
     parser.add_argument("--backend", choices=("local", "ray"), default="local")
     parser.add_argument("--ray-address", default=None, help="Ray cluster (default: local)")
     parser.add_argument("--out", type=Path, default=Path("results/evaluate"))
     parser.add_argument("--resume", action="store_true", help="finish an interrupted run")
-    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per batch")
-    parser.add_argument("--base-seed", type=int, default=0, help="seed of the placements")
+    parser.add_argument("--timeout", type=_args.positive, default=1800.0,
+                        help="seconds per batch")  # fmt: skip
+    parser.add_argument("--base-seed", type=_args.nonnegative_int, default=0,
+                        help="seed of the placements")  # fmt: skip
     parser.add_argument(
-        "--region",
-        type=float,
-        nargs=4,
-        metavar=("X0", "X1", "Y0", "Y1"),
-        default=None,
-        help="table region for placements (default: the scene's)",
-    )
+        "--region", type=_args.finite, nargs=4, metavar=("X0", "X1", "Y0", "Y1"), default=None,
+        help="table region for placements, inside the reachable region x in [0.45, 0.65], "
+        "|y| <= 0.15 (the default)",
+    )  # fmt: skip
     parser.add_argument(
         "--episode-fn",
         default=DEFAULT_EPISODE_FN,
         help="batch function 'module:function' (advanced)",
     )
     parser.add_argument("--no-progress", action="store_true")
+    _args.add_device(parser, "controller (the PyBullet episodes run on cpu only)")
+
+
+def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Checks across options, in the parent process before any worker starts."""
+    from torch_gpis.evaluation.runner import RESULTS_NAME, load_function
+    from torch_gpis.sim.scene import REACHABLE_X, REACHABLE_Y
+
+    if args.region is not None:
+        x0, x1, y0, y1 = args.region
+        if not (x0 < x1 and y0 < y1):
+            parser.error(f"argument --region: need X0 < X1 and Y0 < Y1, got {args.region}")
+        for name, v, lim in (("X0", x0, REACHABLE_X), ("X1", x1, REACHABLE_X),
+                             ("Y0", y0, REACHABLE_Y), ("Y1", y1, REACHABLE_Y)):  # fmt: skip
+            _args.check_in(parser, f"--region {name}", v, lim)
+    try:
+        load_function(args.episode_fn)
+    except InputDataError as exc:
+        parser.error(f"argument --episode-fn: {exc}")
+    if args.backend == "ray":
+        require("ray", extra="ray")
+    elif args.ray_address is not None:
+        parser.error("argument --ray-address: needs --backend ray")
+    if args.device.type != "cpu":
+        parser.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
+    _args.check_out(parser, "--out", args.out)
+    if (args.out / RESULTS_NAME).exists() and not args.resume:
+        parser.error(
+            f"argument --out: {args.out / RESULTS_NAME} exists; pass --resume or another --out"
+        )
 
 
 def _region(args) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -110,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     from torch_gpis.evaluation.summary import plot
 
     specs = make_specs(
-        resolve_objects(args.objects),
+        list(args.objects),
         args.placements,
         list(args.shape_source),
         args.seeds,

@@ -30,48 +30,84 @@ import warnings
 from dataclasses import asdict
 from pathlib import Path
 
-PAPER = ("box", "cylinder", "ball")
+from torch_gpis._optional import pyplot, require
+from torch_gpis.errors import InputDataError
+from torch_gpis.experiments import _args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``grasp`` options."""
+    from torch_gpis.sim.perception import SHAPE_SOURCES
+
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.description = __doc__
     parser.add_argument(
-        "--object", default="box", metavar="{box,cylinder,ball,paper,PATH}",
-        help="object to grasp (default box); 'paper' runs all three paper objects",
+        "--object", default="box", type=_objects, metavar="{box,cylinder,ball,paper,PATH,...}",
+        help="object(s) to grasp, side by side in one batch (default box): box, cylinder, ball, "
+        "paper (all three), .urdf/.obj/.stl files (also relative to pybullet_data), folders, "
+        "ranges FOLDER:A-B; comma-separated",
     )  # fmt: skip
     parser.add_argument(
-        "--position", type=float, nargs=2, metavar=("X", "Y"), default=(0.55, 0.0),
+        "--position", type=_args.finite, nargs=2, metavar=("X", "Y"), default=(0.55, 0.0),
         help="object centre on the table, metres (default 0.55 0: middle of the region "
         "x in [0.45, 0.65], |y| <= 0.15)",
     )  # fmt: skip
-    parser.add_argument("--yaw", type=float, default=0.0, help="rotation about z (radians)")
+    parser.add_argument("--yaw", type=_args.finite, default=0.0, help="rotation about z (radians)")
     parser.add_argument(
-        "--shape-source", choices=["parametric", "camera", "camera+touch"], default="parametric",
+        "--shape-source", choices=SHAPE_SOURCES, default="parametric",
         help="shape estimate driving the controller (default parametric)",
     )  # fmt: skip
     parser.add_argument(
-        "--size", type=float, nargs="+", default=None,
-        help="box: x y z; cylinder: radius height; ball: radius (metres)",
+        "--size", type=_args.positive, nargs="+", default=None,
+        help="box: x y z; cylinder: radius height; ball: radius (metres); mesh: scale",
     )  # fmt: skip
-    parser.add_argument("--mass", type=float, default=None, help="object mass (kg)")
-    parser.add_argument("--friction", type=float, default=0.8, help="object friction")
-    parser.add_argument("--table-height", type=float, default=0.0, help="table top (m)")
-    parser.add_argument("--pressure-threshold", type=float, default=3000.0,
+    parser.add_argument("--mass", type=_args.positive, default=None, help="object mass (kg)")
+    parser.add_argument("--friction", type=_args.nonnegative, default=0.8, help="object friction")
+    parser.add_argument("--table-height", type=_args.finite, default=0.0, help="table top (m)")
+    parser.add_argument("--pressure-threshold", type=_args.positive, default=3000.0,
                         help="per-finger pad pressure that ends the closing (Pa)")  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, help="camera noise seed")
+    parser.add_argument("--seed", type=_args.nonnegative_int, default=0, help="camera noise seed")
     parser.add_argument("--gui", action="store_true", help="show the (first) scene in a GUI")
     parser.add_argument("--out", type=Path, default=Path("out/grasp"),
                         help="output folder (default out/grasp)")  # fmt: skip
+    _args.add_device(parser, "controller (the PyBullet episodes run on cpu only)")
+
+
+def _objects(text: str) -> list[str]:
+    from torch_gpis.sim.objects import resolve_objects
+
+    try:
+        return resolve_objects(text)
+    except InputDataError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Checks across options (``parser.error`` on the first bad one)."""
+    from torch_gpis.sim.objects import PRIMITIVES
+    from torch_gpis.sim.scene import PAPER_OBJECTS, REACHABLE_X, REACHABLE_Y
+
+    if isinstance(args.object, str):  # the default, not yet resolved
+        args.object = _objects(args.object)
+    _args.check_in(parser, "--position X", args.position[0], REACHABLE_X)
+    _args.check_in(parser, "--position Y", args.position[1], REACHABLE_Y)
+    if args.size is not None:
+        if len(set(args.object)) > 1:
+            parser.error("argument --size: takes one object, --object names several")
+        kind = args.object[0]
+        want = len(PAPER_OBJECTS[kind]["size"]) if kind in PRIMITIVES else 1
+        if len(args.size) != want:
+            what = f"a {kind}" if kind in PRIMITIVES else "a mesh (its scale)"
+            parser.error(f"argument --size: {what} takes {want} number(s), got {len(args.size)}")
+    if args.device.type != "cpu":
+        parser.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
+    _args.check_out(parser, "--out", args.out)
 
 
 def _plot(out: Path, result, labels: list[str], threshold: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    plt = pyplot()
 
     tr = result.trajectory
     t = tr["time"]
@@ -104,14 +140,14 @@ def run(args: argparse.Namespace) -> int:
     from torch_gpis.sim.episode import EpisodeConfig, run_episodes
     from torch_gpis.sim.scene import ObjectSpec, SceneConfig
 
-    kinds = list(PAPER) if args.object == "paper" else [args.object]
+    kinds = list(args.object)
     size = tuple(args.size) if args.size else None
     specs = [
         ObjectSpec(
             k,
             position=tuple(args.position),
             yaw=args.yaw,
-            size=size if args.object != "paper" else None,
+            size=size,
             mass=args.mass,
             friction=args.friction,
         )  # fmt: skip
@@ -133,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
         "reason": next((o.reason for o in result.outcomes if o.reason), None),
         "final_pressure": result.outcomes[0].final_pressure,
         "parameters": {
-            "object": args.object,
+            "object": ",".join(args.object),
             "position": list(args.position),
             "yaw": args.yaw,
             "shape_source": args.shape_source,
@@ -153,8 +189,7 @@ def run(args: argparse.Namespace) -> int:
     if result.trajectory:
         np.savez_compressed(out / "trajectory.npz", **result.trajectory)
         _plot(out, result, kinds, args.pressure_threshold)
-    from PIL import Image
-
+    Image = require("PIL.Image", extra="viz")
     for i, (label, frame) in enumerate(result.frames):
         Image.fromarray(frame.rgb).save(out / f"frame_{i}_{label}.png")
     print(f"{'object':>10} {'success':>8} {'lift cm':>8} {'slip mm':>8} {'contact s':>9} "

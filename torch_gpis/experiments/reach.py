@@ -30,6 +30,9 @@ from pathlib import Path
 
 import torch
 
+from torch_gpis._optional import pyplot
+from torch_gpis.experiments import _args
+
 DEFAULT_SIZE = {"sphere": [0.04], "box": [0.06, 0.05, 0.10], "cylinder": [0.035, 0.12]}
 
 
@@ -37,27 +40,53 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``reach`` options."""
     parser.add_argument("--object", choices=sorted(DEFAULT_SIZE), required=True)
     parser.add_argument(
-        "--position", type=float, nargs=3, metavar=("X", "Y", "Z"), required=True,
-        help="object centre in the world frame (metres)",
+        "--position", type=_args.finite, nargs=3, metavar=("X", "Y", "Z"), required=True,
+        help="object centre in the world frame (metres); x in [0.40, 0.70], |y| <= 0.20, "
+        "above the table",
     )  # fmt: skip
     parser.add_argument(
-        "--size", type=float, nargs="+", default=None,
+        "--size", type=_args.positive, nargs="+", default=None,
         help="sphere: radius; box: side lengths x y z; cylinder: radius height (metres)",
     )  # fmt: skip
-    parser.add_argument("--yaw", type=float, default=0.0, help="rotation about z (radians)")
-    parser.add_argument("--batch", type=int, default=1, help="number of robots B")
-    parser.add_argument("--spread", type=float, default=0.05, help="x/y jitter for robots 1..B-1")
-    parser.add_argument("--steps", type=int, default=300, help="step limit")
-    parser.add_argument("--table-height", type=float, default=0.0)
+    parser.add_argument("--yaw", type=_args.finite, default=0.0, help="rotation about z (radians)")
+    parser.add_argument("--batch", type=_args.positive_int, default=1, help="number of robots B")
+    parser.add_argument("--spread", type=_args.nonnegative, default=0.05,
+                        help="x/y jitter for robots 1..B-1 (metres)")  # fmt: skip
+    parser.add_argument("--steps", type=_args.positive_int, default=300, help="step limit")
+    parser.add_argument("--table-height", type=_args.finite, default=0.0)
     parser.add_argument(
         "--potential", choices=["parametric", "gp"], default="parametric",
         help="drive the controller with the shape itself or a GP conditioned on its surface",
     )  # fmt: skip
-    parser.add_argument("--points", type=int, default=200, help="GP: surface observations")
-    parser.add_argument("--length-scale", type=float, default=0.05, help="GP length scale (m)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--points", type=_args.positive_int, default=200,
+                        help="GP: surface observations")  # fmt: skip
+    parser.add_argument("--length-scale", type=_args.positive, default=0.05,
+                        help="GP length scale (m)")  # fmt: skip
+    parser.add_argument("--seed", type=_args.nonnegative_int, default=0)
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     parser.add_argument("--out", type=Path, required=True)
+    _args.add_device(parser, "robot, shape and controller")
+
+
+#: Validated region of object centres (x range, y range), metres.
+REACH_X = (0.40, 0.70)
+REACH_Y = (-0.20, 0.20)
+
+
+def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Checks across options (``parser.error`` on the first bad one)."""
+    x, y, z = args.position
+    jitter = args.spread if args.batch > 1 else 0.0
+    _args.check_in(parser, "--position X", x, (REACH_X[0] + jitter, REACH_X[1] - jitter))
+    _args.check_in(parser, "--position Y", y, (REACH_Y[0] + jitter, REACH_Y[1] - jitter))
+    if not z > args.table_height:
+        parser.error(f"argument --position Z: {z:g} is not above the table ({args.table_height:g})")
+    if args.size is not None and len(args.size) != len(DEFAULT_SIZE[args.object]):
+        parser.error(
+            f"argument --size: a {args.object} takes {len(DEFAULT_SIZE[args.object])} "
+            f"number(s), got {len(args.size)}"
+        )
+    _args.check_out(parser, "--out", args.out)
 
 
 def make_shape(kind: str, centre: torch.Tensor, size: list[float], yaw: float):
@@ -70,11 +99,11 @@ def make_shape(kind: str, centre: torch.Tensor, size: list[float], yaw: float):
         raise ValueError(f"`--size` for a {kind} takes {expected} number(s), got {size}")
     if any(not (s > 0 and math.isfinite(s)) for s in size):
         raise ValueError(f"`--size` must be positive, got {size}")
-    yaw_t = torch.full((n,), yaw, dtype=centre.dtype)
+    yaw_t = torch.full((n,), yaw, dtype=centre.dtype, device=centre.device)
     if kind == "sphere":
         return Sphere(centre, size[0])
     if kind == "box":
-        half = 0.5 * torch.tensor(size, dtype=centre.dtype).expand(n, 3)
+        half = 0.5 * torch.tensor(size, dtype=centre.dtype, device=centre.device).expand(n, 3)
         return Box(centre, half, yaw=yaw_t)
     return Cylinder(centre, size[0], 0.5 * size[1], yaw=yaw_t)
 
@@ -93,7 +122,7 @@ def gp_potential(shape, n_points: int, length_scale: float, seed: int):
     from torch_gpis.gp.gpis import GPIS
     from torch_gpis.gp.kernels import SquaredExponential
 
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator(device=shape.center.device).manual_seed(seed)
     points, normals = shape.sample_surface(n_points, generator=gen)
     slope = 3.0
     gp = GPIS(SquaredExponential(length_scale=length_scale, variance=1.0), prior_mean=1.0)
@@ -105,11 +134,7 @@ def gp_potential(shape, n_points: int, length_scale: float, seed: int):
 
 
 def _plots(out: Path, traj, robot, shape, q, table_height: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, c in traj.costs.items():
         ax.semilogy(c.mean(-1).clamp_min(1e-12).cpu().numpy(), label=name)
@@ -125,7 +150,9 @@ def _plots(out: Path, traj, robot, shape, q, table_height: float) -> None:
     seg = robot.skeleton(q[:1])[0].cpu().numpy()
     for s in seg:
         ax.plot(s[:, 0], s[:, 1], s[:, 2], color="tab:blue", lw=2)
-    pts, _ = shape.sample_surface(600, generator=torch.Generator().manual_seed(1))
+    pts, _ = shape.sample_surface(
+        600, generator=torch.Generator(shape.center.device).manual_seed(1)
+    )
     p = pts.reshape(-1, *pts.shape[-2:])[0].cpu().numpy()
     ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=2, color="tab:orange", alpha=0.5)
     from torch_gpis.control.robot import TIPS
@@ -156,8 +183,6 @@ def run(args: argparse.Namespace) -> int:
     from torch_gpis.control.robot import Robot
     from torch_gpis.control.rollout import grasp_metrics, rollout
 
-    if args.batch < 1 or args.steps < 1:
-        raise ValueError("`--batch` and `--steps` must be positive")
     dtype = getattr(torch, args.dtype)
     size = args.size if args.size is not None else DEFAULT_SIZE[args.object]
     gen = torch.Generator().manual_seed(args.seed)
@@ -165,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
     jitter = (2 * torch.rand(args.batch, 2, generator=gen, dtype=torch.float64) - 1) * args.spread
     jitter[0] = 0.0
     centre[:, :2] += jitter
-    centre = centre.to(dtype)
+    centre = centre.to(device=args.device, dtype=dtype)  # the jitter is drawn on the cpu
     shape = make_shape(args.object, centre, size, args.yaw)
     approach = None
     if args.potential == "gp":

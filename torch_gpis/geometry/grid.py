@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 
 import torch
@@ -124,10 +125,7 @@ def evaluate_on_grid(potential, points: torch.Tensor, chunk: int = CHUNK) -> tor
 
 def inside(obj, points: torch.Tensor, chunk: int = CHUNK) -> torch.Tensor:
     """Bool `(..., G)`: ``f < 0`` for a potential/callable, ray-parity inside for a mesh."""
-    try:
-        import trimesh
-    except ImportError:  # pragma: no cover - trimesh is a core dependency
-        trimesh = None
+    trimesh = sys.modules.get("trimesh")  # a Trimesh exists only if trimesh was imported
     if trimesh is not None and isinstance(obj, trimesh.Trimesh):
         from torch_gpis.geometry.mesh import mesh_contains
 

@@ -23,11 +23,13 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-import trimesh
 
+from torch_gpis._optional import require
 from torch_gpis._validation import check_floating, check_min_dim
 from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.geometry.grid import CHUNK, _bounds, _infer, evaluate_on_grid, grid_points
+
+trimesh = require("trimesh", extra="mesh")
 
 __all__ = [
     "contours",
@@ -104,7 +106,7 @@ def marching_cubes(
     Raises:
         InputDataError: The potential does not cross zero on the grid for some object.
     """
-    from skimage.measure import marching_cubes as _mc
+    _mc = require("skimage.measure", extra="mesh").marching_cubes
 
     values, lo, step = _grid_values(potential, low, high, resolution, 3, dtype, device, chunk)
     batch, items = _per_object(values, lo, step, 3)
@@ -147,7 +149,7 @@ def contours(
         For an unbatched potential, a list of `(n_k, 2)` polylines (first point repeated last);
         else one such list per object (flat over the batch).
     """
-    from skimage.measure import find_contours
+    find_contours = require("skimage.measure", extra="mesh").find_contours
 
     values, lo, step = _grid_values(potential, low, high, resolution, 2, dtype, device, chunk)
     batch, items = _per_object(values, lo, step, 2)
@@ -462,12 +464,7 @@ def load_pybullet_mesh(name: str, size: float = 0.1, center: bool = True) -> tri
     Returns:
         The ``trimesh.Trimesh``.
     """
-    try:
-        import pybullet_data
-    except ImportError as exc:  # pragma: no cover - optional extra
-        raise ImportError(
-            "load_pybullet_mesh needs pybullet (pip install torch_gpis[sim])"
-        ) from exc
+    pybullet_data = require("pybullet_data", extra="sim")
     if not (isinstance(size, (int, float)) and math.isfinite(size) and size > 0):
         raise InputDataError(f"`size` must be a finite float > 0, got {size!r}")
     fname = name if os.path.splitext(name)[1] else f"{name}.obj"
