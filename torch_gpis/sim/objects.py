@@ -6,7 +6,8 @@ One comma-separated string names one or more objects; each item is
   ``paper`` for all three;
 * an object file (``.urdf``, ``.obj``, ``.stl``), as a path or relative to ``pybullet_data``
   (``duck_vhacd.urdf``);
-* a folder (local or inside ``pybullet_data``): its object files, sorted;
+* a folder (local or inside ``pybullet_data``): its URDFs, or if it has none its meshes, or
+  if it has neither the URDFs in its subfolders, sorted (``random_urdfs``: all 1000);
 * a numbered range ``FOLDER:A-B`` such as ``random_urdfs:000-299``: for each number ``NNN``
   (zero-padded to the width of ``A``) the file ``FOLDER/NNN/NNN.urdf`` or ``FOLDER/NNN.urdf``.
 
@@ -56,6 +57,22 @@ def _file(name: str) -> str | None:
     return None
 
 
+def _folder_files(root: Path) -> list[str]:
+    """A folder's objects, relative to it and sorted.
+
+    Its URDFs (which name their own meshes), else its meshes, else the URDFs one level down
+    (``NNN/NNN.urdf``).
+    """
+    top = sorted(p for p in root.iterdir() if p.is_file())
+    urdf = [p.name for p in top if p.suffix.lower() == ".urdf"]
+    if urdf:
+        return urdf
+    meshes = [p.name for p in top if p.suffix.lower() in OBJECT_SUFFIXES]
+    if meshes:
+        return meshes
+    return sorted(str(p.relative_to(root)) for p in root.glob("*/*.urdf"))
+
+
 def _range(folder: str, a: str, b: str) -> list[str]:
     found = _folder(folder)
     if found is None:
@@ -92,7 +109,7 @@ def resolve_object(item: str) -> list[str]:
     found = _folder(item)
     if found is not None:
         root, prefix = found
-        files = sorted(p.name for p in root.iterdir() if p.suffix.lower() in OBJECT_SUFFIXES)
+        files = _folder_files(root)
         if not files:
             raise InputDataError(f"folder {item!r} holds no {'/'.join(OBJECT_SUFFIXES)} file")
         return [_join(prefix, f) for f in files]
