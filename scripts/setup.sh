@@ -10,14 +10,15 @@
 #               pip never pulls a different build. Examples:
 #                 TORCH_SPEC="torch==2.5.1"                  another release
 #                 TORCH_SPEC="torch --index-url <wheel index>" a CUDA/ROCm/CPU wheel index
-#   EXTRAS      optional dependencies to install (default: sim,test,ray)
+#   EXTRAS      optional dependencies to install (default: all: sim,viz,mesh,eval,ray,docs,
+#               test, what the tests, the docs build and the demo need)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 VENV="${VENV:-$root/.venv}"
 PYTHON="${PYTHON:-python3}"
 TORCH_SPEC="${TORCH_SPEC:-torch==2.13.0}"
-EXTRAS="${EXTRAS:-sim,test,ray}"
+EXTRAS="${EXTRAS:-all}"
 
 if [ ! -x "$VENV/bin/python" ]; then
   echo "[setup] creating $VENV"

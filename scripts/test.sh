@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Set up (scripts/setup.sh) and run the test suite and the linter. Extra arguments go to pytest.
+# Set up (scripts/setup.sh), then lint, run the test suite, build the docs strictly
+# (scripts/docs.sh) and smoke-test the wheel in a fresh environment (scripts/smoke_wheel.sh).
+# Extra arguments go to pytest. SKIP_SMOKE=1 skips the wheel smoke test.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -8,3 +10,9 @@ py="${VENV:-$root/.venv}/bin/python"
 "$py" -m ruff check torch_gpis tests scripts
 "$py" -m ruff format --check torch_gpis tests scripts
 "$py" -m pytest -q "$@"
+site="$(mktemp -d)"
+SITE="$site" bash scripts/docs.sh
+rm -rf "$site"
+if [ "${SKIP_SMOKE:-0}" != 1 ]; then
+  bash scripts/smoke_wheel.sh
+fi

@@ -2,6 +2,7 @@
 
 import ast
 import importlib.metadata
+import re
 import subprocess
 import sys
 import textwrap
@@ -145,3 +146,22 @@ def test_missing_module_names_its_extra(module, extra, monkeypatch):
     if module == "matplotlib":
         with pytest.raises(ImportError, match=r"torch_gpis\[viz\]"):
             pyplot()
+
+
+def test_docs_cover_every_module():
+    # the API reference lists every public module, and the pages the docstrings cite exist
+    pages = "\n".join(p.read_text() for p in (ROOT / "docs" / "api").glob("*.md"))
+    listed = {line[4:].strip() for line in pages.splitlines() if line.startswith("::: ")}
+    for path in (ROOT / "torch_gpis").rglob("*.py"):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        if any(p.startswith("_") for p in parts[1:]) and parts[-1] != "_optional":
+            continue
+        assert ".".join(parts) in listed, f"{'.'.join(parts)} is missing from docs/api/"
+    nav = (ROOT / "mkdocs.yml").read_text()
+    for md in (ROOT / "docs").rglob("*.md"):
+        assert str(md.relative_to(ROOT / "docs")) in nav, f"{md} is not in the mkdocs nav"
+    for path in (ROOT / "torch_gpis").rglob("*.py"):
+        for cited in set(re.findall(r"docs/[\w/]+\.md", path.read_text())):
+            assert (ROOT / cited).is_file(), f"{path} cites {cited}, which does not exist"

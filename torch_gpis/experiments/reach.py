@@ -5,12 +5,8 @@ at ``--table-height`` (default 0, the height of the arm base). The controller st
 robot's home posture (palm down about 0.3 m above the table at x = 0.55 m).
 
 Reachable region: object centres with x in [0.40, 0.70] m and |y| <= 0.20 m, standing on the
-table (centre height = half the object's height), objects about 5 to 12 cm across. Validated
-with the default sizes on the grid x in {0.38, 0.40, 0.50, 0.60, 0.70, 0.72} m by y in
-{-0.2, 0, 0.2} m: every parametric sphere, box and cylinder was grasped from home. With
-``--potential gp`` all spheres and cylinders were, but on boxes the posterior's rounded edges
-leave some fingertips up to ~6 mm off the true surface (see :func:`gp_potential`). Outside this
-region the controller is not validated.
+table (centre height = half the object's height), objects about 5 to 12 cm across; the command
+refuses positions outside it (how it was validated: docs/experiments.md).
 
 With ``--batch B`` robot 0 gets the object at ``--position`` and robots 1..B-1 at positions
 jittered uniformly by up to ``--spread`` metres in x and y (seeded), all in one batched run.
