@@ -168,3 +168,14 @@ def test_resolve_objects_files_and_folders(tmp_path):
     for bad in (str(tmp_path / "empty"), f"{tmp_path / 'r'}:07-09", str(tmp_path / "notes.txt")):
         with pytest.raises(InputDataError):
             resolve_objects(bad)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_commands_create_their_tensors_on_the_device(tmp_path):
+    dev = ["--device", "cuda"]
+    assert main([*REACH, "--steps", "5", "--out", str(tmp_path / "r"), *dev]) == 0
+    est = ["estimate", "--objects", "4", "--max-observations", "3", "--resolution", "8"]
+    assert main([*est, "--out", str(tmp_path / "e"), *dev]) == 0
+    demo = ["demo", "--skip-grasp", "--touches", "8", "--resolution", "8"]
+    assert main([*demo, "--out", str(tmp_path / "d"), *dev]) == 0

@@ -106,7 +106,9 @@ def _defaults(args: argparse.Namespace) -> None:
 
 
 def _quantiles(sim: torch.Tensor) -> dict[str, float]:
-    q = torch.quantile(sim.double(), torch.tensor(QUANTILES, dtype=torch.float64))
+    q = torch.quantile(
+        sim.double(), torch.tensor(QUANTILES, dtype=torch.float64, device=sim.device)
+    )
     return {"q05": float(q[0]), "median": float(q[1]), "q95": float(q[2])}
 
 

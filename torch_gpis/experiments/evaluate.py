@@ -13,6 +13,8 @@ import argparse
 import json
 from pathlib import Path
 
+import torch
+
 from torch_gpis._optional import require
 from torch_gpis.errors import InputDataError
 from torch_gpis.experiments import _args
@@ -63,8 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seed of the placements")  # fmt: skip
     parser.add_argument(
         "--region", type=_args.finite, nargs=4, metavar=("X0", "X1", "Y0", "Y1"), default=None,
-        help="table region for placements, inside the reachable region x in [0.45, 0.65], "
-        "|y| <= 0.15 (the default)",
+        help="table region for placements (default and limit with the simulator's episodes: the "
+        "reachable region x in [0.45, 0.65], |y| <= 0.15)",
     )  # fmt: skip
     parser.add_argument(
         "--episode-fn",
@@ -84,9 +86,10 @@ def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         x0, x1, y0, y1 = args.region
         if not (x0 < x1 and y0 < y1):
             parser.error(f"argument --region: need X0 < X1 and Y0 < Y1, got {args.region}")
-        for name, v, lim in (("X0", x0, REACHABLE_X), ("X1", x1, REACHABLE_X),
-                             ("Y0", y0, REACHABLE_Y), ("Y1", y1, REACHABLE_Y)):  # fmt: skip
-            _args.check_in(parser, f"--region {name}", v, lim)
+        if args.episode_fn == DEFAULT_EPISODE_FN:  # the simulator's documented region
+            for name, v, lim in (("X0", x0, REACHABLE_X), ("X1", x1, REACHABLE_X),
+                                 ("Y0", y0, REACHABLE_Y), ("Y1", y1, REACHABLE_Y)):  # fmt: skip
+                _args.check_in(parser, f"--region {name}", v, lim)
     try:
         load_function(args.episode_fn)
     except InputDataError as exc:
@@ -142,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     )
     summary = summarize(records)
     summary["parameters"] = {
-        k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+        k: (str(v) if isinstance(v, (Path, torch.device)) else v) for k, v in vars(args).items()
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot(records, summary, out)
