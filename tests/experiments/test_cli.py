@@ -179,3 +179,25 @@ def test_commands_create_their_tensors_on_the_device(tmp_path):
     assert main([*est, "--out", str(tmp_path / "e"), *dev]) == 0
     demo = ["demo", "--skip-grasp", "--touches", "8", "--resolution", "8"]
     assert main([*demo, "--out", str(tmp_path / "d"), *dev]) == 0
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_help_of_every_command(name, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([name, "--help"])
+    assert exc.value.code == 0
+    assert "--device" in capsys.readouterr().out
+
+
+def test_late_input_error_is_a_usage_error(monkeypatch, tmp_path, capsys):
+    # an input only the work itself can find wrong still ends in one error line, not a traceback
+    import torch_gpis.experiments.reach as reach
+
+    def run(args):
+        raise InputDataError("`points` hold NaN")
+
+    monkeypatch.setattr(reach, "run", run)
+    with pytest.raises(SystemExit) as exc:
+        main([*REACH, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1] == "torch-gpis reach: error: `points` hold NaN"
