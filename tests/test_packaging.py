@@ -121,9 +121,9 @@ BLOCKED = textwrap.dedent(
 )
 
 
-# pytorch-kinematics itself imports matplotlib (and so Pillow): those two cannot be missing
-# where the core works, so only the other extras are blocked
-NEEDED_BY_CORE = {"matplotlib", "PIL"}
+# pytorch-kinematics itself imports matplotlib (and so Pillow) and scipy: those cannot be
+# missing where the core works, so only the other extras are blocked
+NEEDED_BY_CORE = {"matplotlib", "PIL", "scipy"}
 
 
 def test_core_imports_without_extras():

@@ -19,6 +19,7 @@ EXTRAS: dict[str, str] = {
     "PIL": "viz",
     "skimage": "mesh",
     "trimesh": "mesh",
+    "scipy": "mesh",
     "pebble": "eval",
     "tqdm": "eval",
     "ray": "ray",

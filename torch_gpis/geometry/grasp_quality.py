@@ -19,8 +19,8 @@ normal force can still resist. ``epsilon = 0`` when the grasp is not in force cl
 the wrenches are degenerate, e.g. fewer contacts than the space needs). Planar grasps (``d = 2``)
 use wrenches ``(f_x, f_y, tau_z)`` and two cone edges.
 
-The hull is computed by qhull (:class:`scipy.spatial.ConvexHull`), one grasp at a time; the API
-is batched over grasps with a mask for padded contacts.
+The hull is computed by qhull (:class:`scipy.spatial.ConvexHull`, the ``mesh`` extra), one grasp at
+a time; the API is batched over grasps with a mask for padded contacts.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import math
 import numpy as np
 import torch
 
+from torch_gpis._optional import require
 from torch_gpis._validation import check_floating, check_min_dim
 from torch_gpis.errors import InputDataError, ShapeError
 
@@ -128,7 +129,8 @@ def primitive_wrenches(
 
 def _epsilon_one(w: np.ndarray) -> float:
     """Ferrari-Canny epsilon of one wrench set `(P, w)`: 0 unless the origin is inside."""
-    from scipy.spatial import ConvexHull, QhullError
+    spatial = require("scipy.spatial", extra="mesh")
+    ConvexHull, QhullError = spatial.ConvexHull, spatial.QhullError  # noqa: N806
 
     if w.shape[0] <= w.shape[1]:
         return 0.0  # too few wrenches to span the space
