@@ -1,0 +1,682 @@
+"""Local GP experts: a GPIS over many observations as a smooth blend of small dense posteriors.
+
+The dense posterior factorises a ``(d + 1) N`` square Gram matrix, which ends at a few thousand
+observations with normals. :class:`LocalGPIS` partitions space into a regular grid of cells
+(:mod:`torch_gpis.gp.partition`); each cell conditions a dense :class:`~torch_gpis.gp.gpis.GPIS`
+on the observations within ``overlap`` of the region it serves, and predictions blend the cells
+with a C2 partition of unity. Cost is linear in the observations (for a fixed density) and in
+the queries.
+
+- All cells of all objects are conditioned as batched, padded, masked dense posteriors. Cells
+  are sorted by size and grouped so that each group pads to its own largest cell and its Gram
+  matrices stay within :data:`BUCKET_ELEMENTS`.
+- A query is evaluated only in the ``<= 2^d`` cells whose support holds it (a gather), and the
+  blend ``f = m + sum_j w_j (f_j - m)`` (``m`` the prior mean, ``sum_j w_j = 1``) gets its
+  gradient and Hessian by the product rule, so they are the exact derivatives of the blended
+  mean and are continuous across cell faces.
+- Cells whose data region holds no observation are not built: there the mean is the prior
+  mean, i.e. beyond about ``overlap`` from all data. The accuracy against the dense posterior is
+  set by ``overlap`` (the data each expert sees beyond the points it serves): about
+  2.5 length scales keeps the value within ~1e-3 and the gradient within ~1e-2 near a densely
+  observed surface (``scripts/bench_local.py`` measures it).
+- The variance is the blend of the experts' variances (prior variance where no cell is built).
+- :meth:`LocalPosterior.update` re-conditions only the cells whose data regions the new
+  observations fall in; the other cells' posteriors are shared, not recomputed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from torch_gpis._validation import (
+    as_tensor,
+    broadcast_shapes,
+    check_floating,
+    check_mask,
+    check_min_dim,
+    check_same_device_dtype,
+)
+from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.gp.gpis import GPIS
+from torch_gpis.gp.kernels import StationaryKernel
+from torch_gpis.gp.partition import data_cells, query_cells
+from torch_gpis.potential import Potential
+
+# Largest number of Gram-matrix entries conditioned at once (a group of cells): bounds the peak
+# memory of conditioning (Gram matrix and factor) to a few times this many floats.
+BUCKET_ELEMENTS = 2**25
+# A group of cells pads to its first (largest) cell; a cell smaller than this fraction of it
+# starts a new group (the padded Cholesky then wastes at most ~1 / PAD_RATIO^3 of its work).
+PAD_RATIO = 0.8
+# Pairwise (query, observation) entries evaluated per chunk of a group's queries.
+QUERY_ELEMENTS = 2**24
+
+
+def _hyper_max(v) -> float:
+    return float(v.detach().max()) if torch.is_tensor(v) else float(v)
+
+
+class _Data:
+    """All observations of all objects, flattened to `(B, N, ...)` with a per-object prior."""
+
+    def __init__(self, x, n, pn, nn, m, nm, y, scale):
+        self.x, self.n, self.pn, self.nn = x, n, pn, nn
+        self.m, self.nm, self.y, self.scale = m, nm, y, scale
+
+    def cat(self, other: _Data) -> _Data:
+        if (self.n is None) != (other.n is None):
+            raise ShapeError(
+                "`normals` must be given in every update or in none (the local posterior was "
+                f"conditioned {'with' if self.n is not None else 'without'} normals)"
+            )
+
+        def c(a, b, dim=1):
+            if a is None:
+                return None
+            if a.dim() != b.dim():  # per-point variances vs full covariances: make both full
+                eye = torch.eye(self.x.shape[-1], dtype=a.dtype, device=a.device)
+                a = a[..., None, None] * eye if a.dim() < b.dim() else a
+                b = b[..., None, None] * eye if b.dim() < a.dim() else b
+            return torch.cat([a, b], dim)
+
+        return _Data(
+            c(self.x, other.x),
+            c(self.n, other.n),
+            c(self.pn, other.pn),
+            c(self.nn, other.nn),
+            c(self.m, other.m),
+            c(self.nm, other.nm),
+            c(self.y, other.y),
+            self.scale,
+        )
+
+
+class LocalGPIS:
+    """GPIS over many observations by blending local dense experts on a grid of cells.
+
+    Args:
+        kernel: A :class:`~torch_gpis.gp.kernels.StationaryKernel` (hyperparameters may be
+            batched over objects).
+        prior_mean: The bias far from any object, a float or `batch_shape` tensor, or an
+            unbatched :class:`~torch_gpis.potential.Potential`.
+        cell_size: Side of the grid's cells; default two length scales.
+        overlap: Data margin of each cell: an expert conditions on every observation within
+            this distance of the region it serves; default 2.5 length scales.
+        blend: Half-width of the ramps between neighbouring cells, ``<= cell_size / 2``;
+            default a quarter of ``cell_size``.
+    """
+
+    def __init__(
+        self,
+        kernel: StationaryKernel,
+        prior_mean: float | torch.Tensor | Potential = 1.0,
+        cell_size: float | None = None,
+        overlap: float | None = None,
+        blend: float | None = None,
+    ):
+        self.gp = GPIS(kernel, prior_mean)  # validates kernel and prior mean
+        if isinstance(prior_mean, Potential) and math.prod(
+            getattr(prior_mean, "batch_shape", ())
+        ) not in (0, 1):
+            raise ShapeError(
+                "`prior_mean`: LocalGPIS takes an unbatched Potential as prior mean (it is "
+                "evaluated at every cell's observations); fit one per object instead"
+            )
+        ls = _hyper_max(kernel.length_scale)
+        self.cell_size = 2.0 * ls if cell_size is None else float(cell_size)
+        self.overlap = 2.5 * ls if overlap is None else float(overlap)
+        self.blend = 0.25 * self.cell_size if blend is None else float(blend)
+        for name, v in (("cell_size", self.cell_size), ("blend", self.blend)):
+            if not math.isfinite(v) or v <= 0:
+                raise InputDataError(f"`{name}` must be finite and > 0, got {v}")
+        if not math.isfinite(self.overlap) or self.overlap < 0:
+            raise InputDataError(f"`overlap` must be finite and >= 0, got {self.overlap}")
+        if self.blend > 0.5 * self.cell_size:
+            raise InputDataError(
+                f"`blend` must be <= cell_size / 2 = {0.5 * self.cell_size:g}, got {self.blend:g}"
+            )
+
+    @property
+    def kernel(self) -> StationaryKernel:
+        """The kernel shared by all experts."""
+        return self.gp.kernel
+
+    @property
+    def prior_mean(self):
+        """The prior mean."""
+        return self.gp.prior_mean
+
+    def __repr__(self) -> str:
+        return (
+            f"LocalGPIS({self.kernel!r}, prior_mean={self.prior_mean}, "
+            f"cell_size={self.cell_size:g}, overlap={self.overlap:g}, blend={self.blend:g})"
+        )
+
+    # ----------------------------------------------------------------------------------------
+    def _batch_shape(self, lead: torch.Size, normal_scale) -> torch.Size:
+        shapes = [lead, self.kernel.batch_shape]
+        if torch.is_tensor(self.prior_mean):
+            shapes.append(self.prior_mean.shape)
+        if torch.is_tensor(normal_scale):
+            shapes.append(normal_scale.shape)
+        return broadcast_shapes(*shapes)
+
+    def _prepare(
+        self,
+        points,
+        normals,
+        point_noise,
+        normal_noise,
+        mask,
+        normal_mask,
+        values,
+        normal_scale,
+        batch: torch.Size | None = None,
+    ) -> tuple[torch.Size, _Data]:
+        """Check cheaply, broadcast everything to ``batch + (N, ...)`` and flatten the batch.
+
+        The detailed checks (unit normals, PSD noise) happen when the cells condition.
+        """
+        check_floating("points", points)
+        check_min_dim("points", points, 2, "(..., N, d)")
+        N, d = points.shape[-2:]
+        if N == 0:
+            raise ShapeError("`points` is empty: give at least one observation (N >= 1)")
+        if d == 0:
+            raise ShapeError(f"`points` must have d >= 1, got shape {tuple(points.shape)}")
+        if batch is None:
+            batch = self._batch_shape(points.shape[:-2], normal_scale)
+        elif broadcast_shapes(points.shape[:-2], batch) != batch:
+            raise ShapeError(
+                f"`points` of shape {tuple(points.shape)} does not fit the posterior's batch "
+                f"shape {tuple(batch)}"
+            )
+        lead = batch + (N,)
+        B = math.prod(batch)
+
+        def flat(t, tail=()):
+            return torch.broadcast_to(t, lead + tail).reshape((B, N) + tail)
+
+        m = check_mask("mask", mask, points.shape[:-1], points)
+        if not bool(torch.isfinite(points).logical_or(~m.unsqueeze(-1)).all()):
+            raise InputDataError("`points` holds NaN or inf at unmasked entries")
+        x = flat(points, (d,))
+        m = flat(m)
+        if normals is not None:
+            check_floating("normals", normals)
+            check_same_device_dtype("normals", normals, "points", points)
+            if normals.shape != points.shape:
+                raise ShapeError(
+                    f"`normals` must have the shape of `points` {tuple(points.shape)}, "
+                    f"got {tuple(normals.shape)}"
+                )
+            n = flat(normals, (d,))
+            nm = flat(check_mask("normal_mask", normal_mask, points.shape[:-1], points))
+        elif normal_mask is not None:
+            raise ShapeError("`normal_mask` given without `normals`")
+        else:
+            n = nm = None
+        pn = as_tensor("point_noise", point_noise, points)
+        try:
+            pn = flat(pn)
+        except RuntimeError as exc:
+            raise ShapeError(
+                f"`point_noise` of shape {tuple(pn.shape)} does not broadcast to {tuple(lead)}"
+            ) from exc
+        nn = as_tensor("normal_noise", normal_noise, points)
+        try:
+            if nn.dim() >= 3 and nn.shape[-2:] == (d, d) and nn.shape[-3] in (1, N):
+                nn = flat(nn, (d, d))
+            else:
+                nn = flat(nn)
+        except RuntimeError as exc:
+            raise ShapeError(
+                f"`normal_noise` of shape {tuple(nn.shape)} does not broadcast to {tuple(lead)}"
+            ) from exc
+        if values is None:
+            y = x.new_zeros(B, N)
+        else:
+            check_floating("values", values)
+            check_same_device_dtype("values", values, "points", points)
+            try:
+                y = flat(values)
+            except RuntimeError as exc:
+                raise ShapeError(
+                    f"`values` of shape {tuple(values.shape)} does not fit {tuple(lead)}"
+                ) from exc
+        scale = as_tensor("normal_scale", normal_scale, points)
+        try:
+            scale = torch.broadcast_to(scale, batch).reshape(B)
+        except RuntimeError as exc:
+            raise ShapeError(
+                f"`normal_scale` of shape {tuple(scale.shape)} does not fit the batch "
+                f"shape {tuple(batch)}"
+            ) from exc
+        return batch, _Data(x, n, pn, nn, m, nm, y, scale)
+
+    def condition(
+        self,
+        points: torch.Tensor,
+        normals: torch.Tensor | None = None,
+        point_noise: float | torch.Tensor = 1e-4,
+        normal_noise: float | torch.Tensor = 1e-3,
+        mask: torch.Tensor | None = None,
+        normal_mask: torch.Tensor | None = None,
+        values: torch.Tensor | None = None,
+        normal_scale: float | torch.Tensor = 1.0,
+    ) -> LocalPosterior:
+        """Condition the local experts; same arguments as :meth:`GPIS.condition`.
+
+        Args:
+            points: Observation sites `(..., N, d)`, N >= 1.
+            normals: Unit outward normals `(..., N, d)` or None.
+            point_noise: Value-noise variance: a float or `(..., N)`.
+            normal_noise: Gradient-noise covariance: a float, `(..., N)` or `(..., N, d, d)`.
+            mask: `(..., N)` bool, True where the observation is real.
+            normal_mask: `(..., N)` bool, True where the point's normal is observed.
+            values: Observed values `(..., N)`; default 0 (surface points).
+            normal_scale: Gradient magnitude a unit normal implies, float or `batch_shape`.
+
+        Returns:
+            The :class:`LocalPosterior`.
+        """
+        batch, data = self._prepare(
+            points, normals, point_noise, normal_noise, mask, normal_mask, values, normal_scale
+        )
+        return LocalPosterior._build(self, batch, data, None, None)
+
+    # ----------------------------------------------------------------------------------------
+    def _assign(self, data: _Data, start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+        """(observation, cell) pairs of the unmasked observations from index ``start`` on.
+
+        Returns:
+            Flat observation indices into `(B * N)` `(R,)` and cell rows ``[object, j_1..j_d]``
+            `(R, 1 + d)`.
+        """
+        B, N, d = data.x.shape
+        m = data.m[:, start:]
+        b_idx, i_idx = m.nonzero(as_tuple=True)
+        i_idx = i_idx + start
+        pts = data.x[b_idx, i_idx]
+        k, cells = data_cells(pts, self.cell_size, self.blend, self.overlap)
+        flat = b_idx[k] * N + i_idx[k]
+        return flat, torch.cat([b_idx[k].unsqueeze(-1), cells], -1)
+
+    def _cell_gp(self, data: _Data, batch: torch.Size, obj: torch.Tensor) -> GPIS:
+        """A GPIS whose batch is the given cells' objects (hyperparameters gathered per cell)."""
+        kernel = self.kernel
+        B = data.x.shape[0]
+
+        def per_cell(v):
+            if not torch.is_tensor(v) or v.dim() == 0:
+                return v
+            return torch.broadcast_to(v.to(data.x.device), batch).reshape(B)[obj]
+
+        if self.kernel.batch_shape != torch.Size():
+            kernel = type(kernel)(
+                length_scale=per_cell(kernel.length_scale), variance=per_cell(kernel.variance)
+            )
+        return GPIS(kernel, per_cell(self.prior_mean))
+
+    def _condition_cells(self, data: _Data, batch: torch.Size, obj, idx, valid):
+        """Condition cells given their observations' flat indices `(C, n)` (``valid`` mask)."""
+        B, N, d = data.x.shape
+        flat = idx.clamp_min(0)
+
+        def g(t):
+            if t is None:
+                return None
+            return t.reshape((B * N,) + t.shape[2:])[flat]
+
+        nn = g(data.nn)
+        kwargs = dict(
+            normals=g(data.n),
+            point_noise=g(data.pn),
+            normal_noise=nn,
+            mask=valid,
+            normal_mask=None if data.n is None else g(data.nm) & valid,
+            values=g(data.y),
+            normal_scale=data.scale[obj],
+        )
+        return self._cell_gp(data, batch, obj).condition(g(data.x), **kwargs)
+
+
+class LocalPosterior(Potential):
+    """The blended posterior of :class:`LocalGPIS`; a :class:`Potential`.
+
+    Batch shape is the broadcast of the observations', the kernel's and the prior mean's
+    leading dimensions, as for :class:`~torch_gpis.gp.gpis.Posterior`.
+    """
+
+    def __init__(self, model, batch, data, keys, cell_rows, cell_group, cell_slot, groups):
+        self.model = model
+        self._batch = batch
+        self.data = data
+        self.keys = keys  # (C,) sorted int64 keys of the built cells
+        self.cell_rows = cell_rows  # (C, 1 + d): object and grid coordinates
+        self.cell_group = cell_group  # (C,) which group posterior holds the cell
+        self.cell_slot = cell_slot  # (C,) its batch index in that group
+        self.groups = groups  # list of (Posterior, cell ids (C_g,), padded size)
+
+    # ----------------------------------------------------------------------------------------
+    # construction
+    @staticmethod
+    def _encode(rows: torch.Tensor, base: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
+        """Integer keys of cell rows ``[object, j...]`` `(R, 1 + d)`; -1 if out of range."""
+        rel = rows - base
+        ok = ((rel >= 0) & (rel < span)).all(-1)
+        strides = torch.cumprod(torch.cat([span[1:].flip(0), span.new_ones(1)]), 0).flip(0)
+        return torch.where(ok, (rel * strides).sum(-1), -1)
+
+    @classmethod
+    def _build(cls, model: LocalGPIS, batch, data: _Data, old: LocalPosterior | None, start):
+        """Assign observations to cells and condition the cells that need it.
+
+        With ``old`` given, only cells that receive an observation from index ``start`` on are
+        (re)conditioned; all other cells keep ``old``'s posteriors.
+        """
+        B, N, d = data.x.shape
+        flat, rows = model._assign(data)
+        if old is not None:
+            _, new_rows = model._assign(data, start)
+        dev = data.x.device
+        if rows.shape[0] == 0:  # every observation masked: the prior everywhere
+            base = torch.zeros(1 + d, dtype=torch.long, device=dev)
+            span = torch.ones(1 + d, dtype=torch.long, device=dev)
+        else:
+            base = rows.amin(0)
+            span = rows.amax(0) - base + 1
+        if math.prod(span.tolist()) >= 2**62:
+            raise InputDataError(
+                "the observations span too many cells for 64-bit cell keys; pass a larger "
+                "`cell_size` or fewer, nearer observations"
+            )
+        key = cls._encode(rows, base, span)
+        keys, inv, counts = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
+        C = keys.shape[0]
+        cell_rows = torch.zeros(C, 1 + d, dtype=torch.long, device=dev)
+        cell_rows[inv] = rows
+        if old is not None:
+            touched = torch.isin(keys, cls._encode(new_rows, base, span))
+            old_keys = cls._encode(old.cell_rows, base, span)
+            pos = torch.searchsorted(old_keys, keys).clamp_max(max(old_keys.shape[0] - 1, 0))
+            found = (old_keys[pos] == keys) if old_keys.numel() else torch.zeros_like(touched)
+            cell_group = torch.where(found, old.cell_group[pos], -1)
+            cell_slot = torch.where(found, old.cell_slot[pos], -1)
+            groups = list(old.groups)
+            todo = touched.nonzero().squeeze(-1)
+        else:
+            cell_group = torch.full((C,), -1, dtype=torch.long, device=dev)
+            cell_slot = torch.full((C,), -1, dtype=torch.long, device=dev)
+            groups = []
+            todo = torch.arange(C, device=dev)
+        if todo.numel():
+            # observations of each cell to build, sorted by cell: (cells, n) padded index
+            order = torch.argsort(inv, stable=True)
+            starts = torch.cumsum(counts, 0) - counts
+            n_todo = counts[todo]
+            srt = torch.argsort(n_todo, descending=True, stable=True)
+            todo, n_todo = todo[srt], n_todo[srt]
+            sizes = n_todo.tolist()
+            rows_per_obs = 1 + (d if data.n is not None else 0)
+            i = 0
+            while i < len(sizes):
+                nmax = sizes[i]
+                j = i + 1
+                cap = max(1, BUCKET_ELEMENTS // (rows_per_obs * nmax) ** 2)
+                while j < len(sizes) and j - i < cap and sizes[j] >= PAD_RATIO * nmax:
+                    j += 1
+                cells = todo[i:j]
+                ar = torch.arange(nmax, device=dev)
+                valid = ar < counts[cells].unsqueeze(-1)
+                pos = (starts[cells].unsqueeze(-1) + ar).clamp_max(order.shape[0] - 1)
+                idx = torch.where(valid, flat[order[pos]], -1)
+                obj = cell_rows[cells, 0]
+                post = model._condition_cells(data, batch, obj, idx, valid)
+                cell_group[cells] = len(groups)
+                cell_slot[cells] = torch.arange(cells.shape[0], device=dev)
+                groups.append((post, cells, nmax))
+                i = j
+        out = cls(model, batch, data, keys, cell_rows, cell_group, cell_slot, groups)
+        out._base, out._span, out.cell_counts = base, span, counts
+        return out
+
+    # ----------------------------------------------------------------------------------------
+    # the Potential protocol
+    @property
+    def dim(self) -> int:
+        """The input dimension ``d``."""
+        return self.data.x.shape[-1]
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """Leading (batch) dimensions of the posterior."""
+        return self._batch
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Floating dtype of the observations."""
+        return self.data.x.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the observations."""
+        return self.data.x.device
+
+    @property
+    def num_cells(self) -> int:
+        """Number of experts (cells with observations) over all objects."""
+        return int(self.keys.shape[0])
+
+    # ----------------------------------------------------------------------------------------
+    # prediction
+    def _check_query(self, x: torch.Tensor) -> torch.Tensor:
+        check_floating("x", x)
+        check_min_dim("x", x, 2, "(..., M, d)")
+        if x.shape[-1] != self.dim:
+            raise ShapeError(f"`x` must have shape (..., M, {self.dim}), got {tuple(x.shape)}")
+        check_same_device_dtype("x", x, "the posterior's points", self.data.x)
+        if not bool(torch.isfinite(x).all()):
+            raise InputDataError("`x` holds NaN or inf")
+        try:
+            lead = broadcast_shapes(x.shape[:-2], self._batch)
+        except ShapeError as exc:
+            raise ShapeError(
+                f"`x` of shape {tuple(x.shape)} does not broadcast to the batch shape "
+                f"{tuple(self._batch)}"
+            ) from exc
+        if lead != self._batch:
+            raise ShapeError(
+                f"`x` has leading dims {tuple(x.shape[:-2])} beyond the batch shape "
+                f"{tuple(self._batch)}"
+            )
+        return torch.broadcast_to(x, self._batch + x.shape[-2:])
+
+    def _prior(self, x: torch.Tensor, order: int) -> list[torch.Tensor]:
+        """Prior mean terms at ``x`` `(batch..., M, d)`: ``[m, grad m, hess m][: order + 1]``."""
+        pm = self.model.prior_mean
+        if isinstance(pm, Potential):
+            out = [pm.mean(x)] if order == 0 else list(
+                pm.mean_and_grad(x) if order == 1 else pm.mean_grad_hess(x)
+            )
+            return [torch.broadcast_to(t, x.shape[:-1] + t.shape[x.dim() - 1 :]) for t in out]
+        if torch.is_tensor(pm):
+            m = pm.to(device=x.device, dtype=x.dtype).reshape(pm.shape + (1,))
+        else:
+            m = torch.tensor(float(pm), device=x.device, dtype=x.dtype)
+        d = x.shape[-1]
+        out = [torch.broadcast_to(m, x.shape[:-1])]
+        if order >= 1:
+            out.append(x.new_zeros(()).expand(x.shape[:-1] + (d,)))
+        if order >= 2:
+            out.append(x.new_zeros(()).expand(x.shape[:-1] + (d, d)))
+        return out
+
+    def _pairs(self, x: torch.Tensor, order: int):
+        """(query, cell) pairs with nonzero weight in a built cell, and the weights' terms."""
+        B = math.prod(self._batch)
+        M, d = x.shape[-2:]
+        xf = x.reshape(B * M, d)
+        cells, w = query_cells(xf, self.model.cell_size, self.model.blend, order)
+        obj = torch.arange(B, device=x.device).repeat_interleave(M)
+        K = cells.shape[1]
+        rows = torch.cat([obj[:, None, None].expand(B * M, K, 1), cells], -1)
+        key = self._encode(rows.reshape(-1, 1 + d), self._base, self._span)
+        pos = torch.searchsorted(self.keys, key).clamp_max(max(self.keys.shape[0] - 1, 0))
+        hit = (key >= 0) & (w[0].reshape(-1) > 0)
+        if self.keys.numel():
+            hit = hit & (self.keys[pos] == key)
+        else:
+            hit = torch.zeros_like(hit)
+        p = hit.nonzero().squeeze(-1)
+        q = torch.div(p, K, rounding_mode="floor")
+        terms = [t.reshape((B * M * K,) + t.shape[2:])[p] for t in w]
+        return xf, q, pos[p], terms
+
+    def _expert_terms(self, xf, q, cell, order: int, variance: bool = False):
+        """Each pair's expert mean terms (or variance) at its query, gathered from the groups."""
+        d = xf.shape[-1]
+        P = q.shape[0]
+        if variance:
+            outs = [xf.new_empty(P)]
+        else:
+            outs = [xf.new_empty(P)] + [
+                xf.new_empty((P,) + (d,) * k) for k in range(1, order + 1)
+            ]
+        grp = self.cell_group[cell]
+        for gi, (post, cells, nmax) in enumerate(self.groups):
+            sel = (grp == gi).nonzero().squeeze(-1)
+            if sel.numel() == 0:
+                continue
+            slot = self.cell_slot[cell[sel]]
+            srt = torch.argsort(slot, stable=True)
+            sel, slot = sel[srt], slot[srt]
+            Cg = cells.shape[0]
+            cnt = torch.bincount(slot, minlength=Cg)
+            first = torch.cumsum(cnt, 0) - cnt
+            rank = torch.arange(sel.shape[0], device=xf.device) - first[slot]
+            mmax = int(cnt.max())
+            n_obs = nmax * (1 + d)
+            step = max(1, QUERY_ELEMENTS // max(1, Cg * n_obs))
+            for s in range(0, mmax, step):
+                e = min(mmax, s + step)
+                inch = (rank >= s) & (rank < e)
+                ps = sel[inch]
+                sl, rk = slot[inch], rank[inch] - s
+                xq = xf.new_zeros(Cg, e - s, d)
+                xq[sl, rk] = xf[q[ps]]
+                if variance:
+                    res = [post.variance(xq)]
+                elif order == 0:
+                    res = [post.mean(xq)]
+                elif order == 1:
+                    res = list(post.mean_and_grad(xq))
+                else:
+                    res = list(post.mean_grad_hess(xq))
+                for o, r in zip(outs, res, strict=True):
+                    o[ps] = r[sl, rk]
+        return outs
+
+    def _blend(self, x: torch.Tensor, order: int) -> list[torch.Tensor]:
+        x = self._check_query(x)
+        M, d = x.shape[-2:]
+        prior = self._prior(x, order)
+        xf, q, cell, w = self._pairs(x, order)
+        fe = self._expert_terms(xf, q, cell, order)
+        pf = [t.reshape((-1,) + t.shape[len(self._batch) + 1 :]) for t in prior]
+        r = [e - p[q] for e, p in zip(fe, pf, strict=True)]  # experts' residuals to the prior
+        QM = xf.shape[0]
+        out = []
+        f = torch.zeros(QM, dtype=x.dtype, device=x.device).index_add(0, q, w[0] * r[0])
+        out.append(f)
+        if order >= 1:
+            g = w[1] * r[0].unsqueeze(-1) + w[0].unsqueeze(-1) * r[1]
+            out.append(torch.zeros(QM, d, dtype=x.dtype, device=x.device).index_add(0, q, g))
+        if order >= 2:
+            gw, gr = w[1], r[1]
+            h = (
+                w[2] * r[0][:, None, None]
+                + gw.unsqueeze(-1) * gr.unsqueeze(-2)
+                + gr.unsqueeze(-1) * gw.unsqueeze(-2)
+                + w[0][:, None, None] * r[2]
+            )
+            out.append(torch.zeros(QM, d, d, dtype=x.dtype, device=x.device).index_add(0, q, h))
+        shape = self._batch + (M,)
+        return [
+            p + o.reshape(shape + o.shape[1:]) for p, o in zip(prior, out, strict=True)
+        ]
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        """Blended posterior mean `(..., M)` at queries `(..., M, d)`."""
+        return self._blend(x, 0)[0]
+
+    def mean_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean `(..., M)` and its exact gradient `(..., M, d)`."""
+        f, g = self._blend(x, 1)
+        return f, g
+
+    def mean_grad_hess(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Mean `(..., M)`, gradient `(..., M, d)` and Hessian `(..., M, d, d)` (analytic)."""
+        f, g, h = self._blend(x, 2)
+        return f, g, h
+
+    def variance(self, x: torch.Tensor) -> torch.Tensor:
+        """Blend of the experts' posterior variances `(..., M)` (prior variance far away)."""
+        x = self._check_query(x)
+        M = x.shape[-2]
+        xf, q, cell, w = self._pairs(x, 0)
+        (ve,) = self._expert_terms(xf, q, cell, 0, variance=True)
+        B = math.prod(self._batch)
+        prior = self.model.kernel.prior_variance(x)
+        prior = torch.broadcast_to(prior, self._batch).reshape(B).repeat_interleave(M)
+        v = prior.index_add(0, q, w[0] * (ve - prior[q]))
+        return v.reshape(self._batch + (M,))
+
+    # ----------------------------------------------------------------------------------------
+    def update(
+        self, points: torch.Tensor, normals: torch.Tensor | None = None, **kwargs
+    ) -> LocalPosterior:
+        """A new posterior with more observations; only the cells they fall in are rebuilt.
+
+        Args:
+            points: New points `(..., K, d)` (leading dims broadcast to the batch shape).
+            normals: New normals `(..., K, d)`; required iff the posterior has normals.
+            **kwargs: Same keywords as :meth:`LocalGPIS.condition` (noise, masks, values, scale;
+                ``normal_scale`` must not change).
+
+        Returns:
+            The updated :class:`LocalPosterior`; ``self`` is unchanged.
+        """
+        if points.shape[-1:] != (self.dim,):
+            raise ShapeError(f"`points` must have d={self.dim}, got shape {tuple(points.shape)}")
+        check_same_device_dtype("points", points, "the posterior's points", self.data.x)
+        if "normal_scale" in kwargs:
+            raise ShapeError("`normal_scale` is fixed at condition time; it cannot change")
+        if (normals is None) != (self.data.n is None):
+            raise ShapeError(
+                "`normals` must be given in an update iff the posterior was conditioned on them"
+            )
+        _, new = self.model._prepare(points, normals, batch=self._batch, **_defaults(kwargs))
+        new.scale = self.data.scale
+        data = self.data.cat(new)
+        return LocalPosterior._build(self.model, self._batch, data, self, self.data.x.shape[1])
+
+
+def _defaults(kwargs: dict) -> dict:
+    """``kwargs`` of an update completed with :meth:`LocalGPIS.condition`'s defaults."""
+    allowed = {"point_noise", "normal_noise", "mask", "normal_mask", "values"}
+    bad = set(kwargs) - allowed
+    if bad:
+        raise TypeError(f"unexpected keyword(s) {sorted(bad)}; expected some of {sorted(allowed)}")
+    out = {
+        "point_noise": 1e-4,
+        "normal_noise": 1e-3,
+        "mask": None,
+        "normal_mask": None,
+        "values": None,
+        "normal_scale": 1.0,
+    }
+    out.update(kwargs)
+    return out
