@@ -135,8 +135,10 @@ def main() -> None:
             f"{den['total']:.2f} s, peak {den['peak']:.2f} {unit}"
         )
         print(f"  max |f_local - f_dense|            {float(df):.2e}   (target <= 2e-3)")
-        print(f"  p99 |g_local - g_dense| / |g_dense| {float(rel.quantile(0.99)):.2e}   "
-              "(target <= 1e-2)")
+        print(
+            f"  p99 |g_local - g_dense| / |g_dense| {float(rel.quantile(0.99)):.2e}   "
+            "(target <= 1e-2)"
+        )
         print(f"  time dense / local                 {den['total'] / loc['total']:.2f}x")
 
     print("\n2. scaling, condition + mean_and_grad (surface density of case 1)")
@@ -150,9 +152,10 @@ def main() -> None:
             f"  {N:>8} {M:>9} {r['cells']:>7} {r['nmean']:>7.0f} {r['total']:>8.2f} "
             f"{r['peak']:>5.2f} {unit}"
         )
-    for (n0, t0), (n1, t1) in zip(times, times[1:]):
-        print(f"  time ratio N = {n1} / N = {n0}: {t1 / t0:.1f} (N ratio {n1 / n0:.0f}; "
-              "target <= 15)")
+    for (n0, t0), (n1, t1) in zip(times, times[1:], strict=False):
+        print(
+            f"  time ratio N = {n1} / N = {n0}: {t1 / t0:.1f} (N ratio {n1 / n0:.0f}; target <= 15)"
+        )
 
 
 if __name__ == "__main__":

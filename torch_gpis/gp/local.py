@@ -16,9 +16,13 @@ the queries.
   mean and are continuous across cell faces.
 - Cells whose data region holds no observation are not built: there the mean is the prior
   mean, i.e. beyond about ``overlap`` from all data. The accuracy against the dense posterior is
-  set by ``overlap`` (the data each expert sees beyond the points it serves): about
-  2.5 length scales keeps the value within ~1e-3 and the gradient within ~1e-2 near a densely
-  observed surface (``scripts/bench_local.py`` measures it).
+  set by ``overlap`` (the data each expert sees beyond the points it serves) and ``blend``:
+  the defaults (3 and 1 length scales) keep the value within ~1e-3 and the gradient within
+  ~1e-2 within two length scales of an observed surface (``scripts/bench_local.py`` and the
+  tests measure it). The price is redundancy: every observation sits in the data regions of
+  ~``((cell_size + 2 (blend + overlap)) / cell_size)^d`` cells, so on an object only ~10
+  length scales across the experts together cost more than the dense posterior; they pay off
+  on larger scenes and keep cost and (through ``cache_bytes``) memory linear in N.
 - The variance is the blend of the experts' variances (prior variance where no cell is built).
 - :meth:`LocalPosterior.update` re-conditions only the cells whose data regions the new
   observations fall in; the other cells' posteriors are shared, not recomputed.
@@ -27,6 +31,8 @@ the queries.
 from __future__ import annotations
 
 import math
+import weakref
+from collections import OrderedDict
 
 import torch
 
@@ -52,6 +58,70 @@ BUCKET_ELEMENTS = 2**25
 PAD_RATIO = 0.8
 # Pairwise (query, observation) entries evaluated per chunk of a group's queries.
 QUERY_ELEMENTS = 2**24
+
+
+# Normals whose length differs from 1 by more than this (relative) are rejected at condition time.
+NORMAL_TOL = {torch.float64: 1e-6, torch.float32: 1e-4}
+
+
+class _Group:
+    """Cells conditioned together: a padded batch whose posterior is built on first use.
+
+    Attributes:
+        cells: Cell ids `(C_g,)` in the posterior that made the group; ``nmax`` its padded size;
+            ``obj`` `(C_g,)` each cell's object; ``idx`` `(C_g, nmax)` flat observation indices
+            into ``data`` (-1 padding) and ``valid`` their mask; ``post`` the cached posterior.
+    """
+
+    def __init__(self, model, data, batch, cells, nmax, obj, idx, valid):
+        self.model, self.data, self.batch = model, data, batch
+        self.cells, self.nmax, self.obj, self.idx, self.valid = cells, nmax, obj, idx, valid
+        rows = nmax * (1 + (data.x.shape[-1] if data.n is not None else 0))
+        self.nbytes = cells.shape[0] * rows * rows * data.x.element_size()
+        self.post = None
+
+    def posterior(self):
+        """The group's batched dense posterior (conditioned now if not cached)."""
+        if self.post is None:
+            post = self.model._condition_cells(
+                self.data, self.batch, self.obj, self.idx, self.valid
+            )
+            self.model._cache.add(self, post)
+            return post
+        self.model._cache.touch(self)
+        return self.post
+
+
+class _Cache:
+    """Least-recently-used bound on the bytes of cached Cholesky factors (weakly referenced)."""
+
+    def __init__(self, budget: int | None):
+        self.budget = budget
+        self.used = 0
+        self.lru: OrderedDict[int, tuple[weakref.ref, int]] = OrderedDict()
+
+    def touch(self, g: _Group) -> None:
+        if id(g) in self.lru:
+            self.lru.move_to_end(id(g))
+
+    def add(self, g: _Group, post) -> None:
+        if self.budget is not None and g.nbytes > self.budget:
+            return  # larger than the whole budget: used once, not kept
+        g.post = post
+        key = id(g)
+        self.lru[key] = (weakref.ref(g, lambda _: self._gone(key)), g.nbytes)
+        self.used += g.nbytes
+        while self.budget is not None and self.used > self.budget and len(self.lru) > 1:
+            k, (ref, nb) = self.lru.popitem(last=False)
+            self.used -= nb
+            old = ref()
+            if old is not None:
+                old.post = None
+
+    def _gone(self, k: int) -> None:
+        entry = self.lru.pop(k, None)
+        if entry is not None:
+            self.used -= entry[1]
 
 
 def _hyper_max(v) -> float:
@@ -103,9 +173,14 @@ class LocalGPIS:
             unbatched :class:`~torch_gpis.potential.Potential`.
         cell_size: Side of the grid's cells; default two length scales.
         overlap: Data margin of each cell: an expert conditions on every observation within
-            this distance of the region it serves; default 2.5 length scales.
+            this distance of the region it serves; default 3 length scales.
         blend: Half-width of the ramps between neighbouring cells, ``<= cell_size / 2``;
-            default a quarter of ``cell_size``.
+            default ``cell_size / 2`` (the widest, gentlest ramps: the blend's gradient error
+            is the experts' disagreement times ``~1 / blend``).
+        cache_bytes: Bound on the memory of the experts' Cholesky factors kept between calls.
+            Experts are conditioned on first use; beyond the bound the least recently used are
+            dropped and conditioned again when next needed (so memory stays bounded at any N,
+            at the price of recomputation). None keeps all.
     """
 
     def __init__(
@@ -115,6 +190,7 @@ class LocalGPIS:
         cell_size: float | None = None,
         overlap: float | None = None,
         blend: float | None = None,
+        cache_bytes: int | None = 2**32,
     ):
         self.gp = GPIS(kernel, prior_mean)  # validates kernel and prior mean
         if isinstance(prior_mean, Potential) and math.prod(
@@ -126,13 +202,16 @@ class LocalGPIS:
             )
         ls = _hyper_max(kernel.length_scale)
         self.cell_size = 2.0 * ls if cell_size is None else float(cell_size)
-        self.overlap = 2.5 * ls if overlap is None else float(overlap)
-        self.blend = 0.25 * self.cell_size if blend is None else float(blend)
+        self.overlap = 3.0 * ls if overlap is None else float(overlap)
+        self.blend = 0.5 * self.cell_size if blend is None else float(blend)
         for name, v in (("cell_size", self.cell_size), ("blend", self.blend)):
             if not math.isfinite(v) or v <= 0:
                 raise InputDataError(f"`{name}` must be finite and > 0, got {v}")
         if not math.isfinite(self.overlap) or self.overlap < 0:
             raise InputDataError(f"`overlap` must be finite and >= 0, got {self.overlap}")
+        if cache_bytes is not None and cache_bytes < 0:
+            raise InputDataError(f"`cache_bytes` must be >= 0 or None, got {cache_bytes}")
+        self._cache = _Cache(cache_bytes)
         if self.blend > 0.5 * self.cell_size:
             raise InputDataError(
                 f"`blend` must be <= cell_size / 2 = {0.5 * self.cell_size:g}, got {self.blend:g}"
@@ -254,7 +333,9 @@ class LocalGPIS:
                 f"`normal_scale` of shape {tuple(scale.shape)} does not fit the batch "
                 f"shape {tuple(batch)}"
             ) from exc
-        return batch, _Data(x, n, pn, nn, m, nm, y, scale)
+        data = _Data(x, n, pn, nn, m, nm, y, scale)
+        _validate(data)
+        return batch, data
 
     def condition(
         self,
@@ -358,7 +439,7 @@ class LocalPosterior(Potential):
         self.cell_rows = cell_rows  # (C, 1 + d): object and grid coordinates
         self.cell_group = cell_group  # (C,) which group posterior holds the cell
         self.cell_slot = cell_slot  # (C,) its batch index in that group
-        self.groups = groups  # list of (Posterior, cell ids (C_g,), padded size)
+        self.groups = groups  # list of _Group
 
     # ----------------------------------------------------------------------------------------
     # construction
@@ -367,7 +448,7 @@ class LocalPosterior(Potential):
         """Integer keys of cell rows ``[object, j...]`` `(R, 1 + d)`; -1 if out of range."""
         rel = rows - base
         ok = ((rel >= 0) & (rel < span)).all(-1)
-        strides = torch.cumprod(torch.cat([span[1:].flip(0), span.new_ones(1)]), 0).flip(0)
+        strides = torch.cumprod(torch.cat([span.new_ones(1), span[1:].flip(0)]), 0).flip(0)
         return torch.where(ok, (rel * strides).sum(-1), -1)
 
     @classmethod
@@ -434,10 +515,9 @@ class LocalPosterior(Potential):
                 pos = (starts[cells].unsqueeze(-1) + ar).clamp_max(order.shape[0] - 1)
                 idx = torch.where(valid, flat[order[pos]], -1)
                 obj = cell_rows[cells, 0]
-                post = model._condition_cells(data, batch, obj, idx, valid)
                 cell_group[cells] = len(groups)
                 cell_slot[cells] = torch.arange(cells.shape[0], device=dev)
-                groups.append((post, cells, nmax))
+                groups.append(_Group(model, data, batch, cells, nmax, obj, idx, valid))
                 i = j
         out = cls(model, batch, data, keys, cell_rows, cell_group, cell_slot, groups)
         out._base, out._span, out.cell_counts = base, span, counts
@@ -498,8 +578,10 @@ class LocalPosterior(Potential):
         """Prior mean terms at ``x`` `(batch..., M, d)`: ``[m, grad m, hess m][: order + 1]``."""
         pm = self.model.prior_mean
         if isinstance(pm, Potential):
-            out = [pm.mean(x)] if order == 0 else list(
-                pm.mean_and_grad(x) if order == 1 else pm.mean_grad_hess(x)
+            out = (
+                [pm.mean(x)]
+                if order == 0
+                else list(pm.mean_and_grad(x) if order == 1 else pm.mean_grad_hess(x))
             )
             return [torch.broadcast_to(t, x.shape[:-1] + t.shape[x.dim() - 1 :]) for t in out]
         if torch.is_tensor(pm):
@@ -542,14 +624,13 @@ class LocalPosterior(Potential):
         if variance:
             outs = [xf.new_empty(P)]
         else:
-            outs = [xf.new_empty(P)] + [
-                xf.new_empty((P,) + (d,) * k) for k in range(1, order + 1)
-            ]
+            outs = [xf.new_empty(P)] + [xf.new_empty((P,) + (d,) * k) for k in range(1, order + 1)]
         grp = self.cell_group[cell]
-        for gi, (post, cells, nmax) in enumerate(self.groups):
+        for gi, group in enumerate(self.groups):
             sel = (grp == gi).nonzero().squeeze(-1)
             if sel.numel() == 0:
                 continue
+            post, cells, nmax = group.posterior(), group.cells, group.nmax
             slot = self.cell_slot[cell[sel]]
             srt = torch.argsort(slot, stable=True)
             sel, slot = sel[srt], slot[srt]
@@ -604,9 +685,7 @@ class LocalPosterior(Potential):
             )
             out.append(torch.zeros(QM, d, d, dtype=x.dtype, device=x.device).index_add(0, q, h))
         shape = self._batch + (M,)
-        return [
-            p + o.reshape(shape + o.shape[1:]) for p, o in zip(prior, out, strict=True)
-        ]
+        return [p + o.reshape(shape + o.shape[1:]) for p, o in zip(prior, out, strict=True)]
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:
         """Blended posterior mean `(..., M)` at queries `(..., M, d)`."""
@@ -662,6 +741,33 @@ class LocalPosterior(Potential):
         new.scale = self.data.scale
         data = self.data.cat(new)
         return LocalPosterior._build(self.model, self._batch, data, self, self.data.x.shape[1])
+
+
+def _validate(data: _Data) -> None:
+    """Value checks at condition time (the experts are conditioned later, on first use)."""
+    m = data.m
+    if not bool(torch.isfinite(data.y).logical_or(~m).all()):
+        raise InputDataError("`values` holds NaN or inf at unmasked entries")
+    for name, t in (("point_noise", data.pn), ("normal_noise", data.nn)):
+        if not bool(torch.isfinite(t).all()) or (t.dim() == 2 and bool((t < 0).any())):
+            raise InputDataError(f"`{name}` must be finite and >= 0")
+    if data.nn.dim() == 4 and not torch.allclose(data.nn, data.nn.mT):
+        raise InputDataError("`normal_noise` matrices must be symmetric")
+    if data.n is None:
+        return
+    mg = data.nm & m
+    if not bool(torch.isfinite(data.n).logical_or(~mg.unsqueeze(-1)).all()):
+        raise InputDataError("`normals` holds NaN or inf at unmasked entries")
+    length = torch.where(mg, data.n.detach().norm(dim=-1), 1.0)
+    tol = NORMAL_TOL.get(data.x.dtype, 1e-3)
+    bad = (length - 1.0).abs() > tol
+    if bool(bad.any()):
+        raise InputDataError(
+            f"`normals` must be unit length (|n| - 1 within {tol:g}); {int(bad.sum())} are not "
+            f"(e.g. |n| = {float(length[bad][0]):.4g}). Normalise them first"
+        )
+    if bool((data.scale.detach() <= 0).any()) or not bool(torch.isfinite(data.scale).all()):
+        raise InputDataError("`normal_scale` must be finite and > 0")
 
 
 def _defaults(kwargs: dict) -> dict:

@@ -35,7 +35,7 @@ def smoothstep(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tenso
 
 
 def combos(d: int, device: torch.device) -> torch.Tensor:
-    """`(2^d, d)` 0/1 table: which of the two candidate cells each axis takes in each combination."""
+    """`(2^d, d)` 0/1 table: which of the two candidate cells each axis takes, per combination."""
     return torch.tensor(list(itertools.product((0, 1), repeat=d)), dtype=torch.long, device=device)
 
 
@@ -62,10 +62,12 @@ def query_cells(
     t = torch.where(lower, u + blend, cell_size - u + blend) / (2.0 * blend)
     dt = -side / (2.0 * blend)  # dt/dx
     s, ds, d2s = smoothstep(t)
-    # own cell takes S(t), the neighbour 1 - S(t) (they sum to one)
-    W = torch.stack([s, 1.0 - s], -1)  # (Q, d, 2)
-    W1 = torch.stack([ds * dt, -ds * dt], -1)
-    W2 = torch.stack([d2s * dt.square(), -d2s * dt.square()], -1)
+    # own cell takes S(t), the neighbour S(1 - t) = 1 - S(t), evaluated as S(1 - t) so that it
+    # does not round to 0 while its derivatives are still nonzero (S(1 - t) ~ 10 (1 - t)^3)
+    sn, dsn, d2sn = smoothstep(1.0 - t)
+    W = torch.stack([s, sn], -1)  # (Q, d, 2)
+    W1 = torch.stack([ds * dt, -dsn * dt], -1)
+    W2 = torch.stack([d2s * dt.square(), d2sn * dt.square()], -1)
     idx = torch.stack([j0, j0 + side], -1).long()  # (Q, d, 2)
 
     sel = combos(d, x.device)  # (K, d)
@@ -126,7 +128,8 @@ def data_cells(
     offs = torch.tensor(
         list(itertools.product(range(span), repeat=d)), dtype=torch.long, device=points.device
     )  # (K, d)
-    idx_out, cell_out = [], []
+    idx_out = [torch.zeros(0, dtype=torch.long, device=points.device)]
+    cell_out = [torch.zeros(0, d, dtype=torch.long, device=points.device)]
     for s in range(0, P, chunk):
         p = points[s : s + chunk]
         jlo = torch.floor((p - reach) / cell_size).long()
