@@ -12,8 +12,13 @@
 Every case runs in a fresh process, float64, one thread; peak memory is that process's maximum
 resident set (``resource.getrusage``) minus its resident set before the case.
 
-Usage: python scripts/bench_local.py [--device cpu] [--sizes 10000 100000] [--cell-size 2]
-    [--overlap 2.5] [--blend 0.5]   (lengths in length scales; defaults are LocalGPIS's)
+Case 1 runs two cell settings: ``accurate`` (meant to meet the accuracy targets) and ``fast``
+(the one the scaling runs use); both print their accuracy against the dense posterior, the
+offsets' breakdown shows where the relative gradient error comes from (it is ill-conditioned
+1-2 length scales outside, where the dense gradient nearly vanishes).
+
+Usage: python scripts/bench_local.py [--device cpu] [--sizes 10000 100000]
+    [--accurate c,b,m] [--fast c,b,m]   (cell_size, blend, overlap in length scales)
 """
 
 from __future__ import annotations
@@ -74,23 +79,21 @@ def case(kind: str, N: int, M: int, device: str, params: dict, want_values: bool
     x, n = ellipsoid(N, device, scale)
     xq = near_queries(M, device, scale)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    if device.startswith("cuda"):
+    cuda = device.startswith("cuda")
+    if cuda:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
     t = time.perf_counter()
     gp = GPIS(KERNEL) if kind == "dense" else LocalGPIS(KERNEL, **params)
     post = gp.condition(x, n, point_noise=1e-4, normal_noise=1e-3)
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    t_cond = time.perf_counter() - t
-    f, g = post.mean_and_grad(xq)
-    if device.startswith("cuda"):
+    f, g = post.mean_and_grad(xq)  # local experts are conditioned here, on first use
+    if cuda:
         torch.cuda.synchronize()
     total = time.perf_counter() - t
     peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 2**20  # KiB -> GiB
-    if device.startswith("cuda"):
+    if cuda:
         peak = torch.cuda.max_memory_allocated() / 2**30
-    out = {"cond": t_cond, "total": total, "peak": peak}
+    out = {"total": total, "peak": peak}
     if kind == "local":
         counts = post.cell_counts.double()
         out.update(cells=post.num_cells, nmean=float(counts.mean()), nmax=int(counts.max()))
@@ -104,49 +107,93 @@ def run(*args):
         return pool.apply(case, args)
 
 
+def lengths(text: str) -> dict:
+    c, b, m = (float(v) for v in text.split(","))
+    return {"cell_size": c, "blend": b, "overlap": m}
+
+
+def accuracy(args, sets: dict, unit: str) -> None:
+    """Case 1: dense against both local settings at N = 3000."""
+    print(f"\n1. N = {N_ACC} with normals on an ellipsoid {AXES}, {M_ACC} queries within 2 l")
+    g0 = torch.Generator().manual_seed(1)  # the offsets near_queries drew, for the breakdown
+    torch.randn(M_ACC, 3, generator=g0, dtype=torch.float64)
+    t = 4.0 * torch.rand(M_ACC, generator=g0, dtype=torch.float64) - 2.0
+    den = None if args.skip_dense else run("dense", N_ACC, M_ACC, args.device, {}, True)
+    hdr = f"  {'model':>9} {'cells':>6} {'n/cell':>7} {'time s':>7} {'peak':>13}"
+    if den is not None:
+        hdr += f" {'max|df|':>8} {'p99 rel dg':>10} {'p99 dg/max(|g|,.1)':>19}"
+    print(hdr)
+    if den is not None:
+        print(f"  {'dense':>9} {'':>6} {N_ACC:>7} {den['total']:>7.2f} {den['peak']:>5.2f} {unit}")
+    for name, p in sets.items():
+        r = run("local", N_ACC, M_ACC, args.device, p, True)
+        line = (
+            f"  {name:>9} {r['cells']:>6} {r['nmean']:>7.0f} {r['total']:>7.2f} "
+            f"{r['peak']:>5.2f} {unit}"
+        )
+        if den is not None:
+            df = (r["f"] - den["f"]).abs()
+            dg = (r["g"] - den["g"]).norm(dim=-1)
+            gn = den["g"].norm(dim=-1)
+            rel = dg / gn
+            line += (
+                f" {float(df.max()):>8.1e} {float(rel.quantile(0.99)):>10.1e} "
+                f"{float((dg / gn.clamp_min(0.1)).quantile(0.99)):>19.1e}"
+                f"   dense/local time {den['total'] / r['total']:.2f}x"
+            )
+            print(line)
+            for lo in (-2, -1, 0, 1):
+                s = (t >= lo) & (t < lo + 1)
+                print(
+                    f"  {'':>9}   offset [{lo:+d}, {lo + 1:+d}) l: max|df| {float(df[s].max()):.1e}"
+                    f", p99 rel dg {float(rel[s].quantile(0.99)):.1e}, "
+                    f"min |g_dense| {float(gn[s].min()):.3f}"
+                )
+        else:
+            print(line)
+    if den is not None:
+        print("  targets: max|df| <= 2e-3, p99 rel dg <= 1e-2, local faster than dense")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--sizes", type=int, nargs="*", default=[10_000, 100_000])
     ap.add_argument("--queries-per-point", type=int, default=10)
-    ap.add_argument("--cell-size", type=float, default=None)
-    ap.add_argument("--overlap", type=float, default=None)
-    ap.add_argument("--blend", type=float, default=None)
-    ap.add_argument("--skip-dense", action="store_true")
-    args = ap.parse_args()
-    params = {"cell_size": args.cell_size, "overlap": args.overlap, "blend": args.blend}
-    model = LocalGPIS(KERNEL, **params)
-    print(f"device {args.device}, float64, 1 thread; {model!r}")
-    unit = "GiB GPU" if args.device.startswith("cuda") else "GiB RSS"
-
-    print(f"\n1. accuracy at N = {N_ACC} with normals, {M_ACC} queries within 2 l of the surface")
-    loc = run("local", N_ACC, M_ACC, args.device, params, True)
-    print(
-        f"  local: {loc['cells']} cells, {loc['nmean']:.0f} points per cell on average "
-        f"(max {loc['nmax']}); condition {loc['cond']:.2f} s, condition + mean_and_grad "
-        f"{loc['total']:.2f} s, peak {loc['peak']:.2f} {unit}"
+    ap.add_argument(
+        "--accurate",
+        type=lengths,
+        default=lengths("2,0.5,2"),
+        help="cell_size,blend,overlap (length scales) of the accuracy case",
     )
-    if not args.skip_dense:
-        den = run("dense", N_ACC, M_ACC, args.device, params, True)
-        df = (loc["f"] - den["f"]).abs().max()
-        rel = (loc["g"] - den["g"]).norm(dim=-1) / den["g"].norm(dim=-1)
-        print(
-            f"  dense: condition {den['cond']:.2f} s, condition + mean_and_grad "
-            f"{den['total']:.2f} s, peak {den['peak']:.2f} {unit}"
-        )
-        print(f"  max |f_local - f_dense|            {float(df):.2e}   (target <= 2e-3)")
-        print(
-            f"  p99 |g_local - g_dense| / |g_dense| {float(rel.quantile(0.99)):.2e}   "
-            "(target <= 1e-2)"
-        )
-        print(f"  time dense / local                 {den['total'] / loc['total']:.2f}x")
+    ap.add_argument(
+        "--fast",
+        type=lengths,
+        default=lengths("1,0.5,0.5"),
+        help="cell_size,blend,overlap of the scaling runs (also measured in case 1)",
+    )
+    ap.add_argument("--cache-gib", type=float, default=2.0, help="LocalGPIS cache_bytes")
+    ap.add_argument("--skip-dense", action="store_true")
+    ap.add_argument("--skip-accuracy", action="store_true", help="only the scaling runs")
+    args = ap.parse_args()
+    cache = int(args.cache_gib * 2**30)
+    sets = {"accurate": args.accurate, "fast": args.fast}
+    for p in sets.values():
+        p["cache_bytes"] = cache
+    unit = "GiB GPU" if args.device.startswith("cuda") else "GiB RSS"
+    print(f"device {args.device}, float64, 1 thread, length scale 1, cache {args.cache_gib} GiB")
+    for name, p in sets.items():
+        print(f"  {name}: {LocalGPIS(KERNEL, **p)!r}")
 
-    print("\n2. scaling, condition + mean_and_grad (surface density of case 1)")
-    print(f"  {'N':>8} {'queries':>9} {'cells':>7} {'n/cell':>7} {'time s':>8} {'peak':>8}")
+    if not args.skip_accuracy:
+        accuracy(args, sets, unit)
+
+    print(f"\n2. scaling with the fast cells, {args.queries_per_point} queries per point")
+    print(f"  {'N':>8} {'queries':>9} {'cells':>7} {'n/cell':>7} {'time s':>8} {'peak':>13}")
     times = []
     for N in args.sizes:
         M = args.queries_per_point * N
-        r = run("local", N, M, args.device, params, False)
+        r = run("local", N, M, args.device, sets["fast"], False)
         times.append((N, r["total"]))
         print(
             f"  {N:>8} {M:>9} {r['cells']:>7} {r['nmean']:>7.0f} {r['total']:>8.2f} "

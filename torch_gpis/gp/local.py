@@ -17,9 +17,11 @@ the queries.
 - Cells whose data region holds no observation are not built: there the mean is the prior
   mean, i.e. beyond about ``overlap`` from all data. The accuracy against the dense posterior is
   set by ``overlap`` (the data each expert sees beyond the points it serves) and ``blend``:
-  the defaults (3 and 1 length scales) keep the value within ~1e-3 and the gradient within
-  ~1e-2 within two length scales of an observed surface (``scripts/bench_local.py`` and the
-  tests measure it). The price is redundancy: every observation sits in the data regions of
+  with the defaults (cells of 2, overlap 2, ramps 0.5 length scales) the value stays within
+  ~2e-3 and the gradient within ~1e-2 (99th percentile, relative) from two length scales
+  inside an observed surface to one outside. Further out the dense mean's small tail towards
+  the prior (a few 1e-3, with a nearly vanishing gradient) needs data from further away than
+  the experts see (``scripts/bench_local.py`` and the tests measure all of this). The price is redundancy: every observation sits in the data regions of
   ~``((cell_size + 2 (blend + overlap)) / cell_size)^d`` cells, so on an object only ~10
   length scales across the experts together cost more than the dense posterior; they pay off
   on larger scenes and keep cost and (through ``cache_bytes``) memory linear in N.
@@ -173,10 +175,10 @@ class LocalGPIS:
             unbatched :class:`~torch_gpis.potential.Potential`.
         cell_size: Side of the grid's cells; default two length scales.
         overlap: Data margin of each cell: an expert conditions on every observation within
-            this distance of the region it serves; default 3 length scales.
+            this distance of the region it serves; default 2 length scales.
         blend: Half-width of the ramps between neighbouring cells, ``<= cell_size / 2``;
-            default ``cell_size / 2`` (the widest, gentlest ramps: the blend's gradient error
-            is the experts' disagreement times ``~1 / blend``).
+            default ``cell_size / 4`` (the blend's gradient error is the experts'
+            disagreement times ``~1 / blend``; wider ramps cost larger data regions).
         cache_bytes: Bound on the memory of the experts' Cholesky factors kept between calls.
             Experts are conditioned on first use; beyond the bound the least recently used are
             dropped and conditioned again when next needed (so memory stays bounded at any N,
@@ -202,8 +204,8 @@ class LocalGPIS:
             )
         ls = _hyper_max(kernel.length_scale)
         self.cell_size = 2.0 * ls if cell_size is None else float(cell_size)
-        self.overlap = 3.0 * ls if overlap is None else float(overlap)
-        self.blend = 0.5 * self.cell_size if blend is None else float(blend)
+        self.overlap = 2.0 * ls if overlap is None else float(overlap)
+        self.blend = 0.25 * self.cell_size if blend is None else float(blend)
         for name, v in (("cell_size", self.cell_size), ("blend", self.blend)):
             if not math.isfinite(v) or v <= 0:
                 raise InputDataError(f"`{name}` must be finite and > 0, got {v}")
@@ -429,6 +431,10 @@ class LocalPosterior(Potential):
 
     Batch shape is the broadcast of the observations', the kernel's and the prior mean's
     leading dimensions, as for :class:`~torch_gpis.gp.gpis.Posterior`.
+
+    Attributes:
+        cell_counts: Observations (points) per expert `(num_cells,)`.
+        groups: The experts' groups; each conditions on first use (see ``cache_bytes``).
     """
 
     def __init__(self, model, batch, data, keys, cell_rows, cell_group, cell_slot, groups):
