@@ -294,3 +294,23 @@ def test_cuda_matches_cpu_and_dense(dtype):
     dense = GPIS(k, prior_mean=1.0).condition(x.cuda(), n.cuda())
     wide = LocalGPIS(k, cell_size=0.5, overlap=10.0).condition(x.cuda(), n.cuda())
     torch.testing.assert_close(wide.mean(xq.cuda()), dense.mean(xq.cuda()), **tol)
+
+
+def test_cache_budget_bounds_the_kept_factors_without_changing_results():
+    x, n = circle(50, seed=6)
+    k = SquaredExponential(0.4)
+    xq = 2 * randn(20, 2, seed=11)
+    keep = LocalGPIS(k, cache_bytes=None).condition(x, n)
+    none = LocalGPIS(k, cache_bytes=0).condition(x, n)
+    small = LocalGPIS(k, cache_bytes=keep.groups[0].nbytes).condition(x, n)
+    ref = keep.mean_grad_hess(xq)
+    for post in (none, small):
+        for a, b in zip(post.mean_grad_hess(xq), ref, strict=True):
+            torch.testing.assert_close(a, b, **F64)
+    used = sum(g.post is not None for g in keep.groups)  # groups some query needed
+    assert used > 2
+    assert all(g.post is None for g in none.groups)
+    kept = [g for g in small.groups if g.post is not None]
+    assert 1 <= len(kept) < used and sum(g.nbytes for g in kept) <= keep.groups[0].nbytes
+    with pytest.raises(InputDataError, match="cache_bytes"):
+        LocalGPIS(k, cache_bytes=-1)

@@ -15,16 +15,18 @@ the queries.
   gradient and Hessian by the product rule, so they are the exact derivatives of the blended
   mean and are continuous across cell faces.
 - Cells whose data region holds no observation are not built: there the mean is the prior
-  mean, i.e. beyond about ``overlap`` from all data. The accuracy against the dense posterior is
-  set by ``overlap`` (the data each expert sees beyond the points it serves) and ``blend``:
-  with the defaults (cells of 2, overlap 2, ramps 0.5 length scales) the value stays within
-  ~2e-3 and the gradient within ~1e-2 (99th percentile, relative) from two length scales
-  inside an observed surface to one outside. Further out the dense mean's small tail towards
-  the prior (a few 1e-3, with a nearly vanishing gradient) needs data from further away than
-  the experts see (``scripts/bench_local.py`` and the tests measure all of this). The price is redundancy: every observation sits in the data regions of
-  ~``((cell_size + 2 (blend + overlap)) / cell_size)^d`` cells, so on an object only ~10
-  length scales across the experts together cost more than the dense posterior; they pay off
-  on larger scenes and keep cost and (through ``cache_bytes``) memory linear in N.
+  mean, i.e. beyond about ``overlap`` from all data.
+- Accuracy against the dense posterior is set by ``overlap`` (the data each expert sees beyond
+  the points it serves) and ``blend``. With the defaults (cells of 2, overlap 2, ramps 0.5
+  length scales) the value stays within ~2e-3 and the gradient within ~1e-2 (99th percentile,
+  relative) from two length scales inside an observed surface to one outside; further out,
+  the dense mean's small tail towards the prior (a few 1e-3, with a nearly vanishing gradient)
+  needs data from further away than the experts see (``scripts/bench_local.py`` measures it).
+- The price is redundancy: every observation sits in the data regions of about
+  ``((cell_size + 2 (blend + overlap)) / cell_size)^d`` cells, so on an object only ~10
+  length scales across the experts together cost more than one dense posterior; they pay off
+  on larger scenes, and keep cost linear in N and memory bounded (``cache_bytes``: experts
+  are conditioned on first use and the least recently used factors are dropped).
 - The variance is the blend of the experts' variances (prior variance where no cell is built).
 - :meth:`LocalPosterior.update` re-conditions only the cells whose data regions the new
   observations fall in; the other cells' posteriors are shared, not recomputed.
