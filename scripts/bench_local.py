@@ -19,6 +19,7 @@ offsets' breakdown shows where the relative gradient error comes from (it is ill
 
 Usage: python scripts/bench_local.py [--device cpu] [--sizes 10000 100000]
     [--accurate c,b,m] [--fast c,b,m]   (cell_size, blend, overlap in length scales)
+The scaling of the accurate cells: --skip-accuracy --fast 2,0.5,2 --sizes 3000 10000
 """
 
 from __future__ import annotations

@@ -228,7 +228,7 @@ def test_without_normals_values_and_full_noise():
     k = SquaredExponential(0.5)
     xq = 2 * randn(7, 2, seed=4)
     for kw in ({"values": vals}, {"normals": n, "normal_noise": Sg}):
-        loc = LocalGPIS(k, cell_size=0.4, overlap=10.0).condition(x, **kw)
+        loc = LocalGPIS(k, cell_size=1.0, overlap=9.0).condition(x, **kw)
         assert_matches(loc, GPIS(k).condition(x, **kw), xq, {"atol": 1e-10, "rtol": 1e-8})
 
 
@@ -314,3 +314,22 @@ def test_cache_budget_bounds_the_kept_factors_without_changing_results():
     assert 1 <= len(kept) < used and sum(g.nbytes for g in kept) <= keep.groups[0].nbytes
     with pytest.raises(InputDataError, match="cache_bytes"):
         LocalGPIS(k, cache_bytes=-1)
+
+
+def test_shaped_prior_mean_and_all_masked_batch():
+    from torch_gpis.shapes import Sphere
+
+    x, n = circle(30, seed=7)
+    prior = Sphere(torch.zeros(2, dtype=torch.float64), 1.4)
+    k = SquaredExponential(0.3)
+    xq = 4 * torch.rand(15, 2, generator=torch.Generator().manual_seed(12)).double() - 2
+    loc = LocalGPIS(k, prior_mean=prior, cell_size=1.0, overlap=4.5).condition(x, n)
+    den = GPIS(k, prior_mean=prior).condition(x, n)
+    for a, b in zip(loc.mean_grad_hess(xq), den.mean_grad_hess(xq), strict=True):
+        torch.testing.assert_close(a, b, **F64)
+    far = torch.tensor([[9.0, 0.0]], dtype=torch.float64)  # no expert: the shaped prior itself
+    torch.testing.assert_close(loc.mean(far), prior.mean(far), **F64)
+    none = LocalGPIS(k).condition(x, n, mask=torch.zeros(30, dtype=torch.bool))
+    assert none.num_cells == 0
+    torch.testing.assert_close(none.mean(xq), torch.ones(15, dtype=torch.float64))
+    torch.testing.assert_close(none.variance(xq), torch.ones(15, dtype=torch.float64))
