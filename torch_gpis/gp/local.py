@@ -35,22 +35,20 @@ the queries.
 from __future__ import annotations
 
 import math
-import weakref
-from collections import OrderedDict
 
 import torch
 
 from torch_gpis._validation import (
-    as_tensor,
     broadcast_shapes,
     check_floating,
-    check_mask,
     check_min_dim,
     check_same_device_dtype,
 )
 from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.gp.gpis import GPIS
 from torch_gpis.gp.kernels import StationaryKernel
+from torch_gpis.gp.local_cache import ExpertGroup, FactorCache
+from torch_gpis.gp.local_data import LocalData, prepare, update_kwargs
 from torch_gpis.gp.partition import data_cells, query_cells
 from torch_gpis.potential import Potential
 
@@ -64,107 +62,8 @@ PAD_RATIO = 0.8
 QUERY_ELEMENTS = 2**24
 
 
-# Normals whose length differs from 1 by more than this (relative) are rejected at condition time.
-NORMAL_TOL = {torch.float64: 1e-6, torch.float32: 1e-4}
-
-
-class _Group:
-    """Cells conditioned together: a padded batch whose posterior is built on first use.
-
-    Attributes:
-        cells: Cell ids `(C_g,)` in the posterior that made the group; ``nmax`` its padded size;
-            ``obj`` `(C_g,)` each cell's object; ``idx`` `(C_g, nmax)` flat observation indices
-            into ``data`` (-1 padding) and ``valid`` their mask; ``post`` the cached posterior.
-    """
-
-    def __init__(self, model, data, batch, cells, nmax, obj, idx, valid):
-        self.model, self.data, self.batch = model, data, batch
-        self.cells, self.nmax, self.obj, self.idx, self.valid = cells, nmax, obj, idx, valid
-        rows = nmax * (1 + (data.x.shape[-1] if data.n is not None else 0))
-        self.nbytes = cells.shape[0] * rows * rows * data.x.element_size()
-        self.post = None
-
-    def posterior(self):
-        """The group's batched dense posterior (conditioned now if not cached)."""
-        if self.post is None:
-            post = self.model._condition_cells(
-                self.data, self.batch, self.obj, self.idx, self.valid
-            )
-            self.model._cache.add(self, post)
-            return post
-        self.model._cache.touch(self)
-        return self.post
-
-
-class _Cache:
-    """Least-recently-used bound on the bytes of cached Cholesky factors (weakly referenced)."""
-
-    def __init__(self, budget: int | None):
-        self.budget = budget
-        self.used = 0
-        self.lru: OrderedDict[int, tuple[weakref.ref, int]] = OrderedDict()
-
-    def touch(self, g: _Group) -> None:
-        if id(g) in self.lru:
-            self.lru.move_to_end(id(g))
-
-    def add(self, g: _Group, post) -> None:
-        if self.budget is not None and g.nbytes > self.budget:
-            return  # larger than the whole budget: used once, not kept
-        g.post = post
-        key = id(g)
-        self.lru[key] = (weakref.ref(g, lambda _: self._gone(key)), g.nbytes)
-        self.used += g.nbytes
-        while self.budget is not None and self.used > self.budget and len(self.lru) > 1:
-            k, (ref, nb) = self.lru.popitem(last=False)
-            self.used -= nb
-            old = ref()
-            if old is not None:
-                old.post = None
-
-    def _gone(self, k: int) -> None:
-        entry = self.lru.pop(k, None)
-        if entry is not None:
-            self.used -= entry[1]
-
-
 def _hyper_max(v) -> float:
     return float(v.detach().max()) if torch.is_tensor(v) else float(v)
-
-
-class _Data:
-    """All observations of all objects, flattened to `(B, N, ...)` with a per-object prior."""
-
-    def __init__(self, x, n, pn, nn, m, nm, y, scale):
-        self.x, self.n, self.pn, self.nn = x, n, pn, nn
-        self.m, self.nm, self.y, self.scale = m, nm, y, scale
-
-    def cat(self, other: _Data) -> _Data:
-        if (self.n is None) != (other.n is None):
-            raise ShapeError(
-                "`normals` must be given in every update or in none (the local posterior was "
-                f"conditioned {'with' if self.n is not None else 'without'} normals)"
-            )
-
-        def c(a, b, dim=1):
-            if a is None:
-                return None
-            if a.dim() != b.dim():  # per-point variances vs full covariances: make both full
-                eye = torch.eye(self.x.shape[-1], dtype=a.dtype, device=a.device)
-                a = a[..., None, None] * eye if a.dim() < b.dim() else a
-                b = b[..., None, None] * eye if b.dim() < a.dim() else b
-            return torch.cat([a, b], dim)
-
-        return _Data(
-            c(self.x, other.x),
-            c(self.n, other.n),
-            c(self.pn, other.pn),
-            c(self.nn, other.nn),
-            c(self.m, other.m),
-            c(self.nm, other.nm),
-            c(self.y, other.y),
-            self.scale,
-        )
 
 
 class LocalGPIS:
@@ -215,7 +114,7 @@ class LocalGPIS:
             raise InputDataError(f"`overlap` must be finite and >= 0, got {self.overlap}")
         if cache_bytes is not None and cache_bytes < 0:
             raise InputDataError(f"`cache_bytes` must be >= 0 or None, got {cache_bytes}")
-        self._cache = _Cache(cache_bytes)
+        self._cache = FactorCache(cache_bytes)
         if self.blend > 0.5 * self.cell_size:
             raise InputDataError(
                 f"`blend` must be <= cell_size / 2 = {0.5 * self.cell_size:g}, got {self.blend:g}"
@@ -238,108 +137,10 @@ class LocalGPIS:
         )
 
     # ----------------------------------------------------------------------------------------
-    def _batch_shape(self, lead: torch.Size, normal_scale) -> torch.Size:
-        shapes = [lead, self.kernel.batch_shape]
-        if torch.is_tensor(self.prior_mean):
-            shapes.append(self.prior_mean.shape)
-        if torch.is_tensor(normal_scale):
-            shapes.append(normal_scale.shape)
-        return broadcast_shapes(*shapes)
-
-    def _prepare(
-        self,
-        points,
-        normals,
-        point_noise,
-        normal_noise,
-        mask,
-        normal_mask,
-        values,
-        normal_scale,
-        batch: torch.Size | None = None,
-    ) -> tuple[torch.Size, _Data]:
-        """Check cheaply, broadcast everything to ``batch + (N, ...)`` and flatten the batch.
-
-        The detailed checks (unit normals, PSD noise) happen when the cells condition.
-        """
-        check_floating("points", points)
-        check_min_dim("points", points, 2, "(..., N, d)")
-        N, d = points.shape[-2:]
-        if N == 0:
-            raise ShapeError("`points` is empty: give at least one observation (N >= 1)")
-        if d == 0:
-            raise ShapeError(f"`points` must have d >= 1, got shape {tuple(points.shape)}")
-        if batch is None:
-            batch = self._batch_shape(points.shape[:-2], normal_scale)
-        elif broadcast_shapes(points.shape[:-2], batch) != batch:
-            raise ShapeError(
-                f"`points` of shape {tuple(points.shape)} does not fit the posterior's batch "
-                f"shape {tuple(batch)}"
-            )
-        lead = batch + (N,)
-        B = math.prod(batch)
-
-        def flat(t, tail=()):
-            return torch.broadcast_to(t, lead + tail).reshape((B, N) + tail)
-
-        m = check_mask("mask", mask, points.shape[:-1], points)
-        if not bool(torch.isfinite(points).logical_or(~m.unsqueeze(-1)).all()):
-            raise InputDataError("`points` holds NaN or inf at unmasked entries")
-        x = flat(points, (d,))
-        m = flat(m)
-        if normals is not None:
-            check_floating("normals", normals)
-            check_same_device_dtype("normals", normals, "points", points)
-            if normals.shape != points.shape:
-                raise ShapeError(
-                    f"`normals` must have the shape of `points` {tuple(points.shape)}, "
-                    f"got {tuple(normals.shape)}"
-                )
-            n = flat(normals, (d,))
-            nm = flat(check_mask("normal_mask", normal_mask, points.shape[:-1], points))
-        elif normal_mask is not None:
-            raise ShapeError("`normal_mask` given without `normals`")
-        else:
-            n = nm = None
-        pn = as_tensor("point_noise", point_noise, points)
-        try:
-            pn = flat(pn)
-        except RuntimeError as exc:
-            raise ShapeError(
-                f"`point_noise` of shape {tuple(pn.shape)} does not broadcast to {tuple(lead)}"
-            ) from exc
-        nn = as_tensor("normal_noise", normal_noise, points)
-        try:
-            if nn.dim() >= 3 and nn.shape[-2:] == (d, d) and nn.shape[-3] in (1, N):
-                nn = flat(nn, (d, d))
-            else:
-                nn = flat(nn)
-        except RuntimeError as exc:
-            raise ShapeError(
-                f"`normal_noise` of shape {tuple(nn.shape)} does not broadcast to {tuple(lead)}"
-            ) from exc
-        if values is None:
-            y = x.new_zeros(B, N)
-        else:
-            check_floating("values", values)
-            check_same_device_dtype("values", values, "points", points)
-            try:
-                y = flat(values)
-            except RuntimeError as exc:
-                raise ShapeError(
-                    f"`values` of shape {tuple(values.shape)} does not fit {tuple(lead)}"
-                ) from exc
-        scale = as_tensor("normal_scale", normal_scale, points)
-        try:
-            scale = torch.broadcast_to(scale, batch).reshape(B)
-        except RuntimeError as exc:
-            raise ShapeError(
-                f"`normal_scale` of shape {tuple(scale.shape)} does not fit the batch "
-                f"shape {tuple(batch)}"
-            ) from exc
-        data = _Data(x, n, pn, nn, m, nm, y, scale)
-        _validate(data)
-        return batch, data
+    def _shapes(self) -> tuple:
+        """Batch shapes the model's hyperparameters and prior mean contribute."""
+        pm = self.prior_mean
+        return (self.kernel.batch_shape,) + ((pm.shape,) if torch.is_tensor(pm) else ())
 
     def condition(
         self,
@@ -367,13 +168,21 @@ class LocalGPIS:
         Returns:
             The :class:`LocalPosterior`.
         """
-        batch, data = self._prepare(
-            points, normals, point_noise, normal_noise, mask, normal_mask, values, normal_scale
+        batch, data = prepare(
+            points,
+            normals,
+            point_noise,
+            normal_noise,
+            mask,
+            normal_mask,
+            values,
+            normal_scale,
+            shapes=self._shapes(),
         )
         return LocalPosterior._build(self, batch, data, None, None)
 
     # ----------------------------------------------------------------------------------------
-    def _assign(self, data: _Data, start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    def _assign(self, data: LocalData, start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
         """(observation, cell) pairs of the unmasked observations from index ``start`` on.
 
         Returns:
@@ -389,7 +198,7 @@ class LocalGPIS:
         flat = b_idx[k] * N + i_idx[k]
         return flat, torch.cat([b_idx[k].unsqueeze(-1), cells], -1)
 
-    def _cell_gp(self, data: _Data, batch: torch.Size, obj: torch.Tensor) -> GPIS:
+    def _cell_gp(self, data: LocalData, batch: torch.Size, obj: torch.Tensor) -> GPIS:
         """A GPIS whose batch is the given cells' objects (hyperparameters gathered per cell)."""
         kernel = self.kernel
         B = data.x.shape[0]
@@ -405,7 +214,7 @@ class LocalGPIS:
             )
         return GPIS(kernel, per_cell(self.prior_mean))
 
-    def _condition_cells(self, data: _Data, batch: torch.Size, obj, idx, valid):
+    def _condition_cells(self, data: LocalData, batch: torch.Size, obj, idx, valid):
         """Condition cells given their observations' flat indices `(C, n)` (``valid`` mask)."""
         B, N, d = data.x.shape
         flat = idx.clamp_min(0)
@@ -460,7 +269,7 @@ class LocalPosterior(Potential):
         return torch.where(ok, (rel * strides).sum(-1), -1)
 
     @classmethod
-    def _build(cls, model: LocalGPIS, batch, data: _Data, old: LocalPosterior | None, start):
+    def _build(cls, model: LocalGPIS, batch, data: LocalData, old: LocalPosterior | None, start):
         """Assign observations to cells and condition the cells that need it.
 
         With ``old`` given, only cells that receive an observation from index ``start`` on are
@@ -525,7 +334,7 @@ class LocalPosterior(Potential):
                 obj = cell_rows[cells, 0]
                 cell_group[cells] = len(groups)
                 cell_slot[cells] = torch.arange(cells.shape[0], device=dev)
-                groups.append(_Group(model, data, batch, cells, nmax, obj, idx, valid))
+                groups.append(ExpertGroup(model, data, batch, cells, nmax, obj, idx, valid))
                 i = j
         out = cls(model, batch, data, keys, cell_rows, cell_group, cell_slot, groups)
         out._base, out._span, out.cell_counts = base, span, counts
@@ -745,52 +554,7 @@ class LocalPosterior(Potential):
             raise ShapeError(
                 "`normals` must be given in an update iff the posterior was conditioned on them"
             )
-        _, new = self.model._prepare(points, normals, batch=self._batch, **_defaults(kwargs))
+        _, new = prepare(points, normals, batch=self._batch, **update_kwargs(kwargs))
         new.scale = self.data.scale
         data = self.data.cat(new)
         return LocalPosterior._build(self.model, self._batch, data, self, self.data.x.shape[1])
-
-
-def _validate(data: _Data) -> None:
-    """Value checks at condition time (the experts are conditioned later, on first use)."""
-    m = data.m
-    if not bool(torch.isfinite(data.y).logical_or(~m).all()):
-        raise InputDataError("`values` holds NaN or inf at unmasked entries")
-    for name, t in (("point_noise", data.pn), ("normal_noise", data.nn)):
-        if not bool(torch.isfinite(t).all()) or (t.dim() == 2 and bool((t < 0).any())):
-            raise InputDataError(f"`{name}` must be finite and >= 0")
-    if data.nn.dim() == 4 and not torch.allclose(data.nn, data.nn.mT):
-        raise InputDataError("`normal_noise` matrices must be symmetric")
-    if data.n is None:
-        return
-    mg = data.nm & m
-    if not bool(torch.isfinite(data.n).logical_or(~mg.unsqueeze(-1)).all()):
-        raise InputDataError("`normals` holds NaN or inf at unmasked entries")
-    length = torch.where(mg, data.n.detach().norm(dim=-1), 1.0)
-    tol = NORMAL_TOL.get(data.x.dtype, 1e-3)
-    bad = (length - 1.0).abs() > tol
-    if bool(bad.any()):
-        raise InputDataError(
-            f"`normals` must be unit length (|n| - 1 within {tol:g}); {int(bad.sum())} are not "
-            f"(e.g. |n| = {float(length[bad][0]):.4g}). Normalise them first"
-        )
-    if bool((data.scale.detach() <= 0).any()) or not bool(torch.isfinite(data.scale).all()):
-        raise InputDataError("`normal_scale` must be finite and > 0")
-
-
-def _defaults(kwargs: dict) -> dict:
-    """``kwargs`` of an update completed with :meth:`LocalGPIS.condition`'s defaults."""
-    allowed = {"point_noise", "normal_noise", "mask", "normal_mask", "values"}
-    bad = set(kwargs) - allowed
-    if bad:
-        raise TypeError(f"unexpected keyword(s) {sorted(bad)}; expected some of {sorted(allowed)}")
-    out = {
-        "point_noise": 1e-4,
-        "normal_noise": 1e-3,
-        "mask": None,
-        "normal_mask": None,
-        "values": None,
-        "normal_scale": 1.0,
-    }
-    out.update(kwargs)
-    return out
