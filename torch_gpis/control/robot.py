@@ -7,12 +7,16 @@ joints: the URDF joint vector is ``theta = q @ C.T + c0`` with the coupling matr
 `(15, 14)` and offset ``c0`` `(15,)`, and every Jacobian is taken with respect to ``q`` (the
 chain rule ``J_q = J_theta @ C``).
 
-One call of :meth:`Robot.forward` runs pytorch-kinematics' batched FK once over the whole tree
-(all frames, all ``B`` configurations) and forms the geometric Jacobians of every tracked point
-from the joint frames, with the same formula as ``SerialChain.jacobian`` (revolute joint ``j``
-with world axis ``z_j`` through ``o_j``: ``dp/dq_j = z_j x (p - o_j)``, ``dz/dq_j = z_j x z``),
-masked by which joints are ancestors of the point's link. ``SerialChain`` would need one chain and
-one FK pass per finger and cannot follow a mimic joint, hence the tree form.
+pytorch-kinematics parses the URDF (static offsets, axes, parents, limits) and remains the
+reference (:meth:`Robot.frames`); the per-step kinematics run on a :class:`KinematicTree`
+built from its chain: the tree reduced to its revolute joints with every fixed transform folded
+in, so one call of :meth:`Robot.kinematics` is one Rodrigues formula for all joints, one 4x4
+product per moving frame and one batched product for all tracked points. Jacobians come from
+the joint *twists* (world axis ``z_j`` through ``o_j``, Plücker coordinates
+``(z_j, o_j x z_j)``): ``dp/dq_j = z_j x (p - o_j)`` and ``dz/dq_j = z_j x z`` (the formula of
+``SerialChain.jacobian``), masked by which joints are ancestors of the point's link.
+:func:`point_rows` forms any weighted combination ``c^T dp/dq + d^T dz/dq`` (a task
+variable's Jacobian row) with one matmul, without materialising the point Jacobians.
 
 A *tracked point* is a link frame plus a fixed offset in that frame; its "z axis" is the frame's
 z axis (the contact normal for ``*_tip`` and ``*_pad`` frames, the palm normal for ``palm``).
@@ -105,19 +109,181 @@ class Kinematics:
         z: Unit z axes `(B, K, 3)` of the points' frames.
         jac_pos: Position Jacobians `(B, K, 3, Q)` with respect to the independent joints.
         jac_z: z-axis Jacobians `(B, K, 3, Q)`.
+        frames: ``pos`` and ``z`` stacked, `(B, K, 2, 3)` (``pos = frames[..., 0, :]``), so that
+            one gather serves both; None on the autograd path.
+        twist: Plücker coordinates ``(z_j, o_j x z_j)`` of the ``J`` URDF joint axes in the
+            world frame, `(B, J, 6)`, in :attr:`KinematicTree.order`; None on the autograd path.
     """
 
     pos: torch.Tensor
     z: torch.Tensor
     jac_pos: torch.Tensor | None = None
     jac_z: torch.Tensor | None = None
+    frames: torch.Tensor | None = None
+    twist: torch.Tensor | None = None
 
 
-def _cross(a: torch.Tensor, b: torch.Tensor, dim: int = 1) -> torch.Tensor:
-    """Cross product along ``dim`` (written out: ``torch.linalg.cross`` is slow on CPU)."""
-    a0, a1, a2 = a.unbind(dim)
-    b0, b1, b2 = b.unbind(dim)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim)
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product along the last dimension (``torch.linalg.cross`` is slow on CPU).
+
+    Component-wise on strided views: no broadcast with a short inner dimension, which
+    PyTorch's CPU kernels handle slowly for large batches.
+    """
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
+def _skew4(axis: torch.Tensor) -> torch.Tensor:
+    """`(J, 3)` unit axes -> `(J, 4, 4)` homogeneous cross-product matrices ``[a]_x``."""
+    k = torch.zeros(axis.shape[0], 4, 4, dtype=axis.dtype)
+    x, y, z = axis.unbind(-1)
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -z, y, -x
+    k[:, 1, 0], k[:, 2, 0], k[:, 2, 1] = z, -y, x
+    return k
+
+
+@dataclass
+class KinematicTree:
+    """The URDF tree reduced to its revolute joints, with every fixed transform folded in.
+
+    Built once from pytorch-kinematics' chain (its static offsets, axes and parents). The world
+    transform of moving frame ``i`` (URDF joint ``order[i]``) is
+    ``T_i = T_parent[i] @ (P_i + sin(theta) PK_i + (1 - cos(theta)) PK2_i)``, i.e.
+    ``T_parent @ P_i @ Rot(axis_i, theta)`` by Rodrigues' formula, where ``P_i`` is the product
+    of the fixed offsets since the nearest moving ancestor. A tracked point is
+    ``T_m @ hp`` and its z axis ``T_m @ hz`` for its nearest moving ancestor-or-self ``m``.
+
+    Attributes:
+        order: URDF joint index of each moving frame, parents before children (`J` entries).
+        parent: Index (into ``order``) of each moving frame's moving parent, or -1 (world).
+        P, PK, PK2: `(J, 4, 4)` constant parts of the local transforms.
+        axis_h: `(J, 2, 4)` homogeneous joint axis ``[a, 0]`` and origin ``[0, 0, 0, 1]``.
+        point_frame: Moving frame of each tracked point (`K`,), ``J`` for the world.
+        point_h: `(K, 2, 4)` the point ``[offset, 1]`` and its z axis ``[e_z, 0]`` in that frame.
+        mask: `(K, J)` 1 where moving frame ``j`` is an ancestor-or-self of point ``k``'s frame.
+        coupling: `(J, Q)` rows of the coupling matrix in ``order``; ``offset`` `(J,)` likewise.
+    """
+
+    order: list[int]
+    parent: list[int]
+    P: torch.Tensor
+    PK: torch.Tensor
+    PK2: torch.Tensor
+    axis_h: torch.Tensor
+    point_frame: list[int]
+    point_h: torch.Tensor
+    mask: torch.Tensor
+    coupling: torch.Tensor
+    offset: torch.Tensor
+
+    def to(self, dtype: torch.dtype, device: torch.device) -> KinematicTree:
+        """A copy with every tensor on ``dtype``/``device``."""
+        kw = {}
+        for k, v in self.__dict__.items():
+            kw[k] = v.to(dtype=dtype, device=device) if torch.is_tensor(v) else v
+        return KinematicTree(**kw)
+
+
+def build_tree(
+    chain: pk.Chain,
+    point_frames: list[int],
+    point_offsets: torch.Tensor,
+    coupling: torch.Tensor,
+    offset: torch.Tensor,
+) -> KinematicTree:
+    """Reduce pytorch-kinematics' ``chain`` to a :class:`KinematicTree` (float64, CPU).
+
+    Args:
+        chain: The parsed chain (any dtype; its constants are read in float64).
+        point_frames: Chain frame index of each tracked point.
+        point_offsets: `(K, 3)` offsets of the points in their frames.
+        coupling: `(n_urdf, Q)` coupling matrix.
+        offset: `(n_urdf,)` coupling offset.
+    """
+    types = chain.joint_type_indices.tolist()
+    if any(t == 2 for t in types):
+        raise InputDataError("prismatic joints are not supported by the robot's kinematics")
+    static = chain._static_offsets.to(torch.float64)
+    parents = chain._direct_parent_idx.tolist()
+    joint_of = chain.joint_indices.tolist()
+    n_frames = len(parents)
+    # Frames in depth order, so that every parent is handled before its children.
+    depth = [0] * n_frames
+    for f in range(n_frames):
+        p, d = parents[f], 0
+        while p >= 0:
+            p, d = parents[p], d + 1
+        depth[f] = d
+    frames = sorted(range(n_frames), key=lambda f: (depth[f], f))
+    moving = [f for f in frames if types[f] == 1]
+    slot = {f: i for i, f in enumerate(moving)}
+    anc = [-1] * n_frames  # nearest moving strict ancestor (chain frame index) or -1
+    rel = [torch.eye(4, dtype=torch.float64) for _ in range(n_frames)]
+    for f in frames:
+        p = parents[f]
+        if p < 0:
+            anc[f], rel[f] = -1, static[f]
+        elif types[p] == 1:
+            anc[f], rel[f] = p, static[f]
+        else:
+            anc[f], rel[f] = anc[p], rel[p] @ static[f]
+    order = [joint_of[f] for f in moving]
+    axes = chain.axes.to(torch.float64)[order]
+    P = torch.stack([rel[f] for f in moving])
+    K = _skew4(axes)
+    axis_h = torch.zeros(len(moving), 2, 4, dtype=torch.float64)
+    axis_h[:, 0, :3] = axes
+    axis_h[:, 1, 3] = 1.0
+    pf, ph = [], torch.zeros(len(point_frames), 2, 4, dtype=torch.float64)
+    ez = torch.tensor([0.0, 0.0, 1.0, 0.0], dtype=torch.float64)
+    for k, f in enumerate(point_frames):
+        m, F = (f, torch.eye(4, dtype=torch.float64)) if types[f] == 1 else (anc[f], rel[f])
+        pf.append(slot[m] if m >= 0 else len(moving))
+        ph[k, 0] = F @ torch.cat([point_offsets[k].to(torch.float64), ez.new_ones(1)])
+        ph[k, 1] = F @ ez
+    mask = torch.zeros(len(point_frames), len(moving), dtype=torch.float64)
+    for k, m in enumerate(pf):
+        while m < len(moving) and m >= 0:
+            mask[k, m] = 1.0
+            m = slot[anc[moving[m]]] if anc[moving[m]] >= 0 else -1
+    return KinematicTree(
+        order=order,
+        parent=[slot[anc[f]] if anc[f] >= 0 else -1 for f in moving],
+        P=P,
+        PK=P @ K,
+        PK2=P @ K @ K,
+        axis_h=axis_h,
+        point_frame=pf,
+        point_h=ph,
+        mask=mask,
+        coupling=coupling[order],
+        offset=offset[order],
+    )
+
+
+def point_rows(
+    kin: Kinematics, mask: torch.Tensor, frames: torch.Tensor, cd: torch.Tensor
+) -> torch.Tensor:
+    """Rows ``c^T dp/dtheta + d^T dz/dtheta`` of the Jacobians of tracked points.
+
+    With joint twists ``(z_j, m_j = o_j x z_j)``: ``dp/dtheta_j = z_j x p + m_j`` and
+    ``dz/dtheta_j = z_j x z``, so the row is ``z_j . (p x c + z x d) + m_j . c``: one cross
+    product per row and one matmul with the twists, never a full `(3, J)` Jacobian per point.
+
+    Args:
+        kin: Kinematics with ``twist`` `(B, J, 6)`.
+        mask: `(N, J)` ancestor mask of each row's point.
+        frames: `(B, N, 2, 3)` position and z axis of each row's point.
+        cd: `(B, N, 2, 3)` (or broadcastable): weights ``c`` of the position and ``d`` of the
+            z axis.
+
+    Returns:
+        `(B, N, J)` rows with respect to the URDF joints (in :attr:`KinematicTree.order`).
+    """
+    u = cross(frames, cd.expand_as(frames)).sum(-2)  # p x c + z x d
+    w = torch.cat([u, cd[..., 0, :].expand_as(u)], -1)  # (B, N, 6)
+    return (w @ kin.twist.mT) * mask
 
 
 def _read_urdf(path: Path) -> str:
@@ -196,20 +362,18 @@ class Robot:
         self._point_offset = torch.tensor([p.offset for p in self.points], dtype=torch.float64)
         self.radius = torch.tensor([p.radius for p in self.points], dtype=torch.float64)
 
-        # Joint j moves point k iff j's frame is an ancestor of (or is) k's frame.
-        n_urdf = len(names)
-        dof_frame = torch.zeros(n_urdf, dtype=torch.long)
-        for fi, ji in enumerate(chain.joint_indices.tolist()):
-            if ji >= 0:
-                dof_frame[ji] = fi
-        mask = torch.zeros(len(self.points), n_urdf, dtype=torch.float64)
-        for k, fi in enumerate(self._point_frame.tolist()):
-            ancestors = set(chain.parents_indices[fi].tolist())
-            for j in range(n_urdf):
-                mask[k, j] = float(int(dof_frame[j]) in ancestors)
-        self._dof_frame, self._mask = dof_frame, mask
-        self._axes = chain.axes.to(torch.float64)
+        self._tree = build_tree(
+            chain, self._point_frame.tolist(), self._point_offset, coupling, offset
+        )
+        self._trees: dict[tuple[torch.dtype, torch.device], KinematicTree] = {}
         self._chains[(torch.float32, torch.device("cpu"))] = chain
+        # Full Jacobians as rows of point_rows: per point, 3 position rows then 3 z-axis rows.
+        n = len(self.points)
+        self._jac_points = torch.arange(n).repeat_interleave(6)
+        eye = torch.eye(3, dtype=torch.float64)
+        self._jac_cd = torch.stack(
+            [torch.cat([eye, torch.zeros_like(eye)]), torch.cat([torch.zeros_like(eye), eye])], 1
+        ).repeat(n, 1, 1)  # (6K, 2, 3): c and d of each row
 
     # ----------------------------------------------------------------------------- helpers
     @property
@@ -313,6 +477,49 @@ class Robot:
         chain = self._chain(q.dtype, q.device)
         return chain.forward_kinematics_tensor(self.to_urdf(q), analytical_grad=not autograd)
 
+    def tree(self, like: torch.Tensor) -> KinematicTree:
+        """The reduced kinematic tree on ``like``'s dtype/device (memoised)."""
+        key = (like.dtype, like.device)
+        if key not in self._trees:
+            t = self._tree.to(like.dtype, like.device)
+            t.P = t.P.unsqueeze(1)  # (J, 1, 4, 4): broadcasts over the batch
+            t.PK, t.PK2 = t.PK.unsqueeze(1), t.PK2.unsqueeze(1)
+            t.point_h = torch.cat([t.axis_h, t.point_h])  # joints first, then points
+            self._trees[key] = t
+        return self._trees[key]
+
+    def kinematics(self, q: torch.Tensor, check: bool = True) -> Kinematics:
+        """Tracked points, their z axes and the joint twists, without Jacobians.
+
+        The forward kinematics of :class:`KinematicTree`: one Rodrigues formula for all joints,
+        one matmul per moving frame, one batched product for all points and joint axes.
+
+        Args:
+            q: Independent joints `(B, Q)`.
+            check: Validate ``q`` (shape, dtype, finite values).
+
+        Returns:
+            :class:`Kinematics` with ``pos``, ``z``, ``frames`` and ``twist`` set.
+        """
+        if check:
+            q = self._check(q)
+        t = self.tree(q)
+        theta = torch.addmm(t.offset, q, t.coupling.T).T[..., None, None]  # (J, B, 1, 1)
+        local = torch.addcmul(t.P, theta.sin(), t.PK)
+        local = torch.addcmul(local, 1.0 - theta.cos(), t.PK2)  # (J, B, 4, 4)
+        world: list[torch.Tensor] = []
+        for m, p in zip(local.unbind(0), t.parent, strict=True):
+            world.append(m if p < 0 else world[p] @ m)
+        n_j = len(world)
+        if n_j in t.point_frame:  # a point fixed to the world
+            world.append(torch.eye(4, dtype=q.dtype, device=q.device).expand_as(world[0]))
+        g = torch.stack(world[:n_j] + [world[i] for i in t.point_frame], 1)  # (B, J + K, 4, 4)
+        w = t.point_h @ g[..., :3, :].mT  # (B, J + K, 2, 3): [axis, origin] / [point, z axis]
+        z_j, o_j = w[:, :n_j, 0], w[:, :n_j, 1]
+        frames = w[:, n_j:]
+        twist = torch.cat([z_j, cross(o_j, z_j)], -1)
+        return Kinematics(frames[:, :, 0], frames[:, :, 1], frames=frames, twist=twist)
+
     def forward(
         self, q: torch.Tensor, *, jacobian: bool = True, autograd: bool = False
     ) -> Kinematics:
@@ -321,33 +528,28 @@ class Robot:
         Args:
             q: Independent joints `(B, Q)`.
             jacobian: Also compute the Jacobians `(B, K, 3, Q)`.
-            autograd: See :meth:`frames`; needed only to differentiate the outputs.
+            autograd: Take positions and z axes from pytorch-kinematics' FK with plain autograd
+                (see :meth:`frames`), to differentiate them; Jacobians still come from
+                :meth:`kinematics`.
 
         Returns:
             A :class:`Kinematics` with ``pos``/``z`` `(B, K, 3)` and, if asked, Jacobians.
         """
-        T = self.frames(q, autograd=autograd)
-        dev = q.device
-        tp = T[self._point_frame.to(dev)]  # (K, B, 4, 4)
-        rot, trans = tp[..., :3, :3], tp[..., :3, 3]
-        pos_k = trans + (rot @ self._point_offset.to(q)[:, None, :, None]).squeeze(-1)  # (K, B, 3)
-        z_k = rot[..., :, 2]
-        pos, z = pos_k.transpose(0, 1), z_k.transpose(0, 1)  # (B, K, 3)
-        if not jacobian:
-            return Kinematics(pos, z)
-        td = T[self._dof_frame.to(dev)]  # (J, B, 4, 4), J = URDF joints
-        axis = (td[..., :3, :3] @ self._axes.to(q)[:, None, :, None]).squeeze(-1)  # (J, B, 3)
-        zo = _cross(axis, td[..., :3, 3], dim=-1)  # z_j x o_j, (J, B, 3)
-        # Column q of point k: sum_j w_kjq z_j x (p_k - o_j) with w = ancestor mask * coupling.
-        # Contract over j first (one matmul each), then take a single cross product with p_k:
-        #   dp/dq = A x p_k - Zo,  dz/dq = A x z_k,  A = sum_j w z_j,  Zo = sum_j w (z_j x o_j).
-        c, _ = self.coupling(q)
-        w = self._mask.to(q).unsqueeze(-1) * c.unsqueeze(0)  # (K, J, Q)
-        n_k, n_b = pos_k.shape[:2]
-        wt = w.transpose(1, 2).reshape(-1, w.shape[1])  # (K Q, J)
-        a = (wt @ axis.reshape(axis.shape[0], -1)).reshape(n_k, -1, n_b, 3)  # (K, Q, B, 3)
-        a_zo = (wt @ zo.reshape(zo.shape[0], -1)).reshape(n_k, -1, n_b, 3)
-        a = a.permute(2, 0, 3, 1)  # (B, K, 3, Q)
-        jac_pos = _cross(a, pos.unsqueeze(-1), dim=2) - a_zo.permute(2, 0, 3, 1)
-        jac_z = _cross(a, z.unsqueeze(-1), dim=2)
-        return Kinematics(pos, z, jac_pos, jac_z)
+        q = self._check(q)
+        kin = self.kinematics(q.detach() if autograd else q, check=False)
+        if jacobian:
+            t, n_k = self.tree(q), len(self.points)
+            idx = self._jac_points.to(q.device)
+            cd = self._jac_cd.to(q)
+            rows = point_rows(kin, t.mask[idx], kin.frames[:, idx], cd)
+            jac = (rows @ t.coupling).unflatten(1, (n_k, 2, 3))  # (B, K, 2, 3, Q)
+            kin.jac_pos, kin.jac_z = jac[:, :, 0], jac[:, :, 1]
+        if autograd:
+            T = self.frames(q, autograd=True)
+            tp = T[self._point_frame.to(q.device)]  # (K, B, 4, 4)
+            rot, trans = tp[..., :3, :3], tp[..., :3, 3]
+            off = self._point_offset.to(q)[:, None, :, None]
+            kin.pos = (trans + (rot @ off).squeeze(-1)).transpose(0, 1)
+            kin.z = rot[..., :, 2].transpose(0, 1)
+            kin.frames = kin.twist = None
+        return kin
