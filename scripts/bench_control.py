@@ -1,18 +1,25 @@
-"""Benchmark one reach-and-grasp controller step at B = 1, 64, 1024 (one run, ratios printed).
+"""Benchmark one reach-and-grasp controller step against bare forward kinematics (ratios, one run).
 
-A step is: kinematics of all tracked points (FK + Jacobians), the potential's value, gradient
-and Hessian at the palm, tips and collision probes, all task variables, and the batched solve.
-For each batch size the script prints the per-robot time and the share of each phase, for a
-parametric sphere and for a GP posterior (200 surface points with normals, 800 observations),
-and the per-robot speed-up of B = 1024 over B = 1.
+A step is: kinematics of all tracked points (FK, joint twists), the potential's value, gradient
+and Hessian at the palm, tips and collision probes, all task variables (their normal
+equations), and the batched solve. For B = 1, 64, 1024 (and 16384 on a GPU) the script prints
+the step time, pytorch-kinematics' bare ``forward_kinematics_tensor`` of the same URDF, their
+ratio, and the split per phase; then the GP-driven step (a GPIS posterior with 800
+observations: 200 surface points with normals) with the potential's value, gradient and Hessian
+at the hand points against the bare kernel sums they need (hand-written below and checked
+against the posterior).
 
-Usage: python scripts/bench_control.py [--device cpu|cuda] [--dtype float64|float32] [--repeats N]
-       [--threads T]
+Every timing is the median of ``--repeats`` rounds, and each round times all contenders one
+after another, so a ratio compares calls made under the same machine load.
+
+Usage: python scripts/bench_control.py [--device cpu|cuda] [--dtype float64|float32]
+       [--repeats N] [--threads T]
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 from functools import partial
 
@@ -30,75 +37,163 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def timed(fn, device, repeats: int) -> tuple[float, object]:
-    """Median wall time of ``fn`` over ``repeats`` calls (after one warm-up)."""
-    out = fn()
-    times = []
+def interleaved(fns: dict, device: torch.device, repeats: int) -> dict[str, float]:
+    """Median wall time of each function; every round calls all of them once, in turn."""
+    for fn in fns.values():  # warm-up (memoised constants, allocator)
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
-        sync(device)
-        t0 = time.perf_counter()
-        out = fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2], out
+        for name, fn in fns.items():
+            sync(device)
+            t0 = time.perf_counter()
+            fn()
+            sync(device)
+            times[name].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
-def problem(robot: Robot, batch: int, kind: str, dtype, device):
+def start(robot: Robot, batch: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Start postures near home and the palm position of the first one."""
     g = torch.Generator().manual_seed(batch)
-    xy = torch.rand(batch, 2, generator=g, dtype=torch.float64)
-    centre = torch.stack([0.45 + 0.2 * xy[:, 0], -0.15 + 0.3 * xy[:, 1], 0.04 + 0 * xy[:, 0]], -1)
-    centre = centre.to(dtype=dtype, device=device)
-    sphere = Sphere(centre, 0.04)
-    q = robot.home(batch, like=centre)
-    q = q + 0.05 * (torch.rand(q.shape, generator=g, dtype=torch.float64) - 0.5).to(q)
-    if kind == "sphere":
-        return sphere, q, None
-    pts, nrm = sphere.sample_surface(200, generator=torch.Generator(device=device).manual_seed(0))
-    gp = GPIS(SquaredExponential(length_scale=0.05, variance=1.0), prior_mean=1.0)
-    post = gp.condition(pts, normals=nrm, point_noise=1e-4, normal_noise=0.3 * 9.0,
-                        normal_scale=3.0)  # fmt: skip
-    return post, q, pts.mean(-2)
+    q = robot.home(batch) + 0.05 * (torch.rand(batch, robot.n_joints, generator=g) - 0.5)
+    q = q.to(dtype=dtype, device=device)
+    kin = robot.forward(q[:1], jacobian=False)
+    return q, kin.pos[0, 0] + 0.07 * kin.z[0, 0]  # 7 cm below the palm
 
 
-def bench(kind: str, dtype, device, repeats: int) -> None:
+def phases(ctl: ReachGraspController, pot, q, approach) -> dict:
+    """The step's phases as separate calls (the step is their composition)."""
+    robot, idx = ctl.robot, torch.tensor(ctl.field_points, device=q.device)
+    kin = robot.kinematics(q)
+    x = kin.pos[:, idx]
+    fgh = pot.mean_grad_hess(x)
+    a, b, res, rho, tips = ctl.fused.normal_equations(q, kin, fgh, approach)
+
+    def tasks():
+        ctl.fused.normal_equations(q, kin, fgh, approach)
+        ctl.fused.diagnostics(res, rho)
+
+    def solve():
+        dq = ctl._regularised_solve(a.clone(), b, q, None, None)
+        ctl._finish(q, dq, None, None, {}, {}, tips)
+
+    return {
+        "kinematics": lambda: robot.kinematics(q),
+        "potential": lambda: pot.mean_grad_hess(x),
+        "tasks": tasks,
+        "solve": solve,
+    }
+
+
+def bench_parametric(batches, dtype, device, repeats: int) -> None:
     robot = Robot()
     ctl = ReachGraspController(robot)
-    rows = {}
-    for batch in (1, 64, 1024):
-        pot, q, approach = problem(robot, batch, kind, dtype, device)
-        t_step, _ = timed(partial(ctl.step, pot, q, approach=approach), device, repeats)
-        t_kin, kin = timed(partial(robot.forward, q), device, repeats)
-        x = kin.pos[:, ctl.field_points]
-        t_pot, fgh = timed(partial(pot.mean_grad_hess, x), device, repeats)
-        ctx = ctl._context(q, kin, fgh, approach)
-        t_tasks, evals = timed(partial(ctl.evaluate, ctx), device, repeats)
-        t_solve, _ = timed(partial(ctl.solve, evals, q, None), device, repeats)
-        parts = t_kin + t_pot + t_tasks + t_solve
-        rows[batch] = (t_step, t_kin / parts, t_pot / parts, t_tasks / parts, t_solve / parts)
-    print(f"\n{kind} potential, {dtype}, {device}, {torch.get_num_threads()} CPU threads")
-    print(f"{'B':>6} {'step ms':>9} {'us/robot':>9} {'kinem.':>7} {'potent.':>8} {'tasks':>6} "
-          f"{'solve':>6}")  # fmt: skip
-    for batch, (t, k, p, ts, s) in rows.items():
-        print(f"{batch:>6} {t * 1e3:9.2f} {t / batch * 1e6:9.1f} {k:7.0%} {p:8.0%} {ts:6.0%} "
-              f"{s:6.0%}")  # fmt: skip
-    ratio = rows[1][0] / (rows[1024][0] / 1024)
-    print(f"per-robot time, B=1 over B=1024: {ratio:.0f}x (target >= 30x)")
+    chain = robot._chain(dtype, device)
+    print(f"\ncontroller step on a parametric sphere, {dtype}, {device}, "
+          f"{torch.get_num_threads()} CPU thread(s); FK = pytorch-kinematics "
+          "forward_kinematics_tensor of the same URDF")  # fmt: skip
+    head = f"{'B':>6} {'FK ms':>8} {'step ms':>8} {'step/FK':>8} {'us/robot':>9}"
+    print(head + "   split: kinematics potential tasks solve")
+    for batch in batches:
+        q, c = start(robot, batch, dtype, device)
+        pot = Sphere(c.expand(batch, 3).clone(), 0.04)
+        theta = robot.to_urdf(q)
+        fns = {
+            "fk": partial(chain.forward_kinematics_tensor, theta),
+            "step": partial(ctl.step, pot, q),
+        }
+        if getattr(ctl, "fused", None) is not None:
+            fns.update(phases(ctl, pot, q, None))
+        n = repeats if batch < 1024 else max(5, repeats // 3)
+        t = interleaved(fns, device, n)
+        ratio = t["step"] / t["fk"]
+        line = (f"{batch:>6} {t['fk'] * 1e3:8.3f} {t['step'] * 1e3:8.3f} {ratio:8.2f} "
+                f"{t['step'] / batch * 1e6:9.2f}")  # fmt: skip
+        if "tasks" in t:
+            parts = {k: t[k] for k in ("kinematics", "potential", "tasks", "solve")}
+            tot = sum(parts.values())
+            line += "   " + " ".join(f"{k[:4]} {v / tot:4.0%}" for k, v in parts.items())
+            line += f"  (phases sum to {tot / t['step']:.2f} of the step)"
+        print(line)
+
+
+def bare_sums(x, sites, av, ag, ls: float, s2: float, prior: float):
+    """Value, gradient and Hessian of ``prior + sum_n cov(f(x), obs_n) w_n`` for the SE kernel.
+
+    The minimal pairwise work: ``r = x - x_n``, ``e = s2 exp(c |r|^2)`` (``c = -1 / 2 l^2``),
+    ``t = e (a - 2 c r.b)``; then ``f = prior + sum t``, ``grad = 2c (sum t r - sum e b)``,
+    ``hess = 4c^2 (sum t r r^T - sum e (r b^T + b r^T)) + 2c (sum t) I``.
+    """
+    c = -0.5 / ls**2
+    r = x.unsqueeze(-2) - sites  # (B, M, N, 3)
+    e = s2 * torch.exp(c * r.square().sum(-1))  # (B, M, N)
+    t = e * (av - 2.0 * c * (r * ag).sum(-1))
+    f = prior + t.sum(-1)
+    g = 2.0 * c * ((t.unsqueeze(-2) @ r).squeeze(-2) - e @ ag)
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    rb = (r * e.unsqueeze(-1)).mT @ ag  # sum e r b^T  (B, M, 3, 3)
+    h = 4.0 * c * c * ((r * t.unsqueeze(-1)).mT @ r) + (2.0 * c * t.sum(-1))[..., None, None] * eye
+    h = h - 4.0 * c * c * (rb + rb.mT)
+    return f, g, h
+
+
+def bench_gp(batches, dtype, device, repeats: int) -> None:
+    robot = Robot()
+    ctl = ReachGraspController(robot)
+    chain = robot._chain(dtype, device)
+    ls, s2 = 0.05, 1.0
+    print(f"\nGP-driven step: GPIS posterior, 800 observations (200 surface points with normals), "
+          f"{dtype}, {device}; 'bare' = the kernel sums written out (bare_sums)")  # fmt: skip
+    print(f"{'B':>6} {'FK ms':>8} {'step ms':>8} {'step/FK':>8} {'pot. ms':>8} {'bare ms':>8} "
+          f"{'pot/bare':>9}   split: kinematics potential tasks solve")  # fmt: skip
+    for batch in batches:
+        q, c = start(robot, batch, dtype, device)
+        sphere = Sphere(c[None], 0.04)
+        gen = torch.Generator(device=device).manual_seed(0)
+        pts, nrm = sphere.sample_surface(200, generator=gen)
+        gp = GPIS(SquaredExponential(length_scale=ls, variance=s2), prior_mean=1.0)
+        post = gp.condition(pts[0], normals=nrm[0], point_noise=1e-4, normal_noise=0.3 * 9.0,
+                            normal_scale=3.0)  # fmt: skip  # one object, all robots
+        approach = pts[0].mean(0).expand(batch, 3).clone()
+        sites, av, ag = post._term
+        kin = robot.kinematics(q)
+        x = kin.pos[:, ctl.field_points].contiguous()
+        ref = post.mean_grad_hess(x)
+        got = bare_sums(x, sites, av, ag, ls, s2, 1.0)
+        for r_, g_ in zip(ref, got, strict=True):
+            torch.testing.assert_close(g_, r_, atol=1e-9, rtol=1e-7)
+        theta = robot.to_urdf(q)
+        fns = {
+            "fk": partial(chain.forward_kinematics_tensor, theta),
+            "step": partial(ctl.step, post, q, approach=approach),
+            "pot": partial(post.mean_grad_hess, x),
+            "bare": partial(bare_sums, x, sites, av, ag, ls, s2, 1.0),
+        }
+        fns.update(phases(ctl, post, q, approach))
+        n = repeats if batch < 1024 else max(5, repeats // 3)
+        t = interleaved(fns, device, n)
+        parts = {k: t[k] for k in ("kinematics", "potential", "tasks", "solve")}
+        tot = sum(parts.values())
+        print(f"{batch:>6} {t['fk'] * 1e3:8.3f} {t['step'] * 1e3:8.3f} {t['step'] / t['fk']:8.2f} "
+              f"{t['pot'] * 1e3:8.3f} {t['bare'] * 1e3:8.3f} {t['pot'] / t['bare']:9.2f}   "
+              + " ".join(f"{k[:4]} {v / tot:4.0%}" for k, v in parts.items()))  # fmt: skip
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float64", choices=["float64", "float32"])
-    parser.add_argument("--repeats", type=int, default=15)
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    parser.add_argument("--repeats", type=int, default=21)
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--skip-gp", action="store_true", help="parametric step only")
     args = parser.parse_args()
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     dtype = getattr(torch, args.dtype)
-    for kind in ("sphere", "gp"):
-        bench(kind, dtype, device, args.repeats)
+    batches = [1, 64, 1024] + ([16384] if device.type == "cuda" else [])
+    bench_parametric(batches, dtype, device, args.repeats)
+    if not args.skip_gp:
+        bench_gp(batches, dtype, device, args.repeats)
 
 
 if __name__ == "__main__":

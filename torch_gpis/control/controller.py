@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torch_gpis._validation import check_same_device_dtype
+from torch_gpis.control.fused import FusedTasks
 from torch_gpis.control.robot import FINGERS, Robot
 from torch_gpis.control.tasks import (
     Field,
@@ -90,6 +91,11 @@ class ControllerConfig:
         dynamic: Use the paper's dynamic form (else the kinematic form ``v = 0``).
         max_step: Largest joint motion per step, radians.
         open_hand: Open hand posture (7 hand joints: knuckle, then proximal/distal per finger).
+        reverse_cos: A step whose cosine with the previous one is below this reverses it: the
+            linearisation overshot, so that robot's ``H`` and ``D`` grow.
+        damping_grow: Factor of that growth (doubling halves the next step's length about).
+        damping_relax: Factor towards 1 otherwise (relaxes a grown damping within ~20 steps).
+        damping_max: Cap of the multiplier (keeps the system well conditioned, never frozen).
     """
 
     palm: float = 1.0
@@ -118,6 +124,10 @@ class ControllerConfig:
     open_hand: tuple[float, ...] = field(
         default_factory=lambda: (1.0472, -0.3, 0.3, -0.3, 0.3, -0.3, 0.3)
     )
+    reverse_cos: float = -0.5
+    damping_grow: float = 2.0
+    damping_relax: float = 0.8
+    damping_max: float = 1e4
 
 
 @dataclass
@@ -141,11 +151,17 @@ class StepResult:
     damping_scale: torch.Tensor
 
 
-def default_tasks(robot: Robot, cfg: ControllerConfig) -> list[TaskVariable]:
-    """The paper's task variables plus limits, collisions and posture."""
+def _posture(robot: Robot, cfg: ControllerConfig) -> tuple[torch.Tensor, int]:
+    """Posture target `(Q,)` (home arm, open hand) and the number of arm joints."""
     n_arm = sum(n.startswith("arm_") for n in robot.joint_names)
     posture = robot.home()
     posture[n_arm:] = torch.tensor(cfg.open_hand, dtype=posture.dtype)
+    return posture, n_arm
+
+
+def default_tasks(robot: Robot, cfg: ControllerConfig) -> list[TaskVariable]:
+    """The paper's task variables plus limits, collisions and posture."""
+    posture, n_arm = _posture(robot, cfg)
     return [
         PalmPosition(cfg.palm, cfg.palm_step),
         PalmAxis(cfg.palm_axis),
@@ -167,6 +183,11 @@ def _diag(value: float | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 class ReachGraspController:
     """Batched reach-and-grasp controller driven by an implicit shape potential.
 
+    With the default tasks, :meth:`step` evaluates them all at once
+    (:class:`~torch_gpis.control.fused.FusedTasks`); with a custom list it evaluates each
+    :class:`TaskVariable` (:meth:`context`, :meth:`evaluate`, :meth:`solve`). Both give the
+    same step.
+
     Args:
         robot: The robot's kinematics.
         config: Weights and settings (default :class:`ControllerConfig`).
@@ -187,6 +208,19 @@ class ReachGraspController:
         wanted = ["palm", *robot_tips(robot), *[p for p in OBJECT_POINTS if p in names]]
         self.field_points = robot.index(*dict.fromkeys(wanted))
         self.field_index = {p: i for i, p in enumerate(self.field_points)}
+        self.fused: FusedTasks | None = None
+        if tasks is None:
+            posture, n_arm = _posture(robot, self.config)
+            self.fused = FusedTasks(
+                robot,
+                self.config,
+                self.field_points,
+                [p for p in TABLE_POINTS if p in names],
+                [p for p in OBJECT_POINTS if p in names],
+                posture,
+                n_arm,
+            )
+        self._field_index_t: dict[torch.device, torch.Tensor] = {}
 
     def context(
         self, potential: Potential, q: torch.Tensor, approach: torch.Tensor | None = None
@@ -196,7 +230,7 @@ class ReachGraspController:
         f, g, h = potential.mean_grad_hess(kin.pos[:, self.field_points])
         return self._context(q, kin, (f, g, h), approach)
 
-    def _context(self, q, kin, fgh, approach) -> StepContext:
+    def _check_inputs(self, q, fgh, approach, velocity) -> None:
         if approach is not None:
             check_same_device_dtype("approach", approach, "q", q)
             if approach.shape != (q.shape[0], 3):
@@ -204,13 +238,24 @@ class ReachGraspController:
                     f"`approach` must have shape (B, 3) = {(q.shape[0], 3)}, got "
                     f"{tuple(approach.shape)}"
                 )
-        f, g, h = fgh
+        if velocity is not None:
+            check_same_device_dtype("velocity", velocity, "q", q)
+            if velocity.shape != q.shape:
+                raise ShapeError(
+                    f"`velocity` must have the shape of q {tuple(q.shape)}, got "
+                    f"{tuple(velocity.shape)}"
+                )
+        f = fgh[0]
         if f.shape != (q.shape[0], len(self.field_points)):
             raise ShapeError(
                 "the potential must map queries (B, M, 3) to values (B, M); got values of shape "
                 f"{tuple(f.shape)} for queries {(q.shape[0], len(self.field_points), 3)} (is its "
                 "batch shape (B,) or ()?)"
             )
+
+    def _context(self, q, kin, fgh, approach) -> StepContext:
+        self._check_inputs(q, fgh, approach, None)
+        f, g, h = fgh
         lo, hi = self.robot.limits(q)
         return StepContext(
             q=q,
@@ -243,17 +288,21 @@ class ReachGraspController:
             velocity: Previous step `(B, Q)` or None.
             scale: Per-robot multiplier `(B,)` of ``H`` and ``D`` (adaptive damping) or None.
         """
-        cfg = self.config
         jac = torch.cat([e.jac for e in evals.values()], dim=1)  # (B, R, Q)
         rho = torch.cat([e.precision for e in evals.values()], dim=1)  # (B, R)
         err = torch.cat([e.target - e.value for e in evals.values()], dim=1)
-        h = _diag(cfg.H, q).expand_as(q)
-        dmp = _diag(cfg.damping, q).expand_as(q)
-        if scale is not None:
-            h, dmp = h * scale[:, None], dmp * scale[:, None]
         a = jac.transpose(-1, -2) @ (rho.unsqueeze(-1) * jac)
-        a = a + torch.diag_embed(h + dmp)
         b = (jac.transpose(-1, -2) @ (rho * err).unsqueeze(-1)).squeeze(-1)
+        return self._regularised_solve(a, b, q, velocity, scale)
+
+    def _regularised_solve(self, a, b, q, velocity, scale) -> torch.Tensor:
+        """``(A + H + D)^-1 (b + H v)``, clipped to ``max_step``; ``a`` is modified in place."""
+        cfg = self.config
+        h = _diag(cfg.H, q)
+        hd = h + _diag(cfg.damping, q)
+        if scale is not None:
+            h, hd = h * scale[:, None], hd * scale[:, None]
+        a.diagonal(dim1=-2, dim2=-1).add_(hd)
         if cfg.dynamic and velocity is not None:
             b = b + h * velocity
         # LU rather than Cholesky: the matrix is SPD (H + D > 0) either way, and torch's CPU
@@ -291,28 +340,46 @@ class ReachGraspController:
         Returns:
             A :class:`StepResult` with the new joints and per-task diagnostics.
         """
+        if self.fused is None:
+            return self._step_tasks(potential, q, velocity, approach, damping_scale)
+        kin = self.robot.kinematics(q)
+        dev = q.device
+        if dev not in self._field_index_t:
+            self._field_index_t[dev] = torch.tensor(self.field_points, device=dev)
+        fgh = potential.mean_grad_hess(kin.pos[:, self._field_index_t[dev]])
+        self._check_inputs(q, fgh, approach, velocity)
+        a, b, res, rho, tips = self.fused.normal_equations(q, kin, fgh, approach)
+        dq = self._regularised_solve(a, b, q, velocity, damping_scale)
+        errors, costs = self.fused.diagnostics(res, rho)
+        return self._finish(q, dq, velocity, damping_scale, errors, costs, tips)
+
+    def _step_tasks(self, potential, q, velocity, approach, damping_scale) -> StepResult:
+        """:meth:`step` through the individual task variables."""
         ctx = self.context(potential, q, approach)
         evals = self.evaluate(ctx)
-        if velocity is not None:
-            check_same_device_dtype("velocity", velocity, "q", q)
-            if velocity.shape != q.shape:
-                raise ShapeError(
-                    f"`velocity` must have the shape of q {tuple(q.shape)}, got "
-                    f"{tuple(velocity.shape)}"
-                )
+        self._check_inputs(q, (ctx.field.f,), approach, velocity)
         dq = self.solve(evals, q, velocity, damping_scale)
-        lo, hi = ctx.lower, ctx.upper
+        tips = ctx.at(*self.robot.index(*robot_tips(self.robot))).dist
+        errors = {k: e.error() for k, e in evals.items()}
+        costs = {k: e.cost() for k, e in evals.items()}
+        return self._finish(q, dq, velocity, damping_scale, errors, costs, tips)
+
+    def _finish(self, q, dq, velocity, damping_scale, errors, costs, tips) -> StepResult:
+        """Clamp to the joint limits and update the adaptive damping."""
+        cfg = self.config
+        lo, hi = self.robot.limits(q)
         q_new = torch.minimum(torch.maximum(q + dq, lo), hi)
         scale = torch.ones_like(q[:, 0]) if damping_scale is None else damping_scale
         if velocity is not None:
             cos = (dq * velocity).sum(-1) / (dq.norm(dim=-1) * velocity.norm(dim=-1) + 1e-12)
-            scale = torch.where(cos < -0.5, scale * 2.0, scale * 0.8).clamp(1.0, 1e4)
-        tips = ctx.at(*self.robot.index(*robot_tips(self.robot))).dist
+            scale = torch.where(
+                cos < cfg.reverse_cos, scale * cfg.damping_grow, scale * cfg.damping_relax
+            ).clamp(1.0, cfg.damping_max)
         return StepResult(
             q=q_new,
             dq=q_new - q,
-            errors={k: e.error() for k, e in evals.items()},
-            costs={k: e.cost() for k, e in evals.items()},
+            errors=errors,
+            costs=costs,
             tip_distance=tips,
             damping_scale=scale,
         )

@@ -109,10 +109,12 @@ class Kinematics:
         z: Unit z axes `(B, K, 3)` of the points' frames.
         jac_pos: Position Jacobians `(B, K, 3, Q)` with respect to the independent joints.
         jac_z: z-axis Jacobians `(B, K, 3, Q)`.
-        frames: ``pos`` and ``z`` stacked, `(B, K, 2, 3)` (``pos = frames[..., 0, :]``), so that
-            one gather serves both; None on the autograd path.
+        frames: ``pos`` and ``z`` stacked component-major, `(B, 2, 3, K)` (``pos`` is
+            ``frames[:, 0].mT``): one gather serves both, and the components are contiguous
+            slabs (PyTorch's CPU kernels are slow on short strided inner dimensions); None on
+            the autograd path.
         twist: Plücker coordinates ``(z_j, o_j x z_j)`` of the ``J`` URDF joint axes in the
-            world frame, `(B, J, 6)`, in :attr:`KinematicTree.order`; None on the autograd path.
+            world frame, `(B, 6, J)`, in :attr:`KinematicTree.order`; None on the autograd path.
     """
 
     pos: torch.Tensor
@@ -123,15 +125,11 @@ class Kinematics:
     twist: torch.Tensor | None = None
 
 
-def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Cross product along the last dimension (``torch.linalg.cross`` is slow on CPU).
-
-    Component-wise on strided views: no broadcast with a short inner dimension, which
-    PyTorch's CPU kernels handle slowly for large batches.
-    """
-    a0, a1, a2 = a.unbind(-1)
-    b0, b1, b2 = b.unbind(-1)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+def cross(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
+    """Cross product along ``dim`` of component-major tensors (components as whole slabs)."""
+    a0, a1, a2 = a.unbind(dim)
+    b0, b1, b2 = b.unbind(dim)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim)
 
 
 def _skew4(axis: torch.Tensor) -> torch.Tensor:
@@ -272,18 +270,18 @@ def point_rows(
     product per row and one matmul with the twists, never a full `(3, J)` Jacobian per point.
 
     Args:
-        kin: Kinematics with ``twist`` `(B, J, 6)`.
+        kin: Kinematics with ``twist`` `(B, 6, J)`.
         mask: `(N, J)` ancestor mask of each row's point.
-        frames: `(B, N, 2, 3)` position and z axis of each row's point.
-        cd: `(B, N, 2, 3)` (or broadcastable): weights ``c`` of the position and ``d`` of the
-            z axis.
+        frames: `(B, 2, 3, N)` position and z axis of each row's point (component-major).
+        cd: `(B, 2, 3, N)`: weights ``c`` of the position and ``d`` of the z axis.
 
     Returns:
         `(B, N, J)` rows with respect to the URDF joints (in :attr:`KinematicTree.order`).
     """
-    u = cross(frames, cd.expand_as(frames)).sum(-2)  # p x c + z x d
-    w = torch.cat([u, cd[..., 0, :].expand_as(u)], -1)  # (B, N, 6)
-    return (w @ kin.twist.mT) * mask
+    x = cross(frames, cd, 2)
+    u = x[:, 0] + x[:, 1]  # p x c + z x d, (B, 3, N)
+    w = torch.cat([u, cd[:, 0]], 1)  # (B, 6, N)
+    return (w.mT @ kin.twist) * mask
 
 
 def _read_urdf(path: Path) -> str:
@@ -515,10 +513,11 @@ class Robot:
             world.append(torch.eye(4, dtype=q.dtype, device=q.device).expand_as(world[0]))
         g = torch.stack(world[:n_j] + [world[i] for i in t.point_frame], 1)  # (B, J + K, 4, 4)
         w = t.point_h @ g[..., :3, :].mT  # (B, J + K, 2, 3): [axis, origin] / [point, z axis]
-        z_j, o_j = w[:, :n_j, 0], w[:, :n_j, 1]
-        frames = w[:, n_j:]
-        twist = torch.cat([z_j, cross(o_j, z_j)], -1)
-        return Kinematics(frames[:, :, 0], frames[:, :, 1], frames=frames, twist=twist)
+        w = w.permute(0, 2, 3, 1).contiguous()  # component-major (B, 2, 3, J + K)
+        z_j, o_j = w[:, 0, :, :n_j], w[:, 1, :, :n_j]
+        frames = w[..., n_j:]
+        twist = torch.cat([z_j, cross(o_j, z_j, 1)], 1)  # (B, 6, J)
+        return Kinematics(frames[:, 0].mT, frames[:, 1].mT, frames=frames, twist=twist)
 
     def forward(
         self, q: torch.Tensor, *, jacobian: bool = True, autograd: bool = False
@@ -540,8 +539,8 @@ class Robot:
         if jacobian:
             t, n_k = self.tree(q), len(self.points)
             idx = self._jac_points.to(q.device)
-            cd = self._jac_cd.to(q)
-            rows = point_rows(kin, t.mask[idx], kin.frames[:, idx], cd)
+            cd = self._jac_cd.to(q).permute(1, 2, 0).expand(q.shape[0], -1, -1, -1)
+            rows = point_rows(kin, t.mask[idx], kin.frames[..., idx], cd)
             jac = (rows @ t.coupling).unflatten(1, (n_k, 2, 3))  # (B, K, 2, 3, Q)
             kin.jac_pos, kin.jac_z = jac[:, :, 0], jac[:, :, 1]
         if autograd:

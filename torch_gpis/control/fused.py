@@ -1,0 +1,265 @@
+"""The default task set evaluated in a few batched tensor operations (the controller's fast path).
+
+:class:`FusedTasks` computes exactly what the task variables of
+:func:`~torch_gpis.control.controller.default_tasks` compute (docs/model.md), but for all of
+them at once: every Jacobian row that is a weighted combination ``c^T dp/dq + d^T dz/dq`` of a
+tracked point goes through one :func:`~torch_gpis.control.robot.point_rows` call (one gather of
+the points, one cross product, one matmul with the joint twists), the joint-space variables
+(posture, joint limits) add to the diagonal of the normal equations, and every precision is one
+matmul of a few per-robot factors with a constant selection matrix. Index maps are built once.
+
+Row layout (``R = 56`` point rows, then ``Q`` posture and ``Q`` joint-limit rows): palm position
+(3), finger opposition (3, each the sum of the three tips' z-axis rows), table (one per table
+probe), object (one per object probe), tip potential (3), palm axis (1), tip alignment (3).
+Hinge rows (table, object, joint limits) carry their hinge slope as a row scale ``s``: the row
+is ``s J`` and enters the normal equations as ``rho s^2 J^T J``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torch_gpis.control.robot import Kinematics, Robot, point_rows
+from torch_gpis.control.tasks import soft_hinge
+
+#: Task names in the order of the diagnostics (the order of ``default_tasks``).
+TASK_NAMES = (
+    "palm_position",
+    "palm_axis",
+    "tip_potential",
+    "tip_alignment",
+    "opposition",
+    "posture",
+    "joint_limits",
+    "table",
+    "object",
+)
+
+
+class FusedTasks:
+    """All default task variables as one linear least-squares system per robot.
+
+    Args:
+        robot: The robot.
+        config: A :class:`~torch_gpis.control.controller.ControllerConfig`.
+        field_points: Tracked points where the potential is evaluated (palm first, then tips).
+        table_points: Names of the table probes; ``object_points`` of the object probes.
+        posture: Posture target `(Q,)`; ``n_arm`` arm joints get the constant arm weight.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        config,
+        field_points: list[int],
+        table_points: list[str],
+        object_points: list[str],
+        posture: torch.Tensor,
+        n_arm: int,
+    ) -> None:
+        cfg = config
+        self.robot, self.config = robot, cfg
+        palm = robot.index("palm")[0]
+        tips = [i for i, n in enumerate(robot.point_names) if n.endswith("_tip")]
+        if field_points[: 1 + len(tips)] != [palm, *tips] or len(tips) != 3:
+            raise ValueError("field points must start with the palm and the three tips")
+        field_index = {p: i for i, p in enumerate(field_points)}
+        tab, obj = robot.index(*table_points), robot.index(*object_points)
+        nq, nt, no = robot.n_joints, len(tab), len(obj)
+        self.palm, self.tips, self.tab = palm, tips, tab
+        self.n_rows = 3 + 3 + nt + no + 3 + 1 + 3
+        self.n_q = nq
+        # Contributions (point, c, d): palm position, opposition (row i, tip t), table, then the
+        # variable ones: object, tip potential (c = grad of the distance), palm axis, alignment.
+        self.points = [palm] * 3 + [t for _ in range(3) for t in tips] + tab + obj + tips
+        self.points += [palm] + tips
+        eye = torch.eye(3, dtype=torch.float64)
+        cd = torch.zeros(3 + 9 + nt, 2, 3, dtype=torch.float64)
+        cd[:3, 0] = eye
+        cd[3:12, 1] = eye.repeat_interleave(3, 0)
+        cd[12:, 0, 2] = 1.0
+        self._cd_const = cd
+        self.dist_index = [field_index[k] for k in obj] + [1, 2, 3]  # object probes, tips
+        self.n_zero = no + 3  # contributions with d = 0 among the variable ones
+        # Hinges: table gaps z - (r + table + margin), object gaps dist - (r + margin).
+        rad = robot.radius
+        self._contact_off = torch.cat(
+            [
+                rad[tab] + cfg.table_height + cfg.table_margin,
+                rad[obj] + cfg.object_margin,
+            ]
+        )
+        lo, hi = robot.limits()
+        self._limit_off = torch.cat([lo + cfg.joint_margin, -(hi - cfg.joint_margin)])
+        self.posture = posture.to(torch.float64)
+        # Precision = factors (1, f_palm clamped, 1 - f_tip clipped per tip) @ this matrix.
+        rows = self.n_rows + 2 * nq
+        sel = torch.zeros(5, rows, dtype=torch.float64)
+        o = 0
+        sel[1, o : o + 3] = cfg.palm
+        sel[1, o + 3 : o + 6] = cfg.opposition
+        o += 6
+        sel[0, o : o + nt] = cfg.table
+        sel[0, o + nt : o + nt + no] = cfg.object
+        o += nt + no
+        for t in range(3):
+            sel[2 + t, o + t] = cfg.tip
+            sel[2 + t, o + 4 + t] = cfg.align
+        sel[1, o + 3] = cfg.palm_axis
+        o += 7
+        sel[0, o : o + n_arm] = cfg.arm_posture
+        sel[1, o + n_arm : o + nq] = cfg.posture
+        sel[0, o + nq :] = cfg.joint_limits
+        self._sel = sel
+        # Value offsets of the tip-potential / palm-axis / alignment rows (targets 0, -1, -1).
+        self._target_off = torch.tensor([0.0] * 3 + [1.0] * 4, dtype=torch.float64)
+        # Row -> task indicator for the diagnostics.
+        sizes = {
+            "palm_position": (0, 3),
+            "opposition": (3, 6),
+            "table": (6, 6 + nt),
+            "object": (6 + nt, o - 7),
+            "tip_potential": (o - 7, o - 4),
+            "palm_axis": (o - 4, o - 3),
+            "tip_alignment": (o - 3, o),
+            "posture": (o, o + nq),
+            "joint_limits": (o + nq, rows),
+        }
+        group = torch.zeros(rows, len(TASK_NAMES), dtype=torch.float64)
+        for i, name in enumerate(TASK_NAMES):
+            a, b = sizes[name]
+            group[a:b, i] = 1.0
+        self._group = group
+        self._cache: dict[tuple[torch.dtype, torch.device], dict[str, torch.Tensor]] = {}
+
+    def _consts(self, like: torch.Tensor) -> dict[str, torch.Tensor]:
+        key = (like.dtype, like.device)
+        if key not in self._cache:
+            tree = self.robot.tree(like)
+            dev = like.device
+            self._cache[key] = {
+                "points": torch.tensor(self.points, device=dev),
+                "mask": tree.mask[self.points],
+                "coupling": tree.coupling,
+                "cd": self._cd_const.to(like).permute(1, 2, 0).contiguous(),
+                "tab": torch.tensor(self.tab, device=dev),
+                "palm_tips": torch.tensor([self.palm, *self.tips], device=dev),
+                "dist_index": torch.tensor(self.dist_index, device=dev),
+                "contact_off": self._contact_off.to(like),
+                "limit_off": self._limit_off.to(like),
+                "posture": self.posture.to(like),
+                "sel": self._sel.to(like),
+                "target_off": self._target_off.to(like),
+                "group": self._group.to(like),
+                "ones": torch.ones(self.n_rows + 2 * self.n_q, dtype=like.dtype, device=dev),
+            }
+        return self._cache[key]
+
+    def normal_equations(
+        self,
+        q: torch.Tensor,
+        kin: Kinematics,
+        fgh: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+        approach: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Normal equations of all task variables and their residuals.
+
+        Args:
+            q: Joints `(B, Q)`.
+            kin: :meth:`Robot.kinematics` at ``q``.
+            fgh: The potential's value `(B, M)`, gradient `(B, M, 3)` and Hessian
+                `(B, M, 3, 3)` at the field points.
+            approach: Approach points `(B, 3)` or None.
+
+        Returns:
+            ``A`` `(B, Q, Q)` (``sum rho J^T J``), ``b`` `(B, Q)` (``sum J^T rho (y* - y)``),
+            the residuals ``y - y*`` `(B, R + 2Q)`, the precisions ``rho`` `(B, R + 2Q)` and
+            the tip distances ``f / sigma`` `(B, 3)`.
+        """
+        cfg, k = self.config, self._consts(q)
+        f, g, h = fgh
+        n_b = q.shape[0]
+        # Field: soft-normalised gradient n = g / sigma, distance f / sigma and its gradient.
+        sigma = torch.sqrt((g * g).sum(-1) + cfg.grad_floor**2)  # (B, M)
+        n = g / sigma[..., None]
+        dist = f / sigma
+        hg = (h @ g.unsqueeze(-1)).squeeze(-1)  # H g (B, M, 3)
+        ddist = n - (dist / sigma.square())[..., None] * hg
+        # Palm and tips: dn^T z = H^T z / sigma - H g (g . z) / sigma^3 (dn/dx of n = g/sigma).
+        fr = kin.frames  # (B, 2, 3, K)
+        z4 = kin.z[:, k["palm_tips"]]  # (B, 4, 3)
+        s4 = sigma[:, :4, None]
+        gz = (g[:, :4] * z4).sum(-1, keepdim=True)
+        dnz = (h[:, :4].mT @ z4.unsqueeze(-1)).squeeze(-1) / s4 - hg[:, :4] * (gz / s4**3)
+        v, dvz = n[:, 0], dnz[:, 0]
+        zp = z4[:, 0]
+        f_p = f[:, 0]
+        if approach is not None:
+            lo, hi = cfg.far_field
+            dp = kin.pos[:, self.palm] - approach
+            rho_a = dp.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            r = dp / rho_a
+            t = ((f[:, :1] - lo) / (hi - lo)).clamp(0.0, 1.0)
+            lam = t * t * (3.0 - 2.0 * t)
+            dlam = (6.0 * t * (1.0 - t) / (hi - lo)) * g[:, 0]  # (B, 3)
+            rz = (r * zp).sum(-1, keepdim=True)
+            # dv^T z for dv = (1 - lam) dn + lam (I - r r^T) / rho + (r - n) dlam^T
+            dvz = (1.0 - lam) * dvz + lam * (zp - r * rz) / rho_a
+            dvz = dvz + ((r - v) * zp).sum(-1, keepdim=True) * dlam
+            v = (1.0 - lam) * v + lam * r
+        # Jacobian rows of all point contributions.
+        zeros = q.new_zeros(n_b, self.n_zero, 3)
+        c_var = torch.cat([ddist[:, k["dist_index"]], dvz[:, None], dnz[:, 1:]], 1)
+        d_var = torch.cat([zeros, v[:, None], n[:, 1:4]], 1)
+        cd_var = torch.stack([c_var.mT, d_var.mT], 1)  # (B, 2, 3, 24) component-major
+        cd = torch.cat([k["cd"].expand(n_b, -1, -1, -1), cd_var], -1)
+        jc = point_rows(kin, k["mask"], fr[..., k["points"]], cd)  # (B, N, J)
+        jr = torch.cat([jc[:, :3], jc[:, 3:12].unflatten(1, (3, 3)).sum(2), jc[:, 12:]], 1)
+        jq = jr @ k["coupling"]  # (B, R, Q)
+        # Residuals y - y* and hinge slopes.
+        gaps = torch.cat([fr[:, 0, 2, k["tab"]], dist[:, k["dist_index"][:-3]]], 1)
+        y_c, dy_c = soft_hinge(gaps - k["contact_off"], cfg.contact_width)
+        y_l, dy_l = soft_hinge(torch.cat([q, -q], 1) - k["limit_off"], cfg.joint_width)
+        nq = self.n_q
+        y_lim = y_l[:, :nq] - y_l[:, nq:]
+        opp = z4[:, 1:].sum(1)
+        y_afs = torch.cat(
+            [dist[:, 1:4], (zp * v).sum(-1, keepdim=True), (n[:, 1:4] * z4[:, 1:]).sum(-1)], 1
+        )
+        res = torch.cat(
+            [cfg.palm_step * v, opp, y_c, y_afs + k["target_off"], q - k["posture"], y_lim], 1
+        )
+        fac = torch.cat(
+            [f.new_ones(n_b, 1), f_p.clamp(0.0, 1.0)[:, None], (1.0 - f[:, 1:4]).clamp_min(0.0)], 1
+        )
+        rho = fac @ k["sel"]  # (B, R + 2Q)
+        ones = k["ones"]
+        n_r = self.n_rows
+        s = torch.cat(
+            [
+                ones[:6].expand(n_b, -1),
+                dy_c,
+                ones[: n_r - 6 - dy_c.shape[1] + nq].expand(n_b, -1),
+                dy_l[:, :nq] + dy_l[:, nq:],
+            ],
+            1,
+        )
+        rs = rho * s
+        wres = rs * res
+        w2 = rs * s
+        a = jq.mT @ (w2[:, :n_r, None] * jq)
+        b = -(jq.mT @ wres[:, :n_r, None]).squeeze(-1)
+        diag = w2[:, n_r:].unflatten(1, (2, nq)).sum(1)
+        a.diagonal(dim1=-2, dim2=-1).add_(diag)
+        b = b - wres[:, n_r:].unflatten(1, (2, nq)).sum(1)
+        return a, b, res, rho, dist[:, 1:4]
+
+    def diagnostics(
+        self, res: torch.Tensor, rho: torch.Tensor
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Per task ``|y* - y|`` and ``sum rho (y* - y)^2``, each `(B,)`."""
+        sq = res * res
+        both = torch.stack([sq, rho * sq]) @ self._consts(res)["group"]  # (2, B, T)
+        errors = dict(zip(TASK_NAMES, both[0].sqrt().unbind(1), strict=True))
+        costs = dict(zip(TASK_NAMES, both[1].unbind(1), strict=True))
+        return errors, costs
