@@ -10,7 +10,9 @@ at the hand points against the bare kernel sums they need (hand-written below an
 against the posterior).
 
 Every timing is the median of ``--repeats`` rounds, and each round times all contenders one
-after another, so a ratio compares calls made under the same machine load.
+after another, so a ratio compares calls made under the same machine load. On the CPU the clock
+is the thread's CPU time (one thread): on a shared machine, wall time also counts the time the
+process waits for a core.
 
 Usage: python scripts/bench_control.py [--device cpu|cuda] [--dtype float64|float32]
        [--repeats N] [--threads T]
@@ -41,14 +43,15 @@ def interleaved(fns: dict, device: torch.device, repeats: int) -> dict[str, floa
     """Median wall time of each function; every round calls all of them once, in turn."""
     for fn in fns.values():  # warm-up (memoised constants, allocator)
         fn()
+    clock = time.perf_counter if device.type == "cuda" else time.thread_time
     times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
             sync(device)
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
             sync(device)
-            times[name].append(time.perf_counter() - t0)
+            times[name].append(clock() - t0)
     return {k: statistics.median(v) for k, v in times.items()}
 
 
@@ -156,8 +159,7 @@ def bench_gp(batches, dtype, device, repeats: int) -> None:
                             normal_scale=3.0)  # fmt: skip  # one object, all robots
         approach = pts[0].mean(0).expand(batch, 3).clone()
         sites, av, ag = post._term
-        kin = robot.kinematics(q)
-        x = kin.pos[:, ctl.field_points].contiguous()
+        x = robot.forward(q, jacobian=False).pos[:, ctl.field_points].contiguous()
         ref = post.mean_grad_hess(x)
         got = bare_sums(x, sites, av, ag, ls, s2, 1.0)
         for r_, g_ in zip(ref, got, strict=True):
@@ -169,11 +171,13 @@ def bench_gp(batches, dtype, device, repeats: int) -> None:
             "pot": partial(post.mean_grad_hess, x),
             "bare": partial(bare_sums, x, sites, av, ag, ls, s2, 1.0),
         }
-        fns.update(phases(ctl, post, q, approach))
+        fused = getattr(ctl, "fused", None) is not None
+        if fused:
+            fns.update(phases(ctl, post, q, approach))
         n = repeats if batch < 1024 else max(5, repeats // 3)
         t = interleaved(fns, device, n)
-        parts = {k: t[k] for k in ("kinematics", "potential", "tasks", "solve")}
-        tot = sum(parts.values())
+        parts = {k: t.get(k, 0.0) for k in ("kinematics", "potential", "tasks", "solve")}
+        tot = sum(parts.values()) or 1.0
         print(f"{batch:>6} {t['fk'] * 1e3:8.3f} {t['step'] * 1e3:8.3f} {t['step'] / t['fk']:8.2f} "
               f"{t['pot'] * 1e3:8.3f} {t['bare'] * 1e3:8.3f} {t['pot'] / t['bare']:9.2f}   "
               + " ".join(f"{k[:4]} {v / tot:4.0%}" for k, v in parts.items()))  # fmt: skip

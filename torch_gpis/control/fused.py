@@ -8,11 +8,14 @@ the points, one cross product, one matmul with the joint twists), the joint-spac
 (posture, joint limits) add to the diagonal of the normal equations, and every precision is one
 matmul of a few per-robot factors with a constant selection matrix. Index maps are built once.
 
-Row layout (``R = 56`` point rows, then ``Q`` posture and ``Q`` joint-limit rows): palm position
-(3), finger opposition (3, each the sum of the three tips' z-axis rows), table (one per table
-probe), object (one per object probe), tip potential (3), palm axis (1), tip alignment (3).
+Row layout (``R = 61`` point rows, then ``Q`` posture and ``Q`` joint-limit rows): palm position
+(3), table (one per table probe), object (one per object probe), tip potential (3), palm axis
+(1), tip alignment (3), finger opposition (3, each the sum of the three tips' z-axis rows).
 Hinge rows (table, object, joint limits) carry their hinge slope as a row scale ``s``: the row
-is ``s J`` and enters the normal equations as ``rho s^2 J^T J``.
+is ``s J`` and enters the normal equations as ``rho s^2 J^T J``. Rows are linear in their
+weights ``(c, d)``, so the contributions are scaled by ``sqrt(rho) s`` before the contraction
+and ``A = Jw^T Jw`` needs no further weighting; large intermediates are updated in place
+(fresh multi-megabyte buffers cost page faults at ``B = 1024``).
 """
 
 from __future__ import annotations
@@ -67,18 +70,22 @@ class FusedTasks:
         tab, obj = robot.index(*table_points), robot.index(*object_points)
         nq, nt, no = robot.n_joints, len(tab), len(obj)
         self.palm, self.tips, self.tab = palm, tips, tab
-        self.n_rows = 3 + 3 + nt + no + 3 + 1 + 3
+        self.n_rows = 3 + nt + no + 3 + 1 + 3 + 3
         self.n_q = nq
-        # Contributions (point, c, d): palm position, opposition (row i, tip t), table, then the
-        # variable ones: object, tip potential (c = grad of the distance), palm axis, alignment.
-        self.points = [palm] * 3 + [t for _ in range(3) for t in tips] + tab + obj + tips
-        self.points += [palm] + tips
+        # Contributions (point, c, d): palm position, table, then the variable ones (object,
+        # tip potential with c = grad of the distance, palm axis, alignment), then opposition
+        # (tip t, row i) last, so that its sums leave the rows a prefix of the contributions.
+        self.points = [palm] * 3 + tab + obj + tips + [palm] + tips
+        self.points += [t for t in tips for _ in range(3)]
+        n_single = self.n_rows - 3  # contributions that are rows by themselves
+        self.contrib_row = list(range(n_single)) + [n_single + i for _ in tips for i in range(3)]
         eye = torch.eye(3, dtype=torch.float64)
-        cd = torch.zeros(3 + 9 + nt, 2, 3, dtype=torch.float64)
-        cd[:3, 0] = eye
-        cd[3:12, 1] = eye.repeat_interleave(3, 0)
-        cd[12:, 0, 2] = 1.0
-        self._cd_const = cd
+        head = torch.zeros(3 + nt, 2, 3, dtype=torch.float64)
+        head[:3, 0] = eye
+        head[3:, 0, 2] = 1.0
+        tail = torch.zeros(9, 2, 3, dtype=torch.float64)
+        tail[:, 1] = eye.repeat(3, 1)
+        self._cd_head, self._cd_tail = head, tail
         self.dist_index = [field_index[k] for k in obj] + [1, 2, 3]  # object probes, tips
         self.n_zero = no + 3  # contributions with d = 0 among the variable ones
         # Hinges: table gaps z - (r + table + margin), object gaps dist - (r + margin).
@@ -95,18 +102,16 @@ class FusedTasks:
         # Precision = factors (1, f_palm clamped, 1 - f_tip clipped per tip) @ this matrix.
         rows = self.n_rows + 2 * nq
         sel = torch.zeros(5, rows, dtype=torch.float64)
-        o = 0
-        sel[1, o : o + 3] = cfg.palm
-        sel[1, o + 3 : o + 6] = cfg.opposition
-        o += 6
-        sel[0, o : o + nt] = cfg.table
-        sel[0, o + nt : o + nt + no] = cfg.object
-        o += nt + no
+        sel[1, 0:3] = cfg.palm
+        sel[0, 3 : 3 + nt] = cfg.table
+        sel[0, 3 + nt : 3 + nt + no] = cfg.object
+        o = 3 + nt + no
         for t in range(3):
             sel[2 + t, o + t] = cfg.tip
             sel[2 + t, o + 4 + t] = cfg.align
         sel[1, o + 3] = cfg.palm_axis
-        o += 7
+        sel[1, o + 7 : o + 10] = cfg.opposition
+        o += 10
         sel[0, o : o + n_arm] = cfg.arm_posture
         sel[1, o + n_arm : o + nq] = cfg.posture
         sel[0, o + nq :] = cfg.joint_limits
@@ -116,12 +121,12 @@ class FusedTasks:
         # Row -> task indicator for the diagnostics.
         sizes = {
             "palm_position": (0, 3),
-            "opposition": (3, 6),
-            "table": (6, 6 + nt),
-            "object": (6 + nt, o - 7),
-            "tip_potential": (o - 7, o - 4),
-            "palm_axis": (o - 4, o - 3),
-            "tip_alignment": (o - 3, o),
+            "table": (3, 3 + nt),
+            "object": (3 + nt, o - 10),
+            "tip_potential": (o - 10, o - 7),
+            "palm_axis": (o - 7, o - 6),
+            "tip_alignment": (o - 6, o - 3),
+            "opposition": (o - 3, o),
             "posture": (o, o + nq),
             "joint_limits": (o + nq, rows),
         }
@@ -139,9 +144,11 @@ class FusedTasks:
             dev = like.device
             self._cache[key] = {
                 "points": torch.tensor(self.points, device=dev),
+                "contrib_row": torch.tensor(self.contrib_row, device=dev),
                 "mask": tree.mask[self.points],
                 "coupling": tree.coupling,
-                "cd": self._cd_const.to(like).permute(1, 2, 0).contiguous(),
+                "cd_head": self._cd_head.to(like).permute(1, 2, 0).contiguous(),
+                "cd_tail": self._cd_tail.to(like).permute(1, 2, 0).contiguous(),
                 "tab": torch.tensor(self.tab, device=dev),
                 "palm_tips": torch.tensor([self.palm, *self.tips], device=dev),
                 "dist_index": torch.tensor(self.dist_index, device=dev),
@@ -207,51 +214,57 @@ class FusedTasks:
             dvz = (1.0 - lam) * dvz + lam * (zp - r * rz) / rho_a
             dvz = dvz + ((r - v) * zp).sum(-1, keepdim=True) * dlam
             v = (1.0 - lam) * v + lam * r
-        # Jacobian rows of all point contributions.
-        zeros = q.new_zeros(n_b, self.n_zero, 3)
-        c_var = torch.cat([ddist[:, k["dist_index"]], dvz[:, None], dnz[:, 1:]], 1)
-        d_var = torch.cat([zeros, v[:, None], n[:, 1:4]], 1)
-        cd_var = torch.stack([c_var.mT, d_var.mT], 1)  # (B, 2, 3, 24) component-major
-        cd = torch.cat([k["cd"].expand(n_b, -1, -1, -1), cd_var], -1)
-        jc = point_rows(kin, k["mask"], fr[..., k["points"]], cd)  # (B, N, J)
-        jr = torch.cat([jc[:, :3], jc[:, 3:12].unflatten(1, (3, 3)).sum(2), jc[:, 12:]], 1)
-        jq = jr @ k["coupling"]  # (B, R, Q)
-        # Residuals y - y* and hinge slopes.
+        # Residuals y - y*, precisions and hinge slopes s of all rows.
         gaps = torch.cat([fr[:, 0, 2, k["tab"]], dist[:, k["dist_index"][:-3]]], 1)
         y_c, dy_c = soft_hinge(gaps - k["contact_off"], cfg.contact_width)
         y_l, dy_l = soft_hinge(torch.cat([q, -q], 1) - k["limit_off"], cfg.joint_width)
-        nq = self.n_q
+        nq, n_r = self.n_q, self.n_rows
         y_lim = y_l[:, :nq] - y_l[:, nq:]
         opp = z4[:, 1:].sum(1)
         y_afs = torch.cat(
             [dist[:, 1:4], (zp * v).sum(-1, keepdim=True), (n[:, 1:4] * z4[:, 1:]).sum(-1)], 1
         )
         res = torch.cat(
-            [cfg.palm_step * v, opp, y_c, y_afs + k["target_off"], q - k["posture"], y_lim], 1
+            [cfg.palm_step * v, y_c, y_afs + k["target_off"], opp, q - k["posture"], y_lim], 1
         )
         fac = torch.cat(
             [f.new_ones(n_b, 1), f_p.clamp(0.0, 1.0)[:, None], (1.0 - f[:, 1:4]).clamp_min(0.0)], 1
         )
         rho = fac @ k["sel"]  # (B, R + 2Q)
         ones = k["ones"]
-        n_r = self.n_rows
         s = torch.cat(
             [
-                ones[:6].expand(n_b, -1),
+                ones[:3].expand(n_b, -1),
                 dy_c,
-                ones[: n_r - 6 - dy_c.shape[1] + nq].expand(n_b, -1),
+                ones[: n_r - 3 - dy_c.shape[1] + nq].expand(n_b, -1),
                 dy_l[:, :nq] + dy_l[:, nq:],
             ],
             1,
         )
-        rs = rho * s
-        wres = rs * res
-        w2 = rs * s
-        a = jq.mT @ (w2[:, :n_r, None] * jq)
-        b = -(jq.mT @ wres[:, :n_r, None]).squeeze(-1)
-        diag = w2[:, n_r:].unflatten(1, (2, nq)).sum(1)
-        a.diagonal(dim1=-2, dim2=-1).add_(diag)
-        b = b - wres[:, n_r:].unflatten(1, (2, nq)).sum(1)
+        # Rows are linear in (c, d): weighting the contributions by sqrt(rho) s gives the
+        # weighted rows directly, so that A = Jw^T Jw and b = -Jw^T (sqrt(rho) res).
+        sqrho = rho.sqrt()
+        sw = sqrho * s
+        zeros = q.new_zeros(n_b, self.n_zero, 3)
+        c_var = torch.cat([ddist[:, k["dist_index"]], dvz[:, None], dnz[:, 1:]], 1)
+        d_var = torch.cat([zeros, v[:, None], n[:, 1:4]], 1)
+        cd_var = torch.stack([c_var.mT, d_var.mT], 1)  # (B, 2, 3, 24) component-major
+        cd = torch.cat(
+            [k["cd_head"].expand(n_b, -1, -1, -1), cd_var, k["cd_tail"].expand(n_b, -1, -1, -1)],
+            -1,
+        )
+        cd.mul_(sw[:, k["contrib_row"]][:, None, None])
+        jc = point_rows(kin, k["mask"], fr[..., k["points"]], cd)  # (B, N, J)
+        jc[:, -9:-6].add_(jc[:, -6:-3]).add_(jc[:, -3:])  # opposition: sum over the tips
+        jr = jc[:, :-6]  # (B, R, J), weighted rows in URDF joints
+        # Normal equations in URDF joints, then through the coupling: C^T (Jr^T Jr) C.
+        cpl = k["coupling"]
+        a = cpl.mT @ (jr.mT @ jr) @ cpl
+        b = -(cpl.mT @ (jr.mT @ (sqrho[:, :n_r] * res[:, :n_r]).unsqueeze(-1))).squeeze(-1)
+        # Joint-space rows (posture, limits): diagonal, row scale s.
+        rs = rho[:, n_r:] * s[:, n_r:]
+        a.diagonal(dim1=-2, dim2=-1).add_((rs * s[:, n_r:]).unflatten(1, (2, nq)).sum(1))
+        b = b - (rs * res[:, n_r:]).unflatten(1, (2, nq)).sum(1)
         return a, b, res, rho, dist[:, 1:4]
 
     def diagnostics(

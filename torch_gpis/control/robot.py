@@ -281,7 +281,7 @@ def point_rows(
     x = cross(frames, cd, 2)
     u = x[:, 0] + x[:, 1]  # p x c + z x d, (B, 3, N)
     w = torch.cat([u, cd[:, 0]], 1)  # (B, 6, N)
-    return (w.mT @ kin.twist) * mask
+    return torch.matmul(w.mT, kin.twist).mul_(mask)
 
 
 def _read_urdf(path: Path) -> str:
