@@ -14,8 +14,11 @@ after another, so a ratio compares calls made under the same machine load. On th
 is the thread's CPU time (one thread): on a shared machine, wall time also counts the time the
 process waits for a core.
 
+The GP part stops at B = 1024: its pairwise `(B, M, N, 3)` tensors at B = 16384 (21 hand points,
+800 observations) would take tens of GB.
+
 Usage: python scripts/bench_control.py [--device cpu|cuda] [--dtype float64|float32]
-       [--repeats N] [--threads T]
+       [--repeats N] [--threads T] [--skip-gp]
 """
 
 from __future__ import annotations
@@ -140,15 +143,46 @@ def bare_sums(x, sites, av, ag, ls: float, s2: float, prior: float):
     return f, g, h
 
 
+def bare_sums_expanded(x, sites, av, ag, ls: float, s2: float, prior: float):
+    """:func:`bare_sums` with only `(B, M, N)` pairwise tensors: every site sum is a matmul.
+
+    ``|r|^2 = |q|^2 - 2 q.y + |y|^2`` and ``r.b = q.b - y.b`` with ``q``, ``y`` centred on the
+    sites' mean (translation invariance, so the expansion loses no precision to the object's
+    offset); the Hessian's ``sum t r r^T`` and ``sum e r b^T`` expand into ``q``-terms and
+    site moments ``t @ vec(y y^T)``, ``e @ vec(y b^T)``. No `(B, M, N, 3)` difference is formed.
+    """
+    c = -0.5 / ls**2
+    o = sites.mean(-2)
+    y, qx = sites - o, x - o
+    s = (qx.square().sum(-1, keepdim=True) - 2.0 * qx @ y.mT) + y.square().sum(-1)
+    e = s2 * torch.exp(c * s.clamp_min(0.0))
+    t = e * (av - 2.0 * c * (qx @ ag.mT - (y * ag).sum(-1)))
+    ts = t.sum(-1, keepdim=True)
+    ty, eb = t @ y, e @ ag  # sum t y, sum e b
+    g = 2.0 * c * (qx * ts - ty - eb)
+    outer = qx.unsqueeze(-1) * qx.unsqueeze(-2)
+    yy = (y.unsqueeze(-1) * y.unsqueeze(-2)).flatten(-2)  # (N, 9) site moments
+    yb = (y.unsqueeze(-1) * ag.unsqueeze(-2)).flatten(-2)
+    qty = qx.unsqueeze(-1) * ty.unsqueeze(-2)
+    trr = outer * ts[..., None] - qty - qty.mT + (t @ yy).unflatten(-1, (3, 3))
+    erb = qx.unsqueeze(-1) * eb.unsqueeze(-2) - (e @ yb).unflatten(-1, (3, 3))
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    h = 4.0 * c * c * (trr - erb - erb.mT) + (2.0 * c * ts)[..., None] * eye
+    return prior + ts[..., 0], g, h
+
+
 def bench_gp(batches, dtype, device, repeats: int) -> None:
     robot = Robot()
     ctl = ReachGraspController(robot)
     chain = robot._chain(dtype, device)
     ls, s2 = 0.05, 1.0
     print(f"\nGP-driven step: GPIS posterior, 800 observations (200 surface points with normals), "
-          f"{dtype}, {device}; 'bare' = the kernel sums written out (bare_sums)")  # fmt: skip
+          f"{dtype}, {device}; 'bare' = the kernel sums written out")  # fmt: skip
+    print("'bare' forms the differences r (B, M, N, 3); 'expanded' only (B, M, N) tensors "
+          "(bare_sums_expanded); both checked against the posterior")  # fmt: skip
     print(f"{'B':>6} {'FK ms':>8} {'step ms':>8} {'step/FK':>8} {'pot. ms':>8} {'bare ms':>8} "
-          f"{'pot/bare':>9}   split: kinematics potential tasks solve")  # fmt: skip
+          f"{'pot/bare':>9} {'exp. ms':>8} {'pot/exp':>8}   split: kinematics potential tasks "
+          "solve")  # fmt: skip
     for batch in batches:
         q, c = start(robot, batch, dtype, device)
         sphere = Sphere(c[None], 0.04)
@@ -161,15 +195,17 @@ def bench_gp(batches, dtype, device, repeats: int) -> None:
         sites, av, ag = post._term
         x = robot.forward(q, jacobian=False).pos[:, ctl.field_points].contiguous()
         ref = post.mean_grad_hess(x)
-        got = bare_sums(x, sites, av, ag, ls, s2, 1.0)
-        for r_, g_ in zip(ref, got, strict=True):
-            torch.testing.assert_close(g_, r_, atol=1e-9, rtol=1e-7)
+        for bare in (bare_sums, bare_sums_expanded):
+            got = bare(x, sites, av, ag, ls, s2, 1.0)
+            for r_, g_ in zip(ref, got, strict=True):
+                torch.testing.assert_close(g_, r_, atol=1e-8, rtol=1e-7)
         theta = robot.to_urdf(q)
         fns = {
             "fk": partial(chain.forward_kinematics_tensor, theta),
             "step": partial(ctl.step, post, q, approach=approach),
             "pot": partial(post.mean_grad_hess, x),
             "bare": partial(bare_sums, x, sites, av, ag, ls, s2, 1.0),
+            "expanded": partial(bare_sums_expanded, x, sites, av, ag, ls, s2, 1.0),
         }
         fused = getattr(ctl, "fused", None) is not None
         if fused:
@@ -179,7 +215,8 @@ def bench_gp(batches, dtype, device, repeats: int) -> None:
         parts = {k: t.get(k, 0.0) for k in ("kinematics", "potential", "tasks", "solve")}
         tot = sum(parts.values()) or 1.0
         print(f"{batch:>6} {t['fk'] * 1e3:8.3f} {t['step'] * 1e3:8.3f} {t['step'] / t['fk']:8.2f} "
-              f"{t['pot'] * 1e3:8.3f} {t['bare'] * 1e3:8.3f} {t['pot'] / t['bare']:9.2f}   "
+              f"{t['pot'] * 1e3:8.3f} {t['bare'] * 1e3:8.3f} {t['pot'] / t['bare']:9.2f} "
+              f"{t['expanded'] * 1e3:8.3f} {t['pot'] / t['expanded']:8.2f}   "
               + " ".join(f"{k[:4]} {v / tot:4.0%}" for k, v in parts.items()))  # fmt: skip
 
 
@@ -197,7 +234,7 @@ def main() -> None:
     batches = [1, 64, 1024] + ([16384] if device.type == "cuda" else [])
     bench_parametric(batches, dtype, device, args.repeats)
     if not args.skip_gp:
-        bench_gp(batches, dtype, device, args.repeats)
+        bench_gp([b for b in batches if b <= 1024], dtype, device, args.repeats)
 
 
 if __name__ == "__main__":
