@@ -186,7 +186,8 @@ class ReachGraspController:
     With the default tasks, :meth:`step` evaluates them all at once
     (:class:`~torch_gpis.control.fused.FusedTasks`); with a custom list it evaluates each
     :class:`TaskVariable` (:meth:`context`, :meth:`evaluate`, :meth:`solve`). Both give the
-    same step.
+    same step. The configuration is read when the controller is built (weights, margins, index
+    maps and constants are prepared once); build a new controller to change it.
 
     Args:
         robot: The robot's kinematics.
@@ -221,6 +222,16 @@ class ReachGraspController:
                 n_arm,
             )
         self._field_index_t: dict[torch.device, torch.Tensor] = {}
+        self._consts: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
+
+    def _step_consts(self, q: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``H``, ``H + D`` and the joint limits on ``q``'s dtype/device (memoised)."""
+        key = (q.dtype, q.device)
+        if key not in self._consts:
+            h = _diag(self.config.H, q)
+            lo, hi = self.robot.limits(q)
+            self._consts[key] = (h, h + _diag(self.config.damping, q), lo, hi)
+        return self._consts[key]
 
     def context(
         self, potential: Potential, q: torch.Tensor, approach: torch.Tensor | None = None
@@ -298,8 +309,7 @@ class ReachGraspController:
     def _regularised_solve(self, a, b, q, velocity, scale) -> torch.Tensor:
         """``(A + H + D)^-1 (b + H v)``, clipped to ``max_step``; ``a`` is modified in place."""
         cfg = self.config
-        h = _diag(cfg.H, q)
-        hd = h + _diag(cfg.damping, q)
+        h, hd, _, _ = self._step_consts(q)
         if scale is not None:
             h, hd = h * scale[:, None], hd * scale[:, None]
         a.diagonal(dim1=-2, dim2=-1).add_(hd)
@@ -367,7 +377,7 @@ class ReachGraspController:
     def _finish(self, q, dq, velocity, damping_scale, errors, costs, tips) -> StepResult:
         """Clamp to the joint limits and update the adaptive damping."""
         cfg = self.config
-        lo, hi = self.robot.limits(q)
+        _, _, lo, hi = self._step_consts(q)
         q_new = torch.minimum(torch.maximum(q + dq, lo), hi)
         scale = torch.ones_like(q[:, 0]) if damping_scale is None else damping_scale
         if velocity is not None:

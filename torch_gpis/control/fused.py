@@ -24,6 +24,7 @@ import torch
 
 from torch_gpis.control.robot import Kinematics, Robot, point_rows
 from torch_gpis.control.tasks import soft_hinge
+from torch_gpis.errors import InputDataError
 
 #: Task names in the order of the diagnostics (the order of ``default_tasks``).
 TASK_NAMES = (
@@ -65,7 +66,10 @@ class FusedTasks:
         palm = robot.index("palm")[0]
         tips = [i for i, n in enumerate(robot.point_names) if n.endswith("_tip")]
         if field_points[: 1 + len(tips)] != [palm, *tips] or len(tips) != 3:
-            raise ValueError("field points must start with the palm and the three tips")
+            raise InputDataError(
+                "`robot` must track a palm and three fingertips (`*_tip`), and the field points "
+                "must start with them"
+            )
         field_index = {p: i for i, p in enumerate(field_points)}
         tab, obj = robot.index(*table_points), robot.index(*object_points)
         nq, nt, no = robot.n_joints, len(tab), len(obj)
