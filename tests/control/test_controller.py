@@ -181,7 +181,12 @@ class Wrapped(Potential):
     """A potential that offers nothing but the abstract interface."""
 
     def __init__(self, inner: Potential) -> None:
-        self.inner, self.dim = inner, 3
+        self.inner = inner
+
+    dim = property(lambda self: self.inner.dim)
+    batch_shape = property(lambda self: self.inner.batch_shape)
+    dtype = property(lambda self: self.inner.dtype)
+    device = property(lambda self: self.inner.device)
 
     def mean_grad_hess(self, x):
         return self.inner.mean_grad_hess(x)

@@ -401,7 +401,12 @@ class Bowl(torch_gpis.Potential):
     """m(x) = c |x - x0|^2 - 1 with analytic derivatives (a shaped prior mean for tests)."""
 
     def __init__(self, x0, c=0.5):
-        self.x0, self.c, self.dim = x0, c, x0.shape[-1]
+        self.x0, self.c = x0, c
+
+    dim = property(lambda self: self.x0.shape[-1])
+    batch_shape = property(lambda self: self.x0.shape[:-1])
+    dtype = property(lambda self: self.x0.dtype)
+    device = property(lambda self: self.x0.device)
 
     def mean_grad_hess(self, x):
         r = x - self.x0

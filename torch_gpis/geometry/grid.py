@@ -11,22 +11,22 @@ from torch_gpis._validation import (
     check_min_dim,
 )
 from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.potential import Potential
 
 CHUNK = 2**16  # grid points per potential call (bounds the memory of GP cross-covariances)
 
 
-def _infer(low, high, dtype, device, *objs):
-    """dtype/device for a grid: given, else the bounds', else the first potential's parameters.
+def _grid_options(low, high, dtype, device, *objs):
+    """dtype/device for a grid: given, else the bounds', else the first Potential's.
 
-    A potential's dtype is read from its first floating tensor attribute (a parametric shape's
-    centre, a posterior's factor), so float64 potentials get float64 grids without asking.
+    Potentials report theirs (:class:`~torch_gpis.potential.Potential`), so float64 potentials
+    get float64 grids without asking; plain callables and meshes get the torch default.
     """
     if dtype is not None or any(isinstance(t, torch.Tensor) for t in (low, high)):
         return dtype, device
     for obj in objs:
-        for value in vars(obj).values() if hasattr(obj, "__dict__") else ():
-            if isinstance(value, torch.Tensor) and value.is_floating_point():
-                return value.dtype, device if device is not None else value.device
+        if isinstance(obj, Potential):
+            return obj.dtype, device if device is not None else obj.device
     return dtype, device
 
 

@@ -27,7 +27,8 @@ import trimesh
 
 from torch_gpis._validation import check_floating, check_min_dim
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.geometry.grid import CHUNK, _bounds, _infer, evaluate_on_grid, grid_points
+from torch_gpis.geometry.grid import CHUNK, _bounds, _grid_options, evaluate_on_grid, grid_points
+from torch_gpis.potential import Potential
 
 __all__ = [
     "contours",
@@ -43,7 +44,7 @@ __all__ = [
 
 def _grid_values(potential, low, high, resolution, dim, dtype, device, chunk):
     """Vertex-grid values `(..., R_1, ..., R_d)` (NumPy per object later), corner and step."""
-    dtype, device = _infer(low, high, dtype, device, potential)
+    dtype, device = _grid_options(low, high, dtype, device, potential)
     pts, res, _ = grid_points(low, high, resolution, dim, False, dtype, device)
     f = evaluate_on_grid(potential, pts, chunk)
     if not bool(torch.isfinite(f).all()):
@@ -263,7 +264,7 @@ def sample_potential_surface(
     """
     if not isinstance(n, int) or n < 1:
         raise InputDataError(f"`n` must be a positive int, got {n!r}")
-    dtype, device = _infer(low, high, dtype, device, potential)
+    dtype, device = _grid_options(low, high, dtype, device, potential)
     lo_t, hi_t = _bounds(low, high, dim if dim is not None else _dim_of(low, high), dtype, device)
     d, like = lo_t.shape[-1], lo_t
     res = resolution or {1: 4096, 2: 256, 3: 64}.get(d, 2)
@@ -320,13 +321,20 @@ def _dim_of(low, high) -> int:
 
 
 def _potential_batch(potential, pts: torch.Tensor, lo_t: torch.Tensor) -> tuple[int, ...]:
-    """The batch shape the samples `(B_flat, n, d)` belong to."""
-    shape = getattr(potential, "batch_shape", None)
-    if shape is not None and math.prod(shape) == pts.shape[0]:
-        return tuple(shape)
-    if lo_t.dim() > 1 and math.prod(lo_t.shape[:-1]) == pts.shape[0]:
-        return tuple(lo_t.shape[:-1])
-    return () if pts.shape[0] == 1 else (pts.shape[0],)
+    """The batch shape the samples `(B_flat, n, d)` belong to.
+
+    That of the grid values: the potential's batch shape (for a
+    :class:`~torch_gpis.potential.Potential`; a plain callable counts as unbatched) broadcast
+    with the bounds' batch shape.
+    """
+    own = potential.batch_shape if isinstance(potential, Potential) else torch.Size()
+    shape = tuple(torch.broadcast_shapes(own, lo_t.shape[:-1]))
+    if math.prod(shape) != pts.shape[0]:
+        raise ShapeError(
+            f"the grid values hold {pts.shape[0]} objects, but the potential's batch {tuple(own)} "
+            f"and the bounds' {tuple(lo_t.shape[:-1])} give {shape}"
+        )
+    return shape
 
 
 # ------------------------------------------------------------------------------------------------

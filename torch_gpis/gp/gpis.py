@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 
 import torch
+from torch import nn
 
 from torch_gpis._validation import (
     as_tensor,
@@ -33,9 +34,10 @@ from torch_gpis._validation import (
     check_positive,
     check_same_device_dtype,
 )
-from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.gp.kernels import StationaryKernel
 from torch_gpis.gp.linalg import BlockCholesky, robust_cholesky, solve_lower
+from torch_gpis.gp.prior_mean import EllipsoidMean
 from torch_gpis.potential import Potential
 
 # normals whose length differs from 1 by more than this (relative) are rejected, not normalised:
@@ -75,39 +77,130 @@ def _prior_terms(prior_mean, x: torch.Tensor, order: int) -> list[torch.Tensor]:
     return out
 
 
-class _Obs:
+def _move_prior(prior_mean, device, dtype):
+    """A prior mean (float, tensor or Potential) on another device/dtype."""
+    if isinstance(prior_mean, Potential):
+        return prior_mean.to(device=device, dtype=dtype)
+    if torch.is_tensor(prior_mean):
+        return prior_mean.to(device=device, dtype=dtype)
+    return prior_mean
+
+
+def _prior_state(prior_mean) -> dict:
+    if isinstance(prior_mean, EllipsoidMean):
+        names = ("center", "shape", "radius", "tau")
+        return {"kind": "ellipsoid", **{k: getattr(prior_mean, k).detach() for k in names}}
+    if isinstance(prior_mean, Potential):
+        raise TypeError(
+            f"a {type(prior_mean).__name__} prior mean has no state_dict form; save the "
+            "posterior itself: torch.save(posterior, f), torch.load(f, weights_only=False)"
+        )
+    value = prior_mean.detach() if torch.is_tensor(prior_mean) else float(prior_mean)
+    return {"kind": "constant", "value": value}
+
+
+def _prior_from_state(state: dict):
+    if state["kind"] == "ellipsoid":
+        return EllipsoidMean(state["center"], state["shape"], state["radius"], state["tau"])
+    return state["value"]
+
+
+def _kernel_class(name: str) -> type[StationaryKernel]:
+    """The :class:`StationaryKernel` subclass called ``name`` (user subclasses included)."""
+    todo, seen = [StationaryKernel], {}
+    while todo:
+        for sub in todo.pop().__subclasses__():
+            seen[sub.__name__] = sub
+            todo.append(sub)
+    if name not in seen:
+        raise InputDataError(f"unknown kernel class {name!r}; import its module before loading")
+    return seen[name]
+
+
+class _ObservationBlock:
     """One validated block of observations (the rows one condition/update call adds).
 
     Attributes:
-        xv: Value sites `(..., N, d)`; ``yv`` `(..., N)` residuals (observed minus prior mean),
-            ``nv`` `(..., N)` noise variances, ``mv`` `(..., N)` bool mask.
-        xg: Gradient sites `(..., N, d)` or None; ``yg`` `(..., N, d)` observed gradients,
-            ``ng`` `(..., N, d, d)` noise covariances, ``mg`` `(..., N)` bool mask.
+        points: Observation sites `(..., N, d)` (zeros at masked entries).
+        value_residual: Observed value minus prior mean `(..., N)`.
+        value_noise: Value-noise variances `(..., N)`.
+        value_mask: `(..., N)` bool, True for real value observations.
+        grad_points: Gradient-observation sites `(..., N, d)` (the same tensor as ``points``)
+            or None when the block has no normals.
+        grad_residual: Observed gradient (``normal_scale * n``) minus the prior mean's gradient
+            `(..., N, d)` or None.
+        grad_noise: Gradient-noise covariances `(..., N, d, d)` or None.
+        grad_mask: `(..., N)` bool, True for real gradient observations, or None.
     """
 
-    def __init__(self, xv, yv, nv, mv, xg, yg, ng, mg):
-        self.xv, self.yv, self.nv, self.mv = xv, yv, nv, mv
-        self.xg, self.yg, self.ng, self.mg = xg, yg, ng, mg
+    FIELDS = (
+        "points",
+        "value_residual",
+        "value_noise",
+        "value_mask",
+        "grad_points",
+        "grad_residual",
+        "grad_noise",
+        "grad_mask",
+    )
+
+    def __init__(
+        self,
+        points: torch.Tensor,
+        value_residual: torch.Tensor,
+        value_noise: torch.Tensor,
+        value_mask: torch.Tensor,
+        grad_points: torch.Tensor | None = None,
+        grad_residual: torch.Tensor | None = None,
+        grad_noise: torch.Tensor | None = None,
+        grad_mask: torch.Tensor | None = None,
+    ):
+        self.points, self.value_residual = points, value_residual
+        self.value_noise, self.value_mask = value_noise, value_mask
+        self.grad_points, self.grad_residual = grad_points, grad_residual
+        self.grad_noise, self.grad_mask = grad_noise, grad_mask
         # nothing masked: lets the hot paths skip multiplying n x n matrices by masks
-        self.full = bool(mv.all()) and (mg is None or bool(mg.all()))
+        self.full = bool(value_mask.all()) and (grad_mask is None or bool(grad_mask.all()))
+
+    def state(self) -> dict[str, torch.Tensor]:
+        """The block's tensors by field name (None fields left out)."""
+        return {k: getattr(self, k) for k in self.FIELDS if getattr(self, k) is not None}
+
+    @classmethod
+    def from_state(cls, state: dict[str, torch.Tensor]) -> _ObservationBlock:
+        """Inverse of :meth:`state`; the gradient sites are the value sites again."""
+        kw = {k: state.get(k) for k in cls.FIELDS if k != "grad_points"}
+        if state.get("grad_residual") is not None:
+            kw["grad_points"] = kw["points"]
+        return cls(**kw)
+
+    def to(self, device=None, dtype=None) -> _ObservationBlock:
+        """The block on another device/dtype (masks stay bool)."""
+        state = {
+            k: v.to(device=device, dtype=dtype if v.is_floating_point() else None)
+            for k, v in self.state().items()
+        }
+        return self.from_state(state)
 
     @property
     def d(self) -> int:
-        return self.xv.shape[-1]
+        return self.points.shape[-1]
 
     @property
     def row_mask(self) -> torch.Tensor:
         """`(..., Nv + d Ng)` float mask over the block's rows."""
-        mv = self.mv.to(self.xv.dtype)
-        if self.xg is None:
+        mv = self.value_mask.to(self.points.dtype)
+        if self.grad_points is None:
             return mv
-        mg = self.mg.to(self.xv.dtype).unsqueeze(-1).expand(*self.mg.shape, self.d)
-        return torch.cat([mv, mg.flatten(-2)], -1)
+        mg = self.grad_mask.to(self.points.dtype).unsqueeze(-1)
+        return torch.cat([mv, mg.expand(*self.grad_mask.shape, self.d).flatten(-2)], -1)
 
     @property
     def residual(self) -> torch.Tensor:
         """`(..., rows)` observed-minus-prior vector, zero at masked rows."""
-        y = self.yv if self.yg is None else torch.cat([self.yv, self.yg.flatten(-2)], -1)
+        y = self.value_residual
+        if self.grad_residual is not None:
+            y = torch.cat([y, self.grad_residual.flatten(-2)], -1)
         return y * self.row_mask
 
     def add_noise(self, K: torch.Tensor) -> torch.Tensor:
@@ -119,15 +212,15 @@ class _Obs:
         if not self.full:
             m = self.row_mask
             K.mul_(m.unsqueeze(-1)).mul_(m.unsqueeze(-2))
-        nv = self.xv.shape[-2]
-        mv = self.mv.to(K.dtype)
+        nv = self.points.shape[-2]
+        mv = self.value_mask.to(K.dtype)
         diag = K.diagonal(dim1=-2, dim2=-1)
-        diag[..., :nv].add_(self.nv * mv + (1.0 - mv))
-        if self.xg is not None:
-            ng, d = self.xg.shape[-2], self.d
-            mg = self.mg.to(K.dtype)[..., None, None]
+        diag[..., :nv].add_(self.value_noise * mv + (1.0 - mv))
+        if self.grad_points is not None:
+            ng, d = self.grad_points.shape[-2], self.d
+            mg = self.grad_mask.to(K.dtype)[..., None, None]
             eye = torch.eye(d, device=K.device, dtype=K.dtype)
-            blocks = self.ng * mg + (1.0 - mg) * eye  # (..., Ng, d, d)
+            blocks = self.grad_noise * mg + (1.0 - mg) * eye  # (..., Ng, d, d)
             Kgg = K[..., nv:, nv:].unflatten(-2, (ng, d)).unflatten(-1, (ng, d))
             Kgg.diagonal(dim1=-4, dim2=-2).add_(blocks.movedim(-3, -1))  # (..., d, d, Ng) view
         return K
@@ -137,14 +230,22 @@ class Posterior(Potential):
     """The GP posterior over the implicit shape potential ``f``; a :class:`Potential`.
 
     Produced by :meth:`GPIS.condition`; extend it with :meth:`update`. Batch shape is the
-    broadcast of the observations' and the kernel hyperparameters' leading dimensions.
+    broadcast of the observations' and the kernel hyperparameters' leading dimensions. A
+    posterior is immutable: :meth:`update` and :meth:`to` return new ones. It shares its kernel
+    module with the :class:`GPIS` that made it (do not train that kernel in place afterwards).
+
+    Saving (docs/api.md): ``torch.save(post.state_dict(), f)`` and
+    ``Posterior.from_state_dict(torch.load(f))`` (plain tensors, loads with the default
+    ``weights_only=True``), or ``torch.save(post, f)`` and ``torch.load(f, weights_only=False)``
+    (pickles the objects, needed for a prior mean other than a constant or an
+    :class:`~torch_gpis.gp.prior_mean.EllipsoidMean`).
     """
 
     def __init__(
         self,
         kernel: StationaryKernel,
         prior_mean,
-        blocks: list[_Obs],
+        blocks: list[_ObservationBlock],
         chol: BlockCholesky,
         whitened: torch.Tensor | None = None,
     ):
@@ -152,7 +253,6 @@ class Posterior(Potential):
         self.prior_mean = prior_mean
         self.blocks = blocks
         self.chol = chol
-        self.dim = blocks[0].d
         y = torch.cat([b.residual for b in blocks], -1)
         y = y.expand(chol.batch_shape + (chol.n,))
         self._y = y
@@ -175,15 +275,17 @@ class Posterior(Potential):
         xs, avs, ags = [], [], []
         i = 0
         bs = self.batch_shape
-        any_grad = any(b.xg is not None for b in self.blocks)
+        any_grad = any(b.grad_points is not None for b in self.blocks)
         for b in self.blocks:
-            nv = b.xv.shape[-2]
-            xs.append(b.xv.expand(bs + b.xv.shape[-2:]))
+            nv = b.points.shape[-2]
+            xs.append(b.points.expand(bs + b.points.shape[-2:]))
             avs.append(self.alpha[..., i : i + nv])
             i += nv
-            if b.xg is not None:  # gradient sites are the value sites (see _make_obs)
-                ng = b.xg.shape[-2] * b.d
-                ags.append(self.alpha[..., i : i + ng].unflatten(-1, (b.xg.shape[-2], b.d)))
+            if b.grad_points is not None:  # gradient sites are the value sites (see _make_obs)
+                ng = b.grad_points.shape[-2] * b.d
+                ags.append(
+                    self.alpha[..., i : i + ng].unflatten(-1, (b.grad_points.shape[-2], b.d))
+                )
                 i += ng
             elif any_grad:
                 ags.append(self.alpha.new_zeros(bs + (nv, b.d)))
@@ -194,9 +296,77 @@ class Posterior(Potential):
             self._term = (torch.cat(xs, -2), torch.cat(avs, -1), ag)
 
     @property
+    def dim(self) -> int:
+        """Input dimension ``d``."""
+        return self.blocks[0].d
+
+    @property
     def batch_shape(self) -> torch.Size:
         """Leading (batch) dimensions of the posterior."""
         return self.chol.batch_shape
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Dtype of the observations, the factor and every prediction."""
+        return self._w.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the observations, the factor and every prediction."""
+        return self._w.device
+
+    # ------------------------------------------------------------------------------------
+    # moving and saving
+    def to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> Posterior:
+        """The same posterior on another device and/or floating dtype (``self`` is unchanged).
+
+        The factor and the whitened residual are moved, not recomputed, so predictions agree
+        with the original up to the new dtype's round-off.
+        """
+        if dtype is not None and not dtype.is_floating_point:
+            raise DeviceDtypeError(f"`dtype` must be a floating dtype, got {dtype}")
+        return Posterior(
+            self.kernel.copy_to(device=device, dtype=dtype),
+            _move_prior(self.prior_mean, device, dtype),
+            [b.to(device, dtype) for b in self.blocks],
+            BlockCholesky([r.to(device=device, dtype=dtype) for r in self.chol.rows]),
+            self._w.to(device=device, dtype=dtype),
+        )
+
+    def state_dict(self) -> dict:
+        """Everything needed to rebuild the posterior, as plain tensors, numbers and strings.
+
+        Kernel constraints are not stored (they matter for fitting, not for prediction); the
+        prior mean must be a constant or an :class:`~torch_gpis.gp.prior_mean.EllipsoidMean`.
+        """
+        return {
+            "kernel": {
+                "class": type(self.kernel).__name__,
+                "length_scale": self.kernel.length_scale.detach(),
+                "variance": self.kernel.variance.detach(),
+            },
+            "prior_mean": _prior_state(self.prior_mean),
+            "blocks": [{k: v.detach() for k, v in b.state().items()} for b in self.blocks],
+            "chol": [r.detach() for r in self.chol.rows],
+            "whitened": self._w.detach(),
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> Posterior:
+        """Rebuild a posterior from :meth:`state_dict` (predicts exactly what the original did)."""
+        spec = state["kernel"]
+        kernel = _kernel_class(spec["class"])(
+            length_scale=spec["length_scale"], variance=spec["variance"]
+        )
+        return cls(
+            kernel,
+            _prior_from_state(state["prior_mean"]),
+            [_ObservationBlock.from_state(b) for b in state["blocks"]],
+            BlockCholesky(list(state["chol"])),
+            state["whitened"],
+        )
 
     @property
     def num_observations(self) -> torch.Tensor:
@@ -208,7 +378,7 @@ class Posterior(Potential):
         check_min_dim("x", x, 2, "(..., M, d)")
         if x.shape[-1] != self.dim:
             raise ShapeError(f"`x` must have shape (..., M, {self.dim}), got {tuple(x.shape)}")
-        check_same_device_dtype("x", x, "the posterior's points", self.blocks[0].xv)
+        check_same_device_dtype("x", x, "the posterior's points", self.blocks[0].points)
         if not bool(torch.isfinite(x).all()):
             raise InputDataError("`x` holds NaN or inf")
 
@@ -248,11 +418,16 @@ class Posterior(Potential):
 
     # ------------------------------------------------------------------------------------
     # variances
-    def _cross(self, xv: torch.Tensor | None, xg: torch.Tensor | None) -> torch.Tensor:
+    def _cross(
+        self, value_points: torch.Tensor | None, grad_points: torch.Tensor | None
+    ) -> torch.Tensor:
         """cov(query observations, training rows) `(..., rows_q, n)` in factor order, masked."""
         ks = [
             k if b.full else k * b.row_mask.unsqueeze(-2)
-            for b, k in ((b, self.kernel.cov(xv, xg, b.xv, b.xg)) for b in self.blocks)
+            for b, k in (
+                (b, self.kernel.cov(value_points, grad_points, b.points, b.grad_points))
+                for b in self.blocks
+            )
         ]
         return torch.cat(ks, -1) if len(ks) > 1 else ks[0]
 
@@ -328,12 +503,14 @@ class Posterior(Potential):
         blk = _make_obs(points, normals, prior_mean=self.prior_mean, **kwargs)
         if blk.d != self.dim:
             raise ShapeError(f"`points` must have d={self.dim}, got shape {tuple(points.shape)}")
-        check_same_device_dtype("points", points, "the posterior's points", self.blocks[0].xv)
+        check_same_device_dtype("points", points, "the posterior's points", self.blocks[0].points)
         m_new = blk.row_mask
-        K12 = self._cross(blk.xv, blk.xg)  # (..., k, n)
+        K12 = self._cross(blk.points, blk.grad_points)  # (..., k, n)
         if not blk.full:
             K12 = K12 * m_new.unsqueeze(-1)
-        K22 = blk.add_noise(self.kernel.cov(blk.xv, blk.xg, blk.xv, blk.xg))
+        K22 = blk.add_noise(
+            self.kernel.cov(blk.points, blk.grad_points, blk.points, blk.grad_points)
+        )
         L21 = self.chol.solve(K12.mT).mT  # (..., k, n): O(n^2 k)
         S = K22 - L21 @ L21.mT
         L22 = robust_cholesky(0.5 * (S + S.mT), name="update's Schur complement")
@@ -370,7 +547,7 @@ def _make_obs(
     values: torch.Tensor | None = None,
     normal_scale=1.0,
     prior_mean=1.0,
-) -> _Obs:
+) -> _ObservationBlock:
     """Validate one block of observations (see :meth:`GPIS.condition` for the arguments)."""
     check_floating("points", points)
     check_min_dim("points", points, 2, "(..., N, d)")
@@ -384,13 +561,13 @@ def _make_obs(
     mk = m.unsqueeze(-1)
     if not bool(torch.isfinite(points).logical_or(~mk).all()):
         raise InputDataError("`points` holds NaN or inf at unmasked entries")
-    xv = torch.where(mk, points, torch.zeros((), dtype=points.dtype, device=points.device))
-    if isinstance(prior_mean, Potential) and getattr(prior_mean, "dim", d) != d:
+    sites = torch.where(mk, points, torch.zeros((), dtype=points.dtype, device=points.device))
+    if isinstance(prior_mean, Potential) and prior_mean.dim != d:
         raise ShapeError(f"`prior_mean` is a {prior_mean.dim}-D potential but points have d={d}")
-    prior = _prior_terms(prior_mean, xv, 0 if normals is None else 1)
+    prior = _prior_terms(prior_mean, sites, 0 if normals is None else 1)
     mu = prior[0]
     if values is None:
-        yv = torch.zeros(lead, dtype=points.dtype, device=points.device) - mu
+        value_residual = torch.zeros(lead, dtype=points.dtype, device=points.device) - mu
     else:
         check_floating("values", values)
         check_same_device_dtype("values", values, "points", points)
@@ -398,24 +575,26 @@ def _make_obs(
             raise ShapeError(f"`values` must have shape {tuple(lead)}, got {tuple(values.shape)}")
         if not bool(torch.isfinite(values).logical_or(~m).all()):
             raise InputDataError("`values` holds NaN or inf at unmasked entries")
-        yv = torch.where(m, values, torch.zeros((), dtype=values.dtype, device=values.device)) - mu
-    nv = _noise("point_noise", point_noise, lead, points)
+        value_residual = (
+            torch.where(m, values, torch.zeros((), dtype=values.dtype, device=values.device)) - mu
+        )
+    value_noise = _noise("point_noise", point_noise, lead, points)
     if normals is None:
         if normal_mask is not None:
             raise ShapeError("`normal_mask` given without `normals`")
-        return _Obs(xv, yv, nv, m, None, None, None, None)
+        return _ObservationBlock(sites, value_residual, value_noise, m, None, None, None, None)
 
     check_normals(normals, points)
-    mg = check_mask("normal_mask", normal_mask, lead, points) & m
-    mgk = mg.unsqueeze(-1)
-    if not bool(torch.isfinite(normals).logical_or(~mgk).all()):
+    grad_mask = check_mask("normal_mask", normal_mask, lead, points) & m
+    grad_mask_k = grad_mask.unsqueeze(-1)
+    if not bool(torch.isfinite(normals).logical_or(~grad_mask_k).all()):
         raise InputDataError("`normals` holds NaN or inf at unmasked entries")
     n = torch.where(
-        mgk, normals, torch.ones((), dtype=normals.dtype, device=normals.device) / d**0.5
+        grad_mask_k, normals, torch.ones((), dtype=normals.dtype, device=normals.device) / d**0.5
     )
     length = n.detach().norm(dim=-1)
     tol = NORMAL_TOL.get(n.dtype, 1e-3)
-    bad = ((length - 1.0).abs() > tol) & mg
+    bad = ((length - 1.0).abs() > tol) & grad_mask
     if bool(bad.any()):
         worst = float(length[bad][0])
         raise InputDataError(
@@ -425,28 +604,36 @@ def _make_obs(
     scale = as_tensor("normal_scale", normal_scale, points)
     check_positive("normal_scale", scale.detach())
     scale = scale.reshape(scale.shape + (1, 1))
-    yg = torch.where(mgk, n * scale - prior[1], torch.zeros((), dtype=n.dtype, device=n.device))
-    nn = as_tensor("normal_noise", normal_noise, points)
+    grad_residual = torch.where(
+        grad_mask_k, n * scale - prior[1], torch.zeros((), dtype=n.dtype, device=n.device)
+    )
+    noise_n = as_tensor("normal_noise", normal_noise, points)
     # full covariances are recognised by a trailing (N or 1, d, d); anything else is one variance
     # per normal (times I) broadcast to (..., N)
-    if nn.dim() >= 3 and nn.shape[-2:] == (d, d) and nn.shape[-3] in (1, N):
-        if not bool(torch.isfinite(nn).all()):
+    if noise_n.dim() >= 3 and noise_n.shape[-2:] == (d, d) and noise_n.shape[-3] in (1, N):
+        if not bool(torch.isfinite(noise_n).all()):
             raise InputDataError("`normal_noise` holds NaN or inf")
-        if not torch.allclose(nn, nn.mT):
+        if not torch.allclose(noise_n, noise_n.mT):
             raise InputDataError("`normal_noise` matrices must be symmetric")
-        ev = torch.linalg.eigvalsh(nn.detach())
+        ev = torch.linalg.eigvalsh(noise_n.detach())
         if bool((ev < -1e-12 * ev.abs().amax(-1, keepdim=True).clamp_min(1.0)).any()):
             raise InputDataError("`normal_noise` matrices must be positive semi-definite")
-        ng = torch.broadcast_to(nn, lead + (d, d))
+        grad_noise = torch.broadcast_to(noise_n, lead + (d, d))
     else:
-        ng = _noise("normal_noise", nn, lead, points)[..., None, None] * torch.eye(
+        grad_noise = _noise("normal_noise", noise_n, lead, points)[..., None, None] * torch.eye(
             d, dtype=points.dtype, device=points.device
         )
-    return _Obs(xv, yv, nv, m, xv, yg, ng, mg)
+    return _ObservationBlock(
+        sites, value_residual, value_noise, m, sites, grad_residual, grad_noise, grad_mask
+    )
 
 
-class GPIS:
+class GPIS(nn.Module):
     """Gaussian process implicit surface prior ``f ~ GP(prior_mean, kernel)``.
+
+    A :class:`torch.nn.Module` with the kernel as its submodule (and a tensor prior mean as a
+    buffer), so ``.to()``, ``parameters()`` and ``state_dict()`` work as for any module;
+    ``.to()`` also moves a :class:`~torch_gpis.potential.Potential` prior mean.
 
     Args:
         kernel: A :class:`~torch_gpis.gp.kernels.StationaryKernel`.
@@ -465,11 +652,23 @@ class GPIS:
             pm = prior_mean.detach() if torch.is_tensor(prior_mean) else torch.as_tensor(prior_mean)
             if not bool(torch.isfinite(pm).all()):
                 raise InputDataError(f"`prior_mean` must be finite, got {prior_mean}")
+        super().__init__()
         self.kernel = kernel
-        self.prior_mean = prior_mean
+        if torch.is_tensor(prior_mean):
+            self.register_buffer("prior_mean", prior_mean)
+        else:
+            self.prior_mean = prior_mean
 
     def __repr__(self) -> str:
         return f"GPIS({self.kernel!r}, prior_mean={self.prior_mean})"
+
+    def to(self, *args, **kwargs) -> GPIS:
+        """Move the kernel, a tensor prior mean and a Potential prior mean (in place)."""
+        super().to(*args, **kwargs)
+        if isinstance(self.prior_mean, Potential):
+            device, dtype, _, _ = torch._C._nn._parse_to(*args, **kwargs)
+            self.prior_mean = _move_prior(self.prior_mean, device, dtype)
+        return self
 
     def condition(
         self,
@@ -511,6 +710,6 @@ class GPIS:
             normal_scale,
             self.prior_mean,
         )
-        K = blk.add_noise(self.kernel.cov(blk.xv, blk.xg, blk.xv, blk.xg))
+        K = blk.add_noise(self.kernel.cov(blk.points, blk.grad_points, blk.points, blk.grad_points))
         L = robust_cholesky(K, name="Gram matrix")
         return Posterior(self.kernel, self.prior_mean, [blk], BlockCholesky([L]))

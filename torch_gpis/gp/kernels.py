@@ -20,49 +20,123 @@ and, since ``d/dx' = -d/dr``, ``cov(d^A f(x), d^B f(x')) = (-1)^|B| D^(|A|+|B|) 
 
 A new stationary kernel is one subclass implementing :meth:`StationaryKernel.radial`.
 
-Hyperparameters are tensors (or floats) of shape ``batch_shape`` (``()`` for one shared value),
-broadcast against the leading dimensions of the data; pass tensors with ``requires_grad`` to learn
-them. They are cast to the inputs' device and dtype at use.
+Kernels are :class:`torch.nn.Module` s. The length scale and the variance are stored as raw,
+unconstrained tensors ``raw_length_scale`` and ``raw_variance`` of shape ``batch_shape`` (``()``
+for one shared value) and read through smooth constraints
+(:mod:`torch_gpis.gp.constraints`), so ``.to()``, ``state_dict()`` and optimisers work as for
+any module. The raw parameters are created *frozen* (``requires_grad=False``): a posterior built
+from a kernel whose parameters require gradients would record an autograd graph in every
+prediction. To learn them, call ``kernel.requires_grad_()`` (the fitter,
+:func:`~torch_gpis.gp.fit.fit_hyperparameters`, does) or pass tensors with ``requires_grad``:
+these are kept as differentiable buffers, so gradients flow back to them. Python floats become
+float64 parameters (exact values); every value is cast to the inputs' device and dtype at use.
 """
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
+import copy
+from abc import ABCMeta, abstractmethod
 
 import torch
+from torch import nn
 
 from torch_gpis._validation import broadcast_shapes, check_positive
-from torch_gpis.errors import ShapeError
+from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.gp.constraints import Constraint, Positive
 
 
-class StationaryKernel(ABC):
+class StationaryKernel(nn.Module, metaclass=ABCMeta):
     """Base class of isotropic kernels ``k(x, x') = variance * psi(|x - x'|^2 / length_scale^2)``.
 
     Args:
         length_scale: Length scale ``l`` (``sigma_w`` of the paper), a positive float or a tensor of
             shape ``batch_shape``.
         variance: Signal variance ``s2`` (``sigma_p^2`` of the paper), same rules.
+        length_scale_constraint: How ``raw_length_scale`` maps to ``l`` (default
+            :class:`~torch_gpis.gp.constraints.Positive`, a softplus).
+        variance_constraint: How ``raw_variance`` maps to ``s2`` (default ``Positive()``).
     """
 
     def __init__(
-        self, length_scale: float | torch.Tensor = 1.0, variance: float | torch.Tensor = 1.0
+        self,
+        length_scale: float | torch.Tensor = 1.0,
+        variance: float | torch.Tensor = 1.0,
+        *,
+        length_scale_constraint: Constraint | None = None,
+        variance_constraint: Constraint | None = None,
     ):
-        check_positive(
-            "length_scale", length_scale.detach() if torch.is_tensor(length_scale) else length_scale
-        )
-        check_positive("variance", variance.detach() if torch.is_tensor(variance) else variance)
+        super().__init__()
+        self.length_scale_constraint = length_scale_constraint or Positive()
+        self.variance_constraint = variance_constraint or Positive()
         self.length_scale = length_scale
         self.variance = variance
 
+    def _set(self, name: str, value: float | torch.Tensor, con: Constraint) -> None:
+        """Store ``value`` as the raw tensor ``raw_<name>`` (a frozen parameter or a buffer)."""
+        check_positive(name, value.detach() if torch.is_tensor(value) else value)
+        t = value if torch.is_tensor(value) else torch.tensor(float(value), dtype=torch.float64)
+        if not t.is_floating_point():
+            t = t.to(torch.float64)
+        if not all(float(v) in con for v in t.detach().reshape(-1)):
+            raise InputDataError(f"`{name}` = {value} lies outside its constraint {con}")
+        raw_name = "raw_" + name
+        for store in (self._parameters, self._buffers):
+            store.pop(raw_name, None)
+        if t.requires_grad:  # differentiable input: a buffer that keeps the graph
+            self.register_buffer(raw_name, con.inverse(t))
+        else:
+            raw = con.inverse(t.detach()).clone()
+            self.register_parameter(raw_name, nn.Parameter(raw, requires_grad=False))
+
+    @property
+    def length_scale(self) -> torch.Tensor:
+        """The length scale ``l``, `batch_shape`."""
+        return self.length_scale_constraint.transform(self.raw_length_scale)
+
+    @length_scale.setter
+    def length_scale(self, value: float | torch.Tensor) -> None:
+        self._set("length_scale", value, self.length_scale_constraint)
+
+    @property
+    def variance(self) -> torch.Tensor:
+        """The signal variance ``s2``, `batch_shape`."""
+        return self.variance_constraint.transform(self.raw_variance)
+
+    @variance.setter
+    def variance(self, value: float | torch.Tensor) -> None:
+        self._set("variance", value, self.variance_constraint)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Dtype of the stored parameters (values are cast to the inputs' dtype at use)."""
+        return self.raw_length_scale.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the stored parameters."""
+        return self.raw_length_scale.device
+
+    def copy_to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> StationaryKernel:
+        """A copy on another device/dtype; ``self`` is unchanged (``.to()`` moves in place).
+
+        Differentiable buffers (hyperparameters given with ``requires_grad``) keep their graph.
+        """
+        new = copy.copy(self)
+        new._parameters = {
+            k: nn.Parameter(v.detach().to(device=device, dtype=dtype), v.requires_grad)
+            for k, v in self._parameters.items()
+        }
+        new._buffers = {k: v.to(device=device, dtype=dtype) for k, v in self._buffers.items()}
+        new._modules = {k: m.copy_to(device, dtype) for k, m in self._modules.items()}
+        return new
+
     def __repr__(self) -> str:
         def fmt(v):
-            return (
-                f"{float(v):.4g}"
-                if not torch.is_tensor(v) or v.numel() == 1
-                else f"tensor{tuple(v.shape)}"
-            )
+            return f"{float(v):.4g}" if v.numel() == 1 else f"tensor{tuple(v.shape)}"
 
-        ls, s2 = fmt(self.length_scale), fmt(self.variance)
+        ls, s2 = fmt(self.length_scale.detach()), fmt(self.variance.detach())
         return f"{type(self).__name__}(length_scale={ls}, variance={s2})"
 
     # ----------------------------------------------------------------------------------------
@@ -87,24 +161,21 @@ class StationaryKernel(ABC):
 
         The trailing singleton dimensions let them broadcast against pairwise tensors.
         """
-        out = []
-        for v in (self.length_scale, self.variance):
-            t = (
-                v.to(device=like.device, dtype=like.dtype)
-                if torch.is_tensor(v)
-                else torch.tensor(float(v), device=like.device, dtype=like.dtype)
-            )
-            out.append(t.reshape(t.shape + (1,) * extra_dims))
-        return out[0], out[1]
+        # the constraint maps are a few scalar ops on `batch_shape` tensors, once per call
+        opts = {"device": like.device, "dtype": like.dtype}
+        ls = self.length_scale.to(**opts)
+        s2 = self.variance.to(**opts)
+        return ls.reshape(ls.shape + (1,) * extra_dims), s2.reshape(s2.shape + (1,) * extra_dims)
 
     @property
     def batch_shape(self) -> torch.Size:
         """Broadcast shape of the hyperparameters."""
-        shapes = [
-            v.shape if torch.is_tensor(v) else torch.Size()
-            for v in (self.length_scale, self.variance)
-        ]
-        return broadcast_shapes(*shapes)
+        return broadcast_shapes(self.raw_length_scale.shape, self.raw_variance.shape)
+
+    @property
+    def requires_grad(self) -> bool:
+        """Whether a hyperparameter carries gradients (then no in-place fast paths are used)."""
+        return self.raw_length_scale.requires_grad or self.raw_variance.requires_grad
 
     def psi(self, r: torch.Tensor, order: int) -> list[torch.Tensor]:
         """``[psi, ..., psi_order]`` (variance included) at differences ``r`` `(..., M, N, d)`."""
@@ -138,8 +209,8 @@ class StationaryKernel(ABC):
             )
         return x1.unsqueeze(-2) - x2.unsqueeze(-3)
 
-    def __call__(self, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
-        """``cov(f(x1), f(x2))`` `(..., M, N)`."""
+    def forward(self, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+        """``cov(f(x1), f(x2))`` `(..., M, N)` (also ``kernel(x1, x2)``)."""
         return self.psi(self.diff(x1, x2), 0)[0]
 
     def value_grad(self, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
@@ -227,9 +298,9 @@ class StationaryKernel(ABC):
         # in-place writes are impossible under autograd or torch.func transforms (vmap, grad)
         tracked = torch._C._are_functorch_transforms_active() or (
             torch.is_grad_enabled()
-            and any(
-                torch.is_tensor(t) and t.requires_grad
-                for t in (x1v, x1g, x2v, x2g, self.length_scale, self.variance)
+            and (
+                self.requires_grad
+                or any(torch.is_tensor(t) and t.requires_grad for t in (x1v, x1g, x2v, x2g))
             )
         )
 

@@ -52,7 +52,28 @@ class EllipsoidMean(Potential):
         for name, t in (("shape", shape), ("radius", radius), ("tau", tau)):
             check_same_device_dtype(name, t, "center", center)
         self.center, self.shape, self.radius, self.tau = center, shape, radius, tau
-        self.dim = center.shape[-1]
+
+    @property
+    def dim(self) -> int:
+        """Input dimension ``d``."""
+        return self.center.shape[-1]
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """Broadcast of the parameters' batch shapes."""
+        return torch.broadcast_shapes(
+            self.center.shape[:-1], self.shape.shape[:-2], self.radius.shape, self.tau.shape
+        )
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Dtype of the parameters."""
+        return self.center.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the parameters."""
+        return self.center.device
 
     def _terms(self, x: torch.Tensor, order: int):
         check_points("x", x, d=self.dim)

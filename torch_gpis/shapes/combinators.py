@@ -22,9 +22,15 @@ class ConcatPotential(Potential):
     """
 
     def __init__(self, parts: list[Potential], rows: list[list[int]] | None = None) -> None:
+        if not parts:
+            raise InputDataError("`parts` must hold at least one potential")
+        for p in parts[1:]:
+            if (p.dim, p.dtype, p.device) != (parts[0].dim, parts[0].dtype, parts[0].device):
+                raise InputDataError("`parts` must share dim, dtype and device")
+        if any(len(p.batch_shape) != 1 for p in parts):
+            raise InputDataError("every part needs a one-dimensional batch shape")
         self.parts = parts
         self.sizes = [int(p.batch_shape[0]) for p in parts]
-        self.dim = parts[0].dim
         if rows is None:
             starts = [sum(self.sizes[:i]) for i in range(len(parts))]
             rows = [list(range(a, a + n)) for a, n in zip(starts, self.sizes, strict=True)]
@@ -43,9 +49,24 @@ class ConcatPotential(Potential):
         return tuple(torch.cat(o)[inv] for o in zip(*outs, strict=True))
 
     @property
+    def dim(self) -> int:
+        """Input dimension ``d`` (shared by the parts)."""
+        return self.parts[0].dim
+
+    @property
     def batch_shape(self) -> torch.Size:
         """`(B,)`."""
         return torch.Size([sum(self.sizes)])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The parts' dtype."""
+        return self.parts[0].dtype
+
+    @property
+    def device(self) -> torch.device:
+        """The parts' device."""
+        return self.parts[0].device
 
 
 class OffsetPotential(Potential):
@@ -65,7 +86,6 @@ class OffsetPotential(Potential):
     def __init__(self, base: Potential, offset: float | torch.Tensor) -> None:
         self.base = base
         self.offset = offset
-        self.dim = base.dim
 
     def mean_grad_hess(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Value `(..., M)`, gradient `(..., M, d)`, Hessian `(..., M, d, d)`."""
@@ -73,9 +93,24 @@ class OffsetPotential(Potential):
         return f - self.offset, g, h
 
     @property
+    def dim(self) -> int:
+        """The base potential's input dimension."""
+        return self.base.dim
+
+    @property
     def batch_shape(self) -> torch.Size:
-        """The base potential's batch shape."""
+        """The base potential's batch shape (an offset tensor may broadcast over it)."""
         return self.base.batch_shape
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The base potential's dtype."""
+        return self.base.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """The base potential's device."""
+        return self.base.device
 
 
 def inflate(shape: ParametricShape, delta: float) -> ParametricShape:

@@ -158,7 +158,6 @@ class ParametricShape(Potential):
         if not (isinstance(decay, (int, float)) and math.isfinite(decay) and decay > 0):
             raise InputDataError(f"`decay` must be a finite float > 0, got {decay!r}")
         self.center = center
-        self.dim = center.shape[-1]
         self.decay = float(decay)
         self.yaw = None
         if yaw is not None:
@@ -253,9 +252,24 @@ class ParametricShape(Potential):
         return p + self.center.unsqueeze(-2), nrm
 
     @property
+    def dim(self) -> int:
+        """Input dimension ``d``."""
+        return self.center.shape[-1]
+
+    @property
     def batch_shape(self) -> torch.Size:
         """Object batch shape ``(...)``."""
         return self._batch_shape
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Dtype of the parameters (the centre's)."""
+        return self.center.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the parameters (the centre's)."""
+        return self.center.device
 
     def _rand(self, *shape, generator):
         return torch.rand(

@@ -78,7 +78,7 @@ class RandomShape(Potential):
         lo, hi = float(domain[0]), float(domain[1])
         if not hi > lo:
             raise InputDataError(f"`domain` must be (low, high) with high > low, got {domain!r}")
-        self.dim, self.length_scale, self.variance = dim, float(length_scale), float(variance)
+        self._dim, self.length_scale, self.variance = dim, float(length_scale), float(variance)
         self._kernel = SquaredExponential(self.length_scale, self.variance)  # the prior's kernel
         self.prior_mean, self.domain = float(prior_mean), (lo, hi)
         self.center_value = -self.prior_mean if center_value is None else float(center_value)
@@ -138,9 +138,24 @@ class RandomShape(Potential):
             )
 
     @property
+    def dim(self) -> int:
+        """Input dimension ``d``."""
+        return self._dim
+
+    @property
     def batch_shape(self) -> torch.Size:
         """``(B,)``."""
         return self._batch_shape
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Dtype of the features and the conditioning set."""
+        return self.center.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the features and the conditioning set."""
+        return self.center.device
 
     def _boundary_grid(self, res: int) -> torch.Tensor:
         """Points `(P, d)` of a ``res^d`` grid of the domain that lie on its boundary."""
