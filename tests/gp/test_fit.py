@@ -1,9 +1,15 @@
+import math
+
 import pytest
 import torch
 
 from tests.helpers import randn
 from torch_gpis import GPIS, SquaredExponential, fit_hyperparameters
 from torch_gpis.errors import InputDataError
+from torch_gpis.gp.constraints import Interval, Positive
+from torch_gpis.gp.fit import FitConfig, mean_slope, normal_scale
+
+LOG = {"length_scale_constraint": Positive(log=True), "variance_constraint": Positive(log=True)}
 
 
 def sample_prior(x, ls, s2, noise, seed):
@@ -18,12 +24,19 @@ def test_fit_recovers_length_scale_batched():
     x = torch.rand(2, 150, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 3
     ls_true = torch.tensor([0.3, 0.8], dtype=torch.float64)
     y = torch.stack([sample_prior(x[i], float(ls_true[i]), 1.0, 1e-4, seed=i) for i in range(2)])
+    # start: value-noise variance (c ps)^2 = 1e-2 with the slope c of l = 0.5, s2 = 0.5
+    c0 = mean_slope(2) * math.sqrt(0.5) / 0.5
     res = fit_hyperparameters(
-        x, values=y, length_scale=0.5, variance=0.5, point_noise=1e-2, steps=80, lr=0.1
+        x,
+        values=y,
+        kernel=SquaredExponential(0.5, 0.5, **LOG),
+        point_std=0.1 / c0,
+        config=FitConfig(max_iterations=80, lr=0.1),
     )
     assert res.length_scale.shape == (2,)
     torch.testing.assert_close(res.length_scale, ls_true, rtol=0.2, atol=0)
     assert res.history[-1] < res.history[0]
+    assert res.iterations == len(res.history) <= 80
     assert float(res.point_noise.max()) < 1e-2
     # the fitted posterior is the GP with those hyperparameters
     ref = GPIS(SquaredExponential(res.length_scale, res.variance)).condition(
@@ -31,22 +44,68 @@ def test_fit_recovers_length_scale_batched():
     )
     xq = randn(2, 5, 2, seed=3).abs()
     torch.testing.assert_close(res.posterior.mean(xq), ref.mean(xq))
+    # the slope is tied: c = m_d sqrt(s2) / l
+    torch.testing.assert_close(
+        res.normal_scale, mean_slope(2) * res.variance.sqrt() / res.length_scale
+    )
+    torch.testing.assert_close(res.normal_scale, normal_scale(res.kernel, 2))
 
 
-def test_fit_with_normals_increases_likelihood():
+def objective(res, normals, d):
+    """What the fitter maximises: the likelihood plus the Jacobian of the unit normals."""
+    n_grad = d * normals.shape[-2]
+    return float(res.posterior.log_marginal_likelihood() + n_grad * res.normal_scale.log())
+
+
+def test_fit_with_normals_increases_likelihood_and_stops_on_its_tolerance():
     pts = randn(40, 3, seed=4)
     pts = pts / pts.norm(dim=-1, keepdim=True)
-    res = fit_hyperparameters(pts, pts, length_scale=2.0, steps=60)
-    start = GPIS(SquaredExponential(2.0, 1.0)).condition(
-        pts, pts, point_noise=1e-3, normal_noise=1e-2
+    kern = SquaredExponential(2.0, 1.0, **LOG)
+    start = fit_hyperparameters(pts, pts, kernel=kern, config=FitConfig(max_iterations=0))
+    assert start.iterations == 0 and not start.converged
+    torch.testing.assert_close(start.length_scale, torch.tensor(2.0, dtype=torch.float64))
+    res = fit_hyperparameters(
+        pts, pts, kernel=kern, config=FitConfig(max_iterations=400, rtol=1e-4)
     )
-    assert float(res.posterior.log_marginal_likelihood()) > float(start.log_marginal_likelihood())
+    assert objective(res, pts, 3) > objective(start, pts, 3)
     assert torch.isfinite(res.normal_noise).all()
+    # the loss settled: the tolerance stopped it before the cap, and the last steps are calm
+    assert res.converged and res.iterations < 400
+    h = res.history
+    assert abs(h[-1] - h[-2]) < 1e-4 * max(abs(h[-1]), 1.0)
+    # the initial kernel is copied, never modified
+    assert float(kern.length_scale) == pytest.approx(2.0) and not kern.requires_grad
+
+
+def test_iteration_cap_reports_not_converged():
+    pts = randn(20, 2, seed=5)
+    res = fit_hyperparameters(pts, config=FitConfig(max_iterations=3))
+    assert res.iterations == 3 and not res.converged
+
+
+def test_smooth_bound_keeps_a_gradient():
+    """The interval is smooth: from just inside the upper bound the fit can come back."""
+    x = torch.rand(60, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 3
+    y = sample_prior(x, 0.3, 1.0, 1e-4, seed=2)
+    kern = SquaredExponential(
+        4.95,
+        1.0,
+        length_scale_constraint=Interval(0.05, 5.0, log=True),
+        **{"variance_constraint": Positive(log=True)},
+    )
+    res = fit_hyperparameters(x, values=y, kernel=kern, config=FitConfig(max_iterations=30))
+    # a clamp at the bound would leave l at 5 (zero gradient); the smooth interval moves it
+    assert float(res.length_scale) < 4.5
+    assert all(b < a for a, b in zip(res.history, res.history[1:], strict=False))
 
 
 def test_fit_bad_arguments():
     x = randn(5, 2)
     with pytest.raises(InputDataError, match="length_scale"):
-        fit_hyperparameters(x, length_scale=-1.0)
-    with pytest.raises(ValueError, match="steps"):
-        fit_hyperparameters(x, steps=-1)
+        fit_hyperparameters(x, kernel=SquaredExponential(length_scale=-1.0))
+    with pytest.raises(InputDataError, match="point_std"):
+        fit_hyperparameters(x, point_std=-1.0)
+    with pytest.raises(ValueError, match="max_iterations"):
+        fit_hyperparameters(x, config=FitConfig(max_iterations=-1))
+    with pytest.raises(TypeError, match="kernel"):
+        fit_hyperparameters(x, kernel="rbf")

@@ -8,15 +8,18 @@ What it does, batched over the leading dimensions:
    in the caller's coordinates and ``fit_shape(a * x)`` at ``a * q`` equals ``fit_shape(x)`` at
    ``q`` (up to round-off).
 2. **Marginal likelihood.** Length scale ``l``, signal variance ``s2`` and the points' location
-   noise are fitted by Adam on the negative log marginal likelihood (log space, constant bias 1,
-   one set per batch member) on an evenly spread subset of at most ``fit_points`` observations
-   (the subset keeps a step at milliseconds; the final posterior uses every observation).
-   The gradient a unit normal implies is tied to them, ``normal_scale = m_d sqrt(s2) / l`` with
-   ``m_d = E|N(0, I_d)|`` (the prior's mean slope on its zero set), so slope, length scale and
-   bias agree by construction, and the likelihood of the *unit* normals includes the Jacobian
-   ``normal_scale^(d N)`` of reading them as gradients. Both are needed: with the slope free,
-   or without the Jacobian, the likelihood runs to a vanishing slope and a length scale at its
-   upper bound (observed: bunny and duck at 0.1 m). ``normal_std`` (direction noise of the
+   noise are fitted by the library's fitter (:func:`~torch_gpis.gp.fit.fit_hyperparameters`,
+   Adam on the negative log marginal likelihood until it settles, constant bias 1, one set per
+   batch member) on an evenly spread subset of at most ``fit_points`` observations (the subset
+   keeps a step at milliseconds; the final posterior uses every observation). ``l`` moves in
+   a smooth interval on the log scale (:class:`~torch_gpis.gp.constraints.Interval`) that keeps
+   the search away from degenerate fits. The gradient a unit normal implies is tied to them,
+   ``normal_scale = m_d sqrt(s2) / l`` with ``m_d = E|N(0, I_d)|`` (the prior's mean slope on
+   its zero set), so slope, length scale and bias agree by construction, and the likelihood of
+   the *unit* normals includes the Jacobian ``normal_scale^(d N)`` of reading them as
+   gradients. Both are needed: with the slope free, or without the Jacobian, the likelihood
+   runs to a vanishing slope and a length scale at its upper bound (observed: bunny and duck
+   at 0.1 m). ``normal_std`` (direction noise of the
    normals) is fixed, 0.1 by default: fitted (``normal_std=None``) it absorbs the mismatch
    between the single slope and the true one and the normals lose their weight (similarity on
    the bunny from 100 points 0.60 instead of 0.75, duck 0.875 instead of 0.91).
@@ -27,14 +30,14 @@ What it does, batched over the leading dimensions:
    * ``"ellipsoid"`` (default): the prior mean is a bounded ellipsoid potential fitted to the
      points' first two moments (:class:`~torch_gpis.gp.prior_mean.EllipsoidMean`, ``-1`` deep
      inside, ``+1`` far away, slope ``normal_scale`` on its surface); the GP models the
-     residual, and its hyperparameters are refitted with this mean (a second Adam stage with
-     the ellipsoid's slope frozen at the first stage's ``normal_scale``).
+     residual, and its hyperparameters are refitted with this mean (a second fit with the
+     ellipsoid's slope frozen at the first fit's ``normal_scale``).
    * ``"pseudo"``: Williams & Fitzgibbon-style pseudo-observations with the constant bias:
      one inward off-surface point per normal, at depth ``l / 2`` with the value the observed slope
      implies, and the centroid with value ``-1``.
    * ``"none"``: the plain constant bias (for comparison).
 
-   On a 5 cm ball with a length scale of a fifth of its radius (``tests/test_estimator.py``),
+   On a 5 cm ball with a length scale of a fifth of its radius (``tests/gp/test_estimator.py``),
    ``"none"`` is positive everywhere inside half the radius (a shell), ``"pseudo"`` is negative
    only near the centroid, ``"ellipsoid"`` is negative throughout. On pybullet_data's bunny at
    0.1 m (``scripts/bench_estimate.py``), with 50/100/200 points with normals, ``"ellipsoid"``
@@ -42,9 +45,10 @@ What it does, batched over the leading dimensions:
    length scale is about its half-width, all three are within 0.03 of each other.
    From points without normals the slope is not identified and the likelihood of the all-zero
    surface values prefers ever longer length scales (a smooth residual that overshoots: the
-   estimate swells beyond the points). The fit then caps ``l`` at half the RMS radius
-   (``_POINTS_ONLY_MAX_L``; the optimum sits at the cap, so this *is* the length scale
-   without normals). Median similarity from 50/100/200 points without normals (5 draws):
+   estimate swells beyond the points). The fit then bounds ``l`` by half the RMS radius
+   (``EstimatorConfig.points_only_max_length_scale``; the optimum runs up to the bound, so
+   this *is* the length scale without normals). Median similarity from 50/100/200 points
+   without normals (5 draws):
    bunny at 0.1 m .66/.74/.75 with the cap at 0.5 against -1.0/-2.4/-2.6 at 1.0, duck
    .85/.91/.93 against .77/.86/.83, a 12 x 6 x 4 cm box (200 points) .89 against -3.4; a
    ball from 20 points .92 against .995.
@@ -55,27 +59,74 @@ is per component of the unit normal; each is fitted when given as ``None``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
 
 from torch_gpis._validation import check_floating, check_mask, check_min_dim, check_normals
 from torch_gpis.errors import InputDataError
+from torch_gpis.gp.constraints import Interval, Positive
+from torch_gpis.gp.fit import FitConfig, FitResult, condition_tied, fit_hyperparameters, mean_slope
 from torch_gpis.gp.gpis import GPIS, Posterior
 from torch_gpis.gp.kernels import SquaredExponential, StationaryKernel
 from torch_gpis.gp.prior_mean import fit_ellipsoid
 
 REMEDIES = ("ellipsoid", "pseudo", "none")
 
-# Bounds (normalised units, RMS radius 1) that keep the Adam search away from degenerate fits:
-# a length scale far below the point spacing or far above the object explains nothing.
-_LOG_L = (math.log(0.05), math.log(5.0))
-_MIN_POINT_STD = 1e-4  # relative to the object's RMS radius
-_MIN_NORMAL_STD = 1e-3
-_MIN_VALUE_NOISE = 1e-4  # value-noise variance floor (f units; the bias is 1)
-_PSEUDO_NOISE = 0.05  # value-noise variance of the invented pseudo-observations
-_POINTS_ONLY_MAX_L = 0.5  # length-scale cap without normals (RMS radii; see the module docs)
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Tuned settings of :func:`estimate_shape`, lengths relative to the points' RMS radius.
+
+    Attributes:
+        min_length_scale: Lower end of ``l``'s interval: far below the point spacing a length
+            scale explains nothing.
+        max_length_scale: Upper end with normals: far above the object it explains nothing.
+        points_only_max_length_scale: Upper end without normals; there the likelihood runs to
+            the bound, so this is the length scale (0.5 against 1.0: bunny .66/.74/.75 against
+            -1.0/-2.4/-2.6 from 50/100/200 points, see the module docs).
+        init_length_scale: Start of ``l`` (the middle of the interval on the log scale).
+        init_point_std: Start of the fitted location noise.
+        min_point_std: Floor of the location noise, keeps nearly coincident points well posed.
+        min_normal_std: Floor of the noise per normal component, same reason.
+        min_value_noise: Floor of the value-noise variance (units of ``f``, the bias is 1):
+            without it a vanishing slope makes the values exact.
+        pseudo_noise: Value-noise variance of the invented pseudo-observations (``"pseudo"``):
+            they are guesses, so they must bend to the real observations.
+        fit_points: Observations per member in the likelihood (an evenly spread subset keeps
+            a step at milliseconds; the final posterior uses all of them).
+        max_iterations: Adam steps per fit at most (60 reaches the plateau on 48 points).
+        lr: Adam step on the raw parameters (log scale: 10 % changes).
+        rtol: Relative change of the loss below which a fit counts as settled.
+        patience: Settled steps in a row before a fit stops.
+    """
+
+    min_length_scale: float = 0.05
+    max_length_scale: float = 5.0
+    points_only_max_length_scale: float = 0.5
+    init_length_scale: float = 0.5
+    init_point_std: float = 0.01
+    min_point_std: float = 1e-4
+    min_normal_std: float = 1e-3
+    min_value_noise: float = 1e-4
+    pseudo_noise: float = 0.05
+    fit_points: int = 48
+    max_iterations: int = 60
+    lr: float = 0.1
+    rtol: float = 1e-5
+    patience: int = 5
+
+    def fit_config(self) -> FitConfig:
+        """The :class:`~torch_gpis.gp.fit.FitConfig` of each fit."""
+        return FitConfig(
+            max_iterations=self.max_iterations,
+            lr=self.lr,
+            rtol=self.rtol,
+            patience=self.patience,
+            min_point_std=self.min_point_std,
+            min_normal_std=self.min_normal_std,
+            min_value_noise=self.min_value_noise,
+        )
 
 
 @dataclass
@@ -91,7 +142,10 @@ class ShapeFit:
         normal_std: Noise per component of a unit normal `(...)`.
         center: Centroid `(..., d)` used to normalise.
         scale: RMS distance of the points from it `(...)`.
-        history: Negative log marginal likelihood (summed over the batch) per Adam step.
+        history: Negative log marginal likelihood (summed over the batch) per Adam step, both
+            fits one after the other.
+        iterations: Adam steps of each fit (one or two entries).
+        converged: Whether each fit stopped on its tolerance rather than its step cap.
     """
 
     posterior: Posterior
@@ -103,27 +157,8 @@ class ShapeFit:
     center: torch.Tensor
     scale: torch.Tensor
     history: list[float] = field(default_factory=list)
-
-
-def mean_slope(d: int) -> float:
-    """``E|g|`` for ``g ~ N(0, I_d)``: the mean gradient norm of a unit-variance, unit-length GP.
-
-    The prior's gradient is ``N(0, s2 / l^2 I)`` and independent of its value, so a surface of
-    ``GP(1, s2, l)`` has a slope of ``sqrt(s2) / l`` times this on average: the gradient a unit
-    normal implies. Tying ``normal_scale`` to it is what makes slope, length scale and bias agree;
-    left free, the marginal likelihood drives the slope to 0 (a zero gradient matches the prior
-    mean of the gradient best, and surface values say nothing about the slope).
-    """
-    return math.sqrt(2.0) * math.exp(math.lgamma((d + 1) / 2) - math.lgamma(d / 2))
-
-
-def _value_noise(c: torch.Tensor, ps: torch.Tensor) -> torch.Tensor:
-    """Value-noise variance of a point with location noise ``ps``: ``(c ps)^2`` plus a floor.
-
-    The floor is in units of ``f`` (whose scale the bias fixes): without it a vanishing slope
-    ``c`` would make the values noise-free and a very long length scale fit them exactly.
-    """
-    return (c * ps).square() + _MIN_VALUE_NOISE
+    iterations: list[int] = field(default_factory=list)
+    converged: list[bool] = field(default_factory=list)
 
 
 def _check(points, normals, mask):
@@ -155,14 +190,14 @@ def _subset(points, normals, mask, m: int):
     return p, nr, sub_mask
 
 
-def _opt_param(value, default: float, batch, opts) -> tuple[torch.Tensor, bool]:
-    """Log of a noise parameter, broadcast to the batch; fitted iff ``value`` is None."""
+def _std_arg(value, default: float, batch, opts) -> tuple[torch.Tensor, bool]:
+    """A noise std broadcast to the batch and whether it is fitted (iff ``value`` is None)."""
     if value is None:
-        return torch.full(batch, math.log(default), **opts).requires_grad_(True), True
+        return torch.full(batch, default, **opts), True
     t = torch.as_tensor(value, **opts)
     if not bool(torch.isfinite(t).all()) or bool((t <= 0).any()):
         raise InputDataError(f"noise standard deviations must be finite and > 0, got {value}")
-    return torch.broadcast_to(t.log(), batch).clone(), False
+    return torch.broadcast_to(t, batch).clone(), False
 
 
 def estimate_shape(
@@ -174,10 +209,11 @@ def estimate_shape(
     point_std: float | torch.Tensor | None = None,
     normal_std: float | torch.Tensor | None = 0.1,
     kernel_class: type[StationaryKernel] = SquaredExponential,
-    fit_points: int = 48,
-    steps: int = 60,
-    lr: float = 0.1,
-    length_scale: float = 0.5,
+    fit_points: int | None = None,
+    steps: int | None = None,
+    lr: float | None = None,
+    length_scale: float | None = None,
+    config: EstimatorConfig | None = None,
 ) -> ShapeFit:
     """Fit the GP's hyperparameters to surface points (and normals) and condition on them.
 
@@ -189,14 +225,23 @@ def estimate_shape(
         point_std: Location noise `(...)` in the points' unit; fitted when None.
         normal_std: Noise per component of a unit normal `(...)`; fitted when None.
         kernel_class: Kernel (a :class:`StationaryKernel` subclass).
-        fit_points: Observations per member used for the marginal likelihood.
-        steps: Adam steps (0 keeps the initial guess).
-        lr: Adam learning rate in log space.
-        length_scale: Initial length scale, relative to the points' RMS radius.
+        fit_points: Observations per member used for the marginal likelihood (default
+            ``config.fit_points``).
+        steps: Adam steps per fit at most (0 keeps the initial guess; default
+            ``config.max_iterations``).
+        lr: Adam learning rate on the raw parameters (default ``config.lr``).
+        length_scale: Initial length scale relative to the points' RMS radius (default
+            ``config.init_length_scale``).
+        config: An :class:`EstimatorConfig` (the tuned constants).
 
     Returns:
         A :class:`ShapeFit`.
     """
+    cfg = config or EstimatorConfig()
+    fit_points = cfg.fit_points if fit_points is None else fit_points
+    steps = cfg.max_iterations if steps is None else steps
+    lr = cfg.lr if lr is None else lr
+    length_scale = cfg.init_length_scale if length_scale is None else length_scale
     if remedy not in REMEDIES:
         raise ValueError(f"`remedy` must be one of {REMEDIES}, got {remedy!r}")
     if not isinstance(fit_points, int) or fit_points < 1:
@@ -220,83 +265,64 @@ def estimate_shape(
     if bool((scale <= 0).any()):
         raise InputDataError("`points`: all real points of some batch member coincide")
     xn = (x - center.unsqueeze(-2)) / scale[..., None, None]
-
     p_sub, n_sub, m_sub = _subset(xn, n, mask, min(fit_points, points.shape[-2]))
-    raw = {
-        "l": torch.full(batch, math.log(length_scale), **opts).requires_grad_(True),
-        "s2": torch.zeros(batch, **opts).requires_grad_(True),
-    }
+
     # point_std is given in the caller's unit; the fit works relative to the RMS radius
     ps_given = None if point_std is None else torch.as_tensor(point_std, **opts) / scale
-    raw["ps"], fit_ps = _opt_param(ps_given, 0.01, batch, opts)
-    raw["ns"], fit_ns = _opt_param(normal_std, 0.1, batch, opts)
-    if normals is None:
-        fit_ns = False
-    free = [raw["l"], raw["s2"]] + [raw[k] for k, f in (("ps", fit_ps), ("ns", fit_ns)) if f]
-
+    ps0, fit_ps = _std_arg(ps_given, cfg.init_point_std, batch, opts)
+    ns0, fit_ns = _std_arg(normal_std, 0.1, batch, opts)
     # from points alone the likelihood prefers ever longer, smoother fits (nothing fixes the
-    # slope), which overshoot beyond the points: cap l at half the object's RMS radius there
-    log_l = _LOG_L if normals is not None else (_LOG_L[0], math.log(_POINTS_ONLY_MAX_L))
+    # slope), which overshoot beyond the points: bound l by half the object's RMS radius there
+    upper = cfg.max_length_scale if normals is not None else cfg.points_only_max_length_scale
+    bounds = Interval(cfg.min_length_scale, upper, log=True)
+    # the start must lie inside the open interval: a start at a bound begins just inside it
+    lo, hi = bounds.lower * (1 + 1e-6), bounds.upper * (1 - 1e-6)
+    kernel = kernel_class(
+        length_scale=min(max(float(length_scale), lo), hi),
+        variance=1.0,
+        length_scale_constraint=bounds,
+        variance_constraint=Positive(log=True),
+    )
+    fit_cfg = FitConfig(**{**cfg.fit_config().__dict__, "max_iterations": steps, "lr": lr})
 
-    def hyper(p):
-        ls = p["l"].clamp(*log_l).exp()
-        s2 = p["s2"].exp()
-        c = mean_slope(d) * s2.sqrt() / ls
-        ps = (p["ps"].exp() ** 2 + _MIN_POINT_STD**2).sqrt()
-        ns = (p["ns"].exp() ** 2 + _MIN_NORMAL_STD**2).sqrt()
-        return ls, s2, c, ps, ns
+    def fit(kern: StationaryKernel, prior, ps, ns) -> FitResult:
+        return fit_hyperparameters(
+            p_sub,
+            n_sub,
+            kernel=kern,
+            prior_mean=prior,
+            point_std=ps,
+            normal_std=ns,
+            learn_point_std=fit_ps,
+            learn_normal_std=fit_ns,
+            mask=m_sub,
+            config=fit_cfg,
+        )
 
-    def condition(xs, ns_, ms, p, unit, tau=None):
-        """Posterior in units where the object's RMS radius is ``unit`` (1: normalised).
-
-        ``tau`` (normalised, fixed): use the ellipsoid prior mean with that slope length.
-        """
-        ls, s2, c, ps, ns = hyper(p)
-        kern = kernel_class(length_scale=ls * unit, variance=s2)
-        c_u = c / unit
-        prior = 1.0 if tau is None else fit_ellipsoid(xs, ms, tau * unit)
-        # a location error dx moves f by about slope * dx: value noise (c ps)^2
-        kw = {"point_noise": _value_noise(c, ps).unsqueeze(-1), "normal_scale": c_u, "mask": ms}
-        if ns_ is not None:
-            kw["normal_noise"] = (c_u * ns).square().unsqueeze(-1)
-        return GPIS(kern, prior).condition(xs, ns_, **kw)
-
-    # the data are unit normals n, modelled as gradients c n: their density carries the
-    # Jacobian c^(d N_n), without which the likelihood always prefers the slope c -> 0
-    n_grad = 0.0 if normals is None else d * m_sub.to(points.dtype).sum(-1)
-    history = []
-
-    def adam(tau=None):
-        opt = torch.optim.Adam(free, lr=lr)
-        for _ in range(steps):
-            opt.zero_grad()
-            lml = condition(p_sub, n_sub, m_sub, raw, 1.0, tau).log_marginal_likelihood()
-            loss = -(lml + n_grad * hyper(raw)[2].log()).sum()
-            loss.backward()
-            opt.step()
-            history.append(float(loss.detach()))
-
-    adam()
+    res = fit(kernel, 1.0, ps0, ns0)
+    fits = [res]
     tau = None
     if remedy == "ellipsoid":
-        # Stage 2: refit l, s2 and noise *with* the shaped mean, whose slope length is frozen at
-        # stage 1's 1 / normal_scale (capped at the RMS radius: from points alone the slope is
-        # not identified). Hyperparameters of the constant-bias model do not suit the residual:
-        # from dense points only they are long and smooth, and a smooth GP fitted to the
-        # ellipsoid's misfit extrapolates wildly (bunny, 200 points: similarity -3.5).
+        # Second fit: l, s2 and noise *with* the shaped mean, whose slope length is frozen at
+        # the first fit's 1 / normal_scale (capped at the RMS radius: from points alone the
+        # slope is not identified). Hyperparameters of the constant-bias model do not suit the
+        # residual: from dense points only they are long and smooth, and a smooth GP fitted to
+        # the ellipsoid's misfit extrapolates wildly (bunny, 200 points: similarity -3.5).
         # Left free, the frozen slope would run to the flat optimum f = 0.
-        c1 = hyper({k: v.detach() for k, v in raw.items()})[2]
-        tau = torch.minimum(1.0 / c1, torch.ones_like(c1))
-        adam(tau)
+        tau = torch.minimum(1.0 / res.normal_scale, torch.ones_like(res.normal_scale))
+        res = fit(res.kernel, fit_ellipsoid(p_sub, m_sub, tau), res.point_std, res.normal_std)
+        fits.append(res)
 
     with torch.no_grad():
-        fin = {k: v.detach() for k, v in raw.items()}
-        ls, s2, c, ps, ns = hyper(fin)
-        unit = scale
+        ls, s2, c = res.length_scale, res.variance, res.normal_scale
+        ps, ns = res.point_std, res.normal_std
+        # the posterior in the caller's coordinates: every length times the RMS radius
+        kern = kernel_class(length_scale=ls * scale, variance=s2)
         if remedy == "pseudo":
-            post = _pseudo_posterior(x, n, mask, center, fin, hyper, unit, kernel_class)
+            post = _pseudo_posterior(x, n, mask, center, kern, c / scale, ps * scale, ns, cfg)
         else:
-            post = condition(x, n, mask, fin, unit, tau)
+            prior = 1.0 if tau is None else fit_ellipsoid(x, mask, tau * scale)
+            post = condition_tied(kern, prior, x, n, ps * scale, ns, cfg.min_value_noise, mask=mask)
     return ShapeFit(
         posterior=post,
         length_scale=ls * scale,
@@ -306,32 +332,36 @@ def estimate_shape(
         normal_std=ns,
         center=center,
         scale=scale,
-        history=history,
+        history=[h for f in fits for h in f.history],
+        iterations=[f.iterations for f in fits],
+        converged=[f.converged for f in fits],
     )
 
 
-def _pseudo_posterior(x, n, mask, center, p, hyper, unit, kernel_class) -> Posterior:
-    """Constant bias plus inward off-surface points (along normals) and the centroid."""
-    ls, s2, c, ps, ns = hyper(p)
-    c_u, depth = c / unit, 0.5 * ls * unit  # (...,): slope per unit, offset in the caller's unit
+def _pseudo_posterior(x, n, mask, center, kernel, c_u, ps_u, ns, cfg) -> Posterior:
+    """Constant bias plus inward off-surface points (along normals) and the centroid.
+
+    ``c_u`` is the slope and ``ps_u`` the location noise in the caller's unit.
+    """
+    depth = 0.5 * kernel.length_scale.to(x.dtype)  # (...,): offset in the caller's unit
     opts = {"dtype": x.dtype, "device": x.device}
     zeros_n = torch.zeros(mask.shape, **opts)
     pts, vals, msk, nmask = [x], [zeros_n], [mask], [mask]
-    noise = [_value_noise(c, ps).unsqueeze(-1).expand(mask.shape)]
+    noise = [((c_u * ps_u).square() + cfg.min_value_noise).unsqueeze(-1).expand(mask.shape)]
     nrm = [n] if n is not None else None
     if n is not None:
         pts.append(x - depth[..., None, None] * n)
         vals.append((-c_u * depth).unsqueeze(-1).expand(mask.shape))
         msk.append(mask)
         nmask.append(torch.zeros_like(mask))
-        noise.append(torch.full(mask.shape, _PSEUDO_NOISE, **opts))
+        noise.append(torch.full(mask.shape, cfg.pseudo_noise, **opts))
         nrm.append(n)
     batch = mask.shape[:-1]
     pts.append(center.unsqueeze(-2))
     vals.append(torch.full(batch + (1,), -1.0, **opts))
     msk.append(torch.ones(batch + (1,), dtype=torch.bool, device=x.device))
     nmask.append(torch.zeros(batch + (1,), dtype=torch.bool, device=x.device))
-    noise.append(torch.full(batch + (1,), _PSEUDO_NOISE, **opts))
+    noise.append(torch.full(batch + (1,), cfg.pseudo_noise, **opts))
     if nrm is not None:
         nrm.append(torch.full(batch + (1, x.shape[-1]), x.shape[-1] ** -0.5, **opts))
     kw = {
@@ -343,8 +373,7 @@ def _pseudo_posterior(x, n, mask, center, p, hyper, unit, kernel_class) -> Poste
     if n is not None:
         kw["normal_noise"] = (c_u * ns).square().unsqueeze(-1)
         kw["normal_mask"] = torch.cat(nmask, -1)
-    kern = kernel_class(length_scale=ls * unit, variance=s2)
-    return GPIS(kern, 1.0).condition(
+    return GPIS(kernel, 1.0).condition(
         torch.cat(pts, -2), None if nrm is None else torch.cat(nrm, -2), **kw
     )
 
@@ -367,3 +396,6 @@ def fit_shape(points: torch.Tensor, normals: torch.Tensor | None = None, **kwarg
         coordinates.
     """
     return estimate_shape(points, normals, **kwargs).posterior
+
+
+__all__ = ["REMEDIES", "EstimatorConfig", "ShapeFit", "estimate_shape", "fit_shape", "mean_slope"]

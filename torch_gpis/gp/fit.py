@@ -1,132 +1,327 @@
-"""Hyperparameter fitting by maximising the log marginal likelihood, batched."""
+"""The hyperparameter fitter: maximise the GPIS marginal likelihood, batched (docs/model.md).
+
+Every batch member gets its own length scale ``l``, signal variance ``s2`` and noise; the loss
+is the sum of the members' negative log marginal likelihoods, so they do not interact. The
+model ties the noise and the slope to the kernel:
+
+- **the slope a unit normal implies** is ``normal_scale = c = m_d sqrt(s2) / l`` with
+  ``m_d = E|N(0, I_d)|`` (:func:`mean_slope`), the prior's mean gradient norm on its zero
+  set, so slope, length scale and bias agree by construction. Left free, the likelihood drives
+  the slope to 0 (a zero gradient matches the prior mean of the gradient best);
+- the normals are *unit* vectors read as gradients ``c n``, so their density carries the
+  Jacobian ``c^(d N_n)`` of that reading, added to the likelihood; without it the fit again
+  prefers ``c -> 0`` and a length scale at its upper bound;
+- a point's location noise ``point_std`` (length unit) moves ``f`` by about ``c`` times it:
+  value-noise variance ``(c point_std)^2`` plus a floor in units of ``f`` (without the floor a
+  vanishing slope would make the values noise-free and a very long length scale fit them);
+- ``normal_std`` is the noise per component of a unit normal: gradient-noise variance
+  ``(c normal_std)^2``.
+
+Every parameter is unconstrained underneath and mapped smoothly (the kernel's constraints,
+:mod:`torch_gpis.gp.constraints`; the noise as ``sqrt(exp(2 raw) + floor^2)``), so no bound
+has a zero gradient. Adam runs until the loss changes by less than ``rtol`` (relative) for
+``patience`` steps in a row, or ``max_iterations`` steps.
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
+from torch import nn
 
-from torch_gpis._validation import check_positive
+from torch_gpis._validation import (
+    as_tensor,
+    check_floating,
+    check_mask,
+    check_min_dim,
+    check_normals,
+)
+from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.gp.constraints import Positive
 from torch_gpis.gp.gpis import GPIS, Posterior
 from torch_gpis.gp.kernels import SquaredExponential, StationaryKernel
 from torch_gpis.potential import Potential
 
 
-@dataclass
-class FitResult:
-    """What :func:`fit_hyperparameters` returns.
+def mean_slope(d: int) -> float:
+    """``E|g|`` for ``g ~ N(0, I_d)``: the mean gradient norm of a unit-variance, unit-length GP.
+
+    The prior's gradient is ``N(0, s2 / l^2 I)`` and independent of its value, so a surface of
+    ``GP(1, s2, l)`` has a slope of ``sqrt(s2) / l`` times this on average: the gradient a unit
+    normal implies.
+    """
+    return math.sqrt(2.0) * math.exp(math.lgamma((d + 1) / 2) - math.lgamma(d / 2))
+
+
+def normal_scale(kernel: StationaryKernel, d: int) -> torch.Tensor:
+    """The slope a unit normal implies, ``m_d sqrt(s2) / l``, `batch_shape` (1 / length unit)."""
+    return mean_slope(d) * kernel.variance.sqrt() / kernel.length_scale
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Settings of :func:`fit_hyperparameters`; every field says why it has its default.
 
     Attributes:
-        posterior: The posterior conditioned with the fitted hyperparameters (detached).
-        length_scale: Fitted length scale, `batch_shape`.
-        variance: Fitted signal variance, `batch_shape`.
-        point_noise: Fitted value-noise variance, `batch_shape`.
-        normal_noise: Fitted gradient-noise variance, `batch_shape` (or the fixed value).
-        history: Negative log marginal likelihood (summed over the batch) per step.
+        max_iterations: Cap on Adam steps; the estimator's 48-point fits settle within 60.
+        lr: Adam step on the raw parameters; on log-scale constraints 0.1 is a 10 % change.
+        rtol: Converged when the loss changes by less than this, relative to ``max(|loss|, 1)``.
+        patience: Steps in a row below ``rtol``: Adam's loss can pause for a step and move on.
+        min_point_std: Floor of the location noise (points' unit), keeps the Gram matrix
+            well posed when points nearly coincide.
+        min_normal_std: Floor of the noise per normal component, same reason.
+        min_value_noise: Floor of the value-noise variance in units of ``f`` (the bias is 1):
+            without it a vanishing slope would make the values exact (see the module docs).
+    """
+
+    max_iterations: int = 200
+    lr: float = 0.1
+    rtol: float = 1e-5
+    patience: int = 5
+    min_point_std: float = 1e-4
+    min_normal_std: float = 1e-3
+    min_value_noise: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.max_iterations, int) or self.max_iterations < 0:
+            raise InputDataError(f"`max_iterations` must be an int >= 0, got {self.max_iterations}")
+        if not isinstance(self.patience, int) or self.patience < 1:
+            raise InputDataError(f"`patience` must be an int >= 1, got {self.patience}")
+        for name in ("lr", "rtol", "min_point_std", "min_normal_std", "min_value_noise"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise InputDataError(f"`{name}` must be finite and > 0, got {v}")
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit_hyperparameters` returns (all tensors `batch_shape`, detached).
+
+    Attributes:
+        posterior: The posterior conditioned with the fitted hyperparameters.
+        kernel: The fitted kernel (its constraints kept, parameters frozen).
+        length_scale: Fitted length scale.
+        variance: Fitted signal variance.
+        normal_scale: The slope a unit normal implies, ``m_d sqrt(s2) / l``.
+        point_std: Location noise of the points (fitted or the fixed value).
+        normal_std: Noise per normal component (fitted or the fixed value).
+        point_noise: The value-noise variance these imply, ``(c point_std)^2 + floor``.
+        normal_noise: The gradient-noise variance, ``(c normal_std)^2``.
+        history: Loss (negative log likelihood summed over the batch) per step.
+        iterations: Adam steps taken.
+        converged: Whether the tolerance stopped the fit (False: the iteration cap did).
     """
 
     posterior: Posterior
+    kernel: StationaryKernel
     length_scale: torch.Tensor
     variance: torch.Tensor
+    normal_scale: torch.Tensor
+    point_std: torch.Tensor
+    normal_std: torch.Tensor
     point_noise: torch.Tensor
     normal_noise: torch.Tensor
     history: list[float] = field(default_factory=list)
+    iterations: int = 0
+    converged: bool = False
+
+
+def _std(raw: torch.Tensor, floor: float) -> torch.Tensor:
+    """A noise standard deviation from its raw log: ``sqrt(exp(2 raw) + floor^2)`` (smooth)."""
+    return (raw.exp().square() + floor**2).sqrt()
+
+
+def condition_tied(
+    kernel: StationaryKernel,
+    prior_mean,
+    points: torch.Tensor,
+    normals: torch.Tensor | None,
+    point_std: torch.Tensor,
+    normal_std: torch.Tensor,
+    min_value_noise: float = FitConfig.min_value_noise,
+    **condition_kwargs,
+) -> Posterior:
+    """Condition with the noise and slope tied to the kernel as the fitter models them.
+
+    Args:
+        kernel: The kernel (length scale in the points' unit).
+        prior_mean: Bias, `batch_shape` tensor or Potential.
+        points: `(..., N, d)`.
+        normals: `(..., N, d)` unit normals or None.
+        point_std: Location noise `(...)` in the points' unit.
+        normal_std: Noise per normal component `(...)`.
+        min_value_noise: Floor of the value-noise variance (units of ``f``).
+        **condition_kwargs: ``mask``, ``normal_mask``, ``values`` of :meth:`GPIS.condition`.
+
+    Returns:
+        The :class:`Posterior`.
+    """
+    c = normal_scale(kernel, points.shape[-1]).to(points.dtype)
+    kw = {
+        "point_noise": ((c * point_std).square() + min_value_noise).unsqueeze(-1),
+        "normal_scale": c,
+        **condition_kwargs,
+    }
+    if normals is not None:
+        kw["normal_noise"] = (c * normal_std).square().unsqueeze(-1)
+    return GPIS(kernel, prior_mean).condition(points, normals, **kw)
 
 
 def fit_hyperparameters(
     points: torch.Tensor,
     normals: torch.Tensor | None = None,
     *,
-    kernel_class: type[StationaryKernel] = SquaredExponential,
+    kernel: StationaryKernel | None = None,
     prior_mean: float | torch.Tensor | Potential = 1.0,
-    length_scale: float = 1.0,
-    variance: float = 1.0,
-    point_noise: float = 1e-3,
-    normal_noise: float = 1e-2,
-    fit_noise: bool = True,
-    min_noise: float = 1e-6,
-    steps: int = 150,
-    lr: float = 0.05,
-    **condition_kwargs,
+    point_std: float | torch.Tensor = 0.01,
+    normal_std: float | torch.Tensor = 0.1,
+    learn_point_std: bool = True,
+    learn_normal_std: bool = True,
+    mask: torch.Tensor | None = None,
+    normal_mask: torch.Tensor | None = None,
+    values: torch.Tensor | None = None,
+    config: FitConfig | None = None,
 ) -> FitResult:
-    """Fit length scale, signal variance and noise by maximising the marginal likelihood.
-
-    Each batch member gets its own hyperparameters (shape `(...)` of the points' batch); the
-    loss is the sum of the members' negative log marginal likelihoods, so members do not
-    interact. Parameters are optimised in log space with Adam, noise floored at ``min_noise``.
+    """Fit the kernel's length scale and variance (and the noise) by maximum likelihood.
 
     Args:
         points: `(..., N, d)` observation sites.
         normals: `(..., N, d)` unit normals or None.
-        kernel_class: Kernel to fit (a :class:`StationaryKernel` subclass).
-        prior_mean: Fixed prior mean: the bias, or a shaped mean (a Potential).
-        length_scale: Initial length scale.
-        variance: Initial signal variance.
-        point_noise: Initial (or fixed, with ``fit_noise=False``) value-noise variance.
-        normal_noise: Initial (or fixed) gradient-noise variance.
-        fit_noise: Whether the noise variances are fitted too.
-        min_noise: Lower bound added to fitted noise variances, keeps the Gram matrix well posed.
-        steps: Adam iterations.
-        lr: Adam learning rate (in log space).
-        **condition_kwargs: Passed to :meth:`GPIS.condition` (``mask``, ``values``, ...).
+        kernel: Initial kernel: its class, starting values and constraints (copied, never
+            modified). Default ``SquaredExponential(1, 1)`` with log-scale ``Positive``
+            constraints (scale-free steps).
+        prior_mean: Fixed prior mean: the bias, a `batch_shape` tensor or a shaped mean.
+        point_std: Location noise `(...)` in the points' unit: the start, or the fixed value
+            with ``learn_point_std=False`` (either way combined with the floor as
+            ``sqrt(point_std^2 + min_point_std^2)``).
+        normal_std: Noise per normal component `(...)`: the start or the fixed value (with
+            its floor likewise).
+        learn_point_std: Fit ``point_std``.
+        learn_normal_std: Fit ``normal_std`` (ignored without normals).
+        mask: `(..., N)` bool, True for real observations.
+        normal_mask: `(..., N)` bool, True where the normal is observed.
+        values: Observed values `(..., N)` (default 0: surface points).
+        config: A :class:`FitConfig`.
 
     Returns:
         A :class:`FitResult`.
     """
-    for name, v in (
-        ("length_scale", length_scale),
-        ("variance", variance),
-        ("point_noise", point_noise),
-        ("normal_noise", normal_noise),
-        ("lr", lr),
-    ):
-        check_positive(name, v)
-    if steps < 0:
-        raise ValueError(f"`steps` must be >= 0, got {steps}")
-    batch = points.shape[:-2]
-    opts = {"device": points.device, "dtype": points.dtype}
-
-    def log_param(v: float) -> torch.Tensor:
-        return torch.full(batch, float(v), **opts).log().requires_grad_(True)
-
-    raw = {"ls": log_param(length_scale), "s2": log_param(variance)}
-    if fit_noise:
-        raw["pn"] = log_param(point_noise)
-        if normals is not None:
-            raw["nn"] = log_param(normal_noise)
-    opt = torch.optim.Adam(list(raw.values()), lr=lr)
-
-    def build(params: dict[str, torch.Tensor]) -> Posterior:
-        kern = kernel_class(length_scale=params["ls"].exp(), variance=params["s2"].exp())
-        pn = params["pn"].exp() + min_noise if "pn" in params else point_noise
-        nn = params["nn"].exp() + min_noise if "nn" in params else normal_noise
-        pn_ = pn.unsqueeze(-1) if torch.is_tensor(pn) else pn
-        nn_ = nn.unsqueeze(-1) if torch.is_tensor(nn) else nn
-        return GPIS(kern, prior_mean).condition(
-            points, normals, point_noise=pn_, normal_noise=nn_, **condition_kwargs
+    cfg = config or FitConfig()
+    check_floating("points", points)
+    check_min_dim("points", points, 2, "(..., N, d)")
+    if points.shape[-2] == 0:
+        raise ShapeError("`points` is empty: give at least one observation (N >= 1)")
+    if normals is not None:
+        check_normals(normals, points)
+    if kernel is None:
+        kernel = SquaredExponential(
+            1.0,
+            1.0,
+            length_scale_constraint=Positive(log=True),
+            variance_constraint=Positive(log=True),
         )
+    if not isinstance(kernel, StationaryKernel):
+        raise TypeError(f"`kernel` must be a StationaryKernel, got {type(kernel)!r}")
+    opts = {"dtype": points.dtype, "device": points.device}
+    d = points.shape[-1]
+    batch = torch.broadcast_shapes(points.shape[:-2], kernel.batch_shape)
+    mask_t = check_mask("mask", mask, points.shape[:-1], points)
 
-    history = []
-    for _ in range(steps):
+    kern = kernel.copy_to(**opts)
+    for name in ("raw_length_scale", "raw_variance"):  # one learnable value per member
+        raw = getattr(kern, name).detach().expand(batch).clone()
+        kern._buffers.pop(name, None)
+        kern.register_parameter(name, nn.Parameter(raw))
+    raw_ps = _raw_std("point_std", point_std, batch, opts)
+    raw_ns = _raw_std("normal_std", normal_std, batch, opts)
+    free = list(kern.parameters())
+    for raw, learn in (
+        (raw_ps, learn_point_std),
+        (raw_ns, learn_normal_std and normals is not None),
+    ):
+        if learn:
+            free.append(raw.requires_grad_(True))
+
+    n_grad = 0.0
+    if normals is not None:  # the Jacobian of reading unit normals as gradients c n
+        nm = check_mask("normal_mask", normal_mask, points.shape[:-1], points) & mask_t
+        n_grad = d * nm.to(points.dtype).sum(-1)
+    kw = {"mask": mask, "normal_mask": normal_mask, "values": values}
+
+    def loss_of() -> torch.Tensor:
+        post = condition_tied(
+            kern,
+            prior_mean,
+            points,
+            normals,
+            _std(raw_ps, cfg.min_point_std),
+            _std(raw_ns, cfg.min_normal_std),
+            cfg.min_value_noise,
+            **kw,
+        )
+        c = normal_scale(kern, d)
+        return -(post.log_marginal_likelihood() + n_grad * c.log()).sum()
+
+    history: list[float] = []
+    converged, calm = False, 0
+    opt = torch.optim.Adam(free, lr=cfg.lr)
+    for _ in range(cfg.max_iterations):
         opt.zero_grad()
-        loss = -build(raw).log_marginal_likelihood().sum()
+        loss = loss_of()
+        if not bool(torch.isfinite(loss)):
+            raise InputDataError("the marginal likelihood is not finite; check the data's scale")
         loss.backward()
         opt.step()
         history.append(float(loss.detach()))
+        if len(history) > 1:
+            change = abs(history[-1] - history[-2]) / max(abs(history[-1]), 1.0)
+            calm = calm + 1 if change < cfg.rtol else 0
+            if calm >= cfg.patience:
+                converged = True
+                break
+
+    kern.requires_grad_(False)
     with torch.no_grad():
-        final = {k: v.detach() for k, v in raw.items()}
-        post = build(final)
-
-    def value(key: str, default: float) -> torch.Tensor:
-        if key in final:
-            return final[key].exp() + (min_noise if key in ("pn", "nn") else 0.0)
-        return torch.full(batch, float(default), **opts)
-
+        ps, ns = _std(raw_ps, cfg.min_point_std), _std(raw_ns, cfg.min_normal_std)
+        post = condition_tied(kern, prior_mean, points, normals, ps, ns, cfg.min_value_noise, **kw)
+        c = normal_scale(kern, d)
     return FitResult(
         posterior=post,
-        length_scale=final["ls"].exp(),
-        variance=final["s2"].exp(),
-        point_noise=value("pn", point_noise),
-        normal_noise=value("nn", normal_noise),
+        kernel=kern,
+        length_scale=kern.length_scale.detach(),
+        variance=kern.variance.detach(),
+        normal_scale=c,
+        point_std=ps.detach(),
+        normal_std=ns.detach(),
+        point_noise=((c * ps).square() + cfg.min_value_noise).detach(),
+        normal_noise=(c * ns).square().detach(),
         history=history,
+        iterations=len(history),
+        converged=converged,
     )
+
+
+def _raw_std(name: str, value, batch, opts) -> torch.Tensor:
+    """The raw log of a noise std; the effective std is ``sqrt(value^2 + floor^2)``."""
+    t = as_tensor(name, value, torch.empty((), **opts))
+    if not bool(torch.isfinite(t).all()) or bool((t <= 0).any()):
+        raise InputDataError(f"`{name}` must be finite and > 0, got {value}")
+    try:
+        t = torch.broadcast_to(t, batch)
+    except RuntimeError as exc:
+        raise ShapeError(
+            f"`{name}` of shape {tuple(t.shape)} does not broadcast to {batch}"
+        ) from exc
+    return t.log().detach().clone()
+
+
+__all__ = [
+    "FitConfig",
+    "FitResult",
+    "condition_tied",
+    "fit_hyperparameters",
+    "mean_slope",
+    "normal_scale",
+]
