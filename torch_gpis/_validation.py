@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
+from torch_gpis.errors import ArgumentTypeError, DeviceDtypeError, InputDataError, ShapeError
 
 
 def as_tensor(
@@ -31,16 +31,18 @@ def as_tensor(
     try:
         t = torch.as_tensor(value, **opts)
     except (TypeError, ValueError, RuntimeError) as exc:
-        raise TypeError(f"`{name}` must be a tensor or a number, got {type(value)!r}") from exc
+        raise ArgumentTypeError(
+            f"`{name}` must be a tensor or a number, got {type(value)!r}"
+        ) from exc
     return t if t.is_floating_point() else t.to(torch.get_default_dtype())
 
 
 def check_floating(name: str, t: torch.Tensor) -> None:
     """Raise ``TypeError`` unless ``t`` is a floating-point tensor."""
     if not isinstance(t, torch.Tensor):
-        raise TypeError(f"`{name}` must be a torch.Tensor, got {type(t)!r}")
+        raise ArgumentTypeError(f"`{name}` must be a torch.Tensor, got {type(t)!r}")
     if not t.is_floating_point():
-        raise TypeError(f"`{name}` must be a floating-point tensor, got dtype {t.dtype}")
+        raise ArgumentTypeError(f"`{name}` must be a floating-point tensor, got dtype {t.dtype}")
 
 
 def check_finite(name: str, t: torch.Tensor) -> None:
@@ -104,7 +106,7 @@ def check_mask(name: str, mask, lead: torch.Size, like: torch.Tensor) -> torch.T
     if mask is None:
         return torch.ones(lead, dtype=torch.bool, device=like.device)
     if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
-        raise TypeError(f"`{name}` must be a bool tensor of shape {tuple(lead)}")
+        raise ArgumentTypeError(f"`{name}` must be a bool tensor of shape {tuple(lead)}")
     if mask.device != like.device:
         raise DeviceDtypeError(f"`{name}` is on {mask.device} but the data is on {like.device}")
     try:

@@ -18,6 +18,10 @@ class InputDataError(GPISError, ValueError):
     """A tensor holds invalid values (NaN, inf, negative noise, non-unit normals, ...)."""
 
 
+class ArgumentTypeError(GPISError, TypeError):
+    """An argument has the wrong kind (not a tensor, integers where floats are needed, ...)."""
+
+
 class DeviceDtypeError(GPISError, TypeError):
     """Tensors that must live together have different devices or dtypes."""
 

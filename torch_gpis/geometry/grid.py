@@ -10,7 +10,7 @@ from torch_gpis._validation import (
     check_floating,
     check_min_dim,
 )
-from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.errors import ArgumentTypeError, InputDataError, ShapeError
 from torch_gpis.potential import Potential
 
 CHUNK = 2**16  # grid points per potential call (bounds the memory of GP cross-covariances)
@@ -109,7 +109,7 @@ def _values(obj, x: torch.Tensor) -> torch.Tensor:
         return mean(x)
     if callable(obj):
         return obj(x)
-    raise TypeError(f"expected a Potential or a callable, got {type(obj)!r}")
+    raise ArgumentTypeError(f"expected a Potential or a callable, got {type(obj)!r}")
 
 
 def evaluate_on_grid(potential, points: torch.Tensor, chunk: int = CHUNK) -> torch.Tensor:

@@ -1,7 +1,8 @@
 """The GP core: kernels, the GPIS posterior, linear algebra, fitting, prior means, estimation."""
 
-from torch_gpis.gp.estimator import fit_shape
-from torch_gpis.gp.fit import FitResult, fit_hyperparameters
+from torch_gpis.gp.constraints import Interval, Positive
+from torch_gpis.gp.estimator import EstimatorConfig, ShapeFit, estimate_shape, fit_shape
+from torch_gpis.gp.fit import FitConfig, FitResult, fit_hyperparameters
 from torch_gpis.gp.gpis import GPIS, Posterior
 from torch_gpis.gp.kernels import Matern52, SquaredExponential, StationaryKernel
 from torch_gpis.gp.prior_mean import EllipsoidMean, fit_ellipsoid
@@ -9,11 +10,17 @@ from torch_gpis.gp.prior_mean import EllipsoidMean, fit_ellipsoid
 __all__ = [
     "GPIS",
     "EllipsoidMean",
+    "EstimatorConfig",
+    "FitConfig",
     "FitResult",
+    "Interval",
     "Matern52",
+    "Positive",
     "Posterior",
+    "ShapeFit",
     "SquaredExponential",
     "StationaryKernel",
+    "estimate_shape",
     "fit_ellipsoid",
     "fit_hyperparameters",
     "fit_shape",

@@ -38,7 +38,7 @@ from torch_gpis._validation import (
     check_min_dim,
     check_normals,
 )
-from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.errors import ArgumentTypeError, InputDataError, ShapeError
 from torch_gpis.gp.constraints import Positive
 from torch_gpis.gp.gpis import GPIS, Posterior
 from torch_gpis.gp.kernels import SquaredExponential, StationaryKernel
@@ -223,7 +223,7 @@ def fit_hyperparameters(
             variance_constraint=Positive(log=True),
         )
     if not isinstance(kernel, StationaryKernel):
-        raise TypeError(f"`kernel` must be a StationaryKernel, got {type(kernel)!r}")
+        raise ArgumentTypeError(f"`kernel` must be a StationaryKernel, got {type(kernel)!r}")
     opts = {"dtype": points.dtype, "device": points.device}
     d = points.shape[-1]
     batch = torch.broadcast_shapes(points.shape[:-2], kernel.batch_shape)

@@ -34,7 +34,7 @@ from torch_gpis._validation import (
     check_positive,
     check_same_device_dtype,
 )
-from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
+from torch_gpis.errors import ArgumentTypeError, DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.gp.kernels import StationaryKernel
 from torch_gpis.gp.linalg import BlockCholesky, robust_cholesky, solve_lower
 from torch_gpis.gp.prior_mean import EllipsoidMean
@@ -91,7 +91,7 @@ def _prior_state(prior_mean) -> dict:
         names = ("center", "shape", "radius", "tau")
         return {"kind": "ellipsoid", **{k: getattr(prior_mean, k).detach() for k in names}}
     if isinstance(prior_mean, Potential):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"a {type(prior_mean).__name__} prior mean has no state_dict form; save the "
             "posterior itself: torch.save(posterior, f), torch.load(f, weights_only=False)"
         )
@@ -454,6 +454,16 @@ class Posterior(Potential):
             vs.append((prior - v.square().sum(-1)).clamp_min(0.0))
         return torch.cat(fs, -1), torch.cat(vs, -1)
 
+    def covariance(self, x: torch.Tensor) -> torch.Tensor:
+        """Joint posterior covariance of ``f`` at the queries `(..., M, M)` (not chunked).
+
+        ``k(x, x) - k(x, X) (K + noise)^-1 k(X, x)``, the matrix :meth:`variance` is the
+        diagonal of (up to round-off), symmetric positive semi-definite.
+        """
+        self._check_query(x)
+        v = self._explained(self._cross(x, None))  # (..., M, n)
+        return self.kernel(x, x) - v @ v.mT
+
     def grad_covariance(self, x: torch.Tensor) -> torch.Tensor:
         """Posterior covariance of ``grad f(x)`` `(..., M, d, d)` (per query point)."""
         self._check_query(x)
@@ -647,7 +657,7 @@ class GPIS(nn.Module):
         self, kernel: StationaryKernel, prior_mean: float | torch.Tensor | Potential = 1.0
     ):
         if not isinstance(kernel, StationaryKernel):
-            raise TypeError(f"`kernel` must be a StationaryKernel, got {type(kernel)!r}")
+            raise ArgumentTypeError(f"`kernel` must be a StationaryKernel, got {type(kernel)!r}")
         if not isinstance(prior_mean, Potential):
             pm = prior_mean.detach() if torch.is_tensor(prior_mean) else torch.as_tensor(prior_mean)
             if not bool(torch.isfinite(pm).all()):

@@ -2,7 +2,7 @@
 
 from torch_gpis.shapes.combinators import ConcatPotential, OffsetPotential, concat_shapes, inflate
 from torch_gpis.shapes.parametric import Box, Cylinder, ParametricShape, Sphere, smooth_max
-from torch_gpis.shapes.random_shape import RandomShape
+from torch_gpis.shapes.random_shape import RandomShape, RandomShapeConfig
 
 __all__ = [
     "Box",
@@ -11,6 +11,7 @@ __all__ = [
     "OffsetPotential",
     "ParametricShape",
     "RandomShape",
+    "RandomShapeConfig",
     "Sphere",
     "concat_shapes",
     "inflate",

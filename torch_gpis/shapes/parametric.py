@@ -68,7 +68,6 @@ from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.potential import Potential
 
 _CORE = 0.1  # eps / r of the smoothed norm on the axis of spheres and cylinders
-_MAX_ELEMENTS = 2**22  # elements of the largest per-chunk temporary of RandomShape queries
 
 
 def smooth_max(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 
 import torch
 
@@ -14,7 +15,38 @@ from torch_gpis._validation import (
 from torch_gpis.errors import InputDataError, NotPSDError, NumericalWarning, ShapeError
 from torch_gpis.gp.kernels import SquaredExponential
 from torch_gpis.potential import Potential
-from torch_gpis.shapes.parametric import _MAX_ELEMENTS
+
+
+@dataclass(frozen=True)
+class RandomShapeConfig:
+    """Tuned caps of :class:`RandomShape`; each field says why it has its value.
+
+    Attributes:
+        max_chunk_elements: Elements of the largest per-chunk `(B, m, D)` feature temporary of
+            a query: bounds the memory of a grid evaluation, large enough for matmul speed.
+        boundary_points_max_2d: Conditioning points per domain axis at most in 1-D/2-D
+            (about one per length scale keeps ``K(Z, Z)`` well conditioned).
+        boundary_points_max_3d: The same cap in 3-D and up, where the boundary grid grows as
+            ``res^(d-1)``: keeps the per-object Cholesky small.
+        check_per_length_scale: Containment-check grid points per length scale: finer than
+            the features vary, so a blob touching the boundary is seen.
+        check_min: Fewest containment-check points per axis.
+        check_max_2d: Most containment-check points per axis in 1-D/2-D.
+        check_max_3d: Most in 3-D and up (the check grid is ``res^d``).
+        jitter_float64: Diagonal jitter of ``K(Z, Z)`` relative to the variance, float64:
+            the boundary points are noise-free observations of a smooth function.
+        jitter_float32: The same in float32 (its round-off is ~1e-7 of the variance).
+    """
+
+    max_chunk_elements: int = 2**22
+    boundary_points_max_2d: int = 64
+    boundary_points_max_3d: int = 12
+    check_per_length_scale: float = 4.0
+    check_min: int = 8
+    check_max_2d: int = 64
+    check_max_3d: int = 16
+    jitter_float64: float = 1e-8
+    jitter_float32: float = 1e-5
 
 
 class RandomShape(Potential):
@@ -49,6 +81,7 @@ class RandomShape(Potential):
         generator: Optional generator for reproducibility.
         dtype: Floating dtype (default the torch default).
         device: Device.
+        config: A :class:`RandomShapeConfig` (caps and jitter).
     """
 
     def __init__(
@@ -68,7 +101,9 @@ class RandomShape(Potential):
         generator: torch.Generator | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        config: RandomShapeConfig | None = None,
     ) -> None:
+        self.config = cfg = config or RandomShapeConfig()
         for name, v in (("batch", batch), ("dim", dim), ("num_features", num_features)):
             if not isinstance(v, int) or v < 1:
                 raise InputDataError(f"`{name}` must be a positive int, got {v!r}")
@@ -96,16 +131,16 @@ class RandomShape(Potential):
         # Conditioning set Z (B, P, d) and its values y (B, P): the centre, then the boundary.
         z, y = self.center.unsqueeze(-2), torch.full((batch, 1), self.center_value, **opts)
         if boundary_value is not None:
-            # About one point per length scale keeps K(Z, Z) well conditioned; capped in 3-D+
-            # so that the per-object Cholesky stays small.
-            cap = 64 if dim <= 2 else 12
+            # about one point per length scale, capped (see RandomShapeConfig)
+            cap = cfg.boundary_points_max_2d if dim <= 2 else cfg.boundary_points_max_3d
             res = max(3, min(cap, int(math.ceil((hi - lo) / length_scale)) + 1))
             zb = self._boundary_grid(res).expand(batch, -1, -1)
             z = torch.cat([z, zb], dim=-2)
             y = torch.cat([y, torch.full(zb.shape[:-1], float(boundary_value), **opts)], -1)
         self._z, self._y = z, y
         kzz = self._kernel(z, z)
-        jitter = (1e-8 if dtype == torch.float64 else 1e-5) * self.variance
+        jitter = cfg.jitter_float64 if dtype == torch.float64 else cfg.jitter_float32
+        jitter = jitter * self.variance
         eye = torch.eye(z.shape[-2], **opts)
         self._chol, info = torch.linalg.cholesky_ex(kzz + jitter * eye)
         if bool((info != 0).any()):
@@ -119,9 +154,9 @@ class RandomShape(Potential):
         self._alpha = torch.zeros(batch, z.shape[-2], **opts)
         self._draw(torch.ones(batch, dtype=torch.bool, device=device))
         if check_resolution is None:
-            check_resolution = max(
-                8, min(64 if dim <= 2 else 16, int(4 * (hi - lo) / length_scale))
-            )
+            most = cfg.check_max_2d if dim <= 2 else cfg.check_max_3d
+            per_l = int(cfg.check_per_length_scale * (hi - lo) / length_scale)
+            check_resolution = max(cfg.check_min, min(most, per_l))
         bad = self._leaves_domain(check_resolution) if max_rounds > 0 else None
         for _ in range(max_rounds):
             if not bool(bad.any()):
@@ -211,9 +246,9 @@ class RandomShape(Potential):
                 f"got {tuple(x.shape)}"
             )
         x = x.expand(self._batch_shape[0], *x.shape[-2:])
-        # Chunk the queries so the (B, m, D) feature temporaries stay near _MAX_ELEMENTS.
+        # Chunk the queries so the (B, m, D) feature temporaries stay near the config's cap.
         per_query = self._batch_shape[0] * max(self.omega.shape[-2], self._z.shape[-2] * self.dim)
-        m = max(1, _MAX_ELEMENTS // per_query)
+        m = max(1, self.config.max_chunk_elements // per_query)
         chunks = [self._eval_chunk(x[:, i : i + m], order) for i in range(0, x.shape[1], m)]
         return [torch.cat(parts, dim=1) for parts in zip(*chunks, strict=True)]
 
