@@ -16,7 +16,7 @@ from torch_gpis.potential import Potential
 CHUNK = 2**16  # grid points per potential call (bounds the memory of GP cross-covariances)
 
 
-def _grid_options(low, high, dtype, device, *objs):
+def _infer(low, high, dtype, device, *objs):
     """dtype/device for a grid: given, else the bounds', else the first Potential's.
 
     Potentials report theirs (:class:`~torch_gpis.potential.Potential`), so float64 potentials

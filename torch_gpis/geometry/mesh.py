@@ -27,7 +27,7 @@ import trimesh
 
 from torch_gpis._validation import check_floating, check_min_dim
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.geometry.grid import CHUNK, _bounds, _grid_options, evaluate_on_grid, grid_points
+from torch_gpis.geometry.grid import CHUNK, _bounds, _infer, evaluate_on_grid, grid_points
 from torch_gpis.potential import Potential
 
 __all__ = [
@@ -44,7 +44,7 @@ __all__ = [
 
 def _grid_values(potential, low, high, resolution, dim, dtype, device, chunk):
     """Vertex-grid values `(..., R_1, ..., R_d)` (NumPy per object later), corner and step."""
-    dtype, device = _grid_options(low, high, dtype, device, potential)
+    dtype, device = _infer(low, high, dtype, device, potential)
     pts, res, _ = grid_points(low, high, resolution, dim, False, dtype, device)
     f = evaluate_on_grid(potential, pts, chunk)
     if not bool(torch.isfinite(f).all()):
@@ -264,7 +264,7 @@ def sample_potential_surface(
     """
     if not isinstance(n, int) or n < 1:
         raise InputDataError(f"`n` must be a positive int, got {n!r}")
-    dtype, device = _grid_options(low, high, dtype, device, potential)
+    dtype, device = _infer(low, high, dtype, device, potential)
     lo_t, hi_t = _bounds(low, high, dim if dim is not None else _dim_of(low, high), dtype, device)
     d, like = lo_t.shape[-1], lo_t
     res = resolution or {1: 4096, 2: 256, 3: 64}.get(d, 2)

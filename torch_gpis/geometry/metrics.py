@@ -28,7 +28,7 @@ from torch_gpis._validation import (
     check_same_device_dtype,
 )
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.geometry.grid import CHUNK, _grid_options, grid_points, inside
+from torch_gpis.geometry.grid import CHUNK, _infer, grid_points, inside
 
 
 def similarity_from_inside(
@@ -64,7 +64,7 @@ def iou_from_inside(
 
 
 def _masks(estimate, truth, low, high, resolution, dim, dtype, device, chunk):
-    dtype, device = _grid_options(low, high, dtype, device, estimate, truth)
+    dtype, device = _infer(low, high, dtype, device, estimate, truth)
     pts, _, cell = grid_points(low, high, resolution, dim, True, dtype, device)
     return inside(estimate, pts, chunk), inside(truth, pts, chunk), cell
 
@@ -127,7 +127,7 @@ def volume(
     chunk: int = CHUNK,
 ) -> torch.Tensor:
     """Volume (area in 2-D) `(...)` of ``f < 0`` inside the box, by cell counting."""
-    dtype, device = _grid_options(low, high, dtype, device, shape)
+    dtype, device = _infer(low, high, dtype, device, shape)
     pts, _, cell = grid_points(low, high, resolution, dim, True, dtype, device)
     return inside(shape, pts, chunk).sum(-1).to(cell.dtype) * cell
 

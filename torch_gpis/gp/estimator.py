@@ -21,8 +21,8 @@ What it does, batched over the leading dimensions:
    runs to a vanishing slope and a length scale at its upper bound (observed: bunny and duck
    at 0.1 m). ``normal_std`` (direction noise of the
    normals) is fixed, 0.1 by default: fitted (``normal_std=None``) it absorbs the mismatch
-   between the single slope and the true one and the normals lose their weight (similarity on
-   the bunny from 100 points 0.60 instead of 0.75, duck 0.875 instead of 0.91).
+   between the single slope and the true one and the normals lose their weight (measurements:
+   docs/experiments.md).
 3. **Keep the interior solid** (``remedy``). A constant bias with ``l`` shorter than the object
    lets the inside drift back to the bias, so the estimate becomes a hollow shell. Two remedies
    and the baseline:
@@ -37,21 +37,12 @@ What it does, batched over the leading dimensions:
      implies, and the centroid with value ``-1``.
    * ``"none"``: the plain constant bias (for comparison).
 
-   On a 5 cm ball with a length scale of a fifth of its radius (``tests/gp/test_estimator.py``),
-   ``"none"`` is positive everywhere inside half the radius (a shell), ``"pseudo"`` is negative
-   only near the centroid, ``"ellipsoid"`` is negative throughout. On pybullet_data's bunny at
-   0.1 m (``scripts/bench_estimate.py``), with 50/100/200 points with normals, ``"ellipsoid"``
-   reaches a higher similarity than ``"pseudo"`` and ``"none"``; on the duck, whose fitted
-   length scale is about its half-width, all three are within 0.03 of each other.
+   How the three compare on a ball, the bunny and the duck: docs/experiments.md.
    From points without normals the slope is not identified and the likelihood of the all-zero
    surface values prefers ever longer length scales (a smooth residual that overshoots: the
    estimate swells beyond the points). The fit then bounds ``l`` by half the RMS radius
    (``EstimatorConfig.points_only_max_length_scale``; the optimum runs up to the bound, so
-   this *is* the length scale without normals). Median similarity from 50/100/200 points
-   without normals (5 draws):
-   bunny at 0.1 m .66/.74/.75 with the cap at 0.5 against -1.0/-2.4/-2.6 at 1.0, duck
-   .85/.91/.93 against .77/.86/.83, a 12 x 6 x 4 cm box (200 points) .89 against -3.4; a
-   ball from 20 points .92 against .995.
+   this *is* the length scale without normals; measurements: docs/experiments.md).
 
 Scale of noise arguments: ``point_std`` is in the caller's length unit (metres), ``normal_std``
 is per component of the unit normal; each is fitted when given as ``None``.
@@ -83,8 +74,8 @@ class EstimatorConfig:
             scale explains nothing.
         max_length_scale: Upper end with normals: far above the object it explains nothing.
         points_only_max_length_scale: Upper end without normals; there the likelihood runs to
-            the bound, so this is the length scale (0.5 against 1.0: bunny .66/.74/.75 against
-            -1.0/-2.4/-2.6 from 50/100/200 points, see the module docs).
+            the bound, so this is the length scale (0.5 swells far less than 1.0 on the bunny,
+            the duck and a box: docs/experiments.md).
         init_length_scale: Start of ``l`` (the middle of the interval on the log scale).
         init_point_std: Start of the fitted location noise.
         min_point_std: Floor of the location noise, keeps nearly coincident points well posed.
