@@ -50,7 +50,8 @@ class Positive:
         # softplus^-1(x) = x + log(1 - exp(-x)), stable for small and large x
         return x.log() if self.log else x + torch.log(-torch.expm1(-x))
 
-    def __contains__(self, value: float) -> bool:
+    def admits(self, value: torch.Tensor) -> torch.Tensor:
+        """Bool tensor: which entries of ``value`` the constraint can represent."""
         return value > self.lower
 
 
@@ -97,8 +98,9 @@ class Interval:
         u = ((value.log() if self.log else value) - lo) / (hi - lo)
         return torch.logit(u)
 
-    def __contains__(self, value: float) -> bool:
-        return self.lower < value < self.upper
+    def admits(self, value: torch.Tensor) -> torch.Tensor:
+        """Bool tensor: which entries of ``value`` the constraint can represent."""
+        return (value > self.lower) & (value < self.upper)
 
 
 Constraint = Positive | Interval

@@ -86,9 +86,11 @@ class EstimatorConfig:
             they are guesses, so they must bend to the real observations.
         fit_points: Observations per member in the likelihood (an evenly spread subset keeps
             a step at milliseconds; the final posterior uses all of them).
-        max_iterations: Adam steps per fit at most (60 reaches the plateau on 48 points).
+        max_iterations: Adam steps per fit at most, a safety cap: on 48 points a fit settles
+            (``rtol``) after 35-150 steps (bunny and duck, 50-200 points).
         lr: Adam step on the raw parameters (log scale: 10 % changes).
-        rtol: Relative change of the loss below which a fit counts as settled.
+        rtol: Relative change of the loss below which a fit counts as settled; 1e-5 or a
+            fixed 60 steps give the same similarities (within 0.003) at more steps.
         patience: Settled steps in a row before a fit stops.
     """
 
@@ -102,9 +104,9 @@ class EstimatorConfig:
     min_value_noise: float = 1e-4
     pseudo_noise: float = 0.05
     fit_points: int = 48
-    max_iterations: int = 60
+    max_iterations: int = 200
     lr: float = 0.1
-    rtol: float = 1e-5
+    rtol: float = 1e-4
     patience: int = 5
 
     def fit_config(self) -> FitConfig:

@@ -65,7 +65,8 @@ class FitConfig:
     """Settings of :func:`fit_hyperparameters`; every field says why it has its default.
 
     Attributes:
-        max_iterations: Cap on Adam steps; the estimator's 48-point fits settle within 60.
+        max_iterations: Cap on Adam steps, a safety net: fits of tens to hundreds of
+            observations settle (``rtol``) within 30-150 steps.
         lr: Adam step on the raw parameters; on log-scale constraints 0.1 is a 10 % change.
         rtol: Converged when the loss changes by less than this, relative to ``max(|loss|, 1)``.
         patience: Steps in a row below ``rtol``: Adam's loss can pause for a step and move on.
@@ -78,7 +79,7 @@ class FitConfig:
 
     max_iterations: int = 200
     lr: float = 0.1
-    rtol: float = 1e-5
+    rtol: float = 1e-4
     patience: int = 5
     min_point_std: float = 1e-4
     min_normal_std: float = 1e-3

@@ -77,7 +77,7 @@ class StationaryKernel(nn.Module, metaclass=ABCMeta):
         t = value if torch.is_tensor(value) else torch.tensor(float(value), dtype=torch.float64)
         if not t.is_floating_point():
             t = t.to(torch.float64)
-        if not all(float(v) in con for v in t.detach().reshape(-1)):
+        if not bool(con.admits(t.detach()).all()):
             raise InputDataError(f"`{name}` = {value} lies outside its constraint {con}")
         raw_name = "raw_" + name
         for store in (self._parameters, self._buffers):
