@@ -143,3 +143,21 @@ def test_bad_input_names_the_argument():
         fit_shape(p[:1], n[:1])
     with pytest.raises(InputDataError, match="noise"):
         fit_shape(p, n, point_std=-1.0)
+
+
+def test_config_bounds_the_points_only_length_scale_and_fits_report_convergence():
+    from torch_gpis.gp.estimator import EstimatorConfig
+
+    p, _ = _ellipsoid_points(40)
+    default = estimate_shape(p, None)
+    tight = estimate_shape(p, None, config=EstimatorConfig(points_only_max_length_scale=0.3))
+    # without normals the likelihood runs to the bound: the config's bound is the length scale
+    assert float(default.length_scale / default.scale) > 0.45
+    assert 0.25 < float(tight.length_scale / tight.scale) <= 0.3
+    for fit in (default, tight):
+        assert len(fit.iterations) == len(fit.converged) == 2  # two fits with the ellipsoid
+        assert sum(fit.iterations) == len(fit.history)
+        assert all(0 < i <= 60 for i in fit.iterations)
+        assert all(c == (i < 60) for c, i in zip(fit.converged, fit.iterations, strict=True))
+    one = estimate_shape(p, None, remedy="none", steps=7)
+    assert len(one.iterations) == 1 and one.iterations[0] <= 7

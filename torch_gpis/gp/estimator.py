@@ -86,11 +86,13 @@ class EstimatorConfig:
             they are guesses, so they must bend to the real observations.
         fit_points: Observations per member in the likelihood (an evenly spread subset keeps
             a step at milliseconds; the final posterior uses all of them).
-        max_iterations: Adam steps per fit at most, a safety cap: on 48 points a fit settles
-            (``rtol``) after 35-150 steps (bunny and duck, 50-200 points).
+        max_iterations: Adam steps per fit at most. On 48 points a fit settles (``rtol``)
+            after 35-150 steps; running the first fit past 60 steps costs the ``"pseudo"``
+            and ``"none"`` remedies up to 0.02 similarity on the bunny (the default
+            ``"ellipsoid"`` is unchanged), so 60 stays the cap.
         lr: Adam step on the raw parameters (log scale: 10 % changes).
-        rtol: Relative change of the loss below which a fit counts as settled; 1e-5 or a
-            fixed 60 steps give the same similarities (within 0.003) at more steps.
+        rtol: Relative change of the loss below which a fit counts as settled (with
+            ``patience`` such steps in a row it stops before the cap).
         patience: Settled steps in a row before a fit stops.
     """
 
@@ -104,7 +106,7 @@ class EstimatorConfig:
     min_value_noise: float = 1e-4
     pseudo_noise: float = 0.05
     fit_points: int = 48
-    max_iterations: int = 200
+    max_iterations: int = 60
     lr: float = 0.1
     rtol: float = 1e-4
     patience: int = 5

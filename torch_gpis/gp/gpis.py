@@ -234,7 +234,7 @@ class Posterior(Potential):
     posterior is immutable: :meth:`update` and :meth:`to` return new ones. It shares its kernel
     module with the :class:`GPIS` that made it (do not train that kernel in place afterwards).
 
-    Saving (docs/api.md): ``torch.save(post.state_dict(), f)`` and
+    Saving: ``torch.save(post.state_dict(), f)`` and
     ``Posterior.from_state_dict(torch.load(f))`` (plain tensors, loads with the default
     ``weights_only=True``), or ``torch.save(post, f)`` and ``torch.load(f, weights_only=False)``
     (pickles the objects, needed for a prior mean other than a constant or an
