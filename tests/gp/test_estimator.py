@@ -158,6 +158,8 @@ def test_config_bounds_the_points_only_length_scale_and_fits_report_convergence(
         assert len(fit.iterations) == len(fit.converged) == 2  # two fits with the ellipsoid
         assert sum(fit.iterations) == len(fit.history)
         assert all(0 < i <= 60 for i in fit.iterations)
-        assert all(c == (i < 60) for c, i in zip(fit.converged, fit.iterations, strict=True))
+        # a fit stops early only on its tolerance; one that did not converge ran to the cap
+        assert all(c or i == 60 for c, i in zip(fit.converged, fit.iterations, strict=True))
+        assert all(c for c, i in zip(fit.converged, fit.iterations, strict=True) if i < 60)
     one = estimate_shape(p, None, remedy="none", steps=7)
     assert len(one.iterations) == 1 and one.iterations[0] <= 7

@@ -64,9 +64,7 @@ def test_fit_with_normals_increases_likelihood_and_stops_on_its_tolerance():
     start = fit_hyperparameters(pts, pts, kernel=kern, config=FitConfig(max_iterations=0))
     assert start.iterations == 0 and not start.converged
     torch.testing.assert_close(start.length_scale, torch.tensor(2.0, dtype=torch.float64))
-    res = fit_hyperparameters(
-        pts, pts, kernel=kern, config=FitConfig(max_iterations=400)
-    )
+    res = fit_hyperparameters(pts, pts, kernel=kern, config=FitConfig(max_iterations=400))
     assert objective(res, pts, 3) > objective(start, pts, 3)
     assert torch.isfinite(res.normal_noise).all()
     # the loss settled: the tolerance stopped it before the cap, and the last steps are calm
