@@ -283,7 +283,7 @@ def fit_hyperparameters(
                 converged = True
                 break
 
-    kern.requires_grad_(False)
+    kern.requires_grad_(False).zero_grad(set_to_none=True)
     with torch.no_grad():
         ps, ns = _std(raw_ps, cfg.min_point_std), _std(raw_ns, cfg.min_normal_std)
         post = condition_tied(kern, prior_mean, points, normals, ps, ns, cfg.min_value_noise, **kw)
