@@ -28,6 +28,7 @@ from torch_gpis._optional import require
 from torch_gpis._validation import check_floating, check_min_dim
 from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.geometry.grid import CHUNK, _bounds, _infer, evaluate_on_grid, grid_points
+from torch_gpis.potential import Potential
 
 trimesh = require("trimesh", extra="mesh")
 
@@ -322,13 +323,20 @@ def _dim_of(low, high) -> int:
 
 
 def _potential_batch(potential, pts: torch.Tensor, lo_t: torch.Tensor) -> tuple[int, ...]:
-    """The batch shape the samples `(B_flat, n, d)` belong to."""
-    shape = getattr(potential, "batch_shape", None)
-    if shape is not None and math.prod(shape) == pts.shape[0]:
-        return tuple(shape)
-    if lo_t.dim() > 1 and math.prod(lo_t.shape[:-1]) == pts.shape[0]:
-        return tuple(lo_t.shape[:-1])
-    return () if pts.shape[0] == 1 else (pts.shape[0],)
+    """The batch shape the samples `(B_flat, n, d)` belong to.
+
+    That of the grid values: the potential's batch shape (for a
+    :class:`~torch_gpis.potential.Potential`; a plain callable counts as unbatched) broadcast
+    with the bounds' batch shape.
+    """
+    own = potential.batch_shape if isinstance(potential, Potential) else torch.Size()
+    shape = tuple(torch.broadcast_shapes(own, lo_t.shape[:-1]))
+    if math.prod(shape) != pts.shape[0]:
+        raise ShapeError(
+            f"the grid values hold {pts.shape[0]} objects, but the potential's batch {tuple(own)} "
+            f"and the bounds' {tuple(lo_t.shape[:-1])} give {shape}"
+        )
+    return shape
 
 
 # ------------------------------------------------------------------------------------------------

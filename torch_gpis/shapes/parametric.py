@@ -68,7 +68,6 @@ from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.potential import Potential
 
 _CORE = 0.1  # eps / r of the smoothed norm on the axis of spheres and cylinders
-_MAX_ELEMENTS = 2**22  # elements of the largest per-chunk temporary of RandomShape queries
 
 
 def smooth_max(
@@ -158,7 +157,6 @@ class ParametricShape(Potential):
         if not (isinstance(decay, (int, float)) and math.isfinite(decay) and decay > 0):
             raise InputDataError(f"`decay` must be a finite float > 0, got {decay!r}")
         self.center = center
-        self.dim = center.shape[-1]
         self.decay = float(decay)
         self.yaw = None
         if yaw is not None:
@@ -253,9 +251,24 @@ class ParametricShape(Potential):
         return p + self.center.unsqueeze(-2), nrm
 
     @property
+    def dim(self) -> int:
+        """Input dimension ``d``."""
+        return self.center.shape[-1]
+
+    @property
     def batch_shape(self) -> torch.Size:
         """Object batch shape ``(...)``."""
         return self._batch_shape
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Dtype of the parameters (the centre's)."""
+        return self.center.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the parameters (the centre's)."""
+        return self.center.device
 
     def _rand(self, *shape, generator):
         return torch.rand(
