@@ -30,7 +30,7 @@ HEAVY = {"pybullet", "pybullet_data", "ray", "matplotlib"}
 HEAVY_OK = {"sim", "evaluation", "experiments"}
 #: Cycles that exist and are to be removed (this list may only shrink): ``geometry.grid.inside``
 #: lazily calls ``geometry.mesh.mesh_contains`` for a trimesh, and ``mesh`` builds on ``grid``.
-KNOWN_CYCLES = {frozenset({"torch_gpis.geometry.grid", "torch_gpis.geometry.mesh"})}
+KNOWN_CYCLES: set[frozenset[str]] = set()
 
 
 def module_name(path: Path) -> str:
@@ -156,9 +156,9 @@ def test_heavy_extras_only_on_top(module):
 
 
 def test_resolver_sees_lazy_and_third_party_imports():
-    # mesh imports grid at the top; grid imports mesh inside a function; scene imports pybullet
+    # mesh imports grid at the top; metrics imports mesh inside a function; scene imports pybullet
     assert "torch_gpis.geometry.grid" in imports("torch_gpis.geometry.mesh")
-    assert "torch_gpis.geometry.mesh" in imports("torch_gpis.geometry.grid")
+    assert "torch_gpis.geometry.mesh" in imports("torch_gpis.geometry.metrics")
     assert "pybullet" in imports("torch_gpis.sim.scene")
     assert (
         layer("torch_gpis.sim.scene") > layer("torch_gpis.control.robot") > layer("torch_gpis.gp")

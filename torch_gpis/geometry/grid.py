@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Sequence
 
 import torch
@@ -121,16 +120,3 @@ def evaluate_on_grid(potential, points: torch.Tensor, chunk: int = CHUNK) -> tor
         _values(potential, points[..., i : i + chunk, :]) for i in range(0, points.shape[-2], chunk)
     ]
     return torch.cat(out, dim=-1)
-
-
-def inside(obj, points: torch.Tensor, chunk: int = CHUNK) -> torch.Tensor:
-    """Bool `(..., G)`: ``f < 0`` for a potential/callable, ray-parity inside for a mesh."""
-    trimesh = sys.modules.get("trimesh")  # a Trimesh exists only if trimesh was imported
-    if trimesh is not None and isinstance(obj, trimesh.Trimesh):
-        from torch_gpis.geometry.mesh import mesh_contains
-
-        return mesh_contains(obj, points)
-    f = evaluate_on_grid(obj, points, chunk)
-    if not bool(torch.isfinite(f).all()):
-        raise InputDataError("the potential returned NaN or inf on the grid")
-    return f < 0

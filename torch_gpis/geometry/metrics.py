@@ -17,6 +17,7 @@ those of the potential's parameters (its first floating tensor attribute), else 
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 
 import torch
@@ -28,7 +29,20 @@ from torch_gpis._validation import (
     check_same_device_dtype,
 )
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.geometry.grid import CHUNK, _infer, grid_points, inside
+from torch_gpis.geometry.grid import CHUNK, _infer, evaluate_on_grid, grid_points
+
+
+def inside(obj, points: torch.Tensor, chunk: int = CHUNK) -> torch.Tensor:
+    """Bool `(..., G)`: ``f < 0`` for a potential/callable, ray-parity inside for a mesh."""
+    trimesh = sys.modules.get("trimesh")  # a Trimesh exists only if trimesh was imported
+    if trimesh is not None and isinstance(obj, trimesh.Trimesh):
+        from torch_gpis.geometry.mesh import mesh_contains  # mesh needs the mesh extra
+
+        return mesh_contains(obj, points)
+    f = evaluate_on_grid(obj, points, chunk)
+    if not bool(torch.isfinite(f).all()):
+        raise InputDataError("the potential returned NaN or inf on the grid")
+    return f < 0
 
 
 def similarity_from_inside(
