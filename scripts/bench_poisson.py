@@ -1,0 +1,293 @@
+"""fit_shape against Open3D's screened Poisson reconstruction, with the GP's calibration.
+
+Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50 100 200 400]
+           [--repeats 3] [--out bench_poisson]
+Needs the optional benchmark dependency open3d (pip install open3d) besides the mesh, sim and
+viz extras.
+
+For each pybullet_data mesh (scaled to --size, default 0.1 m), point count and draw (all draws of
+a count are one batch for the GP), from the same surface points:
+
+* ``gp``: ``fit_shape(points, normals)`` and ``fit_shape(points)`` (without normals);
+* ``poisson``: Open3D's screened Poisson from the same points and true face normals, its octree
+  depth (4-8) picked per draw with the ground truth: the best similarity of the five, an
+  *oracle* advantage no real user has;
+* ``poisson-est``: the same oracle Poisson from the points only, with Open3D's estimated normals
+  (k nearest neighbours, oriented consistently over the tangent-plane graph, the global sign
+  chosen so that most normals point away from the centroid: no ground truth used).
+
+Similarity is the paper's Fig. 6 measure on a ``--resolution``^3 grid over 1.2 times the size.
+For the GP, P(inside) = Phi(-mean / std) on the same grid gives the expected calibration error
+over the non-saturated cells (0.02 <= P <= 0.98, 10 bins) and the fraction of wrongly
+classified cells that are flagged uncertain (P in [0.02, 0.98]); torch_gpis.geometry.calibration.
+Printed: medians over the draws; times are seconds per draw (GP: fit and conditioning, then the
+grid's mean and variance separately; Poisson: the chosen depth, and all five depths). Writes
+``results.json`` and ``bench_poisson.png`` (similarity, calibration and pooled reliability
+diagrams) into --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from torch_gpis._optional import pyplot
+from torch_gpis.geometry import grid_points, inside, similarity_from_inside
+from torch_gpis.geometry.calibration import (
+    expected_calibration_error,
+    flagged_wrong_fraction,
+    posterior_inside_probability,
+    reliability,
+)
+from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
+from torch_gpis.gp.estimator import fit_shape
+
+MESHES = ["bunny", "duck", "random_urdfs/003/003.obj", "random_urdfs/004/004.obj"]
+DEPTHS = (4, 5, 6, 7, 8)
+
+
+def _open3d():
+    try:
+        import open3d
+    except ImportError as exc:  # optional benchmark dependency, not a runtime one
+        raise SystemExit(
+            "scripts/bench_poisson.py needs Open3D for the Poisson baseline: pip install open3d"
+        ) from exc
+    open3d.utility.set_verbosity_level(open3d.utility.VerbosityLevel.Error)
+    return open3d
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Silence the C++ warnings of PoissonRecon (written straight to file descriptor 2)."""
+    saved = os.dup(2)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def gp_inside_probability(post, grid: torch.Tensor, low: float = 0.02, high: float = 0.98):
+    """P(inside) `(R, G)` on a shared grid; the variance only where P can be non-saturated.
+
+    The posterior variance never exceeds the prior's ``k(x, x)``, so a cell with
+    ``|mean| >= z sqrt(k(x, x))`` (``z = Phi^-1(high)``, ``-Phi^-1(low)``) has P outside
+    ``[low, high]`` whatever its variance: it gets P = 1{mean < 0}. That changes no measure here
+    (ECE and reliability use only non-saturated cells; flagged-wrong only the side and whether
+    P is saturated) and skips most of the grid's triangular solves. Posteriors without a
+    kernel's ``prior_variance`` get the full computation.
+    """
+    prior_var = getattr(getattr(post, "kernel", None), "prior_variance", None)
+    if prior_var is None:
+        return posterior_inside_probability(post, grid)
+    z = max(statistics.NormalDist().inv_cdf(high), -statistics.NormalDist().inv_cdf(low))
+    mean = post.mean(grid)  # (R, G)
+    bound = z * prior_var(grid).sqrt().unsqueeze(-1)  # (R, 1)
+    band = (mean.abs() < bound).any(0)  # cells where some draw may be non-saturated
+    prob = (mean < 0).to(mean.dtype)
+    if bool(band.any()):
+        prob[:, band] = posterior_inside_probability(post, grid[band])
+    return prob
+
+
+def poisson_oracle(o3d, pts: np.ndarray, nrm: np.ndarray | None, grid32, truth: torch.Tensor):
+    """Best similarity over the octree depths (oracle), its depth and time, all depths' time."""
+    t0 = time.perf_counter()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    if nrm is None:
+        k = min(15, len(pts) - 1)
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k))
+        pcd.orient_normals_consistent_tangent_plane(min(10, k))
+        n = np.asarray(pcd.normals)
+        if float(((pts - pts.mean(0)) * n).sum()) < 0:  # outward on the whole
+            pcd.normals = o3d.utility.Vector3dVector(-n)
+    else:
+        pcd.normals = o3d.utility.Vector3dVector(nrm)
+    t_prep = time.perf_counter() - t0
+    best = (-math.inf, None, 0.0)
+    t_all = t_prep
+    for depth in DEPTHS:
+        t0 = time.perf_counter()
+        with _quiet_stderr():
+            mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+                pcd, depth=depth, n_threads=1
+            )
+        dt = time.perf_counter() - t0 + t_prep
+        t_all += dt - t_prep
+        if len(mesh.triangles) == 0:
+            sim = 0.0  # no surface: an empty estimate
+        else:
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+            occ = scene.compute_occupancy(grid32, nthreads=1, nsamples=3).numpy() > 0.5
+            sim = float(similarity_from_inside(torch.from_numpy(occ), truth))
+        if sim > best[0]:
+            best = (sim, depth, dt)
+    return best[0], best[1], best[2], t_all
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--meshes", nargs="+", default=MESHES)
+    ap.add_argument("--counts", nargs="+", type=int, default=[25, 50, 100, 200, 400])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--size", type=float, default=0.1)
+    ap.add_argument("--resolution", type=int, default=36)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="bench_poisson")
+    args = ap.parse_args()
+    o3d = _open3d()
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(1)
+    os.makedirs(args.out, exist_ok=True)
+
+    rows = []
+    head = (
+        f"{'mesh':8} {'N':>4} {'normals':7} {'sim GP':>6} {'sim P':>6} {'depth':>5} "
+        f"{'ECE':>5} {'flag':>5} {'wrong':>6}  {'t fit':>6} {'t grid':>6} {'t P':>5} "
+        f"{'t P all':>7}"
+    )
+    print(head, flush=True)
+    for name in args.meshes:
+        mesh = load_pybullet_mesh(name, size=args.size)
+        short = os.path.splitext(os.path.basename(name))[0]
+        short = f"rnd{short}" if "random_urdfs" in name else short
+        half = 0.6 * args.size
+        grid, _, _ = grid_points(-half, half, args.resolution, dim=3)
+        grid32 = o3d.core.Tensor(grid.numpy().astype(np.float32))
+        truth = inside(mesh, grid)
+        for n in args.counts:
+            gen = torch.Generator().manual_seed(args.seed + n)
+            pts, nrm = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
+            for with_normals in (True, False):
+                t0 = time.perf_counter()
+                post = fit_shape(pts, nrm if with_normals else None)
+                t_fit = (time.perf_counter() - t0) / args.repeats
+                t0 = time.perf_counter()
+                prob = gp_inside_probability(post, grid)  # (R, G)
+                t_grid = (time.perf_counter() - t0) / args.repeats
+                sim_gp = similarity_from_inside(prob > 0.5, truth)
+                ece = expected_calibration_error(prob, truth)
+                flag = flagged_wrong_fraction(prob, truth)
+                rel = reliability(prob, truth)
+                pois = [
+                    poisson_oracle(
+                        o3d,
+                        pts[r].numpy(),
+                        nrm[r].numpy() if with_normals else None,
+                        grid32,
+                        truth,
+                    )
+                    for r in range(args.repeats)
+                ]
+                sim_p = np.array([p[0] for p in pois])
+                row = {
+                    "mesh": short,
+                    "n": n,
+                    "normals": with_normals,
+                    "sim_gp": sim_gp.tolist(),
+                    "sim_poisson": sim_p.tolist(),
+                    "depth": [p[1] for p in pois],
+                    "ece": ece.tolist(),
+                    "flagged_wrong": flag.tolist(),
+                    "wrong_cells": ((prob > 0.5) != truth).sum(-1).tolist(),
+                    "rel_count": rel.count.sum(0).tolist(),
+                    "rel_conf_sum": (rel.confidence * rel.count).sum(0).tolist(),
+                    "rel_freq_sum": (rel.frequency * rel.count).sum(0).tolist(),
+                    "t_fit": t_fit,
+                    "t_grid": t_grid,
+                    "t_poisson": float(np.median([p[2] for p in pois])),
+                    "t_poisson_all": float(np.median([p[3] for p in pois])),
+                }
+                rows.append(row)
+                med = float(np.median(row["depth"]))
+                print(
+                    f"{short:8} {n:4d} {'yes' if with_normals else 'est/no':7} "
+                    f"{float(sim_gp.median()):6.3f} {float(np.median(sim_p)):6.3f} {med:5.0f} "
+                    f"{float(ece.median()):5.3f} {float(flag.median()):5.2f} "
+                    f"{int(np.median(row['wrong_cells'])):6d}  "
+                    f"{t_fit:6.2f} {t_grid:6.2f} {row['t_poisson']:5.2f} "
+                    f"{row['t_poisson_all']:7.2f}",
+                    flush=True,
+                )
+    with open(os.path.join(args.out, "results.json"), "w") as fh:
+        json.dump({"args": vars(args), "rows": rows}, fh, indent=1)
+    plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
+
+
+def plot(rows, args, path: str) -> None:
+    """Similarity per mesh, ECE and flagged-wrong per count, reliability pooled over meshes."""
+    plt = pyplot()
+    meshes = list(dict.fromkeys(r["mesh"] for r in rows))
+    ncol = max(len(meshes), 4)
+    fig, axes = plt.subplots(2, ncol, figsize=(3.6 * ncol, 7), squeeze=False)
+    for j, m in enumerate(meshes):
+        ax = axes[0, j]
+        for normals, style in ((True, "-"), (False, "--")):
+            sel = [r for r in rows if r["mesh"] == m and r["normals"] == normals]
+            ns = [r["n"] for r in sel]
+            tag = "normals" if normals else "points"
+            gp = [np.median(r["sim_gp"]) for r in sel]
+            ax.plot(ns, gp, "C0" + style, marker="o", label=f"fit_shape, {tag}")
+            ptag = "true normals" if normals else "est. normals"
+            po = [np.median(r["sim_poisson"]) for r in sel]
+            ax.plot(ns, po, "C3" + style, marker="s", label=f"oracle Poisson, {ptag}")
+        ax.set_xscale("log")
+        ax.set_title(m)
+        ax.set_xlabel("points")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("similarity (median)")
+    axes[0, 0].legend(fontsize=7)
+    for j in range(len(meshes), ncol):
+        axes[0, j].axis("off")
+    for k, (key, label) in enumerate(
+        (("ece", "ECE, 0.02 <= P <= 0.98"), ("flagged_wrong", "wrong cells flagged uncertain"))
+    ):
+        ax = axes[1, k]
+        for i, m in enumerate(meshes):
+            for normals, style in ((True, "-"), (False, "--")):
+                sel = [r for r in rows if r["mesh"] == m and r["normals"] == normals]
+                ys = [np.median(r[key]) for r in sel]
+                lab = f"{m}{'' if normals else ', points'}"
+                ax.plot([r["n"] for r in sel], ys, f"C{i}" + style, marker="o", label=lab)
+        ax.set_xscale("log")
+        ax.set_xlabel("points")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    axes[1, 0].axhline(0.05, color="k", lw=0.8)
+    axes[1, 1].axhline(0.9, color="k", lw=0.8)
+    axes[1, 0].legend(fontsize=6)
+    for k, normals in ((2, True), (3, False)):
+        ax = axes[1, k]
+        ax.plot([0, 1], [0, 1], "k", lw=0.8)
+        for i, n in enumerate(args.counts):
+            sel = [r for r in rows if r["n"] == n and r["normals"] == normals]
+            cnt = np.sum([r["rel_count"] for r in sel], 0)
+            conf = np.sum([r["rel_conf_sum"] for r in sel], 0)
+            freq = np.sum([r["rel_freq_sum"] for r in sel], 0)
+            ok = cnt > 0
+            ax.plot(conf[ok] / cnt[ok], freq[ok] / cnt[ok], f"C{i}", marker="o", label=f"{n}")
+        ax.set_title(f"reliability, {'with normals' if normals else 'points only'} (all meshes)")
+        ax.set_xlabel("P(inside)")
+        ax.set_ylabel("fraction inside")
+        ax.legend(fontsize=7, title="points")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
