@@ -202,6 +202,9 @@ def main() -> None:
                     "ece": ece.tolist(),
                     "flagged_wrong": flag.tolist(),
                     "wrong_cells": ((prob > 0.5) != truth).sum(-1).tolist(),
+                    # mistakes the GP is sure of: claimed inside (P > .98) or outside (< .02)
+                    "sure_false_inside": ((prob > 0.98) & ~truth).sum(-1).tolist(),
+                    "sure_false_outside": ((prob < 0.02) & truth).sum(-1).tolist(),
                     "rel_count": rel.count.sum(0).tolist(),
                     "rel_conf_sum": (rel.confidence * rel.count).sum(0).tolist(),
                     "rel_freq_sum": (rel.frequency * rel.count).sum(0).tolist(),
@@ -221,9 +224,29 @@ def main() -> None:
                     f"{row['t_poisson_all']:7.2f}",
                     flush=True,
                 )
+    print_reliability(rows, args.counts)
     with open(os.path.join(args.out, "results.json"), "w") as fh:
         json.dump({"args": vars(args), "rows": rows}, fh, indent=1)
     plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
+
+
+def print_reliability(rows, counts) -> None:
+    """Reliability pooled over meshes and draws: per count, 'confidence>frequency' per bin."""
+    print("\nreliability over all meshes and draws, per bin of P: mean P > fraction inside (cells)")
+    for normals in (True, False):
+        for n in counts:
+            sel = [r for r in rows if r["n"] == n and r["normals"] == normals]
+            cnt = np.sum([r["rel_count"] for r in sel], 0)
+            conf = np.sum([r["rel_conf_sum"] for r in sel], 0)
+            freq = np.sum([r["rel_freq_sum"] for r in sel], 0)
+            cells = [
+                f"{c / k:.2f}>{f / k:.2f}({int(k)})" if k > 0 else "-"
+                for c, f, k in zip(conf, freq, cnt, strict=True)
+            ]
+            fi = int(np.sum([r["sure_false_inside"] for r in sel]))
+            fo = int(np.sum([r["sure_false_outside"] for r in sel]))
+            tag = "normals" if normals else "points "
+            print(f"{tag} {n:4d}  " + " ".join(cells) + f"  sure-wrong in/out {fi}/{fo}")
 
 
 def plot(rows, args, path: str) -> None:
@@ -246,7 +269,8 @@ def plot(rows, args, path: str) -> None:
         ax.set_xscale("log")
         ax.set_title(m)
         ax.set_xlabel("points")
-        ax.set_ylim(0, 1)
+        lows = [min(np.median(r["sim_gp"]), np.median(r["sim_poisson"])) for r in rows]
+        ax.set_ylim(max(-1.0, min(0.0, min(lows) - 0.05)), 1)  # below -1: off the plot
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("similarity (median)")
     axes[0, 0].legend(fontsize=7)
