@@ -78,6 +78,19 @@ def _quiet_stderr():
             os.close(saved)
 
 
+def surface_band(truth: torch.Tensor, resolution: int, cells: int = 2) -> torch.Tensor:
+    """Bool `(G,)`: cells within ``cells`` grid steps of the true surface (both sides).
+
+    The ECE of all non-saturated cells mixes the surface region with the far field, where P
+    stays near its prior value; this band separates the two.
+    """
+    t = truth.reshape((1, 1) + (resolution,) * 3).to(torch.get_default_dtype())
+    k = 2 * cells + 1
+    grow = torch.nn.functional.max_pool3d(t, k, stride=1, padding=cells)
+    shrink = -torch.nn.functional.max_pool3d(-t, k, stride=1, padding=cells)
+    return (grow != shrink).reshape(-1)
+
+
 def gp_inside_probability(post, grid: torch.Tensor, low: float = 0.02, high: float = 0.98):
     """P(inside) `(R, G)` on a shared grid; the variance only where P can be non-saturated.
 
@@ -146,7 +159,15 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=36)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="bench_poisson")
+    ap.add_argument("--replot", action="store_true", help="only redraw --out's results.json")
     args = ap.parse_args()
+    if args.replot:
+        with open(os.path.join(args.out, "results.json")) as fh:
+            rows = json.load(fh)["rows"]
+        args.counts = sorted({r["n"] for r in rows})
+        print_reliability(rows, args.counts)
+        plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
+        return
     o3d = _open3d()
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
@@ -155,8 +176,8 @@ def main() -> None:
     rows = []
     head = (
         f"{'mesh':8} {'N':>4} {'normals':7} {'sim GP':>6} {'sim P':>6} {'depth':>5} "
-        f"{'ECE':>5} {'flag':>5} {'wrong':>6}  {'t fit':>6} {'t grid':>6} {'t P':>5} "
-        f"{'t P all':>7}"
+        f"{'ECE':>5} {'near':>5} {'far%':>4} {'flag':>5} {'wrong':>6}  "
+        f"{'t fit':>6} {'t grid':>6} {'t P':>5} {'t P all':>7}"
     )
     print(head, flush=True)
     for name in args.meshes:
@@ -167,6 +188,7 @@ def main() -> None:
         grid, _, _ = grid_points(-half, half, args.resolution, dim=3)
         grid32 = o3d.core.Tensor(grid.numpy().astype(np.float32))
         truth = inside(mesh, grid)
+        near = surface_band(truth, args.resolution)
         for n in args.counts:
             gen = torch.Generator().manual_seed(args.seed + n)
             pts, nrm = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
@@ -179,6 +201,7 @@ def main() -> None:
                 t_grid = (time.perf_counter() - t0) / args.repeats
                 sim_gp = similarity_from_inside(prob > 0.5, truth)
                 ece = expected_calibration_error(prob, truth)
+                ece_near = expected_calibration_error(prob, truth, near)
                 flag = flagged_wrong_fraction(prob, truth)
                 rel = reliability(prob, truth)
                 pois = [
@@ -200,6 +223,12 @@ def main() -> None:
                     "sim_poisson": sim_p.tolist(),
                     "depth": [p[1] for p in pois],
                     "ece": ece.tolist(),
+                    "ece_near": ece_near.tolist(),
+                    # share of the non-saturated cells that lie away from the surface band
+                    "far_share": (
+                        (((prob >= 0.02) & (prob <= 0.98) & ~near).sum(-1))
+                        / ((prob >= 0.02) & (prob <= 0.98)).sum(-1).clamp_min(1)
+                    ).tolist(),
                     "flagged_wrong": flag.tolist(),
                     "wrong_cells": ((prob > 0.5) != truth).sum(-1).tolist(),
                     # mistakes the GP is sure of: claimed inside (P > .98) or outside (< .02)
@@ -218,7 +247,8 @@ def main() -> None:
                 print(
                     f"{short:8} {n:4d} {'yes' if with_normals else 'est/no':7} "
                     f"{float(sim_gp.median()):6.3f} {float(np.median(sim_p)):6.3f} {med:5.0f} "
-                    f"{float(ece.median()):5.3f} {float(flag.median()):5.2f} "
+                    f"{float(ece.median()):5.3f} {float(ece_near.median()):5.3f} "
+                    f"{100 * float(np.median(row['far_share'])):4.0f} {float(flag.median()):5.2f} "
                     f"{int(np.median(row['wrong_cells'])):6d}  "
                     f"{t_fit:6.2f} {t_grid:6.2f} {row['t_poisson']:5.2f} "
                     f"{row['t_poisson_all']:7.2f}",
@@ -243,10 +273,20 @@ def print_reliability(rows, counts) -> None:
                 f"{c / k:.2f}>{f / k:.2f}({int(k)})" if k > 0 else "-"
                 for c, f, k in zip(conf, freq, cnt, strict=True)
             ]
-            fi = int(np.sum([r["sure_false_inside"] for r in sel]))
-            fo = int(np.sum([r["sure_false_outside"] for r in sel]))
+            sure = ""
+            if "sure_false_inside" in sel[0]:
+                fi = int(np.sum([r["sure_false_inside"] for r in sel]))
+                fo = int(np.sum([r["sure_false_outside"] for r in sel]))
+                sure = f"  sure-wrong in/out {fi}/{fo}"
             tag = "normals" if normals else "points "
-            print(f"{tag} {n:4d}  " + " ".join(cells) + f"  sure-wrong in/out {fi}/{fo}")
+            print(f"{tag} {n:4d}  " + " ".join(cells) + sure)
+
+
+def _count_axis(ax, counts) -> None:
+    ax.set_xscale("log")
+    ax.set_xticks(counts, [str(n) for n in counts])
+    ax.minorticks_off()
+    ax.set_xlabel("points")
 
 
 def plot(rows, args, path: str) -> None:
@@ -266,9 +306,8 @@ def plot(rows, args, path: str) -> None:
             ptag = "true normals" if normals else "est. normals"
             po = [np.median(r["sim_poisson"]) for r in sel]
             ax.plot(ns, po, "C3" + style, marker="s", label=f"oracle Poisson, {ptag}")
-        ax.set_xscale("log")
+        _count_axis(ax, args.counts)
         ax.set_title(m)
-        ax.set_xlabel("points")
         lows = [min(np.median(r["sim_gp"]), np.median(r["sim_poisson"])) for r in rows]
         ax.set_ylim(max(-1.0, min(0.0, min(lows) - 0.05)), 1)  # below -1: off the plot
         ax.grid(alpha=0.3)
@@ -286,8 +325,7 @@ def plot(rows, args, path: str) -> None:
                 ys = [np.median(r[key]) for r in sel]
                 lab = f"{m}{'' if normals else ', points'}"
                 ax.plot([r["n"] for r in sel], ys, f"C{i}" + style, marker="o", label=lab)
-        ax.set_xscale("log")
-        ax.set_xlabel("points")
+        _count_axis(ax, args.counts)
         ax.set_title(label)
         ax.grid(alpha=0.3)
     axes[1, 0].axhline(0.05, color="k", lw=0.8)
