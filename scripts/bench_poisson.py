@@ -20,8 +20,12 @@ Similarity is the paper's Fig. 6 measure on a ``--resolution``^3 grid over 1.2 t
 For the GP, P(inside) = Phi(-mean / std) on the same grid gives the expected calibration error
 over the non-saturated cells (0.02 <= P <= 0.98, 10 bins) and the fraction of wrongly
 classified cells that are flagged uncertain (P in [0.02, 0.98]); torch_gpis.geometry.calibration.
-Printed: medians over the draws; times are seconds per draw (GP: fit and conditioning, then the
-grid's mean and variance separately; Poisson: the chosen depth, and all five depths). Writes
+Printed: medians over the draws of the similarities, the Poisson depth, the ECE, the ECE within
+2 grid cells of the true surface ("near"), the share of the non-saturated cells outside that
+band ("far%"), the flagged-wrong fraction and the GP's wrong cells; times are seconds per draw
+(GP: fit and conditioning, then P(inside) on the grid; Poisson: the chosen depth with its
+normal estimation, and all five depths); then the reliability pooled over meshes and draws per
+count, with the mistakes the GP is sure of (P > 0.98 outside / P < 0.02 inside). Writes
 ``results.json`` and ``bench_poisson.png`` (similarity, calibration and pooled reliability
 diagrams) into --out.
 """
