@@ -89,7 +89,7 @@ def test_fused_step_equals_task_variables_gp(robot):
     post = gp_near_hand(robot, q)
     fast, ref = pair(robot, ControllerConfig())
     v = 0.01 * torch.randn(q.shape, generator=gen(24), dtype=torch.float64)
-    approach = post.blocks[0].xv.mean(-2)
+    approach = post.blocks[0].points.mean(-2)
     # A GP's Hessians (~1e2) make the system stiffer: round-off differences in the sums reach the
     # joints amplified by its condition number (the systems themselves agree to 1e-14).
     assert_same_step(fast, ref, post, q, atol=1e-7)
