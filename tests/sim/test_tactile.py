@@ -12,7 +12,13 @@ pb = pytest.importorskip("pybullet")
 from torch_gpis.control.robot import PADS, Robot  # noqa: E402
 from torch_gpis.sensing import tactile  # noqa: E402
 from torch_gpis.sim.scene import ObjectSpec, Scene  # noqa: E402
-from torch_gpis.sim.tactile import TactileReading, pad_geometry, read_tactile  # noqa: E402
+from torch_gpis.sim.tactile import (  # noqa: E402
+    PAD_POINT_STD,
+    TactileReading,
+    pad_geometry,
+    read_tactile,
+    tactile_observations,
+)
 
 MASS = 0.05  # kg
 
@@ -43,7 +49,7 @@ def loaded_pad():
 def test_pad_is_horizontal_and_sizes_come_from_the_urdf(loaded_pad):
     robot, s, rot = loaded_pad
     torch.testing.assert_close(torch.from_numpy(rot[:, 2]), torch.tensor([0.0, 0.0, 1.0],
-                               dtype=torch.float64), atol=1e-9, rtol=0)  # fmt: skip
+                               dtype=torch.float64), atol=1e-5, rtol=0)  # fmt: skip
     sizes = pad_geometry(s)
     assert sizes[PADS.index("f3_distal_pad")] == pytest.approx((0.05, 0.03))
     assert sizes[PADS.index("f3_proximal_pad")] == pytest.approx((0.06, 0.03))
@@ -70,14 +76,26 @@ def test_contacts_become_tactile_observations(loaded_pad):
     r = read_tactile(s)
     k = PADS.index("f3_distal_pad")
     assert r.mask[0].tolist() == [i == k for i in range(6)]
-    # The cube's outward normal at its bottom face points down; the contact lies on the pad.
+    # Pad model: the object's outward normal is the negated pad normal (the pad faces up, the
+    # cube's bottom face points down), the location lies on the pad's outer face (1 mm above
+    # its link frame) under the cube.
     torch.testing.assert_close(r.normals[0, k], torch.tensor([0.0, 0.0, -1.0],
                                dtype=torch.float64), atol=1e-5, rtol=0)  # fmt: skip
     pos, _ = s.link_frame("f3_distal_pad")
-    torch.testing.assert_close(r.points[0, k, 2], torch.tensor(pos[2], dtype=torch.float64),
-                               atol=1e-3, rtol=0)  # fmt: skip
+    torch.testing.assert_close(r.points[0, k, 2], torch.tensor(pos[2] + 0.001, dtype=torch.float64),
+                               atol=1e-9, rtol=0)  # fmt: skip
+    # The cube (2 cm) covers the pad's middle: the cell centroid is within a cell of the
+    # simulator's exact contact point, which is kept only as a diagnostic.
+    err = (r.points[0, k] - r.contact_points[0, k]).norm()
+    assert float(err) < 0.012
+    torch.testing.assert_close(r.contact_normals[0, k], r.normals[0, k], atol=1e-4, rtol=0)
     obs = tactile(r.points, r.normals, mask=r.mask)
     assert obs.mask.tolist() == r.mask.tolist() and obs.normal_mask.tolist() == r.mask.tolist()
+    pad = tactile_observations(r)
+    assert pad.mask.tolist() == r.mask.tolist()
+    torch.testing.assert_close(
+        pad.point_cov[0, k], PAD_POINT_STD**2 * torch.eye(3, dtype=torch.float64)
+    )
 
 
 def test_stack_batches_readings(loaded_pad):

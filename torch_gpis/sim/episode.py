@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pybullet as pb
@@ -51,23 +51,17 @@ import torch
 from torch_gpis.control import ControllerConfig, ReachGraspController
 from torch_gpis.control.robot import FINGERS, Robot
 from torch_gpis.errors import InputDataError
-from torch_gpis.sensing import fuse, tactile
 from torch_gpis.shapes import Sphere
-from torch_gpis.shapes.combinators import OffsetPotential, concat_shapes, inflate
+from torch_gpis.shapes.combinators import concat_shapes, inflate
 from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
-from torch_gpis.sim.perception import (
-    GP_SLOPE,
-    SHAPE_SOURCES,
-    fit_parametric,
-    gp_from_camera,
-    interior_points,
-    mirror_completion,
-)
+from torch_gpis.sim.camera_gp import batch_estimates, camera_estimate, free_space
+from torch_gpis.sim.perception import SHAPE_SOURCES, fit_parametric
 from torch_gpis.sim.scene import TABLE_X, TABLE_Y, ObjectSpec, Scene, SceneConfig
-from torch_gpis.sim.tactile import read_tactile
+from torch_gpis.sim.standoff import StandoffPotential
+from torch_gpis.sim.tactile import PAD_NORMAL_STD, PAD_POINT_STD, read_tactile
 
-REACH, CLOSE, LIFT, HOLD, DONE = range(5)
-PHASES = ("reach", "close", "lift", "hold", "done")
+REACH, GUARD, CLOSE, LIFT, HOLD, DONE = range(6)
+PHASES = ("reach", "guard", "close", "lift", "hold", "done")
 
 
 @dataclass
@@ -81,7 +75,9 @@ class EpisodeConfig:
         max_reach_ticks: Tick limit of the reach phase.
         converge_tip: Fingertip distance (on the estimate, metres) that counts as arrived.
         converge_rest: Largest controller step (radians) that counts as at rest.
-        max_close_ticks: Tick limit of the closing phase.
+        max_close_ticks: Safety cap of the closing phase; closing ends when every finger is
+            pressed, blocked or at its joint limit (flexing from the open hand to the limit
+            takes about 60 ticks).
         close_rate: Finger flexion per closing tick (radians).
         distal_ratio: Distal joint motion per unit of proximal motion while closing; -1 keeps
             the distal pad's orientation (it then approaches a face flat), 0 flexes only the
@@ -94,14 +90,28 @@ class EpisodeConfig:
         lift_time: Duration of the lift (s).
         hold_time: Duration of the hold (s).
         touch_spacing: New tactile observation when a pad's contact moved this far (metres).
-        contact_force: Hand-object force (N, any link) that ends the reach: the hand is at
-            the object, and reaching further would push it away.
+        contact_force: Force (N) that ends the reach: the hand is at the object, and
+            reaching further would push it away. GP sources read it from the pads only; the
+            ``parametric`` baseline also from any hand link and from the object's motion
+            (simulator ground truth, as it knows the object's class).
         standoff: The reach aims the fingertips this far off the estimated surface (metres);
             the closing makes the contact.
         round_standoff: The standoff when the fitted shape is a ball.
-        gp_standoff: The standoff on a GP estimate (of a non-round object).
-        mirror: GP sources: add the symmetric guess of the unseen back
-            (:func:`~torch_gpis.sim.perception.mirror_completion`).
+        gp_standoff: The standoff on a GP estimate: about a phalanx's half thickness (1 cm)
+            plus the one-view estimate's error (1-2 cm); the guarded move closes the gap.
+        gp_max_points: Budget of stereo points for the dense GP (the voxel rule of
+            :func:`~torch_gpis.sim.camera_gp.voxel_subsample` picks them): 150 points with
+            normals and their mirror images plus free space make about 1 500 rows, a
+            factorisation of a fraction of a second.
+        guard_step: GP sources: the guarded move lowers the standoff this much per tick
+            (metres; 4 cm/s, slow enough that the first pad contact stops the hand before
+            it shoves the object).
+        guard_margin: The guarded move gives up this far past the estimated surface
+            (metres; the one-view estimate's typical error on the unseen back).
+        guard_retries: After a miss, the free space the fingertips swept is added to the GP
+            and the reach resumes, at most this many times; then the hand closes.
+        free_value: Distance (metres) credited to a fingertip's free-space observation after
+            a miss (a lower bound: the tip saw no contact there).
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         scene: Physics settings.
         camera: Camera settings.
@@ -114,7 +124,7 @@ class EpisodeConfig:
     max_reach_ticks: int = 160
     converge_tip: float = 0.004
     converge_rest: float = 0.004
-    max_close_ticks: int = 40
+    max_close_ticks: int = 120
     close_rate: float = 0.03
     max_lead: float = 0.15
     pressure_threshold: float = 3000.0
@@ -127,7 +137,11 @@ class EpisodeConfig:
     standoff: float = 0.015
     round_standoff: float = 0.025
     gp_standoff: float = 0.025
-    mirror: bool = True
+    gp_max_points: int = 150
+    guard_step: float = 0.002
+    guard_margin: float = 0.015
+    guard_retries: int = 1
+    free_value: float = 0.005
     contact_force: float = 0.1
     record_frames: bool = False
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -213,10 +227,15 @@ class _Env:
 
     def __init__(self, scene: Scene | None, spec: ObjectSpec) -> None:
         self.scene = scene
-        self.spec = spec
+        # The record's labels, copied once: nothing after the scene is built reads the spec
+        # (the GP sources must not, and the no-ground-truth test locks it).
+        self.label = (spec.kind, [float(v) for v in spec.position], float(spec.yaw))
+        self.spec = spec  # read again only by the parametric baseline (its class)
         self.phase = REACH
         self.reason: str | None = None
-        self.ticks = {p: 0 for p in PHASES[:4]}
+        self.ticks = {p: 0 for p in PHASES[:5]}
+        self.retries = 0
+        self.guard_misses = 0
         self.first_contact: float | None = None
         self.closing_timed_out = False
         self.touches = 0
@@ -296,65 +315,76 @@ class GraspEpisodes:
 
     # -------------------------------------------------------------------------- perception
     def _perceive(self):
+        """Render every scene; the shape estimates and the approach points `(B, 3)`.
+
+        ``parametric`` (the paper's baseline) fits the object's *true* class (a mesh object
+        as a box). The GP sources see only the depth and segmentation images, the camera's
+        pose and the table plane (:func:`~torch_gpis.sim.camera_gp.camera_estimate`).
+        """
         cfg, robot = self.config, self.robot
         home = robot.home()
         park = home.clone()
         park[:7] = 0.0  # arm upright, out of the camera's view
-        obs, shapes, alive = [], [], []
+        gp = cfg.shape_source != "parametric"
+        camera = replace(cfg.camera, max_points=0) if gp else cfg.camera
+        found, alive = [], []
         for b, env in enumerate(self.envs):
             if env.phase == DONE:
                 continue
             try:
                 env.scene.reset_robot(park)
                 gen = torch.Generator().manual_seed(self.seeds[b])
-                o, frame = observe(env.scene, cfg.camera, gen)
+                o, frame = observe(env.scene, camera, gen)
                 if b == 0 and cfg.record_frames:
                     self.frames.append(("camera", frame))
                 env.scene.reset_robot(home)
                 env.scene.command(home)
-                kind = env.spec.kind if env.spec.is_primitive else "box"
-                shapes.append(fit_parametric(kind, o.points, o.normals, cfg.scene.table_height))
-                obs.append(o)
+                if gp:
+                    found.append(camera_estimate(o, frame, env.scene.object_id, camera,
+                                                 cfg.scene.table_height,
+                                                 max_points=cfg.gp_max_points))  # fmt: skip
+                else:
+                    th = cfg.scene.table_height
+                    kind = env.spec.kind if env.spec.is_primitive else "box"
+                    found.append(fit_parametric(kind, o.points, o.normals, th))
                 alive.append(b)
             except (pb.error, InputDataError) as exc:
                 env.fail(f"perception failed: {exc}")
-        return obs, shapes, alive
+        return found, alive
 
     def _standoff(self, shape) -> float:
         # A ball rolls away at the lightest touch of a phalanx's edge, so the hand keeps
-        # further off a round estimate; a one-view GP is off by a centimetre or so.
+        # further off a round estimate (the parametric baseline knows the class).
         cfg = self.config
-        if isinstance(shape, Sphere):
-            return cfg.round_standoff
-        return cfg.standoff if cfg.shape_source == "parametric" else cfg.gp_standoff
+        return cfg.round_standoff if isinstance(shape, Sphere) else cfg.standoff
 
-    def _potential(self, obs, shapes):
-        self.offsets = torch.tensor([self._standoff(s) for s in shapes], dtype=torch.float64)
+    def _potential(self, found):
+        """The estimate `(B,)`, the approach points `(B, 3)` and the GP slopes `(B,)`."""
         if self.config.shape_source == "parametric":
-            return concat_shapes([inflate(s, self._standoff(s)) for s in shapes])
-        if self.config.mirror:
-            obs = [fuse(o, mirror_completion(o, s)) for o, s in zip(obs, shapes, strict=True)]
-        interiors = [interior_points(s) for s in shapes]
-        pairs = zip(shapes, interiors, strict=True)
-        values = torch.cat([GP_SLOPE * s.signed_distance(p) for s, p in pairs])
-        return gp_from_camera(obs, torch.cat(interiors), values)
+            self.offsets = torch.tensor([self._standoff(s) for s in found], dtype=torch.float64)
+            self.slopes = torch.ones(len(found), dtype=torch.float64)
+            pot = concat_shapes([inflate(s, self._standoff(s)) for s in found])
+            return pot, torch.stack([s.center[0] for s in found])
+        self.offsets = torch.full((len(found),), self.config.gp_standoff, dtype=torch.float64)
+        self.slopes = torch.tensor([e.normal_scale for e in found], dtype=torch.float64)
+        return batch_estimates(found), torch.stack([e.center for e in found])
 
     def _drive(self, potential):
-        """What the controller sees: GPs shifted so that the tips stop the standoff short."""
+        """What the controller sees: GPs moved out so that the tips stop the standoff short."""
         if self.config.shape_source == "parametric":
             return potential
-        return OffsetPotential(potential, (self.offsets * GP_SLOPE)[:, None])
+        return StandoffPotential(potential, self.slopes, self.offsets)
 
     # -------------------------------------------------------------------------------- run
     def run(self) -> EpisodeResult:
         """Run all episodes to the end; never raises for a simulator failure."""
         cfg, robot = self.config, self.robot
-        obs, shapes, alive = self._perceive()
+        found, alive = self._perceive()
         if not alive:
             return self._result({}, [])
         # Environments that failed in perception are dropped from the controller's batch.
-        potential = self._potential(obs, shapes)
-        approach = torch.stack([s.center[0] for s in shapes])
+        potential, approach = self._potential(found)
+        self.base_offsets = self.offsets.clone()
         n = len(alive)
         substeps = max(1, round(cfg.control_dt / cfg.scene.time_step))
         q_cmd = robot.home(n)
@@ -418,12 +448,13 @@ class GraspEpisodes:
                 potential = self._touch_update(potential, readings, alive)
             # One batched controller call per tick while any environment still reaches (the
             # closing, lift and hold phases do not use it).
-            if any(self.envs[b].phase == REACH for b in alive):
+            if any(self.envs[b].phase in (REACH, GUARD) for b in alive):
                 res = self.controller.step(self._drive(potential), q_meas, velocity,
                                            approach=approach, damping_scale=damping)  # fmt: skip
                 velocity, damping = res.dq, res.damping_scale
                 last_costs, reaching = res.costs, True
             actuate: list[int] = []  # rows whose world steps this tick
+            missed: list[int] = []  # rows whose guarded move passed the estimate untouched
             lifting: list[tuple[int, float]] = []  # (row, height): one batched IK below
             for i, b in enumerate(alive):
                 env = self.envs[b]
@@ -435,17 +466,35 @@ class GraspEpisodes:
                 fp = rd.finger_pressure()[0]
                 passed = fp >= cfg.pressure_threshold
                 env.ticks[PHASES[env.phase]] += 1
-                if env.phase == REACH:
+                if env.phase in (REACH, GUARD):
                     q_cmd[i] = res.q[i]
                     arrived = bool(res.tip_distance[i].abs().max() < cfg.converge_tip) and bool(
                         res.dq[i].abs().max() < cfg.converge_rest
                     )
-                    moved = np.linalg.norm(pos_now[i] - env.scene.object_start[0]) > 0.01
-                    touched = float(rd.hand_force[0]) >= cfg.contact_force or moved
-                    if arrived or touched or env.ticks["reach"] >= cfg.max_reach_ticks:
-                        env.phase = CLOSE
-                        q_cmd[i] = q_meas[i]
-                        self._frame(b, "contact")
+                    touched = float(rd.force[0].max()) >= cfg.contact_force
+                    if cfg.shape_source == "parametric":
+                        # The baseline may read the simulator: any link's force, object motion.
+                        moved = np.linalg.norm(pos_now[i] - env.scene.object_start[0]) > 0.01
+                        touched = touched or float(rd.hand_force[0]) >= cfg.contact_force or moved
+                    timeout = env.ticks["reach"] + env.ticks["guard"] >= cfg.max_reach_ticks
+                    if touched or timeout:
+                        self._start_close(i, b, q_cmd, q_meas)
+                    elif env.phase == REACH and arrived:
+                        if cfg.shape_source == "parametric":
+                            self._start_close(i, b, q_cmd, q_meas)
+                        else:
+                            env.phase = GUARD  # arrived in the air: keep going, guarded
+                    elif env.phase == GUARD:
+                        self.offsets[i] -= cfg.guard_step
+                        if self.offsets[i] < -cfg.guard_margin:
+                            env.guard_misses += 1
+                            if env.retries < cfg.guard_retries:
+                                env.retries += 1
+                                missed.append(i)
+                                self.offsets[i] = self.base_offsets[i]
+                                env.phase = REACH
+                            else:
+                                self._start_close(i, b, q_cmd, q_meas)
                 elif env.phase == CLOSE:
                     for k, joints in enumerate(self.fingers):
                         if bool(passed[k]) and k not in env.gripped:
@@ -485,6 +534,8 @@ class GraspEpisodes:
                     self._frame(b, "hold")
                     continue
                 actuate.append(i)
+            if missed:
+                potential = self._miss_update(potential, missed, q_meas)
             if lifting:
                 rows = [i for i, _ in lifting]
                 start = torch.stack([self.envs[alive[i]].lift_start[0] for i in rows])
@@ -543,12 +594,37 @@ class GraspEpisodes:
             except pb.error:
                 pass
 
+    def _start_close(self, i: int, b: int, q_cmd: torch.Tensor, q_meas: torch.Tensor) -> None:
+        self.envs[b].phase = CLOSE
+        q_cmd[i] = q_meas[i]
+        self._frame(b, "contact")
+
+    def _gp_kwargs(self, points, normals, mask, point_std, normal_std, values=None):
+        """Observation keywords for ``Posterior.update`` with each member's own slope.
+
+        Isotropic location noise ``point_std`` enters as value noise ``(c point_std)^2``, the
+        normal noise as gradient noise ``(c normal_std)^2 I`` (``c`` the member's slope).
+        """
+        c = self.slopes[:, None]
+        kw = {
+            "point_noise": (c * point_std).square() + 1e-6,
+            "normal_noise": (c * normal_std).square(),
+            "mask": mask,
+            "normal_scale": self.slopes,
+        }
+        if values is not None:
+            kw["values"] = values
+        if normals is None:
+            kw.pop("normal_noise")
+        return points, normals, kw
+
     def _touch_update(self, potential, readings, alive):
+        """Pad-model contacts (:mod:`torch_gpis.sim.tactile`) as one batched GP update."""
         cfg = self.config
         new: list[list[tuple[np.ndarray, np.ndarray]]] = []
         for i, b in enumerate(alive):
             env, rd, rows = self.envs[b], readings[i], []
-            if rd is not None and env.phase in (REACH, CLOSE):
+            if rd is not None and env.phase in (REACH, GUARD, CLOSE):
                 for k in range(rd.mask.shape[1]):
                     if not bool(rd.mask[0, k]):
                         continue
@@ -569,8 +645,21 @@ class GraspEpisodes:
         for i, rows in enumerate(new):
             for k, (p, nv) in enumerate(rows):
                 pts[i, k], nrm[i, k], mask[i, k] = torch.from_numpy(p), torch.from_numpy(nv), True
-        kw = tactile(pts, nrm, mask=mask).as_kwargs(normal_scale=GP_SLOPE)
-        return potential.update(kw.pop("points"), kw.pop("normals"), **kw)
+        p, nv, kw = self._gp_kwargs(pts, nrm, mask, PAD_POINT_STD, PAD_NORMAL_STD)
+        return potential.update(p, nv, **kw)
+
+    def _miss_update(self, potential, rows: list[int], q: torch.Tensor):
+        """A guarded move that found nothing: the fingertips' positions are free space."""
+        tips = self.robot.index(*[f"{f}_tip" for f in FINGERS])
+        pos = self.robot.forward(q, jacobian=False).pos[:, tips]  # (B, 3, 3)
+        mask = torch.zeros(pos.shape[:2], dtype=torch.bool)
+        mask[rows] = True
+        values = (self.slopes * self.config.free_value)[:, None].expand(mask.shape)
+        obs = free_space(pos.reshape(-1, 3), values.reshape(-1))
+        noise = obs.point_noise.reshape(mask.shape)
+        p, _, kw = self._gp_kwargs(pos, None, mask, 0.0, 0.0, values=values.clone())
+        kw["point_noise"] = noise
+        return potential.update(p, None, **kw)
 
     _LIFT_POINTS = ("palm", "palm_corner_0", "palm_corner_1")
 
@@ -630,9 +719,9 @@ class GraspEpisodes:
                 Outcome(
                     success=env.success and env.reason is None,
                     reason=env.reason,
-                    object=env.spec.kind,
-                    position=[float(v) for v in env.spec.position],
-                    yaw=float(env.spec.yaw),
+                    object=env.label[0],
+                    position=env.label[1],
+                    yaw=env.label[2],
                     shape_source=cfg.shape_source,
                     seed=self.seeds[b],
                     final_pressure=final.pressure[0].tolist() if final is not None else [0.0] * 6,

@@ -11,10 +11,22 @@ and the real SDH's sensor matrices cover the fingertip. The *cell map*
 bins the same forces by where they act on the pad (``cells`` rows along the pad's length,
 columns across it), as the SDH's tactile matrices do, each cell's force over its area.
 
-Contacts for the GP: per pad in contact, the force-weighted mean contact point on the object
-and the mean contact normal. PyBullet's ``contactNormalOnB`` points from the object (body B)
-towards the pad (body A), i.e. it already is the object's outward normal that
-:func:`torch_gpis.sensing.tactile` expects.
+Contacts for the GP come from the pad model alone (what the SDH's matrices and joint encoders
+give a real robot), never from the simulator's contact geometry:
+
+* *location*: the pressure-weighted centroid of the cell centres, on the pad's surface (the
+  pad's outer face, half its thickness above the link frame), mapped to the world by the pad's
+  link pose. That pose is the forward kinematics of the measured joint angles (PyBullet's link
+  state is exactly that computation; nothing of the object enters it). Its noise
+  (:data:`PAD_POINT_STD`) is the cell pitch's quantisation (``pitch / sqrt(12)``, 2.9 mm for
+  12 mm cells) plus the up to 3 mm between the phalanx's fingertip face and the pad.
+* *normal*: the object's outward normal at the contact is the negated pad normal (a pressed pad
+  lies flat against the surface); its noise (:data:`PAD_NORMAL_STD`) covers a curved surface
+  or an edge that touches a flat pad at an angle.
+
+Both enter the GP as observation covariance (:func:`tactile_observations`). PyBullet's exact
+force-weighted contact point and contact normal are kept in the reading (``contact_points``,
+``contact_normals``) only as a diagnostic, to measure the pad model's error.
 
 getContactPoints fields used: 5 positionOnA, 6 positionOnB, 7 contactNormalOnB, 9 normalForce.
 """
@@ -27,7 +39,13 @@ import numpy as np
 import pybullet as pb
 import torch
 
+from torch_gpis.sensing import tactile
 from torch_gpis.sim.scene import Scene
+
+#: Location noise of a pad contact (metres, isotropic): cell quantisation plus fingertip offset.
+PAD_POINT_STD = 0.004
+#: Noise per component of the unit normal a pad reports (its own surface normal).
+PAD_NORMAL_STD = 0.15
 
 #: Depth below a pad's surface (metres) down to which contacts on its phalanx still count: the
 #: pad is 2 mm thick on the phalanx's inner face.
@@ -42,11 +60,16 @@ class TactileReading:
         pressure: Pad pressures `(B, 6)`, Pa.
         force: Summed normal force per pad `(B, 6)`, N.
         cells: Cell pressures `(B, 6, rows, cols)`, Pa.
-        points: Force-weighted mean contact point on the object `(B, 6, 3)` (0 without contact).
-        normals: Mean outward object normal at the contact `(B, 6, 3)` (0 without contact).
+        points: Pad-model contact location `(B, 6, 3)`: pressure-weighted cell centroid on the
+            pad surface, world frame (0 without contact).
+        normals: Pad-model outward object normal `(B, 6, 3)`: the negated pad normal (0
+            without contact).
         mask: `(B, 6)` bool, True where the pad touches the object.
         contacts: Number of contact points between the whole hand and the object `(B,)`.
-        hand_force: Summed normal force of all hand-object contacts, pads or not `(B,)`, N.
+        hand_force: Summed normal force of all hand-object contacts, pads or not `(B,)`, N
+            (simulator diagnostic: no sensor of the hand measures it).
+        contact_points: Diagnostic: PyBullet's force-weighted contact point `(B, 6, 3)`.
+        contact_normals: Diagnostic: PyBullet's mean contact normal `(B, 6, 3)`.
     """
 
     pressure: torch.Tensor
@@ -57,6 +80,8 @@ class TactileReading:
     mask: torch.Tensor
     contacts: torch.Tensor
     hand_force: torch.Tensor
+    contact_points: torch.Tensor
+    contact_normals: torch.Tensor
 
     @staticmethod
     def stack(readings: list[TactileReading]) -> TactileReading:
@@ -97,6 +122,7 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
     pressure, force = np.zeros(n), np.zeros(n)
     cell = np.zeros((n, rows, cols))
     points, normals, mask = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, dtype=bool)
+    exact_p, exact_n = np.zeros((n, 3)), np.zeros((n, 3))
     if not hasattr(scene, "_pad_parent"):
         scene._pad_parent = [
             pb.getJointInfo(scene.robot_id, link, physicsClientId=scene.client)[16]
@@ -127,9 +153,9 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
         nrm = np.array([c[7] for c in cps])
         force[i] = fn.sum()
         pressure[i] = force[i] / (length * width)
-        points[i] = (fn[:, None] * on_b).sum(0) / force[i]
+        exact_p[i] = (fn[:, None] * on_b).sum(0) / force[i]
         nv = (fn[:, None] * nrm).sum(0)
-        normals[i] = nv / max(np.linalg.norm(nv), 1e-12)
+        exact_n[i] = nv / max(np.linalg.norm(nv), 1e-12)
         mask[i] = True
         # Cell map: contact points in the pad frame; the pad's longer side is its x axis.
         local = (np.array([c[5] for c in cps]) - origin) @ rot
@@ -140,6 +166,16 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
         r = np.clip((u * rows).astype(int), 0, rows - 1)
         k = np.clip((v * cols).astype(int), 0, cols - 1)
         np.add.at(cell[i], (r, k), fn / (length * width / (rows * cols)))
+        # The pad model: pressure-weighted centroid of the cell centres, on the pad surface.
+        w = cell[i] / cell[i].sum()
+        uc = ((np.arange(rows) + 0.5) / rows - 0.5) * length
+        vc = ((np.arange(cols) + 0.5) / cols - 0.5) * width
+        loc = np.zeros(3)
+        loc[long_axis] = float(w.sum(1) @ uc)
+        loc[1 - long_axis] = float(w.sum(0) @ vc)
+        loc[2] = dims[2] / 2
+        points[i] = origin + rot @ loc
+        normals[i] = -rot[:, 2]
 
     def t(a, dtype=torch.float64):
         return torch.as_tensor(a, dtype=dtype).unsqueeze(0)
@@ -153,4 +189,24 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
         mask=t(mask, torch.bool),
         contacts=torch.tensor([len(hand)]),
         hand_force=torch.tensor([sum(c[9] for c in hand)], dtype=torch.float64),
+        contact_points=t(exact_p),
+        contact_normals=t(exact_n),
     )
+
+
+def tactile_observations(reading: TactileReading, mask: torch.Tensor | None = None):
+    """The pad-model contacts of a reading as GP observations (documented pad noise).
+
+    Args:
+        reading: A :class:`TactileReading` `(B, 6, ...)`.
+        mask: Optional `(B, 6)` bool selecting pads (default: every pad in contact).
+
+    Returns:
+        :class:`~torch_gpis.sensing.Observations` `(B, 6, 3)` with ``PAD_POINT_STD`` as
+        location noise and ``PAD_NORMAL_STD`` as normal noise.
+    """
+    m = reading.mask if mask is None else mask & reading.mask
+    nrm = torch.where(m.unsqueeze(-1), reading.normals, torch.zeros_like(reading.normals))
+    nrm[..., 2] = torch.where(m, nrm[..., 2], torch.ones_like(nrm[..., 2]))
+    return tactile(reading.points, nrm, point_std=PAD_POINT_STD, normal_std=PAD_NORMAL_STD,
+                   mask=m)  # fmt: skip

@@ -1,0 +1,337 @@
+"""A class-free GP shape estimate from one stereo view, the table and the free space the camera saw.
+
+What the estimate uses is what a robot has: the stereo points of the object's pixels (the
+object-versus-table segmentation, as the paper's colour segmentation), the depth image, the
+camera's pose and the table plane. It never reads the object's class, pose, size or mesh.
+
+Steps (:func:`camera_estimate`):
+
+1. **Points by a rule.** All object pixels are triangulated; the finest voxel grid (from
+   ``voxel`` up by 25 % steps) whose one-point-per-voxel subsample fits ``max_points`` keeps
+   the points evenly spread over the seen surface (a dense GP with gradients costs
+   ``(4 N)^3 / 3``; ``max_points`` is that budget).
+2. **Centre and size** from the points in the camera's horizontal frame (``u`` along the view,
+   ``v`` across it): ``v`` from the silhouette's robust extent, ``u`` from the seen range,
+   pushed back to at least half the silhouette's width behind the front (one view sees only
+   the front half of a round object); the height from the top of the points to the table.
+3. **Symmetric completion** of the unseen back (:func:`mirror_completion`, after Bohg et al.,
+   "Mind the gap"): the seen points turned by 180 degrees about the vertical axis through the
+   centre, with inflated noise, so touches and real points overrule them.
+4. **Hyperparameters** from the library's estimator (:func:`torch_gpis.gp.estimator.
+   estimate_shape`: marginal likelihood, the one slope rule ``normal_scale = mean_slope(3)
+   sqrt(s2) / l``) on the completed points, with the stereo noise given (fitted, a one-sided
+   view's noise absorbs the missing back).
+5. **Prior mean**: the bounded ellipsoid (:func:`torch_gpis.gp.prior_mean.fit_ellipsoid`) of
+   the completed points extruded down to the table (the object rests on it), so the unseen
+   back is neither hollow nor unbounded.
+6. **Free space** as positive value observations (``f = normal_scale * distance``, the
+   distance to the nearest seen or mirrored point, an upper bound of the distance to the
+   surface, with 30 % noise): points 1.5 cm in front of every seen point along its camera ray;
+   points along the rays just past the silhouette (pixels that saw the table behind the
+   object) at the object's depths; and a grid 1 cm below the table plane. Only points within
+   ``FREE_RANGE`` of the seen points are kept.
+
+The result is a :class:`CameraEstimate`; batching pads the observations of ``B`` views into
+one posterior with per-member hyperparameters (:func:`batch_estimates`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from torch_gpis.gp.estimator import estimate_shape, mean_slope
+from torch_gpis.gp.gpis import GPIS, Posterior
+from torch_gpis.gp.kernels import SquaredExponential
+from torch_gpis.gp.prior_mean import fit_ellipsoid
+from torch_gpis.sensing import Observations, fuse
+from torch_gpis.sim.camera import CameraConfig, Frame
+
+#: Relative noise (std / value) of a free-space value observation: the distance to the surface
+#: is only bounded below by the ray geometry.
+FREE_NOISE = 0.3
+#: Free points further than this from every seen point are dropped (metres).
+FREE_RANGE = 0.03
+
+
+@dataclass
+class CameraEstimate:
+    """One view's class-free shape estimate.
+
+    Attributes:
+        kwargs: Observation keywords for ``GPIS.condition`` (points `(N, 3)`, ...), unbatched.
+        prior_points: Points `(P, 3)` the ellipsoid prior mean is fitted to.
+        length_scale, variance, normal_scale: Fitted hyperparameters (floats; metres, f units,
+            1 / metres).
+        center: Estimated centre `(3,)` (the approach point).
+        half_extent: Estimated half size `(3,)`: along the view, across it, vertical.
+        top: Height of the object's top (world z).
+        n_points: Real stereo points used (after the voxel rule).
+    """
+
+    kwargs: dict
+    prior_points: torch.Tensor
+    length_scale: float
+    variance: float
+    normal_scale: float
+    center: torch.Tensor
+    half_extent: torch.Tensor
+    top: float
+    n_points: int
+
+
+def voxel_subsample(points: torch.Tensor, max_points: int, voxel: float = 0.002) -> torch.Tensor:
+    """Indices of one point per voxel on the finest grid that keeps at most ``max_points``.
+
+    Args:
+        points: Points `(N, 3)`.
+        max_points: Budget.
+        voxel: Finest voxel edge (metres); grown by 25 % until the budget fits.
+
+    Returns:
+        Sorted indices `(K,)`, ``K <= max_points`` (the first point of each voxel).
+    """
+    n = points.shape[0]
+    if n <= max_points:
+        return torch.arange(n)
+    while True:
+        keys = torch.floor(points / voxel).to(torch.int64)
+        _, inv = torch.unique(keys, dim=0, return_inverse=True)
+        first = torch.full((int(inv.max()) + 1,), n, dtype=torch.int64)
+        first = first.scatter_reduce(0, inv, torch.arange(n), reduce="amin")
+        if first.numel() <= max_points:
+            return first.sort().values
+        voxel *= 1.25
+
+
+def view_frame(eye: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Rows ``u`` (horizontal view direction), ``v`` (across), ``z`` `(3, 3)`."""
+    d = points.mean(0) - eye
+    u = torch.stack([d[0], d[1], torch.zeros_like(d[0])])
+    u = u / u.norm()
+    v = torch.stack([-u[1], u[0], torch.zeros_like(u[0])])
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=points.dtype)
+    return torch.stack([u, v, z])
+
+
+def centre_and_size(
+    points: torch.Tensor, eye: torch.Tensor, table_height: float
+) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Class-free centre `(3,)`, half extents `(3,)` (u, v, z) and top height of one view."""
+    rot = view_frame(eye, points)
+    loc = points @ rot.T
+    lo = torch.quantile(loc, 0.02, dim=0)
+    hi = torch.quantile(loc, 0.98, dim=0)
+    top = float(torch.quantile(points[:, 2], 0.98))
+    half_v = (hi[1] - lo[1]) / 2
+    # One view sees a round object's front half only: its centre lies at least half its
+    # width behind the front.
+    cu = torch.maximum((lo[0] + hi[0]) / 2, lo[0] + half_v)
+    half_u = torch.maximum(cu - lo[0], (hi[0] - lo[0]) / 2)
+    cv = (lo[1] + hi[1]) / 2
+    h = max(top - table_height, 0.01) / 2
+    c = cu * rot[0] + cv * rot[1]
+    c = torch.stack([c[0], c[1], torch.tensor(table_height + h, dtype=points.dtype)])
+    return c, torch.stack([half_u, half_v, torch.tensor(h, dtype=points.dtype)]), top
+
+
+def mirror_completion(
+    obs: Observations, center: torch.Tensor, spread: float = 2.0, centre_std: float = 0.005
+) -> Observations:
+    """The unseen back guessed by symmetry: seen points turned 180 degrees about a vertical axis.
+
+    Args:
+        obs: Unbatched stereo observations `(N, 3)`.
+        center: A point `(3,)` on the axis (only x and y are used).
+        spread: Factor on the location and normal standard deviations of the guesses.
+        centre_std: Standard deviation of the centre (metres), doubled by the rotation.
+
+    Returns:
+        Observations `(N, 3)` of the mirrored points.
+    """
+    c = center.reshape(3)
+    flip = torch.tensor([-1.0, -1.0, 1.0], dtype=c.dtype)
+    centre_xy = torch.tensor([1.0, 1.0, 0.0], dtype=c.dtype) * c
+    points = (obs.points - centre_xy) * flip + centre_xy
+    rot = torch.diag(flip)
+    eye = torch.eye(3, dtype=c.dtype)
+    cov = spread**2 * (rot @ obs.point_cov @ rot) + (2 * centre_std) ** 2 * eye
+    return replace(
+        obs,
+        points=points,
+        point_cov=cov,
+        normals=obs.normals * flip,
+        normal_noise=spread**2 * obs.normal_noise,
+    )
+
+
+def free_space(points: torch.Tensor, values: torch.Tensor) -> Observations:
+    """Value observations `(K, 3)` of free space: ``f = values`` with ``FREE_NOISE`` noise."""
+    k = points.shape[0]
+    z = torch.zeros(k, 3, dtype=points.dtype)
+    up = z.clone()
+    up[:, 2] = 1.0
+    return Observations(
+        points=points,
+        point_cov=torch.zeros(k, 3, 3, dtype=points.dtype),
+        point_noise=(FREE_NOISE * values).square() + 1e-4,
+        normals=up,
+        normal_noise=torch.eye(3, dtype=points.dtype).expand(k, 3, 3).clone(),
+        mask=torch.ones(k, dtype=torch.bool),
+        normal_mask=torch.zeros(k, dtype=torch.bool),
+        values=values,
+    )
+
+
+def _silhouette_rays(frame, body, cfg: CameraConfig, table_height, depths, stride=3):
+    """Free points along the rays of the pixels just outside the object's silhouette."""
+    mask = frame.segmentation == body
+    h, w = mask.shape
+    grown, rings = mask.copy(), []
+    for _ in range(4):
+        nxt = grown.copy()
+        nxt[1:] |= grown[:-1]
+        nxt[:-1] |= grown[1:]
+        nxt[:, 1:] |= grown[:, :-1]
+        nxt[:, :-1] |= grown[:, 1:]
+        rings.append(nxt & ~grown)
+        grown = nxt
+    cam = cfg.stereo_camera()
+    pts = []
+    for ring in rings:
+        ii, jj = np.nonzero(ring)
+        ii, jj = ii[::stride], jj[::stride]
+        if ii.size == 0:
+            continue
+        uv = torch.tensor(np.stack([jj + 0.5 - w / 2, ii + 0.5 - h / 2], -1), dtype=torch.float64)
+        seen = torch.tensor(frame.depth[ii, jj], dtype=torch.float64)
+        for z in depths:
+            zz = torch.full_like(seen, float(z))
+            p = cam.triangulate(uv[None], (cfg.focal_length * cfg.baseline / zz)[None])[0]
+            ok = (p[:, 2] > table_height + 0.004) & (zz < seen - 0.005)
+            pts.append(p[ok])
+    if not pts:
+        return torch.zeros(0, 3, dtype=torch.float64)
+    return torch.cat(pts)
+
+
+def camera_estimate(
+    obs: Observations,
+    frame: Frame,
+    body: int,
+    camera: CameraConfig,
+    table_height: float,
+    max_points: int = 300,
+    normal_std: float = 0.3,
+    fit_points: int = 64,
+) -> CameraEstimate:
+    """The class-free estimate of one view (see the module docs).
+
+    Args:
+        obs: Stereo observations `(N, 3)` of all the object's pixels.
+        frame: The rendered frame (depth and segmentation).
+        body: The segmentation label of the object's pixels.
+        camera: The camera that rendered it.
+        table_height: Height of the table plane.
+        max_points: Budget of real stereo points (the voxel rule picks them).
+        normal_std: Noise per component of the depth-image normals.
+        fit_points: Observations the hyperparameter fit uses (voxel rule again).
+
+    Returns:
+        A :class:`CameraEstimate`.
+    """
+    dt = obs.points.dtype
+    idx = voxel_subsample(obs.points, max_points)
+    sub = Observations(**{k: getattr(obs, k)[idx] for k in obs.__dataclass_fields__})
+    eye = torch.tensor(camera.eye, dtype=dt)
+    center, half, top = centre_and_size(obs.points, eye, table_height)
+    back = mirror_completion(sub, center)
+    both = fuse(sub, back)
+    # Stereo noise as given: the RMS location std of the real points.
+    point_std = float(sub.point_cov.diagonal(dim1=-2, dim2=-1).sum(-1).mean().div(3).sqrt())
+    # The likelihood needs only an even subset (the estimator fits on 48 observations anyway);
+    # its own posterior on the subset is discarded.
+    pick = voxel_subsample(both.points, fit_points)
+    fit = estimate_shape(both.points[pick], both.normals[pick], point_std=point_std,
+                         normal_std=normal_std, fit_points=fit_points)  # fmt: skip
+    # One view leaves the length scale unidentified: the likelihood runs to its upper bound
+    # (five RMS radii; observed on the box, can, ball and dev-set meshes), a nearly flat
+    # potential. Capped at the object's estimated half size, as the estimator caps it without
+    # normals; the slope follows from the capped value by the library's one rule.
+    ls = min(float(fit.length_scale), float(half.max()))
+    var = float(fit.variance)
+    c = mean_slope(3) * math.sqrt(var) / ls
+    # Free space in front of the seen points, along their rays.
+    ray = sub.points - eye
+    ray = ray / ray.norm(dim=-1, keepdim=True)
+    fp = [sub.points - 0.015 * ray]
+    # Past the silhouette, at the object's depths along the optical axis.
+    fwd = torch.tensor(camera.target, dtype=dt) - eye
+    fwd = fwd / fwd.norm()
+    depth = (obs.points - eye) @ fwd
+    d0, d1 = float(depth.min()), float(depth.max()) + 2 * float(half[0])
+    fp.append(_silhouette_rays(frame, body, camera, table_height, np.linspace(d0, d1, 3),
+                               stride=6))  # fmt: skip
+    # Nothing below the table: a grid 1 cm under it around the footprint.
+    r = float(half[:2].max()) + 0.02
+    g = torch.linspace(-r, r, 5, dtype=dt)
+    gx, gy = torch.meshgrid(g, g, indexing="ij")
+    fp.append(torch.stack([gx.flatten() + center[0], gy.flatten() + center[1],
+                           torch.full((25,), table_height - 0.01, dtype=dt)], -1))  # fmt: skip
+    fp = torch.cat(fp)
+    # A free point's distance to the surface is at most its distance to the nearest seen (or
+    # mirrored) point; that distance is the value's estimate. Points further than
+    # FREE_RANGE say nothing the prior mean does not say.
+    dist = torch.cdist(fp, both.points).min(-1).values
+    keep = dist < FREE_RANGE
+    fp, fv = fp[keep], c * dist[keep]
+    free = free_space(fp, fv)
+    kwargs = fuse(both, free).as_kwargs(normal_scale=c)
+    return CameraEstimate(
+        kwargs=kwargs,
+        prior_points=both.points,
+        length_scale=ls,
+        variance=var,
+        normal_scale=c,
+        center=center,
+        half_extent=half,
+        top=top,
+        n_points=int(idx.numel()),
+    )
+
+
+def _pad(t: torch.Tensor, n: int, fill) -> torch.Tensor:
+    pad = torch.full((n - t.shape[0],) + t.shape[1:], fill, dtype=t.dtype)
+    return torch.cat([t, pad])
+
+
+def batch_estimates(estimates: list[CameraEstimate]) -> Posterior:
+    """One posterior `(B,)` from ``B`` estimates: padded observations, per-member hyperparameters.
+
+    Each member keeps its own length scale, variance, slope and ellipsoid prior mean.
+    """
+    dt = estimates[0].prior_points.dtype
+    n = max(e.kwargs["points"].shape[0] for e in estimates)
+    m = max(e.prior_points.shape[0] for e in estimates)
+    kw: dict = {}
+    fills = {"points": 0.0, "normals": 1 / math.sqrt(3), "point_noise": 1.0, "normal_noise": 0.0,
+             "mask": False, "normal_mask": False, "values": 0.0}  # fmt: skip
+    for k, fill in fills.items():
+        kw[k] = torch.stack([_pad(e.kwargs[k], n, fill) for e in estimates])
+    eye = torch.eye(3, dtype=dt)
+    pad_rows = ~kw["mask"]
+    kw["normal_noise"] = torch.where(pad_rows[..., None, None], eye, kw["normal_noise"])
+    ls = torch.tensor([e.length_scale for e in estimates], dtype=dt)
+    s2 = torch.tensor([e.variance for e in estimates], dtype=dt)
+    c = torch.tensor([e.normal_scale for e in estimates], dtype=dt)
+    pp = torch.stack([_pad(e.prior_points, m, 0.0) for e in estimates])
+    pm = torch.stack(
+        [_pad(torch.ones(e.prior_points.shape[0], dtype=torch.bool), m, False) for e in estimates]
+    )
+    prior = fit_ellipsoid(pp, pm, 1.0 / c)
+    gp = GPIS(SquaredExponential(length_scale=ls, variance=s2), prior_mean=prior)
+    points, normals = kw.pop("points"), kw.pop("normals")
+    return gp.condition(points, normals, normal_scale=c, **kw)
