@@ -1,4 +1,4 @@
-"""Tests of torch_gpis.sim.perception: shape fits, interior points, batching wrappers."""
+"""Tests of the parametric fits, the combinators and the class-free camera GP's pieces."""
 
 from __future__ import annotations
 
@@ -15,11 +15,8 @@ from torch_gpis.shapes.combinators import (  # noqa: E402
     concat_shapes,
     inflate,
 )
-from torch_gpis.sim.perception import (  # noqa: E402
-    fit_parametric,
-    gp_from_camera,
-    interior_points,
-)
+from torch_gpis.sim.camera_gp import mirror_completion, voxel_subsample  # noqa: E402
+from torch_gpis.sim.perception import fit_parametric  # noqa: E402
 
 EYE = torch.tensor([1.25, 0.55, 0.6], dtype=torch.float64)
 D = torch.float64
@@ -57,14 +54,7 @@ def test_fit_cylinder_and_ball_on_the_table():
     torch.testing.assert_close(fit.radius[0], torch.tensor(0.04, dtype=D), atol=2e-3, rtol=0)
 
 
-def test_interior_points_are_inside_and_inflate_moves_the_surface():
-    box = Box(torch.tensor([[0.5, 0.0, 0.05]], dtype=D), torch.tensor([[0.03, 0.02, 0.05]],
-              dtype=D), yaw=torch.tensor([0.7], dtype=D))  # fmt: skip
-    can = Cylinder(box.center, torch.tensor([0.03], dtype=D), torch.tensor([0.05], dtype=D))
-    for shape in (box, can, Sphere(box.center, 0.04)):
-        pts = interior_points(shape)
-        assert pts.shape == (1, 7, 3)
-        assert bool((shape.signed_distance(pts) < 0).all())
+def test_inflate_moves_the_surface():
     # A point 1 cm outside the +x face of the box sits on the 1 cm inflated box.
     big = inflate(Box(torch.tensor([[0.5, 0.0, 0.05]], dtype=D),
                       torch.tensor([[0.03, 0.02, 0.05]], dtype=D)), 0.01)  # fmt: skip
@@ -94,33 +84,26 @@ def test_concat_potential_equals_its_parts():
     torch.testing.assert_close(shifted.mean(x[:1]), a.mean(x[:1]) - 0.25)
 
 
-def test_camera_gp_is_negative_inside_and_zero_on_the_seen_surface():
-    from torch_gpis.sensing import stereo
-    from torch_gpis.sim.camera import CameraConfig
-
+def test_voxel_rule_keeps_the_budget_and_spreads_the_points():
     ball = Sphere(torch.tensor([0.55, 0.0, 0.04], dtype=D), 0.04)
-    p, n = seen(ball, n=400, noise=0.0)
-    cam = CameraConfig().stereo_camera()
-    obs = stereo(p, cam, with_normals=True)
-    obs.normals = n  # exact normals: this tests the GP assembly, not the normal estimate
-    fit = fit_parametric("ball", p, n, 0.0)
-    post = gp_from_camera([obs], interior_points(fit))
-    assert post.batch_shape == (1,)
-    assert float(post.mean(ball.center.reshape(1, 1, 3))) < -0.05
-    f_surface = post.mean(p[None, ::10])
-    assert float(f_surface.abs().max()) < 0.02
+    p, _ = seen(ball, n=2000, noise=0.0)
+    idx = voxel_subsample(p, 120)
+    assert 60 < idx.numel() <= 120 and bool((idx[1:] > idx[:-1]).all())
+    # Evenly spread: every seen point is within two voxel diagonals of a kept one.
+    gap = torch.cdist(p, p[idx]).min(-1).values.max()
+    assert float(gap) < 0.012
+    assert voxel_subsample(p[:50], 120).tolist() == list(range(50))
 
 
 def test_mirror_completion_puts_the_seen_side_on_the_unseen_one():
     from torch_gpis.sensing import stereo
     from torch_gpis.sim.camera import CameraConfig
-    from torch_gpis.sim.perception import mirror_completion
 
     can = Cylinder(torch.tensor([[0.6, 0.1, 0.06]], dtype=D), 0.035, 0.06)
     p, n = seen(can, n=500, noise=0.0)
     obs = stereo(p, CameraConfig().stereo_camera(), with_normals=True)
     obs.normals = n
-    back = mirror_completion(obs, can)
+    back = mirror_completion(obs, can.center[0])
     # On the surface, facing away from the camera, normals still outward and unit.
     torch.testing.assert_close(can.signed_distance(back.points[None])[0],
                                torch.zeros(p.shape[0], dtype=D), atol=1e-12, rtol=0)  # fmt: skip

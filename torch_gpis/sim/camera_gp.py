@@ -69,6 +69,8 @@ class CameraEstimate:
         center: Estimated centre `(3,)` (the approach point).
         half_extent: Estimated half size `(3,)`: along the view, across it, vertical.
         top: Height of the object's top (world z).
+        radius: Radius of the sphere about ``center`` that holds every seen and mirrored
+            point and the footprint on the table (metres).
         n_points: Real stereo points used (after the voxel rule).
     """
 
@@ -80,6 +82,7 @@ class CameraEstimate:
     center: torch.Tensor
     half_extent: torch.Tensor
     top: float
+    radius: float
     n_points: int
 
 
@@ -299,6 +302,10 @@ def camera_estimate(
         center=center,
         half_extent=half,
         top=top,
+        radius=max(
+            float((both.points - center).norm(dim=-1).max()),
+            float(torch.linalg.vector_norm(torch.stack([half[0], half[1], half[2]]))),
+        ),
         n_points=int(idx.numel()),
     )
 

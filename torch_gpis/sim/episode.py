@@ -367,13 +367,15 @@ class GraspEpisodes:
             return pot, torch.stack([s.center[0] for s in found])
         self.offsets = torch.full((len(found),), self.config.gp_standoff, dtype=torch.float64)
         self.slopes = torch.tensor([e.normal_scale for e in found], dtype=torch.float64)
-        return batch_estimates(found), torch.stack([e.center for e in found])
+        self.centers = torch.stack([e.center for e in found])
+        self.radii = torch.tensor([e.radius for e in found], dtype=torch.float64)
+        return batch_estimates(found), self.centers.clone()
 
     def _drive(self, potential):
         """What the controller sees: GPs moved out so that the tips stop the standoff short."""
         if self.config.shape_source == "parametric":
             return potential
-        return StandoffPotential(potential, self.slopes, self.offsets)
+        return StandoffPotential(potential, self.slopes, self.offsets, self.centers, self.radii)
 
     # -------------------------------------------------------------------------------- run
     def run(self) -> EpisodeResult:

@@ -1,46 +1,30 @@
-"""Shape estimates from what the simulated camera and pads perceive.
+"""The ``parametric`` baseline's shape fits, and the names of the shape sources.
 
 Three sources, as in the grasp episodes:
 
-* ``parametric``: the paper's Sec. IV-B pipeline. The object's class is known (the paper's
-  colour segmentation "delivers a contour which fits one of the predefined shapes"); its pose
-  and size are fitted to the stereo points and a parametric ISP
-  (:mod:`torch_gpis.shapes`) is built. Box: yaw and footprint from the minimum-area rectangle
-  (robust 2-98 % extents) of the top-face points (estimated normal pointing up), height from
-  the top face above the table. Cylinder: algebraic circle fit to the side points' x-y, height
-  from the top. Ball: algebraic sphere fit. Any other object is treated as a box around its
-  points. Objects stand on the table, so the centre height is half the height.
-* ``camera``: a GP conditioned on the stereo observations (points with their triangulation
-  covariance as input noise, depth-image normals as soft gradient observations) plus seven
-  interior pseudo-observations inside the fitted shape (:func:`interior_points`, valued at
-  ``GP_SLOPE`` times their signed distance to the fitted surface):
-  one view covers only the object's front, and without them the unseen back drifts to the
-  prior (a hollow or too thin estimate, docs/model.md). The unseen back is also
-  guessed by symmetry (:func:`mirror_completion`), with inflated noise.
-* ``camera+touch``: the same GP, updated online (:meth:`Posterior.update`) with the pads'
-  contacts as tactile observations while the hand closes (done by the episode loop).
-
-GP settings: squared-exponential kernel, length scale 0.04 m (about the objects' half size),
-variance 1, prior mean 1, potential slope 3 per metre at the surface (a unit normal is observed
-as ``grad f = 3 n``), matching ``torch-gpis reach``'s GP.
+* ``parametric``: the paper's Sec. IV-B pipeline and this project's baseline. It is told the
+  object's *true class* (the paper's colour segmentation "delivers a contour which fits one of
+  the predefined shapes"); a mesh object is fitted as a box. Pose and size are fitted to the
+  stereo points and a parametric ISP (:mod:`torch_gpis.shapes`) is built. Box: yaw and
+  footprint from the minimum-area rectangle (robust 2-98 % extents) of the points, height from
+  the top above the table. Cylinder: geometric circle fit to the side points' x-y, height from
+  the top. Ball: geometric sphere fit resting on the table. Objects stand on the table, so the
+  centre height is half the height.
+* ``camera``: a class-free GP from the same view (:mod:`torch_gpis.sim.camera_gp`); it never
+  reads the class, pose, size or mesh.
+* ``camera+touch``: that GP updated online (:meth:`Posterior.update`) with the pads' contacts
+  (:mod:`torch_gpis.sim.tactile`'s pad model) during the reach and the closing.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import torch
 
-from torch_gpis.gp.gpis import GPIS, Posterior
-from torch_gpis.gp.kernels import SquaredExponential
-from torch_gpis.sensing import Observations, stack
 from torch_gpis.shapes import Box, Cylinder, ParametricShape, Sphere
 
 SHAPE_SOURCES = ("parametric", "camera", "camera+touch")
-GP_LENGTH_SCALE = 0.04
-GP_SLOPE = 3.0
-INTERIOR_VALUE = -0.1
 
 
 def _rect_fit(xy: torch.Tensor) -> tuple[torch.Tensor, float, torch.Tensor]:
@@ -136,105 +120,3 @@ def fit_parametric(
     centre = torch.cat([c, (table_height + height / 2)[None]])
     half = torch.cat([half.clamp_min(0.005), (height / 2)[None]])
     return Box(centre[None], half[None], yaw=torch.tensor([yaw], dtype=dt))
-
-
-def interior_points(shape: ParametricShape) -> torch.Tensor:
-    """Seven interior points `(..., 7, 3)` of a fitted shape.
-
-    Its centre, and the centre moved half-way to the surface along the object's +-x, +-y and
-    +-z axes.
-    """
-    c = shape.center
-    if isinstance(shape, Box):
-        h = shape.half_extents
-    elif isinstance(shape, Cylinder):
-        h = torch.stack([shape.radius, shape.radius, shape.half_height], -1)
-    else:
-        h = shape.radius.unsqueeze(-1).expand(*shape.radius.shape, 3)
-    eye = torch.eye(3, dtype=c.dtype)
-    offsets = torch.cat([torch.zeros(1, 3, dtype=c.dtype), eye, -eye])  # (7, 3)
-    local = 0.5 * offsets * h.unsqueeze(-2)  # (..., 7, 3)
-    if shape.yaw is not None:
-        cy, sy = torch.cos(shape.yaw), torch.sin(shape.yaw)
-        x = cy[..., None] * local[..., 0] - sy[..., None] * local[..., 1]
-        y = sy[..., None] * local[..., 0] + cy[..., None] * local[..., 1]
-        local = torch.stack([x, y, local[..., 2]], -1)
-    return c.unsqueeze(-2) + local
-
-
-def mirror_completion(
-    obs: Observations, shape: ParametricShape, spread: float = 2.0, centre_std: float = 0.005
-) -> Observations:
-    """The unseen back of an object, guessed by symmetry (after Bohg et al., "Mind the gap").
-
-    Boxes, cans and balls standing on a table look the same after a half turn about the
-    vertical axis through their centre, so each seen point, rotated by 180 degrees about the
-    fitted shape's axis, is a plausible point of the unseen side; its normal turns with it.
-    The guesses get ``spread`` times the original location and normal standard deviations
-    plus the fitted centre's uncertainty (``centre_std``, doubled by the rotation), so real
-    observations (and touches) overrule them.
-
-    Args:
-        obs: Unbatched stereo observations `(N, 3)`.
-        shape: The shape fitted to them (batch `(1,)`); only its centre is used.
-        spread: Factor on the standard deviations.
-        centre_std: Standard deviation of the fitted centre (metres).
-
-    Returns:
-        Observations `(N, 3)` of the mirrored points.
-    """
-    c = shape.center.reshape(3)
-    flip = torch.tensor([-1.0, -1.0, 1.0], dtype=c.dtype)
-    centre_xy = torch.tensor([1.0, 1.0, 0.0], dtype=c.dtype) * c
-    points = (obs.points - centre_xy) * flip + centre_xy
-    rot = torch.diag(flip)
-    eye = torch.eye(3, dtype=c.dtype)
-    cov = spread**2 * (rot @ obs.point_cov @ rot) + (2 * centre_std) ** 2 * eye
-    return replace(
-        obs,
-        points=points,
-        point_cov=cov,
-        normals=obs.normals * flip,
-        normal_noise=spread**2 * obs.normal_noise,
-    )
-
-
-def gp_from_camera(
-    obs: list[Observations], interiors: torch.Tensor, values: torch.Tensor | None = None
-) -> Posterior:
-    """A batched GP `(B,)` from per-environment stereo observations and interior points.
-
-    Args:
-        obs: ``B`` unbatched stereo :class:`Observations` (different ``N`` allowed).
-        interiors: Interior points `(B, P, 3)`.
-        values: Their observed values `(B, P)` (default ``INTERIOR_VALUE``); the episodes use
-            ``GP_SLOPE`` times the fitted shape's signed distance, the value the potential's
-            slope implies there (a deeper value would bloat the estimate).
-
-    Returns:
-        The :class:`~torch_gpis.gp.Posterior` with batch shape `(B,)`.
-    """
-    stacked = stack(obs)
-    kw = stacked.as_kwargs(normal_scale=GP_SLOPE)
-    b, p = interiors.shape[:2]
-    like = interiors
-    kw["points"] = torch.cat([kw["points"], interiors], 1)
-    kw["normals"] = torch.cat([kw["normals"], torch.zeros_like(interiors)], 1)
-    kw["point_noise"] = torch.cat(
-        [kw["point_noise"], torch.full((b, p), 1e-3, dtype=like.dtype)], 1
-    )
-    eye = torch.eye(3, dtype=like.dtype).expand(b, p, 3, 3)
-    kw["normal_noise"] = torch.cat([kw["normal_noise"], eye], 1)
-    kw["mask"] = torch.cat([kw["mask"], torch.ones(b, p, dtype=torch.bool)], 1)
-    kw["normal_mask"] = torch.cat([kw["normal_mask"], torch.zeros(b, p, dtype=torch.bool)], 1)
-    kw["values"] = torch.cat(
-        [
-            kw["values"],
-            torch.full((b, p), INTERIOR_VALUE, dtype=like.dtype) if values is None else values,
-        ],
-        1,
-    )
-    gp = GPIS(SquaredExponential(length_scale=GP_LENGTH_SCALE, variance=1.0), prior_mean=1.0)
-    points = kw.pop("points")
-    normals = kw.pop("normals")
-    return gp.condition(points, normals, **kw)

@@ -7,9 +7,14 @@ distance. A GP estimate ``f`` of slope ``c`` on its surface gives the distance e
 
     ``g = 1 - exp(-s / decay)``
 
-so that its zero level lies ``standoff`` off the estimated surface, its slope there is
-``1 / decay`` as on a parametric shape, and far from the object it tends to 1 whatever the GP
-does there (a GP with a steep fitted slope grows without bound away from its data).
+so that its zero level lies ``standoff`` off the estimated surface and its slope there is
+``1 / decay`` as on a parametric shape. A GP's distance estimate is good only within a few
+length scales of its data: further out the posterior returns to its bounded prior mean and
+``s`` to a constant of about a centimetre. Every point of the object lies within
+``radius`` of ``center`` (a sphere around the seen and completed points), so
+``|x - center| - radius`` is a lower bound of the distance that grows far away; the distance
+used is the larger of the two, and the controller's far-field blend
+(``ControllerConfig.far_field``) works as on a parametric shape.
 """
 
 from __future__ import annotations
@@ -31,10 +36,21 @@ class StandoffPotential(Potential):
         base: The estimate, batch `(B,)`.
         slope: Its slope ``c`` on the surface `(B,)` (1 / metres).
         standoff: Standoffs `(B,)` (metres; negative inside the estimate).
+        center: Centres `(B, 3)` of spheres holding the object.
+        radius: Their radii `(B,)`.
     """
 
-    def __init__(self, base: Potential, slope: torch.Tensor, standoff: torch.Tensor) -> None:
+    def __init__(
+        self,
+        base: Potential,
+        slope: torch.Tensor,
+        standoff: torch.Tensor,
+        center: torch.Tensor,
+        radius: torch.Tensor,
+    ) -> None:
         self.base = base
+        self.center = center[:, None]
+        self.radius = (radius + standoff)[:, None]
         self.level = (slope * standoff)[:, None]
         self.scale = (slope * DECAY)[:, None]
         self.dim = base.dim
@@ -42,12 +58,24 @@ class StandoffPotential(Potential):
     def mean_grad_hess(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Value `(B, M)`, gradient `(B, M, d)`, Hessian `(B, M, d, d)`."""
         f, g, h = self.base.mean_grad_hess(x)
-        e = torch.exp((-(f - self.level) / self.scale).clamp(max=_MAX_ARG))
-        k = e / self.scale  # dg/df
-        gg = k[..., None] * g
-        hh = k[..., None, None] * (
-            h - g[..., :, None] * g[..., None, :] / self.scale[..., None, None]
-        )
+        c = self.scale / DECAY
+        s = (f - self.level) / c  # the GP's distance estimate beyond the standoff
+        ds, hs = g / c[..., None], h / c[..., None, None]
+        r = x - self.center
+        rn = r.norm(dim=-1).clamp_min(1e-9)
+        far = rn - self.radius  # lower bound of the distance beyond the standoff
+        use = far > s
+        if bool(use.any()):
+            u = r / rn[..., None]
+            eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
+            hf = (eye - u[..., :, None] * u[..., None, :]) / rn[..., None, None]
+            s = torch.where(use, far, s)
+            ds = torch.where(use[..., None], u, ds)
+            hs = torch.where(use[..., None, None], hf, hs)
+        e = torch.exp((-s / DECAY).clamp(max=_MAX_ARG))
+        k = e / DECAY  # dg/ds
+        gg = k[..., None] * ds
+        hh = k[..., None, None] * (hs - ds[..., :, None] * ds[..., None, :] / DECAY)
         return 1.0 - e, gg, hh
 
     @property
