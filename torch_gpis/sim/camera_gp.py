@@ -121,15 +121,19 @@ def view_frame(eye: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
 
 
 def centre_and_size(
-    points: torch.Tensor, eye: torch.Tensor, table_height: float
+    points: torch.Tensor, eye: torch.Tensor, table_height: float, rim: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """Class-free centre `(3,)`, half extents `(3,)` (u, v, z) and top height of one view."""
+    """Class-free centre `(3,)`, half extents `(3,)` (u, v, z) and top height of one view.
+
+    ``rim`` (metres) is how far the points stop short of the silhouette.
+    """
     rot = view_frame(eye, points)
     loc = points @ rot.T
-    lo = torch.quantile(loc, 0.02, dim=0)
-    hi = torch.quantile(loc, 0.98, dim=0)
-    top = float(torch.quantile(points[:, 2], 0.98))
-    half_v = (hi[1] - lo[1]) / 2
+    lo = torch.quantile(loc, 0.005, dim=0)
+    hi = torch.quantile(loc, 0.995, dim=0)
+    top = float(torch.quantile(points[:, 2], 0.99))
+    # The points stop ``rim`` short of the silhouette (the normals' pixel stencil).
+    half_v = (hi[1] - lo[1]) / 2 + rim
     # One view sees a round object's front half only: its centre lies at least half its
     # width behind the front.
     cu = torch.maximum((lo[0] + hi[0]) / 2, lo[0] + half_v)
@@ -250,7 +254,9 @@ def camera_estimate(
     idx = voxel_subsample(obs.points, max_points)
     sub = Observations(**{k: getattr(obs, k)[idx] for k in obs.__dataclass_fields__})
     eye = torch.tensor(camera.eye, dtype=dt)
-    center, half, top = centre_and_size(obs.points, eye, table_height)
+    # object_points keeps pixels whose +-2 pixel normal stencil lies on the object
+    rim = 2.0 * float((obs.points - eye).norm(dim=-1).mean()) / camera.focal_length
+    center, half, top = centre_and_size(obs.points, eye, table_height, rim)
     back = mirror_completion(sub, center)
     both = fuse(sub, back)
     # Stereo noise as given: the RMS location std of the real points.
