@@ -112,6 +112,8 @@ class EpisodeConfig:
             and the reach resumes, at most this many times; then the hand closes.
         free_value: Distance (metres) credited to a fingertip's free-space observation after
             a miss (a lower bound: the tip saw no contact there).
+        lift_ik_iterations: Damped least-squares iterations per lift tick (joint limits
+            need a few to hand the motion to the other joints).
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         scene: Physics settings.
         camera: Camera settings.
@@ -142,6 +144,7 @@ class EpisodeConfig:
     guard_margin: float = 0.015
     guard_retries: int = 1
     free_value: float = 0.005
+    lift_ik_iterations: int = 6
     contact_force: float = 0.1
     record_frames: bool = False
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -673,20 +676,27 @@ class GraspEpisodes:
     def _lift_ik(self, start: torch.Tensor, q: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
         """Arm joints `(k, Q)` that put the hand points `(k, 3, 3)` ``dz`` `(k,)` higher.
 
-        Damped least squares on the three points, batched over the ``k`` lifting worlds.
+        Damped least squares on the three points, batched over the ``k`` lifting worlds. A
+        joint at its limit is held there and drops out of the next iteration's Jacobian, so
+        the others make up for it (a lift from a low grasp runs the wrist into its limit; an
+        unclamped target there is not followed and the hand swings sideways).
         """
         idx = self.robot.index(*self._LIFT_POINTS)
+        lo, hi = (b[:7] for b in self.robot.limits(like=q))
         target = start.clone()
         target[..., 2] += dz[:, None]
         q = q.clone()
         k = q.shape[0]
         damp = 1e-4 * torch.eye(3 * len(idx), dtype=q.dtype)
-        for _ in range(3):
+        free = torch.ones(k, 1, 7, dtype=q.dtype)
+        for _ in range(self.config.lift_ik_iterations):
             kin = self.robot.forward(q)
             err = (target - kin.pos[:, idx]).reshape(k, -1, 1)
-            jac = kin.jac_pos[:, idx][..., :7].reshape(k, -1, 7)
+            jac = kin.jac_pos[:, idx][..., :7].reshape(k, -1, 7) * free
             dq = jac.mT @ torch.linalg.solve(jac @ jac.mT + damp, err)
-            q[:, :7] = q[:, :7] + dq.squeeze(-1)
+            arm = torch.minimum(torch.maximum(q[:, :7] + dq.squeeze(-1), lo), hi)
+            q[:, :7] = arm
+            free = ((arm > lo + 1e-4) & (arm < hi - 1e-4)).to(q.dtype)[:, None]
         return q
 
     def _finish(self, env: _Env) -> None:
