@@ -10,7 +10,6 @@ pb = pytest.importorskip("pybullet")
 
 from torch_gpis.control.robot import Robot  # noqa: E402
 from torch_gpis.errors import InputDataError  # noqa: E402
-from torch_gpis.sim.camera import CameraConfig  # noqa: E402
 from torch_gpis.sim.episode import EpisodeConfig, GraspEpisodes, run_episodes  # noqa: E402
 from torch_gpis.sim.scene import ObjectSpec  # noqa: E402
 
@@ -99,7 +98,7 @@ def test_camera_gp_source_runs_batched(robot):
     specs = [ObjectSpec("cylinder", position=(0.55, 0.0)), ObjectSpec("box", position=(0.5, 0.1))]
     # Fewer camera points and a shorter reach keep the GP small and the test quick.
     cfg = EpisodeConfig(
-        shape_source="camera+touch", camera=CameraConfig(max_points=60),
+        shape_source="camera+touch", gp_max_points=60,
         **{**SHORT, "hold_time": 0.2, "max_reach_ticks": 50},
     )  # fmt: skip
     ep = GraspEpisodes(specs, cfg, robot=robot)

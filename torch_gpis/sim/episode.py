@@ -7,28 +7,38 @@ targets and advances every world by ``control_dt``. Phases per environment:
 
 1. *perceive*: the stereo camera renders the scene (the arm parked upright, out of the view,
    as a robot looks before it reaches; the arm is then placed at its start posture) and the
-   shape source builds the potential (:mod:`torch_gpis.sim.perception`).
+   shape source builds the estimate. ``parametric`` (the paper's baseline) is told the true
+   class (:mod:`torch_gpis.sim.perception`); the GP sources see only the depth and
+   segmentation images, the camera pose and the table (:mod:`torch_gpis.sim.camera_gp`), and
+   the approach point is the estimate's centre.
 2. *reach*: the paper's controller (Algorithm 1) from the measured joints, driven on the
-   estimate inflated by ``standoff`` (``round_standoff`` for a ball): a phalanx is thicker than
-   its tip point, and a fingertip that lands on the object and slides along it (the
-   controller's way on a kinematic model) tips a box over or rolls a ball away. With the
-   ``camera+touch`` source, every pad contact that moved more than ``touch_spacing`` since the
-   pad's last observation is added to that environment's GP (:meth:`Posterior.update`).
-   Reach ends when the controller has converged on the estimate (fingertips within
-   ``converge_tip`` of its surface and joints at rest), when the hand touches the object with
-   ``contact_force`` or has moved it by 1 cm (reaching further would push it away), or after
+   estimate moved out by a standoff (``standoff``/``round_standoff`` on a parametric shape;
+   ``gp_standoff`` on a GP, through :class:`~torch_gpis.sim.standoff.StandoffPotential`): a
+   phalanx is thicker than its tip point, and a fingertip that lands on the object and slides
+   along it tips a box over or rolls a ball away. With ``camera+touch``, every pad contact that
+   moved more than ``touch_spacing`` since the pad's last observation is added to that
+   environment's GP (:meth:`Posterior.update`, the pad model of :mod:`torch_gpis.sim.tactile`).
+   Reach ends at a pad force of ``contact_force`` (the baseline also stops at any link's force
+   and when the object moved by ``moved_limit``, simulator ground truth it may read), or after
    ``max_reach_ticks``.
-3. *close*: the arm holds; each finger whose pressure is still below ``pressure_threshold``
+3. *guard* (GP sources): the controller has converged on the estimate (fingertips within
+   ``converge_tip`` of the driven surface, joints at rest) but no pad touches. The standoff
+   shrinks by ``guard_step`` per tick, so the hand keeps going along its approach until a pad
+   touches (then *close*) or the tips are ``guard_margin`` inside the estimate; then the tips'
+   positions enter the GP as free space, the reach resumes (``guard_retries`` times) and
+   after that the hand closes where it is.
+4. *close*: the arm holds; each finger whose pressure is still below ``pressure_threshold``
    flexes its proximal joint by ``close_rate`` per tick (touch updates continue). A finger that
    passes the threshold keeps its target ``grip_lead`` beyond that posture, so its motor goes
    on squeezing up to its force limit (a position motor pushes only while its target leads).
-   Closing ends when every finger passed the threshold or is blocked by a link contact (or
-   after ``max_close_ticks``; ``closing_timed_out`` records that no finger passed).
-4. *lift*: the hand rises ``lift_height`` (a cosine profile over ``lift_time``; arm joints from
+   Closing ends when every finger passed the threshold, is blocked (its target leads the
+   measured joint by ``blocked_lead`` of ``max_lead``) or at its joint limit; ``max_close_ticks``
+   is only a safety cap (``closing_timed_out`` records that no finger passed).
+5. *lift*: the hand rises ``lift_height`` (a cosine profile over ``lift_time``; arm joints from
    damped least squares on three hand points, so the hand translates without turning), the
    fingers keep their targets.
-5. *hold*: ``hold_time`` with constant targets. Success: the object is at least
-   ``0.8 lift_height`` above its start and does not touch the table.
+6. *hold*: ``hold_time`` with constant targets. Success: the object is at least
+   ``success_fraction * lift_height`` above its start and does not touch the table.
 
 A simulator failure of one environment (lost connection, NaN state, object thrown off the
 table) ends that environment's episode with a recorded reason; the others go on. Episodes are
@@ -114,6 +124,12 @@ class EpisodeConfig:
             a miss (a lower bound: the tip saw no contact there).
         lift_ik_iterations: Damped least-squares iterations per lift tick (joint limits
             need a few to hand the motion to the other joints).
+        blocked_lead: A closing finger whose target leads its joint by this fraction of
+            ``max_lead`` is blocked (its motor cannot follow: a link touches something).
+        moved_limit: ``parametric`` only: object motion (metres, simulator ground truth) that
+            ends the reach (reaching further would push the object away).
+        success_fraction: Share of ``lift_height`` the object must rise (the rest is the
+            give of a grasp under load).
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         scene: Physics settings.
         camera: Camera settings.
@@ -145,6 +161,9 @@ class EpisodeConfig:
     guard_retries: int = 1
     free_value: float = 0.005
     lift_ik_iterations: int = 6
+    blocked_lead: float = 0.9
+    moved_limit: float = 0.01
+    success_fraction: float = 0.8
     contact_force: float = 0.1
     record_frames: bool = False
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -168,7 +187,8 @@ class Outcome:
     """Result of one environment's episode (JSON-ready plain values).
 
     Attributes:
-        success: Object lifted (at least ``0.8 lift_height``) and held off the table.
+        success: Object lifted (at least ``success_fraction * lift_height``) and held off the
+            table.
         reason: Why it failed (None on success).
         object, position, yaw, shape_source, seed: The episode's parameters.
         final_pressure: Pad pressures at the end of the hold `(6,)`, Pa (``PADS`` order).
@@ -479,7 +499,9 @@ class GraspEpisodes:
                     touched = float(rd.force[0].max()) >= cfg.contact_force
                     if cfg.shape_source == "parametric":
                         # The baseline may read the simulator: any link's force, object motion.
-                        moved = np.linalg.norm(pos_now[i] - env.scene.object_start[0]) > 0.01
+                        moved = (
+                            np.linalg.norm(pos_now[i] - env.scene.object_start[0]) > cfg.moved_limit
+                        )
                         touched = touched or float(rd.hand_force[0]) >= cfg.contact_force or moved
                     timeout = env.ticks["reach"] + env.ticks["guard"] >= cfg.max_reach_ticks
                     if touched or timeout:
@@ -520,7 +542,9 @@ class GraspEpisodes:
                     # is at its limit) without pad pressure is blocked by a link contact.
                     prox = [j[0] for j in self.fingers]
                     lead = q_cmd[i, prox] - q_meas[i, prox]
-                    blocked = (lead >= 0.9 * cfg.max_lead) | (q_cmd[i, prox] >= hi[prox] - 1e-6)
+                    blocked = (lead >= cfg.blocked_lead * cfg.max_lead) | (
+                        q_cmd[i, prox] >= hi[prox] - 1e-6
+                    )
                     gripped = torch.tensor([k in env.gripped for k in range(3)])
                     settled = passed | blocked | gripped
                     timeout = env.ticks["close"] >= cfg.max_close_ticks
@@ -708,7 +732,7 @@ class GraspEpisodes:
                                         physicsClientId=env.scene.client)  # fmt: skip
             env.lifted = rise
             env.slip = float(np.linalg.norm(_object_in_palm(env.scene) - env.lift_start[1]))
-            ok = rise >= 0.8 * cfg.lift_height and not table
+            ok = rise >= cfg.success_fraction * cfg.lift_height and not table
             if not ok:
                 env.reason = (
                     "object not lifted"
