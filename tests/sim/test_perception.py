@@ -115,3 +115,32 @@ def test_mirror_completion_puts_the_seen_side_on_the_unseen_one():
     # Less trusted than the seen points.
     assert bool((torch.linalg.eigvalsh(back.point_cov)[:, 0] > torch.linalg.eigvalsh(
         obs.point_cov)[:, 0]).all())  # fmt: skip
+
+
+def test_batched_estimates_equal_each_member_alone():
+    from torch_gpis.sensing import stereo
+    from torch_gpis.sim.camera import CameraConfig
+    from torch_gpis.sim.camera_gp import CameraEstimate, batch_estimates
+
+    cam = CameraConfig().stereo_camera()
+    ests = []
+    for k, (c, r, n) in enumerate((((0.55, 0.0, 0.04), 0.04, 300), ((0.6, 0.1, 0.03), 0.03, 150))):
+        ball = Sphere(torch.tensor(c, dtype=D), r)
+        p, nrm = seen(ball, n=n, noise=0.0, seed=k)
+        obs = stereo(p, cam, with_normals=True)
+        obs.normals = nrm
+        slope = 20.0 + 10 * k
+        ests.append(CameraEstimate(
+            kwargs=obs.as_kwargs(normal_scale=slope), prior_points=p, length_scale=r,
+            variance=1.0 - 0.2 * k, normal_scale=slope, center=ball.center.reshape(3),
+            half_extent=torch.full((3,), r, dtype=D), top=c[2] + r, radius=r, n_points=len(p),
+        ))  # fmt: skip
+    both = batch_estimates(ests)
+    x = torch.tensor([[[0.55, 0.0, 0.09], [0.6, 0.1, 0.03], [0.5, 0.05, 0.02]]], dtype=D)
+    f2, g2 = both.mean_and_grad(x.expand(2, 3, 3))
+    for b in range(2):
+        f1, g1 = batch_estimates([ests[b]]).mean_and_grad(x)
+        torch.testing.assert_close(f2[b], f1[0], atol=1e-9, rtol=1e-9)
+        torch.testing.assert_close(g2[b], g1[0], atol=1e-8, rtol=1e-8)
+    # Negative at each ball's centre, zero on its seen surface.
+    assert float(both.mean(torch.stack([e.center for e in ests])[:, None])[0, 0]) < 0
