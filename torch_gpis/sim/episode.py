@@ -82,7 +82,9 @@ class EpisodeConfig:
         shape_source: ``"parametric"``, ``"camera"`` or ``"camera+touch"``.
         seed: Base seed of the camera noise.
         control_dt: Control period (s); the physics takes ``control_dt / time_step`` steps.
-        max_reach_ticks: Tick limit of the reach phase.
+        max_reach_ticks: Tick limit of the reach phase (a GP source then starts its guarded
+            move; the guarded move ends by itself within ``(gp_standoff + guard_margin) /
+            guard_step`` ticks per try).
         converge_tip: Fingertip distance (on the estimate, metres) that counts as arrived.
         converge_rest: Largest controller step (radians) that counts as at rest.
         max_close_ticks: Safety cap of the closing phase; closing ends when every finger is
@@ -503,14 +505,16 @@ class GraspEpisodes:
                             np.linalg.norm(pos_now[i] - env.scene.object_start[0]) > cfg.moved_limit
                         )
                         touched = touched or float(rd.hand_force[0]) >= cfg.contact_force or moved
-                    timeout = env.ticks["reach"] + env.ticks["guard"] >= cfg.max_reach_ticks
-                    if touched or timeout:
+                    timeout = env.ticks["reach"] >= cfg.max_reach_ticks
+                    if touched:
                         self._start_close(i, b, q_cmd, q_meas)
-                    elif env.phase == REACH and arrived:
+                    elif env.phase == REACH and (arrived or timeout):
                         if cfg.shape_source == "parametric":
                             self._start_close(i, b, q_cmd, q_meas)
                         else:
-                            env.phase = GUARD  # arrived in the air: keep going, guarded
+                            # In the air (converged on the estimate, or out of reach time):
+                            # keep going, guarded.
+                            env.phase = GUARD
                     elif env.phase == GUARD:
                         self.offsets[i] -= cfg.guard_step
                         if self.offsets[i] < -cfg.guard_margin:
