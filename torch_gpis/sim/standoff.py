@@ -53,7 +53,6 @@ class StandoffPotential(Potential):
         self.radius = (radius + standoff)[:, None]
         self.level = (slope * standoff)[:, None]
         self.scale = (slope * DECAY)[:, None]
-        self.dim = base.dim
 
     def mean_grad_hess(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Value `(B, M)`, gradient `(B, M, d)`, Hessian `(B, M, d, d)`."""
@@ -79,6 +78,21 @@ class StandoffPotential(Potential):
         return 1.0 - e, gg, hh
 
     @property
+    def dim(self) -> int:
+        """The base potential's input dimension."""
+        return self.base.dim
+
+    @property
     def batch_shape(self) -> torch.Size:
         """The base potential's batch shape."""
         return self.base.batch_shape
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The base potential's dtype."""
+        return self.base.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """The base potential's device."""
+        return self.base.device
