@@ -19,12 +19,12 @@ joint-limit variable keeps it inside a margin; the clamp only catches the remain
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
 from torch_gpis._validation import check_same_device_dtype
-from torch_gpis.control.fused import FusedTasks
+from torch_gpis.control.fused import WEIGHTS, FusedTasks
 from torch_gpis.control.robot import FINGERS, Robot
 from torch_gpis.control.tasks import (
     Field,
@@ -42,7 +42,7 @@ from torch_gpis.control.tasks import (
     TipPotential,
     robot_tips,
 )
-from torch_gpis.errors import ShapeError
+from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.potential import Potential
 
 #: Hand points kept above the table.
@@ -67,6 +67,11 @@ class ControllerConfig:
     Units: residuals of position-like variables are metres, of alignments dimensionless, of
     joints radians; weights are chosen so that a centimetre of palm or tip error weighs about
     as much as a tenth of alignment error.
+
+    The precision weights (``palm``, ``palm_axis``, ``tip``, ``align``, ``opposition``,
+    ``posture``, ``arm_posture``, ``joint_limits``, ``table``, ``object``) may be 0-d tensors
+    that require grad: the default (fused) step is then differentiable with respect to them
+    (see :func:`~torch_gpis.control.rollout.rollout` with ``differentiable=True``).
 
     Attributes:
         palm: Palm position weight (times ``f(y_h)``).
@@ -203,7 +208,21 @@ class ReachGraspController:
     ) -> None:
         self.robot = robot
         self.config = config if config is not None else ControllerConfig()
-        self.tasks = tasks if tasks is not None else default_tasks(robot, self.config)
+        # The task variables take float weights; tensor weights (to differentiate the step
+        # with respect to them) are read by the fused path from the config itself.
+        floats = {
+            w: float(getattr(self.config, w).detach())
+            for w in WEIGHTS
+            if isinstance(getattr(self.config, w), torch.Tensor)
+        }
+        if floats and tasks is not None:
+            raise InputDataError(
+                f"`config` weights {sorted(floats)} are tensors, which only the default tasks "
+                "(`tasks=None`) support"
+            )
+        self.tasks = (
+            tasks if tasks is not None else default_tasks(robot, replace(self.config, **floats))
+        )
         names = set(robot.point_names)
         # Points where the potential is needed: palm, tips and the object-collision probes.
         wanted = ["palm", *robot_tips(robot), *[p for p in OBJECT_POINTS if p in names]]

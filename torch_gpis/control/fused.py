@@ -38,6 +38,20 @@ TASK_NAMES = (
     "table",
     "object",
 )
+#: The precision weights of :class:`~torch_gpis.control.controller.ControllerConfig` that may
+#: be tensors (requiring grad) to differentiate the step with respect to them.
+WEIGHTS = (
+    "palm",
+    "palm_axis",
+    "tip",
+    "align",
+    "opposition",
+    "posture",
+    "arm_posture",
+    "joint_limits",
+    "table",
+    "object",
+)
 
 
 class FusedTasks:
@@ -103,22 +117,31 @@ class FusedTasks:
         lo, hi = robot.limits()
         self._limit_off = torch.cat([lo + cfg.joint_margin, -(hi - cfg.joint_margin)])
         self.posture = posture.to(torch.float64)
-        # Precision = factors (1, f_palm clamped, 1 - f_tip clipped per tip) @ this matrix.
+        # Precision = factors (1, f_palm clamped, 1 - f_tip clipped per tip) @ sel, where sel is
+        # linear in the weights: sel = sum_w weight_w pattern_w. Weights given as tensors (to
+        # differentiate through the step) rebuild sel on each call; floats build it once.
         rows = self.n_rows + 2 * nq
-        sel = torch.zeros(5, rows, dtype=torch.float64)
-        sel[1, 0:3] = cfg.palm
-        sel[0, 3 : 3 + nt] = cfg.table
-        sel[0, 3 + nt : 3 + nt + no] = cfg.object
+        pattern = torch.zeros(len(WEIGHTS), 5, rows, dtype=torch.float64)
+        pat = dict(zip(WEIGHTS, pattern, strict=True))
+        pat["palm"][1, 0:3] = 1.0
+        pat["table"][0, 3 : 3 + nt] = 1.0
+        pat["object"][0, 3 + nt : 3 + nt + no] = 1.0
         o = 3 + nt + no
         for t in range(3):
-            sel[2 + t, o + t] = cfg.tip
-            sel[2 + t, o + 4 + t] = cfg.align
-        sel[1, o + 3] = cfg.palm_axis
-        sel[1, o + 7 : o + 10] = cfg.opposition
+            pat["tip"][2 + t, o + t] = 1.0
+            pat["align"][2 + t, o + 4 + t] = 1.0
+        pat["palm_axis"][1, o + 3] = 1.0
+        pat["opposition"][1, o + 7 : o + 10] = 1.0
         o += 10
-        sel[0, o : o + n_arm] = cfg.arm_posture
-        sel[1, o + n_arm : o + nq] = cfg.posture
-        sel[0, o + nq :] = cfg.joint_limits
+        pat["arm_posture"][0, o : o + n_arm] = 1.0
+        pat["posture"][1, o + n_arm : o + nq] = 1.0
+        pat["joint_limits"][0, o + nq :] = 1.0
+        self._pattern = pattern
+        self._tensor_weights = any(isinstance(getattr(cfg, w), torch.Tensor) for w in WEIGHTS)
+        sel = torch.zeros(5, rows, dtype=torch.float64)
+        if not self._tensor_weights:
+            for w, p in pat.items():
+                sel[p != 0] = float(getattr(cfg, w))
         self._sel = sel
         # Value offsets of the tip-potential / palm-axis / alignment rows (targets 0, -1, -1).
         self._target_off = torch.tensor([0.0] * 3 + [1.0] * 4, dtype=torch.float64)
@@ -160,6 +183,7 @@ class FusedTasks:
                 "limit_off": self._limit_off.to(like),
                 "posture": self.posture.to(like),
                 "sel": self._sel.to(like),
+                "pattern": self._pattern.to(like),
                 "target_off": self._target_off.to(like),
                 "group": self._group.to(like),
                 "ones": torch.ones(self.n_rows + 2 * self.n_q, dtype=like.dtype, device=dev),
@@ -234,7 +258,7 @@ class FusedTasks:
         fac = torch.cat(
             [f.new_ones(n_b, 1), f_p.clamp(0.0, 1.0)[:, None], (1.0 - f[:, 1:4]).clamp_min(0.0)], 1
         )
-        rho = fac @ k["sel"]  # (B, R + 2Q)
+        rho = fac @ self._selection(k)  # (B, R + 2Q)
         ones = k["ones"]
         s = torch.cat(
             [
@@ -270,6 +294,17 @@ class FusedTasks:
         a.diagonal(dim1=-2, dim2=-1).add_((rs * s[:, n_r:]).unflatten(1, (2, nq)).sum(1))
         b = b - (rs * res[:, n_r:]).unflatten(1, (2, nq)).sum(1)
         return a, b, res, rho, dist[:, 1:4]
+
+    def _selection(self, k: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The weight selection matrix `(5, R + 2Q)` (rebuilt when weights are tensors)."""
+        if not self._tensor_weights:
+            return k["sel"]
+        like = k["sel"]
+        w = torch.stack(
+            [torch.as_tensor(getattr(self.config, n), dtype=like.dtype, device=like.device)
+             for n in WEIGHTS]
+        )  # fmt: skip
+        return (w[:, None, None] * k["pattern"]).sum(0)
 
     def diagnostics(
         self, res: torch.Tensor, rho: torch.Tensor

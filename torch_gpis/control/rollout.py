@@ -4,6 +4,12 @@
 fingertips rest on the surface or a step limit is reached, and returns the whole trajectory as
 tensors. A robot that has converged is frozen (its joints no longer change), so a batched run
 equals the same robots run one at a time.
+
+With ``differentiable=True`` the rollout runs exactly ``steps`` steps and keeps the autograd
+graph: no robot is frozen and nothing is detached, so a final grasp metric
+(:func:`grasp_metrics`, :func:`grasp_cost`) can be differentiated with respect to whatever the
+potential was built from (GP observations, hyperparameters) and to the controller's weights
+(:class:`~torch_gpis.control.controller.ControllerConfig` precisions given as tensors).
 """
 
 from __future__ import annotations
@@ -56,6 +62,7 @@ def rollout(
     tip_tolerance: float = 1e-3,
     settle: int = 10,
     stop_early: bool = True,
+    differentiable: bool = False,
 ) -> Trajectory:
     """Run the controller from ``q0`` until the fingertips rest on the surface.
 
@@ -74,6 +81,9 @@ def rollout(
             estimate).
         settle: Consecutive steps the fingertips must stay within the tolerance.
         stop_early: Stop when every robot has converged (the trajectory is then shorter).
+        differentiable: Run exactly ``steps`` steps without freezing converged robots, so that
+            the trajectory is a smooth function of its inputs (``converged`` and ``steps`` are
+            still reported). Gradients flow through every step; memory grows with ``steps``.
 
     Returns:
         A :class:`Trajectory`.
@@ -95,8 +105,9 @@ def rollout(
     costs: dict[str, list[torch.Tensor]] = {}
     for t in range(steps):
         res = controller.step(potential, q, velocity, approach=approach, damping_scale=scale)
-        frozen = done[:, None]
-        dq = torch.where(frozen, torch.zeros_like(res.dq), res.dq)
+        # Freezing a converged robot makes the trajectory jump where convergence happens, so the
+        # differentiable rollout does not freeze.
+        dq = res.dq if differentiable else torch.where(done[:, None], 0.0, res.dq)
         q = q + dq
         velocity = dq
         scale = res.damping_scale
@@ -112,7 +123,7 @@ def rollout(
         newly = resting & ~done
         n_steps = torch.where(newly, torch.full_like(n_steps, t + 1), n_steps)
         done = done | resting
-        if stop_early and bool(done.all()):
+        if stop_early and not differentiable and bool(done.all()):
             break
     return Trajectory(
         q=torch.stack(qs),
@@ -126,19 +137,25 @@ def rollout(
 
 
 def grasp_metrics(
-    robot: Robot, shape, q: torch.Tensor, table_height: float = 0.0
+    robot: Robot, shape: Potential, q: torch.Tensor, table_height: float = 0.0
 ) -> dict[str, torch.Tensor]:
     """Geometric quality of final postures against the true object.
 
+    Every metric except ``joint_limit_violations`` is differentiable with respect to ``q`` and
+    to the shape's parameters (see :func:`grasp_cost`).
+
     Args:
         robot: The :class:`~torch_gpis.control.robot.Robot`.
-        shape: The true object: a potential that also offers ``signed_distance(x)`` (the
-            parametric shapes of :mod:`torch_gpis.shapes`), batch shape `(B,)` or `()`.
+        shape: The true object, batch shape `(B,)` or `()`: a potential; where it offers
+            ``signed_distance(x)`` (the parametric shapes of :mod:`torch_gpis.shapes`) the
+            fingertip distances are exact, otherwise (e.g. a
+            :class:`~torch_gpis.shapes.RandomShape`) they are the first-order estimate
+            ``f / |grad f|``.
         q: Joints `(B, Q)`.
         table_height: Table top height (metres).
 
     Returns:
-        ``tip_distance`` `(B, 3)` (true signed distances of the fingertips, metres),
+        ``tip_distance`` `(B, 3)` (signed distances of the fingertips, metres),
         ``opposition`` `(B,)` (``|sum of tip normals|``), ``palm_alignment`` `(B,)`
         (``-<palm normal, unit outward surface normal at the palm>``, 1 = facing the object),
         ``joint_limit_violations`` `(B,)` (joints outside their limits),
@@ -147,7 +164,11 @@ def grasp_metrics(
     kin = robot.forward(q, jacobian=False)
     tips = robot.index(*TIPS)
     palm = robot.index("palm")
-    tip_distance = shape.signed_distance(kin.pos[:, tips])
+    if hasattr(shape, "signed_distance"):
+        tip_distance = shape.signed_distance(kin.pos[:, tips])
+    else:
+        f, g = shape.mean_and_grad(kin.pos[:, tips])
+        tip_distance = f / g.norm(dim=-1).clamp_min(1e-12)
     opposition = kin.z[:, tips].sum(1).norm(dim=-1)
     _, g = shape.mean_and_grad(kin.pos[:, palm])
     normal = g[:, 0] / g[:, 0].norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -163,3 +184,23 @@ def grasp_metrics(
         "joint_limit_violations": violations,
         "min_height_above_table": height.amin(-1),
     }
+
+
+def grasp_cost(metrics: dict[str, torch.Tensor], distance_scale: float = 0.01) -> torch.Tensor:
+    """A scalar grasp quality per robot (lower is better) from :func:`grasp_metrics`.
+
+    ``mean_tips |tip_distance| / distance_scale + opposition + (1 - palm_alignment)``: a
+    centimetre of fingertip gap weighs as much as a unit of opposition or palm misalignment
+    (each 0 for an ideal grasp). Differentiable wherever no fingertip is exactly on the surface.
+
+    Args:
+        metrics: The output of :func:`grasp_metrics` for `B` robots.
+        distance_scale: Fingertip distance counted as one unit (metres).
+
+    Returns:
+        The cost `(B,)`.
+    """
+    if not distance_scale > 0:
+        raise InputDataError(f"`distance_scale` must be > 0, got {distance_scale!r}")
+    tips = metrics["tip_distance"].abs().mean(-1) / distance_scale
+    return tips + metrics["opposition"] + (1.0 - metrics["palm_alignment"])
