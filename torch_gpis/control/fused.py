@@ -272,6 +272,11 @@ class FusedTasks:
         # Rows are linear in (c, d): weighting the contributions by sqrt(rho) s gives the
         # weighted rows directly, so that A = Jw^T Jw and b = -Jw^T (sqrt(rho) res).
         sqrho = rho.sqrt()
+        if sqrho.requires_grad:
+            # sqrt's derivative is infinite at rho = 0 (a tip or palm factor clamped to zero),
+            # where the clamp's own derivative is 0: give the product its limit 0, not NaN.
+            pos = rho > 0
+            sqrho = torch.where(pos, rho, 1.0).sqrt() * pos
         sw = sqrho * s
         zeros = q.new_zeros(n_b, self.n_zero, 3)
         c_var = torch.cat([ddist[:, k["dist_index"]], dvz[:, None], dnz[:, 1:]], 1)
