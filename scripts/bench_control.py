@@ -17,8 +17,15 @@ process waits for a core.
 The GP part stops at B = 1024: its pairwise `(B, M, N, 3)` tensors at B = 16384 (21 hand points,
 800 observations) would take tens of GB.
 
+With ``--compile`` the script instead compares ``torch.compile`` against eager for the GP
+posterior's value/gradient/Hessian at the hand points and for the whole GP-driven step, at
+B = 1 and B = 1024 (``--backend``: inductor by default; the first call, which compiles, is
+timed separately in wall time). Input checks that read tensor values (finiteness, the
+factorisation's status) break the compiled graph into pieces, so the step runs as several
+compiled graphs with eager code between them.
+
 Usage: python scripts/bench_control.py [--device cpu|cuda] [--dtype float64|float32]
-       [--repeats N] [--threads T] [--skip-gp]
+       [--repeats N] [--threads T] [--skip-gp] [--compile [--backend NAME]]
 """
 
 from __future__ import annotations
@@ -220,6 +227,45 @@ def bench_gp(batches, dtype, device, repeats: int) -> None:
               + " ".join(f"{k[:4]} {v / tot:4.0%}" for k, v in parts.items()))  # fmt: skip
 
 
+def bench_compile(batches, dtype, device, repeats: int, backend: str) -> None:
+    robot = Robot()
+    ctl = ReachGraspController(robot)
+    print(f"\ntorch.compile (backend {backend!r}) against eager: GPIS posterior with 800 "
+          f"observations, {dtype}, {device}, {torch.get_num_threads()} CPU thread(s)")  # fmt: skip
+    print(f"{'B':>6} {'call':<16} {'eager ms':>9} {'compiled ms':>12} {'eager/comp':>11} "
+          f"{'compile s':>10} {'max |diff|':>11}")  # fmt: skip
+    for batch in batches:
+        q, c = start(robot, batch, dtype, device)
+        sphere = Sphere(c[None], 0.04)
+        gen = torch.Generator(device=device).manual_seed(0)
+        pts, nrm = sphere.sample_surface(200, generator=gen)
+        gp = GPIS(SquaredExponential(length_scale=0.05, variance=1.0), prior_mean=1.0)
+        post = gp.condition(pts[0], normals=nrm[0], point_noise=1e-4, normal_noise=0.3 * 9.0,
+                            normal_scale=3.0)  # fmt: skip
+        approach = pts[0].mean(0).expand(batch, 3).clone()
+        x = robot.forward(q, jacobian=False).pos[:, ctl.field_points].contiguous()
+
+        def step(q, post=post, approach=approach):
+            r = ctl.step(post, q, approach=approach)
+            return r.q, r.dq, r.tip_distance
+
+        calls = {"mean_grad_hess": (post.mean_grad_hess, x), "step": (step, q)}
+        for name, (fn, arg) in calls.items():
+            torch._dynamo.reset()
+            compiled = torch.compile(fn, backend=backend, dynamic=False)
+            sync(device)
+            t0 = time.perf_counter()
+            out = compiled(arg)
+            sync(device)
+            t_compile = time.perf_counter() - t0
+            diff = max(float((a - b).abs().max()) for a, b in zip(out, fn(arg), strict=True))
+            n = repeats if batch < 1024 else max(5, repeats // 3)
+            t = interleaved({"eager": partial(fn, arg), "compiled": partial(compiled, arg)},
+                            device, n)  # fmt: skip
+            print(f"{batch:>6} {name:<16} {t['eager'] * 1e3:9.3f} {t['compiled'] * 1e3:12.3f} "
+                  f"{t['eager'] / t['compiled']:11.2f} {t_compile:10.1f} {diff:11.2e}")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
@@ -227,10 +273,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=21)
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--skip-gp", action="store_true", help="parametric step only")
+    parser.add_argument("--compile", action="store_true", help="compiled against eager only")
+    parser.add_argument("--backend", default="inductor", help="torch.compile backend")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     dtype = getattr(torch, args.dtype)
+    if args.compile:
+        bench_compile([1, 1024], dtype, device, args.repeats, args.backend)
+        return
     batches = [1, 64, 1024] + ([16384] if device.type == "cuda" else [])
     bench_parametric(batches, dtype, device, args.repeats)
     if not args.skip_gp:
