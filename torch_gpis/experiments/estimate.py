@@ -64,7 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--resolution", type=_resolution, default=None,
                         help="grid cells per axis (>= 4)")  # fmt: skip
-    parser.add_argument("--fit-steps", type=pint, default=60, help="fit_shape Adam steps (mesh)")
+    parser.add_argument("--fit-steps", type=pint, default=None,
+                        help="fit_shape Adam steps at most (default: the config)")  # fmt: skip
     parser.add_argument("--seed", type=_args.nonnegative_int, default=0)
     parser.add_argument("--threads", type=pint, default=None, help="torch CPU threads")
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
