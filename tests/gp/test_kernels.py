@@ -111,13 +111,53 @@ def test_mean_terms_expanded_orders_equal_direct_differences(make, dtype, which)
     xq = torch.cat([x[..., :2, :], (randn(2, 3, 9, 3, seed=41) + 50.0).to(dtype)], -2)
     av = randn(2, 3, 7, seed=42).to(dtype) if which != "grads" else None
     ag = randn(2, 3, 7, 3, seed=43).to(dtype) if which != "values" else None
-    f2, g2, _ = kernel.mean_terms(xq, x, av, ag, 2)
+    f2, g2, _ = kernel.mean_terms(xq, x, av, ag, 2, direct=True)
     (f0,) = kernel.mean_terms(xq, x, av, ag, 0)
     f1, g1 = kernel.mean_terms(xq, x, av, ag, 1)
     tol = TOL[dtype]
     torch.testing.assert_close(f0, f2, **tol)
     torch.testing.assert_close(f1, f2, **tol)
     torch.testing.assert_close(g1, g2, **tol)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("which", ["both", "values", "grads"])
+def test_mean_terms_expanded_hessian_equals_direct_differences(d, dtype, which):
+    """Order 2 of the squared exponential (expanded, matmuls only) matches the direct path.
+
+    Batched length scales, sites 50 length scales off the origin, queries on the sites and
+    near them. float64 agrees to ~1e-10 relative to each output's size; float32 to the
+    package's float32 tolerance.
+    """
+    kernel = SquaredExponential(variance=1.3)
+    kernel.length_scale = torch.tensor([0.7, 1.3], dtype=dtype).reshape(2, 1)
+    x = (randn(2, 3, 7, d, seed=50) + 50.0).to(dtype)
+    near = x[..., 2:5, :] + 0.01 * randn(2, 3, 3, d, seed=51).to(dtype)
+    xq = torch.cat([x, near, (randn(2, 3, 6, d, seed=52) + 50.0).to(dtype)], -2)
+    av = randn(2, 3, 7, seed=53).to(dtype) if which != "grads" else None
+    ag = randn(2, 3, 7, d, seed=54).to(dtype) if which != "values" else None
+    got = kernel.mean_terms(xq, x, av, ag, 2)
+    ref = kernel.mean_terms(xq, x, av, ag, 2, direct=True)
+    for out, want in zip(got, ref, strict=True):
+        assert out.shape == want.shape and out.dtype == dtype
+        if dtype == torch.float64:
+            scale = float(want.abs().max())
+            torch.testing.assert_close(out, want, rtol=1e-10, atol=1e-10 * scale)
+        else:
+            torch.testing.assert_close(out, want, **TOL[dtype])
+
+
+def test_matern_hessian_keeps_direct_path():
+    """Matérn's psi_3 diverges at r = 0: its order 2 is the direct path, bit for bit."""
+    kernel = Matern52(0.9, 0.8)
+    x = randn(7, 3, seed=55)
+    xq = torch.cat([x[:3], randn(4, 3, seed=56)])
+    av, ag = randn(7, seed=57), randn(7, 3, seed=58)
+    got = kernel.mean_terms(xq, x, av, ag, 2)
+    ref = kernel.mean_terms(xq, x, av, ag, 2, direct=True)
+    for out, want in zip(got, ref, strict=True):
+        torch.testing.assert_close(out, want, rtol=0, atol=0)
 
 
 def test_cov_fast_path_equals_autograd_path():

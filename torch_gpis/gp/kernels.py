@@ -154,6 +154,15 @@ class StationaryKernel(nn.Module, metaclass=ABCMeta):
             ``[psi, psi_1, ..., psi_order]``, ``psi_n = d^n psi / ds^n``, each shaped like ``s``.
         """
 
+    def exponential_rate(self, ls: torch.Tensor) -> torch.Tensor | None:
+        """``c`` with ``psi_(n+1) = c psi_n`` for all n if the profile is ``exp(c s)``, else None.
+
+        Such a profile lets :meth:`mean_terms` expand the Hessian's sums into matmuls with
+        bounded weights (see :meth:`_hessian_expanded`). The default, None, keeps the direct
+        differences for the Hessian.
+        """
+        return None
+
     # ----------------------------------------------------------------------------------------
     # hyperparameters broadcast to the data
     def hyper(self, like: torch.Tensor, extra_dims: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -378,6 +387,8 @@ class StationaryKernel(nn.Module, metaclass=ABCMeta):
         av: torch.Tensor | None,
         ag: torch.Tensor | None,
         order: int,
+        *,
+        direct: bool = False,
     ) -> list[torch.Tensor]:
         """``sum_n cov(d^k f(xq), obs_n) * weight_n`` for k = 0..order, values and gradients fused.
 
@@ -394,14 +405,26 @@ class StationaryKernel(nn.Module, metaclass=ABCMeta):
             av: Value weights `(..., N)` or None.
             ag: Gradient weights `(..., N, d)` (at the same sites) or None.
             order: 0 (value), 1 (and gradient) or 2 (and Hessian).
+            direct: Form the differences `(..., M, N, d)` directly (the reference path) instead
+                of the expanded matmul form. Order 2 always takes it for kernels without an
+                :meth:`exponential_rate` (Matérn).
 
         Returns:
             ``[value (..., M)]`` plus ``grad (..., M, d)`` and ``hess (..., M, d, d)`` as asked.
         """
         if order not in (0, 1, 2):
             raise ValueError(f"`order` must be 0, 1 or 2, got {order}")
-        if order < 2:
+        if not direct and order < 2:
             return self._mean_terms_expanded(xq, x, av, ag, order)
+        if not direct:
+            ls, s2 = self.hyper(xq, 2)
+            c = self.exponential_rate(ls)
+            if c is not None:
+                return self._hessian_expanded(xq, x, av, ag, c, s2)
+        return self._mean_terms_direct(xq, x, av, ag, order)
+
+    def _mean_terms_direct(self, xq, x, av, ag, order: int) -> list[torch.Tensor]:
+        """:meth:`mean_terms` from the direct differences ``r`` `(..., M, N, d)` (the reference)."""
         r = self.diff(xq, x)
         ps = self.psi(r, order + (ag is not None))
         a = av.unsqueeze(-2) if av is not None else None  # (..., 1, N)
@@ -443,8 +466,8 @@ class StationaryKernel(nn.Module, metaclass=ABCMeta):
         difference is formed: the pairwise work is memory-bound, and this cuts its passes
         several-fold. Both sets are centred on the sites' mean first (a stationary kernel is
         translation invariant), so the expansion loses no precision to the objects' offset.
-        The Hessian keeps the direct differences: Matérn's ``psi_3`` diverges at ``r = 0``
-        and would amplify the expansion's rounding there.
+        The Hessian is expanded only for exponential profiles (:meth:`_hessian_expanded`):
+        Matérn's ``psi_3`` diverges at ``r = 0`` and would amplify the expansion's rounding.
         """
         if xq.shape[-1] != x.shape[-1]:
             raise ShapeError(
@@ -485,9 +508,59 @@ class StationaryKernel(nn.Module, metaclass=ABCMeta):
             out.append(scale.unsqueeze(-1) * g)
         return out
 
+    def _hessian_expanded(self, xq, x, av, ag, c, s2) -> list[torch.Tensor]:
+        """Order 2 of :meth:`mean_terms` for a profile ``psi = exp(c s)`` as matmuls only.
+
+        Then ``psi_n = c^n e``, and with one weight ``t = e (a - 2 c r.b)`` `(..., M, N)`:
+        ``f = sum t``, ``grad = 2c (sum t r - sum e b)``,
+        ``hess = 4c^2 (sum t r r^T - sum e (r b^T + b r^T)) + 2c (sum t) I``. With ``r = q - y``
+        (both centred on the sites' mean), ``sum t r r^T = q q^T sum t - q (t y)^T - (t y) q^T
+        + t @ vec(y y^T)`` and ``sum e r b^T = q (e b)^T - e @ vec(y b^T)``, so no
+        `(..., M, N, d)` tensor is formed. The weights are bounded, so the expansion's rounding
+        stays ``eps (R / l)^2`` relative, ``R`` the sites' spread about their mean, as for the
+        squared distances of orders 0/1. ``c`` and ``s2`` carry two trailing ones.
+        """
+        if xq.shape[-1] != x.shape[-1]:
+            raise ShapeError(
+                f"`x1` and `x2` must share d, got {tuple(xq.shape)} and {tuple(x.shape)}"
+            )
+        d = x.shape[-1]
+        o = x.detach().mean(-2, keepdim=True)
+        q, y = xq - o, x - o
+        s = q @ y.mT
+        s = (-2.0 * s + q.square().sum(-1, keepdim=True)) + y.square().sum(-1).unsqueeze(-2)
+        e = torch.exp(c * s.clamp_min(0.0))  # unit variance; s2 scales the sums
+        t = e * av.unsqueeze(-2) if av is not None else None
+        if ag is not None:
+            rb = q @ ag.mT - (y * ag).sum(-1).unsqueeze(-2)  # r . b  (..., M, N)
+            u = e * ((-2.0 * c) * rb)
+            t = u if t is None else t + u
+        # site moments [y, 1, vec(y y^T)]: one matmul gives sum t y, sum t, sum t y y^T
+        one = torch.ones_like(y[..., :1])
+        yy = (y.unsqueeze(-1) * y.unsqueeze(-2)).flatten(-2)
+        m = t @ torch.cat([y, one, yy], -1)
+        v, ts, w = m[..., :d], m[..., d : d + 1], m[..., d + 1 :].unflatten(-1, (d, d))
+        if ag is not None:  # [b, vec(y b^T)]: sum e b, sum e y b^T
+            yb = (y.unsqueeze(-1) * ag.unsqueeze(-2)).flatten(-2)
+            n = e @ torch.cat([ag.expand(*yb.shape[:-1], d), yb], -1)
+            v = v + n[..., :d]
+            eyb = n[..., d:].unflatten(-1, (d, d))
+            w = w + (eyb + eyb.mT)
+        # with v = sum t y + sum e b: sum t r - sum e b = q sum t - v, and
+        # sum t r r^T - sum e (r b^T + b r^T) = q (q sum t - v)^T - v q^T + w
+        g = q * ts - v
+        h = q.unsqueeze(-1) * g.unsqueeze(-2) - v.unsqueeze(-1) * q.unsqueeze(-2) + w
+        eye = torch.eye(d, device=q.device, dtype=q.dtype)
+        h = (4.0 * c * c * s2).unsqueeze(-1) * h + (2.0 * c * s2 * ts).unsqueeze(-1) * eye
+        return [(s2 * ts).squeeze(-1), (2.0 * c * s2) * g, h]
+
 
 class SquaredExponential(StationaryKernel):
     """The paper's Gaussian kernel ``k = s2 exp(-|x - x'|^2 / (2 l^2))`` (infinitely smooth)."""
+
+    def exponential_rate(self, ls: torch.Tensor) -> torch.Tensor:
+        """``c = -1 / (2 l^2)``: the profile is ``exp(c s)``."""
+        return -0.5 / ls.square()
 
     def radial(self, s: torch.Tensor, ls: torch.Tensor, order: int) -> list[torch.Tensor]:
         """``psi_n = (-1 / (2 l^2))^n exp(-s / (2 l^2))``."""
