@@ -44,6 +44,16 @@ def test_parametric_ball_is_grasped_lifted_and_held(ball_episode):
     assert tr["object"][-1, 0, 2] - tr["object"][0, 0, 2] == pytest.approx(0.10, abs=0.02)
 
 
+def test_ball_grasp_quality_is_recorded_and_in_force_closure(ball_episode):
+    o = ball_episode.outcomes[0]
+    for eps in (o.epsilon, o.epsilon_true):
+        assert isinstance(eps, float) and np.isfinite(eps) and eps >= 0.0
+    assert o.force_closure == (o.epsilon > 1e-9)
+    # Three fingers squeeze the lifted ball from around it: the sensed grasp and the exact one
+    # are in force closure.
+    assert o.success and o.force_closure and o.epsilon_true > 0.0
+
+
 def test_episode_is_deterministic_for_a_seed(robot, ball_episode):
     again = run_episodes(
         [ObjectSpec("ball", position=(0.55, 0.0))], EpisodeConfig(seed=3, **SHORT), robot=robot

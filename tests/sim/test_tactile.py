@@ -10,11 +10,13 @@ import torch
 pb = pytest.importorskip("pybullet")
 
 from torch_gpis.control.robot import PADS, Robot  # noqa: E402
+from torch_gpis.geometry.grasp_quality import epsilon_quality  # noqa: E402
 from torch_gpis.sensing import tactile  # noqa: E402
 from torch_gpis.sim.scene import ObjectSpec, Scene  # noqa: E402
 from torch_gpis.sim.tactile import (  # noqa: E402
     PAD_POINT_STD,
     TactileReading,
+    grasp_contacts,
     pad_geometry,
     read_tactile,
     tactile_observations,
@@ -104,3 +106,46 @@ def test_stack_batches_readings(loaded_pad):
     both = TactileReading.stack([r, r])
     assert both.pressure.shape == (2, 6) and both.cells.shape[:2] == (2, 6)
     torch.testing.assert_close(both.pressure[1], r.pressure[0])
+
+
+def _ring_reading(radius: float = 0.03) -> TactileReading:
+    """Hand-made reading: pads 0, 2, 4 touch a ball's equator 120 degrees apart, 1, 3, 5 not."""
+    ang = torch.tensor([0.0, 2 * math.pi / 3, 4 * math.pi / 3], dtype=torch.float64)
+    radial = torch.stack([ang.cos(), ang.sin(), torch.zeros(3, dtype=torch.float64)], -1)
+    center = torch.tensor([0.5, 0.0, 0.1], dtype=torch.float64)
+    points = torch.zeros(1, 6, 3, dtype=torch.float64)
+    normals = torch.zeros_like(points)
+    points[0, ::2] = center + radius * radial
+    normals[0, ::2] = radial  # the pad model's outward object normal
+    mask = torch.tensor([[True, False, True, False, True, False]])
+    z = torch.zeros(1, 6, dtype=torch.float64)
+    exact_n = normals.clone()
+    exact_n[0, 0] = torch.tensor([0.6, 0.0, 0.8], dtype=torch.float64)  # a tilted exact normal
+    return TactileReading(
+        pressure=z, force=z, cells=torch.zeros(1, 6, 5, 3, dtype=torch.float64), points=points,
+        normals=normals, mask=mask, contacts=torch.tensor([3]),
+        hand_force=torch.zeros(1, dtype=torch.float64), contact_points=points + 0.001,
+        contact_normals=exact_n,
+    )  # fmt: skip
+
+
+def test_grasp_contacts_give_inward_normals_and_the_pad_mask():
+    r = _ring_reading()
+    pts, inward, mask = grasp_contacts(r)
+    assert mask.tolist() == r.mask.tolist()
+    torch.testing.assert_close(pts, r.points)
+    torch.testing.assert_close(inward[0, ::2], -r.normals[0, ::2])  # the pads push inwards
+    assert (inward[0, 1::2] == 0).all()  # no contact: zero, masked
+    pts_x, inward_x, _ = grasp_contacts(r, exact=True)
+    torch.testing.assert_close(pts_x, r.contact_points)
+    torch.testing.assert_close(inward_x[0, 0], -r.contact_normals[0, 0])
+    # Three pads pushing in around the equator with friction hold the ball (force closure);
+    # one of them alone, or all three without friction, cannot.
+    eps = epsilon_quality(pts, inward, 0.8, mask=mask)
+    assert float(eps[0]) > 0.01
+    one = torch.zeros_like(mask)
+    one[0, 0] = True
+    assert float(epsilon_quality(pts, inward, 0.8, mask=one)[0]) == 0.0
+    assert float(epsilon_quality(pts, inward, 0.0, mask=mask)[0]) == 0.0
+    # Padding pads change nothing: the three contacts alone give the same epsilon.
+    torch.testing.assert_close(eps, epsilon_quality(pts[:, ::2], inward[:, ::2], 0.8))

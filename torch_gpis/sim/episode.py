@@ -40,6 +40,12 @@ targets and advances every world by ``control_dt``. Phases per environment:
 6. *hold*: ``hold_time`` with constant targets. Success: the object is at least
    ``success_fraction * lift_height`` above its start and does not touch the table.
 
+Grasp quality: the pad reading at the start of the lift (the end of closing) gives the
+Ferrari-Canny ``epsilon`` of the sensed grasp (:mod:`torch_gpis.geometry.grasp_quality`; the
+pad model's contacts, inward normals, the assumed ``grasp_friction``, torques about the
+contacts' centroid), one batched call for all environments, and ``epsilon_true`` from PyBullet's
+exact contacts and friction as a diagnostic.
+
 A simulator failure of one environment (lost connection, NaN state, object thrown off the
 table) ends that environment's episode with a recorded reason; the others go on. Episodes are
 deterministic for a seed: the camera noise of environment ``b`` is drawn from a generator
@@ -61,6 +67,7 @@ import torch
 from torch_gpis.control import ControllerConfig, ReachGraspController
 from torch_gpis.control.robot import FINGERS, Robot
 from torch_gpis.errors import InputDataError
+from torch_gpis.geometry.grasp_quality import epsilon_quality
 from torch_gpis.shapes import Sphere
 from torch_gpis.shapes.combinators import concat_shapes, inflate
 from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
@@ -68,7 +75,13 @@ from torch_gpis.sim.camera_gp import batch_estimates, camera_estimate, free_spac
 from torch_gpis.sim.perception import SHAPE_SOURCES, fit_parametric
 from torch_gpis.sim.scene import TABLE_X, TABLE_Y, ObjectSpec, Scene, SceneConfig
 from torch_gpis.sim.standoff import StandoffPotential
-from torch_gpis.sim.tactile import PAD_NORMAL_STD, PAD_POINT_STD, read_tactile
+from torch_gpis.sim.tactile import (
+    PAD_NORMAL_STD,
+    PAD_POINT_STD,
+    TactileReading,
+    grasp_contacts,
+    read_tactile,
+)
 
 REACH, GUARD, CLOSE, LIFT, HOLD, DONE = range(6)
 PHASES = ("reach", "guard", "close", "lift", "hold", "done")
@@ -132,6 +145,12 @@ class EpisodeConfig:
             ends the reach (reaching further would push the object away).
         success_fraction: Share of ``lift_height`` the object must rise (the rest is the
             give of a grasp under load).
+        grasp_friction: Coulomb coefficient the sensed grasp quality assumes: PyBullet
+            multiplies the two bodies' lateral frictions, pad rubber 1.0 times the default
+            object's 0.8 (a robot does not know an object's own; ``epsilon_true`` uses it).
+        quality_edges: Friction-cone edges per contact of the quality metric (8: the inscribed
+            polygon keeps cos(pi/8) = 92 % of the cone's tangential force, 48 wrenches per
+            grasp for qhull).
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         scene: Physics settings.
         camera: Camera settings.
@@ -167,6 +186,8 @@ class EpisodeConfig:
     moved_limit: float = 0.01
     success_fraction: float = 0.8
     contact_force: float = 0.1
+    grasp_friction: float = 0.8
+    quality_edges: int = 8
     record_frames: bool = False
     scene: SceneConfig = field(default_factory=SceneConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -182,6 +203,10 @@ class EpisodeConfig:
                 raise InputDataError(f"`{name}` must be > 0, got {getattr(self, name)!r}")
         if self.hold_time < 0 or self.lift_height < 0:
             raise InputDataError("`hold_time` and `lift_height` must be >= 0")
+        if not (math.isfinite(self.grasp_friction) and self.grasp_friction >= 0):
+            raise InputDataError(f"`grasp_friction` must be >= 0, got {self.grasp_friction!r}")
+        if self.quality_edges < 3:
+            raise InputDataError(f"`quality_edges` must be >= 3, got {self.quality_edges!r}")
 
 
 @dataclass
@@ -205,6 +230,14 @@ class Outcome:
         touch_observations: Tactile observations added to the GP (``camera+touch``).
         wall_time: Wall time of the ticks this environment was running in (s; shared with
             the batch it ran in).
+        epsilon: Ferrari-Canny quality of the grasp at the start of the lift, from the pad
+            model's contacts with ``grasp_friction`` (L1 wrench space, torques about the
+            contacts' centroid over their largest distance from it; 0 without force
+            closure); None if the episode never lifted.
+        epsilon_true: The same from PyBullet's exact contact points, normals and friction
+            (simulator diagnostic); None if the episode never lifted.
+        force_closure: The sensed grasp is in force closure (``epsilon > 0``); None if the
+            episode never lifted.
     """
 
     success: bool
@@ -224,6 +257,9 @@ class Outcome:
     closing_timed_out: bool = False
     touch_observations: int = 0
     wall_time: float = 0.0
+    epsilon: float | None = None
+    epsilon_true: float | None = None
+    force_closure: bool | None = None
 
 
 @dataclass
@@ -273,6 +309,8 @@ class _Env:
         self.lifted: float | None = None
         self.slip: float | None = None
         self.final = None  # the TactileReading at the end of the hold
+        self.grasp: TactileReading | None = None  # the reading at the start of the lift
+        self.true_friction = 0.0  # PyBullet's pad-object coefficient (diagnostic)
 
     def fail(self, reason: str) -> None:
         self.phase, self.reason = DONE, reason
@@ -556,6 +594,8 @@ class GraspEpisodes:
                         env.closing_timed_out = not bool(passed.any())
                         env.phase = LIFT
                         env.lift_start = (self._hand_points(q_cmd[i]), _object_in_palm(env.scene))
+                        env.grasp = rd
+                        env.true_friction = self._true_friction(env.scene)
                         self._frame(b, "grasp")
                 elif env.phase == LIFT:
                     s = min(1.0, env.ticks["lift"] / lift_ticks)
@@ -727,6 +767,29 @@ class GraspEpisodes:
             free = ((arm > lo + 1e-4) & (arm < hi - 1e-4)).to(q.dtype)[:, None]
         return q
 
+    def _true_friction(self, scene: Scene) -> float:
+        """PyBullet's pad-object friction: the product of the two lateral frictions."""
+        obj = pb.getDynamicsInfo(scene.object_id, -1, physicsClientId=scene.client)[1]
+        return float(obj) * self.config.scene.pad_friction
+
+    def _grasp_quality(self) -> dict[int, tuple[float, float]]:
+        """``(epsilon, epsilon_true)`` per environment that lifted, from its grasp reading."""
+        cfg = self.config
+        lifted = [b for b, env in enumerate(self.envs) if env.grasp is not None]
+        if not lifted:
+            return {}
+        reading = TactileReading.stack([self.envs[b].grasp for b in lifted])
+        pts, nrm, mask = grasp_contacts(reading)
+        sensed = epsilon_quality(pts, nrm, cfg.grasp_friction, edges=cfg.quality_edges, mask=mask)
+        pts, nrm, mask = grasp_contacts(reading, exact=True)
+        true = torch.zeros_like(sensed)
+        mus = torch.tensor([self.envs[b].true_friction for b in lifted], dtype=torch.float64)
+        for mu in mus.unique().tolist():  # one call per friction (usually one in all)
+            rows = mus == mu
+            true[rows] = epsilon_quality(pts[rows], nrm[rows], mu, edges=cfg.quality_edges,
+                                         mask=mask[rows])  # fmt: skip
+        return {b: (float(sensed[k]), float(true[k])) for k, b in enumerate(lifted)}
+
     def _finish(self, env: _Env) -> None:
         cfg = self.config
         try:
@@ -753,8 +816,10 @@ class GraspEpisodes:
     def _result(self, trajectory, tick_wall) -> EpisodeResult:
         cfg = self.config
         outcomes = []
+        quality = self._grasp_quality()
         for b, env in enumerate(self.envs):
             final = env.final
+            eps, eps_true = quality.get(b, (None, None))
             outcomes.append(
                 Outcome(
                     success=env.success and env.reason is None,
@@ -776,6 +841,10 @@ class GraspEpisodes:
                     closing_timed_out=env.closing_timed_out,
                     touch_observations=env.touches,
                     wall_time=env.wall,
+                    epsilon=eps,
+                    epsilon_true=eps_true,
+                    # The tolerance of grasp_quality.force_closure: qhull's round-off.
+                    force_closure=None if eps is None else eps > 1e-9,
                 )
             )
             if env.scene is not None:

@@ -194,6 +194,28 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
     )
 
 
+def grasp_contacts(
+    reading: TactileReading, exact: bool = False
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The pads' contacts as grasp-quality input (:mod:`torch_gpis.geometry.grasp_quality`).
+
+    Args:
+        reading: A :class:`TactileReading` `(B, 6, ...)`.
+        exact: Use PyBullet's exact contact points and normals (a simulator diagnostic)
+            instead of the pad model.
+
+    Returns:
+        Contact points `(B, 6, 3)`, *inward* unit normals `(B, 6, 3)` (the direction the pad
+        pushes: the negated outward object normal of either source; 0 without contact) and
+        the contact mask `(B, 6)`.
+    """
+    pts = reading.contact_points if exact else reading.points
+    outward = reading.contact_normals if exact else reading.normals
+    mask = reading.mask
+    inward = torch.where(mask.unsqueeze(-1), -outward, torch.zeros_like(outward))
+    return pts, inward, mask
+
+
 def tactile_observations(reading: TactileReading, mask: torch.Tensor | None = None):
     """The pad-model contacts of a reading as GP observations (documented pad noise).
 
