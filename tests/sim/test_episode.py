@@ -48,7 +48,7 @@ def test_ball_grasp_quality_is_recorded_and_in_force_closure(ball_episode):
     o = ball_episode.outcomes[0]
     for eps in (o.epsilon, o.epsilon_true):
         assert isinstance(eps, float) and np.isfinite(eps) and eps >= 0.0
-    assert o.force_closure == (o.epsilon > 1e-9)
+    assert o.force_closure == (o.epsilon > 0.0)
     # Three fingers squeeze the lifted ball from around it: the sensed grasp and the exact one
     # are in force closure.
     assert o.success and o.force_closure and o.epsilon_true > 0.0

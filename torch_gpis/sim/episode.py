@@ -84,6 +84,9 @@ from torch_gpis.sim.tactile import (
 )
 
 REACH, GUARD, CLOSE, LIFT, HOLD, DONE = range(6)
+#: An epsilon at most this is qhull's round-off of 0: no force closure (as in
+#: :func:`~torch_gpis.geometry.grasp_quality.force_closure`).
+CLOSURE_TOL = 1e-9
 PHASES = ("reach", "guard", "close", "lift", "hold", "done")
 
 
@@ -788,6 +791,8 @@ class GraspEpisodes:
             rows = mus == mu
             true[rows] = epsilon_quality(pts[rows], nrm[rows], mu, edges=cfg.quality_edges,
                                          mask=mask[rows])  # fmt: skip
+        sensed = torch.where(sensed > CLOSURE_TOL, sensed, torch.zeros_like(sensed))
+        true = torch.where(true > CLOSURE_TOL, true, torch.zeros_like(true))
         return {b: (float(sensed[k]), float(true[k])) for k, b in enumerate(lifted)}
 
     def _finish(self, env: _Env) -> None:
@@ -843,8 +848,7 @@ class GraspEpisodes:
                     wall_time=env.wall,
                     epsilon=eps,
                     epsilon_true=eps_true,
-                    # The tolerance of grasp_quality.force_closure: qhull's round-off.
-                    force_closure=None if eps is None else eps > 1e-9,
+                    force_closure=None if eps is None else eps > 0.0,
                 )
             )
             if env.scene is not None:
