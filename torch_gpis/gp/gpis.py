@@ -481,6 +481,31 @@ class Posterior(Potential):
         return self.grad_covariance(x).diagonal(dim1=-2, dim2=-1).clamp_min(0.0)
 
     # ------------------------------------------------------------------------------------
+    # function samples
+    def sample_paths(
+        self, n: int, generator: torch.Generator | None = None, num_features: int = 1024
+    ) -> Potential:
+        """``n`` function samples of the posterior by pathwise conditioning (Matheron's rule).
+
+        Each sample is a random-Fourier-feature prior sample corrected through this posterior's
+        Cholesky factor, with observation noise sampled too (see
+        :func:`~torch_gpis.gp.pathwise.sample_posterior_paths`); a
+        :class:`~torch_gpis.gp.pathwise.PathwiseSample` with values, gradients and Hessians,
+        differentiable like the posterior mean.
+
+        Args:
+            n: Number of samples, >= 1.
+            generator: Optional generator for reproducibility.
+            num_features: Random features per sample (more: closer to the exact GP).
+
+        Returns:
+            A :class:`~torch_gpis.potential.Potential` of batch shape ``(n,) + batch_shape``.
+        """
+        from torch_gpis.gp.pathwise import sample_posterior_paths  # pathwise imports this module
+
+        return sample_posterior_paths(self, n, generator, num_features)
+
+    # ------------------------------------------------------------------------------------
     # learning
     def log_marginal_likelihood(self) -> torch.Tensor:
         """``log p(y | X, theta)`` of the observations used, `batch_shape` (masked rows excluded).

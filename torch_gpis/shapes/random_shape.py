@@ -14,6 +14,7 @@ from torch_gpis._validation import (
 )
 from torch_gpis.errors import InputDataError, NotPSDError, NumericalWarning, ShapeError
 from torch_gpis.gp.kernels import SquaredExponential
+from torch_gpis.gp.pathwise import PathwiseSample, draw_features
 from torch_gpis.potential import Potential
 
 
@@ -56,10 +57,11 @@ class RandomShape(Potential):
     (Matheron's rule, noise-free) on ``f(center) = center_value < 0`` and, unless
     ``boundary_value`` is ``None``, on ``f = boundary_value`` at a grid of points on the
     boundary of the cube ``domain`` (spacing about one length scale):
-    ``f(x) = g(x) + k(x, Z) K(Z, Z)^-1 (y - g(Z))``. That is an exact sample of the GP posterior
-    given those values (up to the finite number of features), so the object always contains
-    ``center`` and rarely reaches the boundary. Samples whose negative region still touches the
-    boundary on a check grid are redrawn, at most ``max_rounds`` times; a
+    ``f(x) = g(x) + k(x, Z) K(Z, Z)^-1 (y - g(Z))`` (the features and the correction are those
+    of :mod:`torch_gpis.gp.pathwise`, shared with posterior samples). That is an exact sample of
+    the GP posterior given those values (up to the finite number of features), so the object
+    always contains ``center`` and rarely reaches the boundary. Samples whose negative region
+    still touches the boundary on a check grid are redrawn, at most ``max_rounds`` times; a
     :class:`~torch_gpis.errors.NumericalWarning` names those that still fail. Smaller
     ``length_scale`` gives more complex shapes (the paper's Fig. 4); other negative blobs away
     from the centre are part of the prior and are kept.
@@ -148,10 +150,9 @@ class RandomShape(Potential):
                 "RandomShape: K(Z, Z) of the conditioning set is not positive definite"
             )
 
-        self.omega = torch.empty(batch, num_features, dim, **opts)
-        self.phase = torch.empty(batch, num_features, **opts)
-        self.weight = torch.empty(batch, num_features, **opts)
-        self._alpha = torch.zeros(batch, z.shape[-2], **opts)
+        # the prior sample and Matheron's correction live in one shared pathwise sample
+        self._num_features = num_features
+        self._path: PathwiseSample | None = None
         self._draw(torch.ones(batch, dtype=torch.bool, device=device))
         if check_resolution is None:
             most = cfg.check_max_2d if dim <= 2 else cfg.check_max_3d
@@ -200,42 +201,44 @@ class RandomShape(Potential):
         grid = grid.reshape(-1, self.dim)
         return grid[((grid == lo) | (grid == hi)).any(-1)]
 
+    @property
+    def omega(self) -> torch.Tensor:
+        """Random-feature frequencies `(B, D, d)`."""
+        return self._path.omega
+
+    @property
+    def phase(self) -> torch.Tensor:
+        """Random-feature phases `(B, D)`."""
+        return self._path.phase
+
+    @property
+    def weight(self) -> torch.Tensor:
+        """Random-feature unit weights `(B, D)`."""
+        return self._path.weight
+
     def _draw(self, which: torch.Tensor) -> None:
         """Redraw the features of the objects selected by the bool mask ``which`` `(B,)`."""
         k = int(which.sum())
-        shape = (k, *self.omega.shape[1:])
-        opts = {"dtype": self.omega.dtype, "device": self.omega.device}
-        g = self._generator
-        self.omega[which] = torch.randn(shape, generator=g, **opts) / self.length_scale
-        self.phase[which] = 2 * math.pi * torch.rand(shape[:2], generator=g, **opts)
-        self.weight[which] = torch.randn(shape[:2], generator=g, **opts)
-        # Matheron: alpha = K(Z, Z)^-1 (y - prior sample at Z).
-        resid = self._y - self.prior_mean - self._rff(self._z, 0)[0]
-        self._alpha = torch.cholesky_solve(resid.unsqueeze(-1), self._chol).squeeze(-1)
+        opts = {"dtype": self.center.dtype, "device": self.center.device}
+        new = draw_features(
+            self._kernel, (k,), self._num_features, self.dim, self._generator, **opts
+        )
+        if self._path is None:  # the first draw is of every object
+            path = PathwiseSample(self._kernel, self.prior_mean, *new, self._z, None)
+        else:
+            path = self._path
+            for name, t in zip(("omega", "phase", "weight"), new, strict=True):
+                getattr(path, name)[which] = t
+        # Matheron: alpha = K(Z, Z)^-1 (y - prior - prior sample at Z), noise-free.
+        path.value_weights = None
+        resid = self._y - path.mean(self._z)
+        path.value_weights = torch.cholesky_solve(resid.unsqueeze(-1), self._chol).squeeze(-1)
+        self._path = path
 
     def _leaves_domain(self, res: int) -> torch.Tensor:
         """`(B,)` bool: some boundary grid point of the domain has ``f <= 0``."""
         pts = self._boundary_grid(res)
         return (self.mean(pts.expand(self._batch_shape[0], -1, -1)) <= 0).any(-1)
-
-    def _rff(self, x: torch.Tensor, order: int):
-        """Zero-mean RFF sample ``g`` and (order >= 1) gradient, (order 2) Hessian.
-
-        The sums over features are matmuls against the amplitude-weighted features, so the
-        only `(B, M, D)` work is the argument and its cosine/sine.
-        """
-        amp = math.sqrt(2 * self.variance / self.omega.shape[-2])
-        aw = amp * self.weight  # (B, D)
-        arg = torch.baddbmm(self.phase.unsqueeze(-2), x, self.omega.transpose(-1, -2))
-        cos = torch.cos(arg)
-        out = [(cos @ aw.unsqueeze(-1)).squeeze(-1)]
-        if order >= 1:
-            out.append(-(torch.sin(arg) @ (aw.unsqueeze(-1) * self.omega)))
-        if order >= 2:
-            out.append(
-                -torch.einsum("bmk,bki,bkj->bmij", cos * aw.unsqueeze(-2), self.omega, self.omega)
-            )
-        return out
 
     def _eval(self, x: torch.Tensor, order: int):
         check_points("x", x, d=self.dim)
@@ -249,16 +252,8 @@ class RandomShape(Potential):
         # Chunk the queries so the (B, m, D) feature temporaries stay near the config's cap.
         per_query = self._batch_shape[0] * max(self.omega.shape[-2], self._z.shape[-2] * self.dim)
         m = max(1, self.config.max_chunk_elements // per_query)
-        chunks = [self._eval_chunk(x[:, i : i + m], order) for i in range(0, x.shape[1], m)]
+        chunks = [self._path.terms(x[:, i : i + m], order) for i in range(0, x.shape[1], m)]
         return [torch.cat(parts, dim=1) for parts in zip(*chunks, strict=True)]
-
-    def _eval_chunk(self, x: torch.Tensor, order: int):
-        # Matheron's correction sum_p k(x, z_p) alpha_p is the kernel's contracted mean term
-        parts = self._rff(x, order)
-        corr = self._kernel.mean_terms(x, self._z, self._alpha, None, order)
-        out = [p + c for p, c in zip(parts, corr, strict=True)]
-        out[0] = out[0] + self.prior_mean
-        return out
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:
         """Value `(B, M)` at queries `(B, M, d)` or `(M, d)` (shared by all objects)."""
