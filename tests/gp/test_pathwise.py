@@ -19,6 +19,7 @@ from torch_gpis.errors import (
 )
 from torch_gpis.gp.kernels import StationaryKernel
 from torch_gpis.gp.pathwise import PathwiseSample
+from torch_gpis.gp.prior_mean import EllipsoidMean
 
 F64 = torch.float64
 S = 4000  # Monte Carlo samples
@@ -58,12 +59,7 @@ def _z_cov(sample_cov, cov):
 
 
 @pytest.mark.parametrize(
-    "kernel, full_noise",
-    [
-        (SquaredExponential(0.9, 0.7), False),
-        (SquaredExponential(0.9, 0.7), True),
-        (Matern52(1.1, 0.6), False),
-    ],
+    "kernel, full_noise", [(SquaredExponential(0.9, 0.7), False), (Matern52(1.1, 0.6), True)]
 )
 def test_sample_moments_match_posterior(kernel, full_noise):
     post = padded_posterior(kernel, full_noise)
@@ -126,6 +122,38 @@ def test_samples_are_differentiable_in_the_observations():
 
     points = randn(4, 2, seed=10).requires_grad_(True)
     assert torch.autograd.gradcheck(fn, (points,))
+
+
+def test_samples_are_differentiable_in_the_length_scale():
+    x, n, xq = randn(4, 2, seed=14), unit(randn(4, 2, seed=15)), randn(3, 2, seed=16)
+
+    def fn(log_ls):
+        kernel = SquaredExponential(log_ls.exp(), 0.8)
+        post = GPIS(kernel).condition(x, n, point_noise=0.01)
+        return post.sample_paths(2, generator=gen(17), num_features=32).mean(xq)
+
+    assert torch.autograd.gradcheck(fn, (torch.tensor(-0.2, dtype=F64, requires_grad=True),))
+
+
+def test_shaped_prior_mean_and_many_sites():
+    """A Potential prior mean is added to every sample; many sites are evaluated in chunks."""
+    centre = torch.zeros(2, dtype=F64)
+    prior = EllipsoidMean(
+        centre,
+        4.0 * torch.eye(2, dtype=F64),
+        torch.tensor(0.5, dtype=F64),
+        torch.tensor(0.3, dtype=F64),
+    )
+    x = 0.5 * unit(randn(150, 2, seed=18))  # on the ellipsoid: the data agree with the prior
+    post = GPIS(SquaredExponential(0.4, 0.05), prior_mean=prior).condition(
+        x, unit(x), point_noise=1e-3, normal_noise=1e-2, normal_scale=1 / 0.3
+    )
+    xq = torch.tensor([[0.0, 0.0], [0.9, 0.1], [0.2, -0.6]], dtype=F64)
+    n = 1000
+    paths = post.sample_paths(n, generator=gen(19), num_features=256)
+    f = paths.mean(xq)
+    se = (post.variance(xq) / n).sqrt()
+    assert float(((f.mean(0) - post.mean(xq)) / se).abs().max()) < Z_MAX
 
 
 def test_seeded_generator_is_deterministic_and_protocol():

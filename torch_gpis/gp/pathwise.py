@@ -230,6 +230,23 @@ def _noise_sample(block, shape: torch.Size, generator) -> torch.Tensor:
     return torch.cat(eps, -1)
 
 
+def _site_rows(omega, phase, weight, points, order: int) -> torch.Tensor:
+    """The prior sample at sites in block order ``[values; gradients]`` `(S, ..., rows)`.
+
+    Chunked over the sites so the `(S, ..., m, D)` temporaries stay near the cap however many
+    observations the posterior holds.
+    """
+    m = max(1, MAX_CHUNK_ELEMENTS // max(1, omega.shape[:-1].numel()))
+    parts = [
+        feature_terms(omega, phase, weight, points[..., i : i + m, :], order)
+        for i in range(0, points.shape[-2], m)
+    ]
+    values = torch.cat([p[0] for p in parts], -1)
+    if order == 0:
+        return values
+    return torch.cat([values, torch.cat([p[1] for p in parts], -2).flatten(-2)], -1)
+
+
 def sample_posterior_paths(
     posterior,
     n: int,
@@ -262,8 +279,7 @@ def sample_posterior_paths(
     rows = []
     for b in posterior.blocks:
         order = 0 if b.grad_points is None else 1
-        t = feature_terms(omega, phase, amp * weight, b.points, order)
-        g = t[0] if order == 0 else torch.cat([t[0], t[1].flatten(-2)], -1)
+        g = _site_rows(omega, phase, amp * weight, b.points, order)
         eps = _noise_sample(b, shape, generator)
         rows.append((b.residual - g - eps) * b.row_mask)
     rhs = torch.cat(rows, -1).movedim(0, -1)  # (..., n_obs, S): S right-hand sides
