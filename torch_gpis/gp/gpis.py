@@ -37,7 +37,8 @@ from torch_gpis._validation import (
 from torch_gpis.errors import ArgumentTypeError, DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.gp.kernels import StationaryKernel
 from torch_gpis.gp.linalg import BlockCholesky, robust_cholesky, solve_lower
-from torch_gpis.gp.prior_mean import EllipsoidMean
+from torch_gpis.gp.pathwise import sample_posterior_paths
+from torch_gpis.gp.prior_mean import EllipsoidMean, prior_terms
 from torch_gpis.potential import Potential
 
 # normals whose length differs from 1 by more than this (relative) are rejected, not normalised:
@@ -49,32 +50,6 @@ NORMAL_TOL = {torch.float64: 1e-6, torch.float32: 1e-4}
 # variances stream the Cholesky factor once per chunk (a triangular solve): large chunks.
 MEAN_CHUNK_ELEMENTS = 2**21
 MAX_CHUNK_ELEMENTS = 2**26
-
-
-def _prior_terms(prior_mean, x: torch.Tensor, order: int) -> list[torch.Tensor]:
-    """Prior mean and its derivatives at ``x`` `(..., M, d)`: ``[m, grad m, hess m][:order+1]``.
-
-    ``prior_mean`` is a float, a `batch_shape` tensor (constant per batch member) or a
-    :class:`Potential` (a shaped prior mean, e.g. a parametric shape fitted to the data).
-    """
-    if isinstance(prior_mean, Potential):
-        if order == 0:
-            return [prior_mean.mean(x)]
-        if order == 1:
-            return list(prior_mean.mean_and_grad(x))
-        return list(prior_mean.mean_grad_hess(x))
-    if torch.is_tensor(prior_mean):
-        m = prior_mean.to(device=x.device, dtype=x.dtype).reshape(prior_mean.shape + (1,))
-    else:
-        m = torch.tensor(float(prior_mean), device=x.device, dtype=x.dtype)
-    m = m.expand(broadcast_shapes(m.shape, x.shape[:-1]))
-    d = x.shape[-1]
-    out = [m]
-    if order >= 1:
-        out.append(torch.zeros((), device=x.device, dtype=x.dtype).expand(m.shape + (d,)))
-    if order >= 2:
-        out.append(torch.zeros((), device=x.device, dtype=x.dtype).expand(m.shape + (d, d)))
-    return out
 
 
 def _move_prior(prior_mean, device, dtype):
@@ -398,7 +373,7 @@ class Posterior(Potential):
         per_query = 1 if order < 2 else 4 * self.dim * self.dim
         for xc in self._chunks(x, per_query, MEAN_CHUNK_ELEMENTS):
             data = self.kernel.mean_terms(xc, *self._term, order)
-            prior = _prior_terms(self.prior_mean, xc, order)
+            prior = prior_terms(self.prior_mean, xc, order)
             outs.append([a + p for a, p in zip(data, prior, strict=True)])
         return [torch.cat([o[k] for o in outs], -1 if k == 0 else -1 - k) for k in range(order + 1)]
 
@@ -448,7 +423,7 @@ class Posterior(Potential):
         for xc in self._chunks(x, 2):
             k = self._cross(xc, None)  # (..., M, n)
             fs.append(
-                (k * self.alpha.unsqueeze(-2)).sum(-1) + _prior_terms(self.prior_mean, xc, 0)[0]
+                (k * self.alpha.unsqueeze(-2)).sum(-1) + prior_terms(self.prior_mean, xc, 0)[0]
             )
             v = self._explained(k)
             vs.append((prior - v.square().sum(-1)).clamp_min(0.0))
@@ -501,8 +476,6 @@ class Posterior(Potential):
         Returns:
             A :class:`~torch_gpis.potential.Potential` of batch shape ``(n,) + batch_shape``.
         """
-        from torch_gpis.gp.pathwise import sample_posterior_paths  # pathwise imports this module
-
         return sample_posterior_paths(self, n, generator, num_features)
 
     # ------------------------------------------------------------------------------------
@@ -599,7 +572,7 @@ def _make_obs(
     sites = torch.where(mk, points, torch.zeros((), dtype=points.dtype, device=points.device))
     if isinstance(prior_mean, Potential) and prior_mean.dim != d:
         raise ShapeError(f"`prior_mean` is a {prior_mean.dim}-D potential but points have d={d}")
-    prior = _prior_terms(prior_mean, sites, 0 if normals is None else 1)
+    prior = prior_terms(prior_mean, sites, 0 if normals is None else 1)
     mu = prior[0]
     if values is None:
         value_residual = torch.zeros(lead, dtype=points.dtype, device=points.device) - mu

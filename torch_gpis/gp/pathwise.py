@@ -24,8 +24,8 @@ import torch
 
 from torch_gpis._validation import check_floating, check_same_device_dtype
 from torch_gpis.errors import ArgumentTypeError, InputDataError, ShapeError
-from torch_gpis.gp.gpis import _prior_terms
 from torch_gpis.gp.kernels import Matern52, SquaredExponential, StationaryKernel
+from torch_gpis.gp.prior_mean import prior_terms
 from torch_gpis.potential import Potential
 
 # Elements of the largest (samples x queries x features) temporary made per evaluation chunk.
@@ -175,7 +175,7 @@ class PathwiseSample(Potential):
         """``[f, grad f, hess f][: order + 1]`` at queries `(..., M, d)` (not chunked)."""
         amp = self.kernel.hyper(self.weight, 1)[1].mul(2.0 / self.weight.shape[-1]).sqrt()
         parts = feature_terms(self.omega, self.phase, amp * self.weight, x, order)
-        prior = _prior_terms(self.prior_mean, x, order)
+        prior = prior_terms(self.prior_mean, x, order)
         out = [p + m for p, m in zip(parts, prior, strict=True)]
         if self.value_weights is None and self.grad_weights is None:  # an unconditioned sample
             return out

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import torch
 
-from torch_gpis._validation import check_points, check_same_device_dtype
+from torch_gpis._validation import broadcast_shapes, check_points, check_same_device_dtype
 from torch_gpis.errors import ShapeError
 from torch_gpis.potential import Potential
 
@@ -146,3 +146,29 @@ def fit_ellipsoid(
     shape = torch.linalg.inv(axes2)
     radius = torch.linalg.det(axes2).clamp_min(torch.finfo(points.dtype).tiny) ** (0.5 / d)
     return EllipsoidMean(c, 0.5 * (shape + shape.mT), radius, tau)
+
+
+def prior_terms(prior_mean, x: torch.Tensor, order: int) -> list[torch.Tensor]:
+    """Prior mean and its derivatives at ``x`` `(..., M, d)`: ``[m, grad m, hess m][:order+1]``.
+
+    ``prior_mean`` is a float, a `batch_shape` tensor (constant per batch member) or a
+    :class:`Potential` (a shaped prior mean, e.g. a parametric shape fitted to the data).
+    """
+    if isinstance(prior_mean, Potential):
+        if order == 0:
+            return [prior_mean.mean(x)]
+        if order == 1:
+            return list(prior_mean.mean_and_grad(x))
+        return list(prior_mean.mean_grad_hess(x))
+    if torch.is_tensor(prior_mean):
+        m = prior_mean.to(device=x.device, dtype=x.dtype).reshape(prior_mean.shape + (1,))
+    else:
+        m = torch.tensor(float(prior_mean), device=x.device, dtype=x.dtype)
+    m = m.expand(broadcast_shapes(m.shape, x.shape[:-1]))
+    d = x.shape[-1]
+    out = [m]
+    if order >= 1:
+        out.append(torch.zeros((), device=x.device, dtype=x.dtype).expand(m.shape + (d,)))
+    if order >= 2:
+        out.append(torch.zeros((), device=x.device, dtype=x.dtype).expand(m.shape + (d, d)))
+    return out
