@@ -55,12 +55,20 @@ def test_ball_grasp_quality_is_recorded_and_in_force_closure(ball_episode):
 
 
 def test_episode_is_deterministic_for_a_seed(robot, ball_episode):
+    # Within one process a repeat agrees to round-off, not always bit for bit: MKL and torch's
+    # vectorised kernels pick code paths by the operands' memory alignment (docs/episodes.md).
+    # Separate worker processes are bit-identical (tests/evaluation/test_runner.py).
     again = run_episodes(
         [ObjectSpec("ball", position=(0.55, 0.0))], EpisodeConfig(seed=3, **SHORT), robot=robot
     )
     for k, v in ball_episode.trajectory.items():
-        np.testing.assert_array_equal(again.trajectory[k], v, err_msg=k)
-    assert again.outcomes[0].final_pressure == ball_episode.outcomes[0].final_pressure
+        if np.issubdtype(np.asarray(v).dtype, np.floating):
+            np.testing.assert_allclose(again.trajectory[k], v, rtol=1e-6, atol=1e-7, err_msg=k)
+        else:
+            np.testing.assert_array_equal(again.trajectory[k], v, err_msg=k)
+    a, b = again.outcomes[0], ball_episode.outcomes[0]
+    assert (a.success, a.reason, a.ticks) == (b.success, b.reason, b.ticks)
+    np.testing.assert_allclose(a.final_pressure, b.final_pressure, rtol=1e-6, atol=1e-3)
 
 
 def test_a_failing_environment_does_not_stop_the_batch(robot):
