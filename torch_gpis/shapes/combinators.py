@@ -69,7 +69,37 @@ class ConcatPotential(Potential):
         return self.parts[0].device
 
 
-class OffsetPotential(Potential):
+class DerivedPotential(Potential):
+    """A potential computed pointwise from one base potential (``self.base``).
+
+    The protocol's ``dim``, ``batch_shape``, ``dtype`` and ``device`` are the base's; a subclass
+    sets ``self.base`` and implements :meth:`mean_grad_hess`.
+    """
+
+    base: Potential
+
+    @property
+    def dim(self) -> int:
+        """The base potential's input dimension."""
+        return self.base.dim
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """The base potential's batch shape."""
+        return self.base.batch_shape
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The base potential's dtype."""
+        return self.base.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """The base potential's device."""
+        return self.base.device
+
+
+class OffsetPotential(DerivedPotential):
     """``f(x) - offset``: the zero level moved outwards by about ``offset / |grad f|``.
 
     The episodes drive the reach controller on a slightly inflated estimate so that the
@@ -91,26 +121,6 @@ class OffsetPotential(Potential):
         """Value `(..., M)`, gradient `(..., M, d)`, Hessian `(..., M, d, d)`."""
         f, g, h = self.base.mean_grad_hess(x)
         return f - self.offset, g, h
-
-    @property
-    def dim(self) -> int:
-        """The base potential's input dimension."""
-        return self.base.dim
-
-    @property
-    def batch_shape(self) -> torch.Size:
-        """The base potential's batch shape (an offset tensor may broadcast over it)."""
-        return self.base.batch_shape
-
-    @property
-    def dtype(self) -> torch.dtype:
-        """The base potential's dtype."""
-        return self.base.dtype
-
-    @property
-    def device(self) -> torch.device:
-        """The base potential's device."""
-        return self.base.device
 
 
 def inflate(shape: ParametricShape, delta: float) -> ParametricShape:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 
 from torch_gpis.potential import Potential
+from torch_gpis.shapes.combinators import DerivedPotential
 
 #: Decay length of the driven potential (metres), the parametric shapes' default.
 DECAY = 0.1
@@ -29,7 +30,7 @@ DECAY = 0.1
 _MAX_ARG = 30.0
 
 
-class StandoffPotential(Potential):
+class StandoffPotential(DerivedPotential):
     """``1 - exp(-(f - c * standoff) / (c * DECAY))`` of a base potential, per batch member.
 
     Args:
@@ -76,23 +77,3 @@ class StandoffPotential(Potential):
         gg = k[..., None] * ds
         hh = k[..., None, None] * (hs - ds[..., :, None] * ds[..., None, :] / DECAY)
         return 1.0 - e, gg, hh
-
-    @property
-    def dim(self) -> int:
-        """The base potential's input dimension."""
-        return self.base.dim
-
-    @property
-    def batch_shape(self) -> torch.Size:
-        """The base potential's batch shape."""
-        return self.base.batch_shape
-
-    @property
-    def dtype(self) -> torch.dtype:
-        """The base potential's dtype."""
-        return self.base.dtype
-
-    @property
-    def device(self) -> torch.device:
-        """The base potential's device."""
-        return self.base.device
