@@ -64,7 +64,8 @@ def _move_prior(prior_mean, device, dtype):
 def _prior_state(prior_mean) -> dict:
     if isinstance(prior_mean, EllipsoidMean):
         names = ("center", "shape", "radius", "tau")
-        return {"kind": "ellipsoid", **{k: getattr(prior_mean, k).detach() for k in names}}
+        state = {k: getattr(prior_mean, k).detach() for k in names}
+        return {"kind": "ellipsoid", "unit_slope": prior_mean.unit_slope, **state}
     if isinstance(prior_mean, Potential):
         raise ArgumentTypeError(
             f"a {type(prior_mean).__name__} prior mean has no state_dict form; save the "
@@ -76,7 +77,8 @@ def _prior_state(prior_mean) -> dict:
 
 def _prior_from_state(state: dict):
     if state["kind"] == "ellipsoid":
-        return EllipsoidMean(state["center"], state["shape"], state["radius"], state["tau"])
+        return EllipsoidMean(state["center"], state["shape"], state["radius"], state["tau"],
+                             unit_slope=state.get("unit_slope", False))  # fmt: skip
     return state["value"]
 
 

@@ -18,6 +18,17 @@ bias), so where the true object is concave and the ellipsoid too fat the GP resi
 ``~1``) can still lift the mean above zero from a few observations. Its slope on the ellipsoid
 is ``1 / tau``, which the estimator ties to the gradient a unit normal implies. ``eps = 0.1``
 smooths the centre (as for :class:`~torch_gpis.shapes.Sphere`).
+
+The radial ``s`` has slope ``R / a`` across an axis of length ``a``: on a flat object (a plate
+13 x 15 x 4 cm) the prior is 2.5 times steeper across the plate than the slope the normals
+imply, the GP's residual gradient is large and of one sign over the whole face, and the
+posterior rings into a phantom lobe above it (``f < 0`` a few centimetres over the top).
+``unit_slope=True`` uses the first-order (Sampson) distance to the ellipsoid instead,
+
+    ``s(x) = (w - w_0) w / n``,  ``w = sqrt(rho^2 + eps^2)``,  ``n = sqrt(|A q|^2 + delta^2)``
+
+whose gradient on the ellipsoid is the unit normal in every direction (``delta^2 =
+eps_n^2 tr(A) / d`` keeps the centre finite; it changes the slope on the surface by under 1 %).
 """
 
 from __future__ import annotations
@@ -29,6 +40,7 @@ from torch_gpis.errors import ShapeError
 from torch_gpis.potential import Potential
 
 _EPS = 0.1  # core smoothing of rho, relative to the ellipsoid's size
+_EPS_N = 0.05  # smoothing of |A q| in the unit-slope distance, relative to sqrt(tr(A) / d)
 
 
 class EllipsoidMean(Potential):
@@ -38,11 +50,19 @@ class EllipsoidMean(Potential):
         center: Centres `(..., d)`.
         shape: SPD matrices ``A`` `(..., d, d)`; the ellipsoid is ``(x-c)^T A (x-c) = 1``.
         radius: Geometric-mean radius ``R`` `(...)` that turns ``rho - 1`` into a length.
-        tau: Slope length `(...)`: ``|grad m| = 1 / tau`` on the surface (for a sphere).
+        tau: Slope length `(...)`: ``|grad m| = 1 / tau`` on the surface (for a sphere; on
+            any ellipsoid with ``unit_slope``).
+        unit_slope: Use the first-order distance to the ellipsoid (slope ``1 / tau`` across
+            every axis) instead of the radial one (see the module notes).
     """
 
     def __init__(
-        self, center: torch.Tensor, shape: torch.Tensor, radius: torch.Tensor, tau: torch.Tensor
+        self,
+        center: torch.Tensor,
+        shape: torch.Tensor,
+        radius: torch.Tensor,
+        tau: torch.Tensor,
+        unit_slope: bool = False,
     ) -> None:
         if center.dim() < 1 or shape.shape[-2:] != (center.shape[-1],) * 2:
             raise ShapeError(
@@ -52,6 +72,7 @@ class EllipsoidMean(Potential):
         for name, t in (("shape", shape), ("radius", radius), ("tau", tau)):
             check_same_device_dtype(name, t, "center", center)
         self.center, self.shape, self.radius, self.tau = center, shape, radius, tau
+        self.unit_slope = bool(unit_slope)
 
     @property
     def dim(self) -> int:
@@ -81,27 +102,64 @@ class EllipsoidMean(Potential):
         q = x - self.center.unsqueeze(-2)  # (..., M, d)
         aq = q @ self.shape  # A symmetric: (A q)^T row form
         w = ((q * aq).sum(-1) + _EPS**2).sqrt()  # (..., M)
-        R, tau = self.radius.unsqueeze(-1), self.tau.unsqueeze(-1)
-        s = R * (w - (1.0 + _EPS**2) ** 0.5)
+        tau = self.tau.unsqueeze(-1)
+        w0 = (1.0 + _EPS**2) ** 0.5
+        if self.unit_slope:
+            s, gs, hs = self._unit_slope_terms(q, aq, w, w0, order)
+        else:
+            R = self.radius.unsqueeze(-1)
+            s = R * (w - w0)
+            gs = (R / w).unsqueeze(-1) * aq if order else None  # grad s
+            hs = None
+            if order == 2:
+                hs = (R / w)[..., None, None] * (
+                    self.shape.unsqueeze(-3)
+                    - aq.unsqueeze(-1) * aq.unsqueeze(-2) / (w * w)[..., None, None]
+                )
         t = torch.tanh(s / tau)
         out = [t]
         if order == 0:
             return out
         sech2 = 1.0 - t * t
-        gs = (R / w).unsqueeze(-1) * aq  # grad s
         d1 = sech2 / tau  # dm/ds
         out.append(d1.unsqueeze(-1) * gs)
         if order == 1:
             return out
-        hs = (R / w)[..., None, None] * (
-            self.shape.unsqueeze(-3)
-            - aq.unsqueeze(-1) * aq.unsqueeze(-2) / (w * w)[..., None, None]
-        )
         d2 = -2.0 * t * sech2 / (tau * tau)  # d2m/ds2
         out.append(
             d1[..., None, None] * hs + d2[..., None, None] * gs.unsqueeze(-1) * gs.unsqueeze(-2)
         )
         return out
+
+    def _unit_slope_terms(self, q, aq, w, w0: float, order: int):
+        """``s = u / n`` (module notes), its gradient and Hessian; ``u = (w - w0) w``."""
+        a = self.shape.unsqueeze(-3)  # (..., 1, d, d)
+        d = self.dim
+        delta2 = _EPS_N**2 * self.shape.diagonal(dim1=-2, dim2=-1).sum(-1) / d  # (...)
+        a2q = aq @ self.shape  # A^2 q (row form)
+        n = ((aq * aq).sum(-1) + delta2.unsqueeze(-1)).sqrt()
+        u = (w - w0) * w
+        s = u / n
+        if order == 0:
+            return s, None, None
+        gu = (2.0 - w0 / w).unsqueeze(-1) * aq  # grad u = 2 A q - w0 A q / w
+        gn = a2q / n.unsqueeze(-1)
+        gs = gu / n.unsqueeze(-1) - (u / n**2).unsqueeze(-1) * gn
+        if order == 1:
+            return s, gs, None
+        outer = lambda v1, v2: v1.unsqueeze(-1) * v2.unsqueeze(-2)  # noqa: E731
+        hw = (a - outer(aq, aq) / (w * w)[..., None, None]) / w[..., None, None]
+        hu = 2.0 * a - w0 * hw
+        hn = ((a @ a) - outer(a2q, a2q) / (n * n)[..., None, None]) / n[..., None, None]
+        n_ = n[..., None, None]
+        u_ = u[..., None, None]
+        hs = (
+            hu / n_
+            - (outer(gu, gn) + outer(gn, gu)) / n_**2
+            - u_ * hn / n_**2
+            + 2.0 * u_ * outer(gn, gn) / n_**3
+        )
+        return s, gs, hs
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:
         """Value `(..., M)` at queries `(..., M, d)`."""
@@ -119,7 +177,11 @@ class EllipsoidMean(Potential):
 
 
 def fit_ellipsoid(
-    points: torch.Tensor, mask: torch.Tensor, tau: torch.Tensor, shrink: float = 1.0
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    tau: torch.Tensor,
+    shrink: float = 1.0,
+    unit_slope: bool = False,
 ) -> EllipsoidMean:
     """The :class:`EllipsoidMean` of the points' first two moments.
 
@@ -128,6 +190,7 @@ def fit_ellipsoid(
         mask: `(..., N)` bool, True for real points.
         tau: Slope length `(...)` of the prior (the GP's ``1 / normal_scale``).
         shrink: Scale of the ellipsoid's axes (< 1 keeps it inside non-convex objects).
+        unit_slope: Slope ``1 / tau`` across every axis (:class:`EllipsoidMean`).
 
     Returns:
         The fitted prior mean (differentiable in ``tau``).
@@ -145,7 +208,7 @@ def fit_ellipsoid(
     axes2 = d * shrink**2 * cov
     shape = torch.linalg.inv(axes2)
     radius = torch.linalg.det(axes2).clamp_min(torch.finfo(points.dtype).tiny) ** (0.5 / d)
-    return EllipsoidMean(c, 0.5 * (shape + shape.mT), radius, tau)
+    return EllipsoidMean(c, 0.5 * (shape + shape.mT), radius, tau, unit_slope=unit_slope)
 
 
 def prior_terms(prior_mean, x: torch.Tensor, order: int) -> list[torch.Tensor]:

@@ -22,11 +22,14 @@ Steps (:func:`camera_estimate`):
    sqrt(s2) / l``) on the completed points, with the stereo noise given (fitted, a one-sided
    view's noise absorbs the missing back).
 5. **Prior mean**: the bounded ellipsoid (:func:`torch_gpis.gp.prior_mean.fit_ellipsoid`) of
-   the completed points extruded down to the table (the object rests on it), so the unseen
-   back is neither hollow nor unbounded.
-6. **Free space** as positive value observations (``f = normal_scale * distance``, the
+   the completed points, with the unit-slope distance (its slope is the normals' slope across
+   every axis: the radial form is several times too steep across a flat object, and the GP
+   then rings into a phantom lobe above it), so the unseen back is neither hollow nor
+   unbounded.
+6. **Free space** as positive value observations (``f = tanh(normal_scale * distance)``, the
    distance to the nearest seen or mirrored point, an upper bound of the distance to the
-   surface, with 30 % noise): points 1.5 cm in front of every seen point along its camera ray;
+   surface, in the prior's bounded form, with 30 % noise): points 1.5, 4 and 8 cm in front of
+   the seen points along their camera rays (``RAY_OFFSETS``);
    points along the rays just past the silhouette (pixels that saw the table behind the
    object) at the object's depths; and a grid 1 cm below the table plane. Only points within
    ``FREE_RANGE`` of the seen points are kept.
@@ -54,7 +57,13 @@ from torch_gpis.sim.camera import CameraConfig, Frame
 #: is only bounded below by the ray geometry.
 FREE_NOISE = 0.3
 #: Free points further than this from every seen point are dropped (metres).
-FREE_RANGE = 0.03
+FREE_RANGE = 0.09
+#: Free points along every seen point's camera ray, this far in front of it (metres), and the
+#: stride through the seen points at each offset. The near ones pin the slope off the seen
+#: surface; the far ones keep the posterior from ringing into a phantom lobe above a flat
+#: face (the GP's extrapolation of a face's value and gradient residuals, 2-8 cm out, where no
+#: observation bounds it).
+RAY_OFFSETS = ((0.015, 1), (0.04, 2), (0.08, 3))
 
 
 @dataclass
@@ -276,7 +285,7 @@ def camera_estimate(
     # Free space in front of the seen points, along their rays.
     ray = sub.points - eye
     ray = ray / ray.norm(dim=-1, keepdim=True)
-    fp = [sub.points - 0.015 * ray]
+    fp = [sub.points[::stride] - off * ray[::stride] for off, stride in RAY_OFFSETS]
     # Past the silhouette, at the object's depths along the optical axis.
     fwd = torch.tensor(camera.target, dtype=dt) - eye
     fwd = fwd / fwd.norm()
@@ -292,11 +301,12 @@ def camera_estimate(
                            torch.full((25,), table_height - 0.01, dtype=dt)], -1))  # fmt: skip
     fp = torch.cat(fp)
     # A free point's distance to the surface is at most its distance to the nearest seen (or
-    # mirrored) point; that distance is the value's estimate. Points further than
+    # mirrored) point; that distance is the value's estimate, in the bounded form of the prior
+    # mean (``tanh(c d)``: ``c d`` near the surface, the bias 1 far away). Points further than
     # FREE_RANGE say nothing the prior mean does not say.
     dist = torch.cdist(fp, both.points).min(-1).values
     keep = dist < FREE_RANGE
-    fp, fv = fp[keep], c * dist[keep]
+    fp, fv = fp[keep], torch.tanh(c * dist[keep])
     free = free_space(fp, fv)
     kwargs = fuse(both, free).as_kwargs(normal_scale=c)
     return CameraEstimate(
@@ -344,7 +354,7 @@ def batch_estimates(estimates: list[CameraEstimate]) -> Posterior:
     pm = torch.stack(
         [_pad(torch.ones(e.prior_points.shape[0], dtype=torch.bool), m, False) for e in estimates]
     )
-    prior = fit_ellipsoid(pp, pm, 1.0 / c)
+    prior = fit_ellipsoid(pp, pm, 1.0 / c, unit_slope=True)
     gp = GPIS(SquaredExponential(length_scale=ls, variance=s2), prior_mean=prior)
     points, normals = kw.pop("points"), kw.pop("normals")
     return gp.condition(points, normals, normal_scale=c, **kw)

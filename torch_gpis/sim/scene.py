@@ -142,6 +142,12 @@ class SceneConfig:
         table_friction: Lateral friction of the table.
         position_gain: Position-motor gain (PyBullet's ``positionGain``).
         gravity: Gravity along -z (m/s^2).
+        settle_time: The object falls onto the table and settles at least this long (s)
+            before anything looks at it.
+        max_settle_time: ... and at most this long: an object dropped in an unstable pose
+            tips over and rocks for a second or more (a robot looks at an object at rest).
+        rest_speed: Largest speed of the object's origin (m/s) that counts as at rest.
+        rest_spin: Largest angular speed (rad/s) that counts as at rest.
     """
 
     table_height: float = 0.0
@@ -152,6 +158,10 @@ class SceneConfig:
     table_friction: float = 0.5
     position_gain: float = 0.3
     gravity: float = 9.81
+    settle_time: float = 0.25
+    max_settle_time: float = 3.0
+    rest_speed: float = 0.002
+    rest_spin: float = 0.02
 
 
 def _quat_yaw(yaw: float) -> tuple[float, float, float, float]:
@@ -241,10 +251,26 @@ class Scene:
         self.object_id = self._build_object()
         self.reset_robot(self.robot.home(like=torch.zeros((), dtype=torch.float64)))
         self.command(self.robot.home(like=torch.zeros((), dtype=torch.float64)))
-        # Let the object settle on the table before anything looks at it.
-        for _ in range(int(0.25 / cfg.time_step)):
-            self._call(pb.stepSimulation)
+        self._settle()
         self.object_start = self.object_pose()
+
+    def _settle(self) -> None:
+        """Step until the object rests on the table (``settle_time`` to ``max_settle_time``)."""
+        cfg = self.config
+        steps = int(round(cfg.settle_time / cfg.time_step))
+        chunk = max(1, int(round(0.05 / cfg.time_step)))
+        limit = max(steps, int(round(cfg.max_settle_time / cfg.time_step)))
+        done = 0
+        while True:
+            for _ in range(steps):
+                self._call(pb.stepSimulation)
+            done += steps
+            lin, ang = self._call(pb.getBaseVelocity, self.object_id)
+            if np.linalg.norm(lin) <= cfg.rest_speed and np.linalg.norm(ang) <= cfg.rest_spin:
+                return
+            if done >= limit:
+                return
+            steps = min(chunk, limit - done)
 
     def _build_table(self) -> None:
         cfg = self.config
