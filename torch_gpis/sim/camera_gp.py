@@ -31,8 +31,9 @@ Steps (:func:`camera_estimate`):
    surface, in the prior's bounded form, with 30 % noise): points 1.5, 4 and 8 cm in front of
    the seen points along their camera rays (``RAY_OFFSETS``);
    points along the rays just past the silhouette (pixels that saw the table behind the
-   object) at the object's depths; and a grid 1 cm below the table plane. Only points within
-   ``FREE_RANGE`` of the seen points are kept.
+   object) at the object's depths (only those within ``FREE_RANGE`` of the seen points are
+   kept); and a grid 1 cm below the table plane, valued at that 1 cm (the object rests on the
+   table: under its footprint the unseen bottom is that close).
 
 The result is a :class:`CameraEstimate`; batching pads the observations of ``B`` views into
 one posterior with per-member hyperparameters (:func:`batch_estimates`).
@@ -64,6 +65,8 @@ FREE_RANGE = 0.09
 #: face (the GP's extrapolation of a face's value and gradient residuals, 2-8 cm out, where no
 #: observation bounds it).
 RAY_OFFSETS = ((0.015, 1), (0.04, 2), (0.08, 3))
+#: Depth of the free-space grid under the table (metres).
+TABLE_DEPTH = 0.01
 
 
 @dataclass
@@ -293,12 +296,6 @@ def camera_estimate(
     d0, d1 = float(depth.min()), float(depth.max()) + 2 * float(half[0])
     fp.append(_silhouette_rays(frame, body, camera, table_height, np.linspace(d0, d1, 3),
                                stride=6))  # fmt: skip
-    # Nothing below the table: a grid 1 cm under it around the footprint.
-    r = float(half[:2].max()) + 0.02
-    g = torch.linspace(-r, r, 5, dtype=dt)
-    gx, gy = torch.meshgrid(g, g, indexing="ij")
-    fp.append(torch.stack([gx.flatten() + center[0], gy.flatten() + center[1],
-                           torch.full((25,), table_height - 0.01, dtype=dt)], -1))  # fmt: skip
     fp = torch.cat(fp)
     # A free point's distance to the surface is at most its distance to the nearest seen (or
     # mirrored) point; that distance is the value's estimate, in the bounded form of the prior
@@ -307,6 +304,16 @@ def camera_estimate(
     dist = torch.cdist(fp, both.points).min(-1).values
     keep = dist < FREE_RANGE
     fp, fv = fp[keep], torch.tanh(c * dist[keep])
+    # Nothing below the table: a grid TABLE_DEPTH under it around the footprint. The object
+    # rests on the table, so under the footprint its unseen bottom is TABLE_DEPTH away (the
+    # nearest seen point, on the top, would claim the object's height).
+    r = float(half[:2].max()) + 0.02
+    g = torch.linspace(-r, r, 5, dtype=dt)
+    gx, gy = torch.meshgrid(g, g, indexing="ij")
+    below = torch.stack([gx.flatten() + center[0], gy.flatten() + center[1],
+                         torch.full((25,), table_height - TABLE_DEPTH, dtype=dt)], -1)  # fmt: skip
+    fp = torch.cat([fp, below])
+    fv = torch.cat([fv, torch.full((25,), math.tanh(c * TABLE_DEPTH), dtype=dt)])
     free = free_space(fp, fv)
     kwargs = fuse(both, free).as_kwargs(normal_scale=c)
     return CameraEstimate(

@@ -15,6 +15,13 @@ length scales of its data: further out the posterior returns to its bounded prio
 ``|x - center| - radius`` is a lower bound of the distance that grows far away; the distance
 used is the larger of the two, and the controller's far-field blend
 (``ControllerConfig.far_field``) works as on a parametric shape.
+
+Outside that sphere the GP's estimate may also *fall* with the distance: its mean overshoots
+the bias past the data and comes back to it (derivative observations ring). Taking the larger
+of the two there makes a trap: a ring where the falling GP estimate meets the rising bound, on
+which the reach circles without converging. Outside the sphere, wherever the GP's estimate
+falls outward (``grad s . u < 0``, ``u`` pointing away from the centre), the bound is used
+instead; the descent then points inwards on both sides of the switch.
 """
 
 from __future__ import annotations
@@ -64,9 +71,10 @@ class StandoffPotential(DerivedPotential):
         r = x - self.center
         rn = r.norm(dim=-1).clamp_min(1e-9)
         far = rn - self.radius  # lower bound of the distance beyond the standoff
-        use = far > s
+        u = r / rn[..., None]
+        falling = (far > 0) & ((ds * u).sum(-1) < 0)  # the GP's ringing past its data
+        use = (far > s) | falling
         if bool(use.any()):
-            u = r / rn[..., None]
             eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
             hf = (eye - u[..., :, None] * u[..., None, :]) / rn[..., None, None]
             s = torch.where(use, far, s)
