@@ -22,11 +22,13 @@ targets and advances every world by ``control_dt``. Phases per environment:
    and when the object moved by ``moved_limit``, simulator ground truth it may read), or after
    ``max_reach_ticks``.
 3. *guard* (GP sources): the controller has converged on the estimate (fingertips within
-   ``converge_tip`` of the driven surface, joints at rest) but no pad touches. The standoff
-   shrinks by ``guard_step`` per tick, so the hand keeps going along its approach until a pad
-   touches (then *close*) or the tips are ``guard_margin`` inside the estimate; then the tips'
-   positions enter the GP as free space, the reach resumes (``guard_retries`` times) and
-   after that the hand closes where it is.
+   ``converge_tip`` of the driven surface, joints at rest) but no pad touches. The hand moves
+   straight on along its approach axis (palm to fingertips), ``guard_step`` per tick (a
+   Cartesian move, not a deeper level of the estimate: a one-view estimate can be flat for
+   centimetres above a face, and a controller driven deeper into a flat potential stalls),
+   until a pad touches (then *close*), the hand has travelled ``guard_travel`` or a fingertip
+   is ``guard_table`` above the table; then the tips' positions enter the GP as free space,
+   the reach resumes (``guard_retries`` times) and after that the hand closes where it is.
 4. *close*: the arm holds; each finger whose pressure is still below ``pressure_threshold``
    flexes its proximal joint by ``close_rate`` per tick (touch updates continue). A finger that
    passes the threshold keeps its target ``grip_lead`` beyond that posture, so its motor goes
@@ -99,8 +101,8 @@ class EpisodeConfig:
         seed: Base seed of the camera noise.
         control_dt: Control period (s); the physics takes ``control_dt / time_step`` steps.
         max_reach_ticks: Tick limit of the reach phase (a GP source then starts its guarded
-            move; the guarded move ends by itself within ``(gp_standoff + guard_margin) /
-            guard_step`` ticks per try).
+            move; the guarded move ends by itself within ``guard_travel / guard_step`` ticks
+            per try).
         converge_tip: Fingertip distance (on the estimate, metres) that counts as arrived.
         converge_rest: Largest controller step (radians) that counts as at rest.
         max_close_ticks: Safety cap of the closing phase; closing ends when every finger is
@@ -131,11 +133,15 @@ class EpisodeConfig:
             :func:`~torch_gpis.sim.camera_gp.voxel_subsample` picks them): 150 points with
             normals and their mirror images plus free space make about 1 500 rows, a
             factorisation of a fraction of a second.
-        guard_step: GP sources: the guarded move lowers the standoff this much per tick
+        guard_step: GP sources: the guarded move advances the hand this much per tick
             (metres; 4 cm/s, slow enough that the first pad contact stops the hand before
             it shoves the object).
-        guard_margin: The guarded move gives up this far past the estimated surface
-            (metres; the one-view estimate's typical error on the unseen back).
+        guard_margin: Margin past the estimated surface (metres) at which a guarded move
+            along an estimated normal gives up (the one-view estimate's typical error).
+        guard_travel: The guarded move along the approach gives up after this travel
+            (metres): the standoff plus the one-view estimate's error on a face it saw
+            obliquely.
+        guard_table: ... or when a fingertip is this close above the table (metres).
         guard_retries: After a miss, the free space the fingertips swept is added to the GP
             and the reach resumes, at most this many times; then the hand closes.
         free_value: Distance (metres) credited to a fingertip's free-space observation after
@@ -182,6 +188,8 @@ class EpisodeConfig:
     gp_max_points: int = 150
     guard_step: float = 0.002
     guard_margin: float = 0.015
+    guard_travel: float = 0.06
+    guard_table: float = 0.008
     guard_retries: int = 1
     free_value: float = 0.005
     lift_ik_iterations: int = 6
@@ -300,6 +308,7 @@ class _Env:
         self.ticks = {p: 0 for p in PHASES[:5]}
         self.retries = 0
         self.guard_misses = 0
+        self.guard: tuple | None = None  # (hand points at its start, approach axis, travel)
         self.first_contact: float | None = None
         self.closing_timed_out = False
         self.touches = 0
@@ -524,6 +533,7 @@ class GraspEpisodes:
             actuate: list[int] = []  # rows whose world steps this tick
             missed: list[int] = []  # rows whose guarded move passed the estimate untouched
             lifting: list[tuple[int, float]] = []  # (row, height): one batched IK below
+            guarding: list[int] = []  # rows of a guarded move: one batched IK below
             for i, b in enumerate(alive):
                 env = self.envs[b]
                 if env.phase == DONE:
@@ -556,17 +566,22 @@ class GraspEpisodes:
                             # In the air (converged on the estimate, or out of reach time):
                             # keep going, guarded.
                             env.phase = GUARD
+                            env.guard = (self._hand_points(q_meas[i]),
+                                         self._approach_axis(q_meas[i]), 0.0)  # fmt: skip
                     elif env.phase == GUARD:
-                        self.offsets[i] -= cfg.guard_step
-                        if self.offsets[i] < -cfg.guard_margin:
+                        start, axis, travel = env.guard
+                        travel += cfg.guard_step
+                        env.guard = (start, axis, travel)
+                        if travel > cfg.guard_travel or self._tips_at_table(q_cmd[i]):
                             env.guard_misses += 1
                             if env.retries < cfg.guard_retries:
                                 env.retries += 1
                                 missed.append(i)
-                                self.offsets[i] = self.base_offsets[i]
                                 env.phase = REACH
                             else:
                                 self._start_close(i, b, q_cmd, q_meas)
+                        else:
+                            guarding.append(i)
                 elif env.phase == CLOSE:
                     for k, joints in enumerate(self.fingers):
                         if bool(passed[k]) and k not in env.gripped:
@@ -612,6 +627,11 @@ class GraspEpisodes:
                 actuate.append(i)
             if missed:
                 potential = self._miss_update(potential, missed, q_meas)
+            if guarding:
+                envs = [self.envs[alive[i]] for i in guarding]
+                start = torch.stack([e.guard[0] for e in envs])
+                shift = torch.stack([e.guard[1] * e.guard[2] for e in envs])
+                q_cmd[guarding] = self._shift_ik(start, q_meas[guarding], shift)
             if lifting:
                 rows = [i for i, _ in lifting]
                 start = torch.stack([self.envs[alive[i]].lift_start[0] for i in rows])
@@ -745,7 +765,13 @@ class GraspEpisodes:
         return self.robot.forward(q[None], jacobian=False).pos[0, idx].clone()
 
     def _lift_ik(self, start: torch.Tensor, q: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
-        """Arm joints `(k, Q)` that put the hand points `(k, 3, 3)` ``dz`` `(k,)` higher.
+        """Arm joints `(k, Q)` that put the hand points `(k, 3, 3)` ``dz`` `(k,)` higher."""
+        shift = torch.zeros(dz.shape[0], 3, dtype=q.dtype)
+        shift[:, 2] = dz
+        return self._shift_ik(start, q, shift)
+
+    def _shift_ik(self, start: torch.Tensor, q: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """Arm joints `(k, Q)` that move the hand points `(k, 3, 3)` by ``shift`` `(k, 3)`.
 
         Damped least squares on the three points, batched over the ``k`` lifting worlds. A
         joint at its limit is held there and drops out of the next iteration's Jacobian, so
@@ -754,8 +780,7 @@ class GraspEpisodes:
         """
         idx = self.robot.index(*self._LIFT_POINTS)
         lo, hi = (b[:7] for b in self.robot.limits(like=q))
-        target = start.clone()
-        target[..., 2] += dz[:, None]
+        target = start + shift[:, None]
         q = q.clone()
         k = q.shape[0]
         damp = 1e-4 * torch.eye(3 * len(idx), dtype=q.dtype)
@@ -769,6 +794,19 @@ class GraspEpisodes:
             q[:, :7] = arm
             free = ((arm > lo + 1e-4) & (arm < hi - 1e-4)).to(q.dtype)[:, None]
         return q
+
+    def _approach_axis(self, q: torch.Tensor) -> torch.Tensor:
+        """Unit vector `(3,)` from the palm to the fingertips' centroid at ``q`` `(Q,)`."""
+        idx = self.robot.index("palm", *[f"{f}_tip" for f in FINGERS])
+        pos = self.robot.forward(q[None], jacobian=False).pos[0, idx]
+        axis = pos[1:].mean(0) - pos[0]
+        return axis / axis.norm().clamp_min(1e-9)
+
+    def _tips_at_table(self, q: torch.Tensor) -> bool:
+        """A fingertip is within ``guard_table`` of the table at ``q`` `(Q,)`."""
+        idx = self.robot.index(*[f"{f}_tip" for f in FINGERS])
+        z = self.robot.forward(q[None], jacobian=False).pos[0, idx, 2]
+        return bool(z.min() < self.config.scene.table_height + self.config.guard_table)
 
     def _true_friction(self, scene: Scene) -> float:
         """PyBullet's pad-object friction: the product of the two lateral frictions."""
