@@ -46,15 +46,20 @@ import torch
 from torch_gpis._optional import pyplot
 from torch_gpis.geometry import grid_points, inside, similarity_from_inside
 from torch_gpis.geometry.calibration import (
+    FIT_SHAPE_CALIBRATION,
+    InsideCalibration,
     expected_calibration_error,
+    fit_inside_calibration,
     flagged_wrong_fraction,
-    posterior_inside_probability,
+    inside_probability,
     reliability,
 )
 from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
-from torch_gpis.gp.estimator import fit_shape
+from torch_gpis.gp.estimator import estimate_shape, fit_shape
 
 MESHES = ["bunny", "duck", "random_urdfs/003/003.obj", "random_urdfs/004/004.obj"]
+# the calibration is tuned on these (--tune) and reported on MESHES
+TUNE_MESHES = ["random_urdfs/006/006.obj", "random_urdfs/008/008.obj", "random_urdfs/010/010.obj"]
 DEPTHS = (4, 5, 6, 7, 8)
 
 
@@ -95,27 +100,26 @@ def surface_band(truth: torch.Tensor, resolution: int, cells: int = 2) -> torch.
     return (grow != shrink).reshape(-1)
 
 
-def gp_inside_probability(post, grid: torch.Tensor, low: float = 0.02, high: float = 0.98):
-    """P(inside) `(R, G)` on a shared grid; the variance only where P can be non-saturated.
+def gp_mean_variance(post, grid: torch.Tensor, cals, low: float = 0.02, high: float = 0.98):
+    """Mean and variance `(R, G)` on a shared grid; the variance only where P can be unsaturated.
 
     The posterior variance never exceeds the prior's ``k(x, x)``, so a cell with
-    ``|mean| >= z sqrt(k(x, x))`` (``z = Phi^-1(high)``, ``-Phi^-1(low)``) has P outside
-    ``[low, high]`` whatever its variance: it gets P = 1{mean < 0}. That changes no measure here
+    ``|mean| >= z sd`` (``z = Phi^-1(high)``, ``-Phi^-1(low)``, ``sd`` the largest calibrated
+    std ``k(x, x)`` can give over the calibrations ``cals``) has P outside ``[low, high]``
+    whatever its variance: it gets variance 0 (P = 1{mean < 0}). That changes no measure here
     (ECE and reliability use only non-saturated cells; flagged-wrong only the side and whether
-    P is saturated) and skips most of the grid's triangular solves. Posteriors without a
-    kernel's ``prior_variance`` get the full computation.
+    P is saturated) and skips most of the grid's triangular solves.
     """
-    prior_var = getattr(getattr(post, "kernel", None), "prior_variance", None)
-    if prior_var is None:
-        return posterior_inside_probability(post, grid)
     z = max(statistics.NormalDist().inv_cdf(high), -statistics.NormalDist().inv_cdf(low))
     mean = post.mean(grid)  # (R, G)
-    bound = z * prior_var(grid).sqrt().unsqueeze(-1)  # (R, 1)
-    band = (mean.abs() < bound).any(0)  # cells where some draw may be non-saturated
-    prob = (mean < 0).to(mean.dtype)
-    if bool(band.any()):
-        prob[:, band] = posterior_inside_probability(post, grid[band])
-    return prob
+    kxx = post.kernel.prior_variance(grid).unsqueeze(-1)  # (R, 1)
+    sd = torch.stack([c.variance(kxx) for c in cals]).amax(0).sqrt()
+    band = (mean.abs() < z * sd).any(0)  # cells where some draw may be non-saturated
+    var = torch.zeros_like(mean)
+    for i in range(0, int(band.sum()), 4096):
+        idx = band.nonzero().squeeze(-1)[i : i + 4096]
+        var[:, idx] = post.mean_and_variance(grid[idx])[1]
+    return mean, var
 
 
 def poisson_oracle(o3d, pts: np.ndarray, nrm: np.ndarray | None, grid32, truth: torch.Tensor):
@@ -154,9 +158,21 @@ def poisson_oracle(o3d, pts: np.ndarray, nrm: np.ndarray | None, grid32, truth: 
     return best[0], best[1], best[2], t_all
 
 
+def _short(name: str) -> str:
+    short = os.path.splitext(os.path.basename(name))[0]
+    return f"rnd{short}" if "random_urdfs" in name else short
+
+
+def _parse_calibration(values) -> dict[bool, InsideCalibration]:
+    if values is None:
+        return dict(FIT_SHAPE_CALIBRATION)
+    a, b, c, d = values
+    return {True: InsideCalibration(a, b), False: InsideCalibration(c, d)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--meshes", nargs="+", default=MESHES)
+    ap.add_argument("--meshes", nargs="+", default=None, help="default: MESHES (TUNE_MESHES)")
     ap.add_argument("--counts", nargs="+", type=int, default=[25, 50, 100, 200, 400])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--size", type=float, default=0.1)
@@ -164,6 +180,20 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="bench_poisson")
     ap.add_argument("--replot", action="store_true", help="only redraw --out's results.json")
+    ap.add_argument(
+        "--tune",
+        action="store_true",
+        help="fit the P(inside) calibration on --meshes (default TUNE_MESHES), GP only",
+    )
+    ap.add_argument(
+        "--calibration",
+        nargs=4,
+        type=float,
+        default=None,
+        metavar=("A_N", "B_N", "A_P", "B_P"),
+        help="std scale and floor with normals, then without (default FIT_SHAPE_CALIBRATION)",
+    )
+    ap.add_argument("--no-old", action="store_true", help="skip estimate_shape's defaults")
     args = ap.parse_args()
     if args.replot:
         with open(os.path.join(args.out, "results.json")) as fh:
@@ -172,69 +202,79 @@ def main() -> None:
         print_reliability(rows, args.counts)
         plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
         return
-    o3d = _open3d()
+    meshes = args.meshes or (TUNE_MESHES if args.tune else MESHES)
+    o3d = None if args.tune else _open3d()
+    cals = _parse_calibration(args.calibration)
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
 
-    rows = []
+    rows, tune = [], {True: [], False: []}
     head = (
-        f"{'mesh':8} {'N':>4} {'normals':7} {'sim GP':>6} {'sim P':>6} {'depth':>5} "
-        f"{'ECE':>5} {'near':>5} {'far%':>4} {'flag':>5} {'wrong':>6}  "
+        f"{'mesh':8} {'N':>4} {'normals':7} {'sim GP':>6} {'old':>6} {'sim P':>6} {'depth':>5} "
+        f"{'ECE':>5} {'raw':>5} {'near':>5} {'flag':>5} {'raw':>5} {'wrong':>6}  "
         f"{'t fit':>6} {'t grid':>6} {'t P':>5} {'t P all':>7}"
     )
     print(head, flush=True)
-    for name in args.meshes:
+    for name in meshes:
         mesh = load_pybullet_mesh(name, size=args.size)
-        short = os.path.splitext(os.path.basename(name))[0]
-        short = f"rnd{short}" if "random_urdfs" in name else short
+        short = _short(name)
         half = 0.6 * args.size
         grid, _, _ = grid_points(-half, half, args.resolution, dim=3)
-        grid32 = o3d.core.Tensor(grid.numpy().astype(np.float32))
         truth = inside(mesh, grid)
         near = surface_band(truth, args.resolution)
+        grid32 = None if o3d is None else o3d.core.Tensor(grid.numpy().astype(np.float32))
         for n in args.counts:
             gen = torch.Generator().manual_seed(args.seed + n)
             pts, nrm = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
             for with_normals in (True, False):
+                nr = nrm if with_normals else None
                 t0 = time.perf_counter()
-                post = fit_shape(pts, nrm if with_normals else None)
+                post = fit_shape(pts, nr)
                 t_fit = (time.perf_counter() - t0) / args.repeats
                 t0 = time.perf_counter()
-                prob = gp_inside_probability(post, grid)  # (R, G)
+                mean, var = gp_mean_variance(post, grid, [InsideCalibration(), *cals.values()])
                 t_grid = (time.perf_counter() - t0) / args.repeats
-                sim_gp = similarity_from_inside(prob > 0.5, truth)
+                if args.tune:
+                    tune[with_normals].append((mean, var, truth.expand(mean.shape)))
+                raw = inside_probability(mean, var)
+                prob = cals[with_normals](mean, var)
+                sim_gp = similarity_from_inside(mean < 0, truth)
+                sim_old = None
+                if not args.no_old:
+                    old = estimate_shape(pts, nr).posterior
+                    sim_old = similarity_from_inside(old.mean(grid) < 0, truth)
                 ece = expected_calibration_error(prob, truth)
                 ece_near = expected_calibration_error(prob, truth, near)
                 flag = flagged_wrong_fraction(prob, truth)
                 rel = reliability(prob, truth)
-                pois = [
-                    poisson_oracle(
-                        o3d,
-                        pts[r].numpy(),
-                        nrm[r].numpy() if with_normals else None,
-                        grid32,
-                        truth,
-                    )
-                    for r in range(args.repeats)
-                ]
-                sim_p = np.array([p[0] for p in pois])
+                pois = []
+                if o3d is not None:
+                    pois = [
+                        poisson_oracle(
+                            o3d,
+                            pts[r].numpy(),
+                            nrm[r].numpy() if with_normals else None,
+                            grid32,
+                            truth,
+                        )
+                        for r in range(args.repeats)
+                    ]
+                sim_p = np.array([p[0] for p in pois]) if pois else np.full(1, np.nan)
                 row = {
                     "mesh": short,
                     "n": n,
                     "normals": with_normals,
                     "sim_gp": sim_gp.tolist(),
+                    "sim_old": None if sim_old is None else sim_old.tolist(),
                     "sim_poisson": sim_p.tolist(),
                     "depth": [p[1] for p in pois],
                     "ece": ece.tolist(),
+                    "ece_raw": expected_calibration_error(raw, truth).tolist(),
                     "ece_near": ece_near.tolist(),
-                    # share of the non-saturated cells that lie away from the surface band
-                    "far_share": (
-                        (((prob >= 0.02) & (prob <= 0.98) & ~near).sum(-1))
-                        / ((prob >= 0.02) & (prob <= 0.98)).sum(-1).clamp_min(1)
-                    ).tolist(),
                     "flagged_wrong": flag.tolist(),
-                    "wrong_cells": ((prob > 0.5) != truth).sum(-1).tolist(),
+                    "flagged_wrong_raw": flagged_wrong_fraction(raw, truth).tolist(),
+                    "wrong_cells": ((mean < 0) != truth).sum(-1).tolist(),
                     # mistakes the GP is sure of: claimed inside (P > .98) or outside (< .02)
                     "sure_false_inside": ((prob > 0.98) & ~truth).sum(-1).tolist(),
                     "sure_false_outside": ((prob < 0.02) & truth).sum(-1).tolist(),
@@ -243,24 +283,44 @@ def main() -> None:
                     "rel_freq_sum": (rel.frequency * rel.count).sum(0).tolist(),
                     "t_fit": t_fit,
                     "t_grid": t_grid,
-                    "t_poisson": float(np.median([p[2] for p in pois])),
-                    "t_poisson_all": float(np.median([p[3] for p in pois])),
+                    "t_poisson": float(np.median([p[2] for p in pois])) if pois else math.nan,
+                    "t_poisson_all": float(np.median([p[3] for p in pois])) if pois else math.nan,
                 }
                 rows.append(row)
-                med = float(np.median(row["depth"]))
+                med = float(np.median(row["depth"])) if pois else math.nan
+                so = math.nan if sim_old is None else float(sim_old.median())
                 print(
                     f"{short:8} {n:4d} {'yes' if with_normals else 'est/no':7} "
-                    f"{float(sim_gp.median()):6.3f} {float(np.median(sim_p)):6.3f} {med:5.0f} "
-                    f"{float(ece.median()):5.3f} {float(ece_near.median()):5.3f} "
-                    f"{100 * float(np.median(row['far_share'])):4.0f} {float(flag.median()):5.2f} "
+                    f"{float(sim_gp.median()):6.3f} {so:6.3f} {float(np.median(sim_p)):6.3f} "
+                    f"{med:5.0f} {float(ece.median()):5.3f} "
+                    f"{float(np.median(row['ece_raw'])):5.3f} {float(ece_near.median()):5.3f} "
+                    f"{float(flag.median()):5.2f} "
+                    f"{float(np.median(row['flagged_wrong_raw'])):5.2f} "
                     f"{int(np.median(row['wrong_cells'])):6d}  "
                     f"{t_fit:6.2f} {t_grid:6.2f} {row['t_poisson']:5.2f} "
                     f"{row['t_poisson_all']:7.2f}",
                     flush=True,
                 )
     print_reliability(rows, args.counts)
+    fitted = {}
+    if args.tune:
+        for with_normals, cases in tune.items():
+            m, v, t = (torch.stack([c[k] for c in cases]) for k in range(3))
+            cal, _ = fit_inside_calibration(m, v, t)
+            fitted[with_normals] = cal
+            p = cal(m, v)
+            ece = expected_calibration_error(p, t).median(-1).values
+            flag = flagged_wrong_fraction(p, t).median(-1).values
+            print(
+                f"calibration {'with' if with_normals else 'without'} normals: "
+                f"InsideCalibration({cal.std_scale:.4g}, {cal.std_floor:.4g}); over the cases "
+                f"ECE max {float(ece.max()):.3f} median {float(ece.median()):.3f}, flagged "
+                f"min {float(flag.min()):.2f} median {float(flag.median()):.2f}"
+            )
     with open(os.path.join(args.out, "results.json"), "w") as fh:
-        json.dump({"args": vars(args), "rows": rows}, fh, indent=1)
+        out = {"args": vars(args), "rows": rows}
+        out["calibration"] = {str(k): vars(c) for k, c in (fitted or cals).items()}
+        json.dump(out, fh, indent=1)
     plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
 
 
@@ -312,7 +372,7 @@ def plot(rows, args, path: str) -> None:
             ax.plot(ns, po, "C3" + style, marker="s", label=f"oracle Poisson, {ptag}")
         _count_axis(ax, args.counts)
         ax.set_title(m)
-        lows = [min(np.median(r["sim_gp"]), np.median(r["sim_poisson"])) for r in rows]
+        lows = [np.nanmin([np.median(r["sim_gp"]), np.median(r["sim_poisson"])]) for r in rows]
         ax.set_ylim(max(-1.0, min(0.0, min(lows) - 0.05)), 1)  # below -1: off the plot
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("similarity (median)")

@@ -10,7 +10,9 @@ import torch
 from torch_gpis import GPIS, SquaredExponential
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.geometry.calibration import (
+    InsideCalibration,
     expected_calibration_error,
+    fit_inside_calibration,
     flagged_wrong_fraction,
     inside_probability,
     posterior_inside_probability,
@@ -223,3 +225,40 @@ def test_device_follows_inputs():
     ece = expected_calibration_error(prob.cuda(), truth.cuda())
     assert ece.is_cuda
     assert float(ece) == pytest.approx(float(expected_calibration_error(prob, truth)), abs=1e-12)
+
+
+def test_inside_calibration_values_and_identity():
+    mean = torch.tensor([-0.2, 0.0, 0.3, 1.0], dtype=torch.float64)
+    var = torch.tensor([0.04, 0.0, 0.01, 0.25], dtype=torch.float64)
+    torch.testing.assert_close(InsideCalibration()(mean, var), inside_probability(mean, var))
+    cal = InsideCalibration(std_scale=0.5, std_floor=0.1)
+    want = [phi(0.2 / math.sqrt(0.01 + 0.01)), 0.5, phi(-0.3 / math.sqrt(0.0025 + 0.01))]
+    want.append(phi(-1.0 / math.sqrt(0.0625 + 0.01)))
+    torch.testing.assert_close(cal(mean, var), torch.tensor(want, dtype=torch.float64))
+    for bad in ({"std_scale": 0.0}, {"std_floor": -0.1}, {"std_scale": float("nan")}):
+        with pytest.raises(InputDataError, match=next(iter(bad))):
+            InsideCalibration(**bad)
+
+
+def test_fit_inside_calibration_recovers_the_generating_noise():
+    """Cells whose true potential is mean + e, e ~ N(0, 0.5^2 var + 0.2^2): the fit finds a
+    calibration near (0.5, 0.2) with a small ECE, where the posterior's own P is far off."""
+    g = torch.Generator().manual_seed(0)
+    n = 20000
+    mean = 1.2 * torch.rand(2, n, generator=g, dtype=torch.float64) - 0.6
+    var = 0.5 * torch.rand(2, n, generator=g, dtype=torch.float64)
+    e = torch.randn(2, n, generator=g, dtype=torch.float64) * (0.25 * var + 0.04).sqrt()
+    truth = mean + e < 0
+    scales = torch.tensor([0.25, 0.5, 1.0, 2.0], dtype=torch.float64)
+    floors = torch.tensor([0.0, 0.1, 0.2, 0.4], dtype=torch.float64)
+    cal, table = fit_inside_calibration(mean, var, truth, scales=scales, floors=floors, flagged=0.0)
+    assert table.shape == (4, 4, 2)
+    assert (cal.std_scale, cal.std_floor) == (0.5, 0.2)
+    assert float(expected_calibration_error(cal(mean, var), truth).max()) < 0.02
+    assert float(expected_calibration_error(inside_probability(mean, var), truth).max()) > 0.05
+    # demanding that every wrong cell be flagged picks a wider calibration
+    wide, _ = fit_inside_calibration(mean, var, truth, scales=scales, floors=floors, flagged=1.0)
+    p = wide(mean, var)
+    assert float(flagged_wrong_fraction(p, truth).min()) >= float(
+        flagged_wrong_fraction(cal(mean, var), truth).min()
+    )

@@ -4,11 +4,12 @@ from torch.func import grad, hessian, jacfwd, vmap
 
 from tests.helpers import TOL, randn
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.gp.kernels import Matern52, SquaredExponential
+from torch_gpis.gp.kernels import Matern52, SquaredExponential, TwoScaleSquaredExponential
 
 KERNELS = (
     lambda: SquaredExponential(length_scale=0.7, variance=1.3),
     lambda: Matern52(length_scale=0.9, variance=0.8),
+    lambda: TwoScaleSquaredExponential(0.9, 1.1, short_ratio=0.35, short_weight=0.4),
 )
 
 
@@ -146,6 +147,52 @@ def test_mean_terms_expanded_hessian_equals_direct_differences(d, dtype, which):
             torch.testing.assert_close(out, want, rtol=1e-10, atol=1e-10 * scale)
         else:
             torch.testing.assert_close(out, want, **TOL[dtype])
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_two_scale_is_the_sum_of_its_parts(dtype):
+    """Values, derivative blocks and the expanded order-2 mean terms of the two-scale kernel
+    equal those of its two squared exponentials added, with batched hyperparameters."""
+    ls = torch.tensor([0.6, 1.4], dtype=dtype)
+    rho = torch.tensor([0.3, 0.5], dtype=dtype)
+    w = torch.tensor([0.2, 0.7], dtype=dtype)
+    kernel = TwoScaleSquaredExponential(ls, 1.3, short_ratio=rho, short_weight=w)
+    long = SquaredExponential(ls, 1.3 * (1 - w))
+    short = SquaredExponential(ls * rho, 1.3 * w)
+    assert kernel.batch_shape == (2,)
+    x1 = (randn(2, 5, 3, seed=60) + 20.0).to(dtype)
+    x2 = (randn(2, 4, 3, seed=61) + 20.0).to(dtype)
+    tol = TOL[dtype]
+    for block in ("forward", "grad_grad", "hess_grad"):
+        got = getattr(kernel, block)(x1, x2)
+        want = getattr(long, block)(x1, x2) + getattr(short, block)(x1, x2)
+        torch.testing.assert_close(got, want, **tol)
+    av, ag = randn(2, 4, seed=62).to(dtype), randn(2, 4, 3, seed=63).to(dtype)
+    xq = torch.cat([x2[:, :2], x1], -2)
+    got = kernel.mean_terms(xq, x2, av, ag, 2)
+    direct = kernel.mean_terms(xq, x2, av, ag, 2, direct=True)
+    parts = [
+        a + b
+        for a, b in zip(
+            long.mean_terms(xq, x2, av, ag, 2), short.mean_terms(xq, x2, av, ag, 2), strict=True
+        )
+    ]
+    for g, d_, p in zip(got, direct, parts, strict=True):
+        torch.testing.assert_close(g, p, **tol)
+        torch.testing.assert_close(g, d_, **tol)
+    # the slope length: gradient variance s2 / l_g^2
+    gvar = kernel.prior_grad_variance(x1)
+    torch.testing.assert_close(gvar, 1.3 / kernel.slope_length().square(), **tol)
+    torch.testing.assert_close(
+        gvar, long.prior_grad_variance(x1) + short.prior_grad_variance(x1), **tol
+    )
+
+
+def test_two_scale_bad_hyperparameters():
+    with pytest.raises(InputDataError, match="short_ratio"):
+        TwoScaleSquaredExponential(short_ratio=1.5)
+    with pytest.raises(InputDataError, match="short_weight"):
+        TwoScaleSquaredExponential(short_weight=0.0)
 
 
 def test_matern_hessian_keeps_direct_path():

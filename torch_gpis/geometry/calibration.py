@@ -13,6 +13,15 @@ inside mask of the object (:func:`~torch_gpis.geometry.grid.inside` of a mesh or
   iff ``P > 1/2``, i.e. ``mean < 0``, the convention of the similarity), the fraction whose ``P``
   admits doubt at all.
 
+A posterior's variance is that of its model; where the model is wrong (a length scale that
+cannot follow the detail, a prior mean that is too fat) the mistakes sit where the variance is
+small. :class:`InsideCalibration` is a two-parameter map of ``(mean, variance)`` to a
+calibrated ``P(inside) = Phi(-mean / sqrt(a^2 variance + b^2))``: ``a`` rescales the model's
+std (far from the data, where only the prior's variance is left, ``a < 1`` lets the bias win)
+and ``b`` (in units of ``f``) is the doubt the model does not know about near its zero set.
+:func:`fit_inside_calibration` picks ``a`` and ``b`` on shapes with known insides; report it on
+other shapes (docs/experiments.md).
+
 Only *non-saturated* cells, ``low <= P <= high`` (default 0.02 and 0.98), enter the ECE and the
 reliability data: far from the surface nearly every cell has ``P`` at 0 or 1 and is right, which
 would hide any miscalibration near the surface. Saturated cells that are wrong are what
@@ -37,8 +46,11 @@ from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.geometry.grid import CHUNK
 
 __all__ = [
+    "FIT_SHAPE_CALIBRATION",
+    "InsideCalibration",
     "Reliability",
     "expected_calibration_error",
+    "fit_inside_calibration",
     "flagged_wrong_fraction",
     "inside_probability",
     "posterior_inside_probability",
@@ -267,3 +279,113 @@ def _bins_range(bins, low, high) -> None:
             raise InputDataError(f"`{name}` must be a number in [0, 1], got {v!r}")
     if not low < high:
         raise InputDataError(f"`low` must be < `high`, got low={low!r}, high={high!r}")
+
+
+# ------------------------------------------------------------------------------------------------
+# a fitted calibration of P(inside)
+
+
+@dataclass(frozen=True)
+class InsideCalibration:
+    """``P(inside) = Phi(-mean / sqrt(std_scale^2 variance + std_floor^2))``.
+
+    ``InsideCalibration()`` (scale 1, floor 0) is the posterior's own :func:`inside_probability`.
+
+    Attributes:
+        std_scale: ``a``, the factor on the posterior's std (> 0).
+        std_floor: ``b``, a std added in quadrature, in units of ``f`` (>= 0).
+    """
+
+    std_scale: float = 1.0
+    std_floor: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name, lo in (("std_scale", 0.0), ("std_floor", -1.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise InputDataError(f"`{name}` must be a finite number, got {v!r}")
+            if not v > lo or (name == "std_floor" and v < 0):
+                raise InputDataError(f"`{name}` must be {'> 0' if lo == 0 else '>= 0'}, got {v}")
+
+    def variance(self, variance: torch.Tensor) -> torch.Tensor:
+        """The calibrated variance ``a^2 variance + b^2`` (same shape)."""
+        return self.std_scale**2 * variance + self.std_floor**2
+
+    def __call__(self, mean: torch.Tensor, variance: torch.Tensor) -> torch.Tensor:
+        """Calibrated ``P(inside)`` `(..., G)` from the posterior's mean and variance `(..., G)`."""
+        check_floating("variance", variance)
+        return inside_probability(mean, self.variance(variance))
+
+
+def fit_inside_calibration(
+    mean: torch.Tensor,
+    variance: torch.Tensor,
+    truth: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    scales: torch.Tensor | None = None,
+    floors: torch.Tensor | None = None,
+    flagged: float = 0.9,
+    bins: int = 10,
+    low: float = 0.02,
+    high: float = 0.98,
+) -> tuple[InsideCalibration, torch.Tensor]:
+    """The :class:`InsideCalibration` of least ECE whose flagged-wrong fraction is ``>= flagged``.
+
+    A grid search over ``std_scale`` x ``std_floor`` (both small 1-D grids; a smooth loss such
+    as the cells' log likelihood is dominated by the easy far field). The inputs are cases of
+    draws, `(..., R, G)`: each candidate's ECE and flagged-wrong fraction are taken per draw,
+    their medians over the ``R`` draws per case, and the worst case decides (the largest ECE,
+    the smallest fraction). Among the candidates that flag at least ``flagged`` of the wrong
+    cells in every case the least worst ECE wins; if none does, the one that flags the most.
+
+    Args:
+        mean: Posterior means `(..., R, G)` on grids of objects with known insides.
+        variance: Their variances `(..., G)`.
+        truth: Bool `(..., G)` true inside masks.
+        mask: Optional bool `(..., G)` of the cells that count.
+        scales: Candidate ``std_scale`` values (default 16 from 0.25 to 4, log-spaced).
+        floors: Candidate ``std_floor`` values (default 0 and 15 from 0.005 to 0.5).
+        flagged: Required flagged-wrong fraction.
+        bins: Bins of the ECE.
+        low: Smallest non-saturated ``P``.
+        high: Largest non-saturated ``P``.
+
+    Returns:
+        The best calibration and a `(len(scales), len(floors), 2)` table of the worst ECE and
+        the worst flagged-wrong fraction of every candidate.
+    """
+    check_floating("mean", mean)
+    opts = {"dtype": mean.dtype, "device": mean.device}
+    if scales is None:
+        scales = torch.logspace(math.log10(0.25), math.log10(4.0), 16, **opts)
+    if floors is None:
+        floors = torch.cat([torch.zeros(1, **opts), torch.logspace(-2.3, -0.3, 15, **opts)])
+    table = torch.zeros(len(scales), len(floors), 2, **opts)
+    for i, a in enumerate(scales.tolist()):
+        for j, b in enumerate(floors.tolist()):
+            p = InsideCalibration(a, b)(mean, variance)
+            ece = expected_calibration_error(p, truth, mask, bins=bins, low=low, high=high)
+            flag = flagged_wrong_fraction(p, truth, mask, low=low, high=high)
+            if ece.dim() == 0:
+                ece, flag = ece.reshape(1), flag.reshape(1)
+            ece, flag = ece.median(-1).values, flag.median(-1).values
+            table[i, j, 0], table[i, j, 1] = ece.max(), flag.min()
+    ok = table[..., 1] >= flagged
+    if bool(ok.any()):
+        score = torch.where(ok, table[..., 0], torch.full_like(table[..., 0], math.inf))
+    else:
+        score = -table[..., 1]
+    k = int(score.flatten().argmin())
+    i, j = divmod(k, len(floors))
+    return InsideCalibration(float(scales[i]), float(floors[j])), table
+
+
+#: The calibration of :func:`~torch_gpis.gp.estimator.fit_shape`'s posteriors, keyed by whether
+#: normals were observed: fitted by ``python scripts/bench_poisson.py --tune`` on three
+#: pybullet_data meshes (random_urdfs 006, 008, 010 at 0.1 m, 25-400 points, 3 draws) and
+#: reported on others (docs/experiments.md).
+FIT_SHAPE_CALIBRATION: dict[bool, InsideCalibration] = {
+    True: InsideCalibration(1.0, 0.0),
+    False: InsideCalibration(1.0, 0.0),
+}

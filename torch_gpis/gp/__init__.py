@@ -4,7 +4,12 @@ from torch_gpis.gp.constraints import Interval, Positive
 from torch_gpis.gp.estimator import EstimatorConfig, ShapeFit, estimate_shape, fit_shape
 from torch_gpis.gp.fit import FitConfig, FitResult, fit_hyperparameters
 from torch_gpis.gp.gpis import GPIS, Posterior
-from torch_gpis.gp.kernels import Matern52, SquaredExponential, StationaryKernel
+from torch_gpis.gp.kernels import (
+    Matern52,
+    SquaredExponential,
+    StationaryKernel,
+    TwoScaleSquaredExponential,
+)
 from torch_gpis.gp.local import LocalGPIS, LocalPosterior
 from torch_gpis.gp.prior_mean import EllipsoidMean, fit_ellipsoid
 
@@ -22,6 +27,7 @@ __all__ = [
     "Posterior",
     "ShapeFit",
     "SquaredExponential",
+    "TwoScaleSquaredExponential",
     "StationaryKernel",
     "estimate_shape",
     "fit_ellipsoid",

@@ -59,7 +59,12 @@ from torch_gpis.errors import InputDataError
 from torch_gpis.gp.constraints import Interval, Positive
 from torch_gpis.gp.fit import FitConfig, FitResult, condition_tied, fit_hyperparameters, mean_slope
 from torch_gpis.gp.gpis import GPIS, Posterior
-from torch_gpis.gp.kernels import SquaredExponential, StationaryKernel
+from torch_gpis.gp.kernels import (
+    Matern52,
+    SquaredExponential,
+    StationaryKernel,
+    TwoScaleSquaredExponential,
+)
 from torch_gpis.gp.prior_mean import fit_ellipsoid
 
 REMEDIES = ("ellipsoid", "pseudo", "none")
@@ -312,7 +317,7 @@ def estimate_shape(
         ls, s2, c = res.length_scale, res.variance, res.normal_scale
         ps, ns = res.point_std, res.normal_std
         # the posterior in the caller's coordinates: every length times the RMS radius
-        kern = kernel_class(length_scale=ls * scale, variance=s2)
+        kern = kernel_class(length_scale=ls * scale, variance=s2, **res.kernel.scale_free_hyper())
         if remedy == "pseudo":
             post = _pseudo_posterior(x, n, mask, center, kern, c / scale, ps * scale, ns, cfg)
         else:
@@ -373,13 +378,30 @@ def _pseudo_posterior(x, n, mask, center, kernel, c_u, ps_u, ns, cfg) -> Posteri
     )
 
 
+#: The keywords :func:`fit_shape` gives :func:`estimate_shape` unless told otherwise, keyed by
+#: whether normals are given. With normals, the two-scale kernel with its long length scale at
+#: most one RMS radius; from points only, Matérn 5/2 (a squared exponential through dense
+#: surface points overshoots inside the object). Both measured better than estimate_shape's
+#: single squared exponential on the benchmark's meshes (docs/experiments.md).
+FIT_SHAPE_DEFAULTS: dict[bool, dict] = {
+    True: {
+        "kernel_class": TwoScaleSquaredExponential,
+        "config": EstimatorConfig(max_length_scale=1.0),
+    },
+    False: {"kernel_class": Matern52},
+}
+
+
 def fit_shape(points: torch.Tensor, normals: torch.Tensor | None = None, **kwargs) -> Posterior:
     """Estimate a shape from surface points and optional normals in one call.
 
     Hyperparameters (length scale, signal variance, noise, and the gradient a unit normal
     implies) come from the marginal likelihood in normalised coordinates, so the answer is the
     same up to scale for objects in metres or in units; the interior is kept solid by a shaped
-    prior mean (see the module docs and :func:`estimate_shape` for the keywords).
+    prior mean (see the module docs and :func:`estimate_shape` for the keywords). Unless given,
+    the kernel and the config are those of :data:`FIT_SHAPE_DEFAULTS` (a two-scale squared
+    exponential with normals, Matérn 5/2 without); ``estimate_shape`` alone keeps the single
+    squared exponential.
 
     Args:
         points: Surface points `(..., N, d)`.
@@ -390,7 +412,16 @@ def fit_shape(points: torch.Tensor, normals: torch.Tensor | None = None, **kwarg
         The :class:`~torch_gpis.gp.Posterior` (batch shape `(...)`), a potential in the points'
         coordinates.
     """
-    return estimate_shape(points, normals, **kwargs).posterior
+    defaults = FIT_SHAPE_DEFAULTS[normals is not None]
+    return estimate_shape(points, normals, **{**defaults, **kwargs}).posterior
 
 
-__all__ = ["REMEDIES", "EstimatorConfig", "ShapeFit", "estimate_shape", "fit_shape", "mean_slope"]
+__all__ = [
+    "FIT_SHAPE_DEFAULTS",
+    "REMEDIES",
+    "EstimatorConfig",
+    "ShapeFit",
+    "estimate_shape",
+    "fit_shape",
+    "mean_slope",
+]

@@ -56,8 +56,12 @@ def mean_slope(d: int) -> float:
 
 
 def normal_scale(kernel: StationaryKernel, d: int) -> torch.Tensor:
-    """The slope a unit normal implies, ``m_d sqrt(s2) / l``, `batch_shape` (1 / length unit)."""
-    return mean_slope(d) * kernel.variance.sqrt() / kernel.length_scale
+    """The slope a unit normal implies, ``m_d sqrt(s2) / l``, `batch_shape` (1 / length unit).
+
+    ``l`` is the kernel's :meth:`~torch_gpis.gp.kernels.StationaryKernel.slope_length`: the
+    length scale for a single-scale kernel.
+    """
+    return mean_slope(d) * kernel.variance.sqrt() / kernel.slope_length()
 
 
 @dataclass(frozen=True)
@@ -191,8 +195,9 @@ def fit_hyperparameters(
         points: `(..., N, d)` observation sites.
         normals: `(..., N, d)` unit normals or None.
         kernel: Initial kernel: its class, starting values and constraints (copied, never
-            modified). Default ``SquaredExponential(1, 1)`` with log-scale ``Positive``
-            constraints (scale-free steps).
+            modified); every hyperparameter it has is fitted. Default
+            ``SquaredExponential(1, 1)`` with log-scale ``Positive`` constraints (scale-free
+            steps).
         prior_mean: Fixed prior mean: the bias, a `batch_shape` tensor or a shaped mean.
         point_std: Location noise `(...)` in the points' unit: the start, or the fixed value
             with ``learn_point_std=False`` (either way combined with the floor as
@@ -231,7 +236,8 @@ def fit_hyperparameters(
     mask_t = check_mask("mask", mask, points.shape[:-1], points)
 
     kern = kernel.copy_to(**opts)
-    for name in ("raw_length_scale", "raw_variance"):  # one learnable value per member
+    names = [k for k in (*kern._parameters, *kern._buffers) if k.startswith("raw_")]
+    for name in names:  # one learnable value per member
         raw = getattr(kern, name).detach().expand(batch).clone()
         kern._buffers.pop(name, None)
         kern.register_parameter(name, nn.Parameter(raw))

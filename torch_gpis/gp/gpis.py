@@ -317,11 +317,7 @@ class Posterior(Potential):
         prior mean must be a constant or an :class:`~torch_gpis.gp.prior_mean.EllipsoidMean`.
         """
         return {
-            "kernel": {
-                "class": type(self.kernel).__name__,
-                "length_scale": self.kernel.length_scale.detach(),
-                "variance": self.kernel.variance.detach(),
-            },
+            "kernel": {"class": type(self.kernel).__name__, **self.kernel.hyper_state()},
             "prior_mean": _prior_state(self.prior_mean),
             "blocks": [{k: v.detach() for k, v in b.state().items()} for b in self.blocks],
             "chol": [r.detach() for r in self.chol.rows],
@@ -332,9 +328,7 @@ class Posterior(Potential):
     def from_state_dict(cls, state: dict) -> Posterior:
         """Rebuild a posterior from :meth:`state_dict` (predicts exactly what the original did)."""
         spec = state["kernel"]
-        kernel = _kernel_class(spec["class"])(
-            length_scale=spec["length_scale"], variance=spec["variance"]
-        )
+        kernel = _kernel_class(spec["class"])(**{k: v for k, v in spec.items() if k != "class"})
         return cls(
             kernel,
             _prior_from_state(state["prior_mean"]),

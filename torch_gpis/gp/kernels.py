@@ -42,7 +42,7 @@ from torch import nn
 
 from torch_gpis._validation import broadcast_shapes, check_positive
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.gp.constraints import Constraint, Positive
+from torch_gpis.gp.constraints import Constraint, Interval, Positive
 
 
 class StationaryKernel(nn.Module, metaclass=ABCMeta):
@@ -162,6 +162,24 @@ class StationaryKernel(nn.Module, metaclass=ABCMeta):
         differences for the Hessian.
         """
         return None
+
+    def slope_length(self) -> torch.Tensor:
+        """The length ``l_g`` of the slope rule ``c = m_d sqrt(s2) / l_g``, `batch_shape`.
+
+        The length scale itself for the single-scale kernels (the rule of
+        :func:`~torch_gpis.gp.fit.normal_scale`); a kernel with several scales returns
+        ``sqrt(s2 / var(df/dx_a))``, so the slope is the prior's mean gradient norm as for the
+        squared exponential.
+        """
+        return self.length_scale
+
+    def hyper_state(self) -> dict[str, torch.Tensor]:
+        """The hyperparameters as constructor keywords (detached): enough to rebuild the kernel."""
+        return {"length_scale": self.length_scale.detach(), "variance": self.variance.detach()}
+
+    def scale_free_hyper(self) -> dict[str, torch.Tensor]:
+        """Constructor keywords other than ``length_scale`` and ``variance`` (unit-free ones)."""
+        return {}
 
     # ----------------------------------------------------------------------------------------
     # hyperparameters broadcast to the data
@@ -601,4 +619,134 @@ class Matern52(StationaryKernel):
         return out
 
 
-__all__ = ["Matern52", "SquaredExponential", "StationaryKernel"]
+class TwoScaleSquaredExponential(StationaryKernel):
+    """A sum of two squared exponentials: a long scale for the body, a short one for detail.
+
+    ``k = s2 [(1 - w) exp(-|r|^2 / (2 l^2)) + w exp(-|r|^2 / (2 (rho l)^2))]``: ``l`` is the
+    long length scale, ``rho`` in ``(0, 1)`` the short scale's ratio to it and ``w`` in
+    ``(0, 1)`` the share of the variance on the short scale. A sum of kernels is a kernel and
+    its derivative blocks are the sums of the parts', so the profile ``psi(s)`` is all the base
+    class needs; the posterior mean's Hessian is the sum of two expanded exponential terms.
+
+    Args:
+        length_scale: Long length scale ``l`` (float or `batch_shape` tensor).
+        variance: Total signal variance ``s2``.
+        short_ratio: ``rho``, the short length scale over the long one.
+        short_weight: ``w``, the short scale's share of the variance.
+        length_scale_constraint: As for :class:`StationaryKernel`.
+        variance_constraint: As for :class:`StationaryKernel`.
+        short_ratio_constraint: Default ``Interval(0.02, 0.98, log=True)``.
+        short_weight_constraint: Default ``Interval(0.001, 0.999)`` (a logit scale).
+    """
+
+    def __init__(
+        self,
+        length_scale: float | torch.Tensor = 1.0,
+        variance: float | torch.Tensor = 1.0,
+        short_ratio: float | torch.Tensor = 0.3,
+        short_weight: float | torch.Tensor = 0.5,
+        *,
+        length_scale_constraint: Constraint | None = None,
+        variance_constraint: Constraint | None = None,
+        short_ratio_constraint: Constraint | None = None,
+        short_weight_constraint: Constraint | None = None,
+    ):
+        super().__init__(
+            length_scale,
+            variance,
+            length_scale_constraint=length_scale_constraint,
+            variance_constraint=variance_constraint,
+        )
+        self.short_ratio_constraint = short_ratio_constraint or Interval(0.02, 0.98, log=True)
+        self.short_weight_constraint = short_weight_constraint or Interval(0.001, 0.999)
+        self._set("short_ratio", short_ratio, self.short_ratio_constraint)
+        self._set("short_weight", short_weight, self.short_weight_constraint)
+
+    @property
+    def short_ratio(self) -> torch.Tensor:
+        """``rho``, the short length scale over the long one, `batch_shape`."""
+        return self.short_ratio_constraint.transform(self.raw_short_ratio)
+
+    @property
+    def short_weight(self) -> torch.Tensor:
+        """``w``, the short scale's share of the variance, `batch_shape`."""
+        return self.short_weight_constraint.transform(self.raw_short_weight)
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """Broadcast shape of all four hyperparameters."""
+        return broadcast_shapes(
+            self.raw_length_scale.shape,
+            self.raw_variance.shape,
+            self.raw_short_ratio.shape,
+            self.raw_short_weight.shape,
+        )
+
+    @property
+    def requires_grad(self) -> bool:
+        """Whether a hyperparameter carries gradients."""
+        return any(t.requires_grad for t in (*self._parameters.values(), *self._buffers.values()))
+
+    def __repr__(self) -> str:
+        def fmt(v):
+            v = v.detach()
+            return f"{float(v):.4g}" if v.numel() == 1 else f"tensor{tuple(v.shape)}"
+
+        return (
+            f"{type(self).__name__}(length_scale={fmt(self.length_scale)}, "
+            f"variance={fmt(self.variance)}, short_ratio={fmt(self.short_ratio)}, "
+            f"short_weight={fmt(self.short_weight)})"
+        )
+
+    def _parts(self, ls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Rates ``c_1 = -1 / (2 l^2)``, ``c_2 = c_1 / rho^2`` and ``w``, shaped like ``ls``.
+
+        ``ls`` is the length scale with trailing singleton dimensions (:meth:`hyper`); the
+        ratio and weight get the same number of them.
+        """
+        extra = ls.dim() - self.raw_length_scale.dim()
+        rho = self.short_ratio.to(device=ls.device, dtype=ls.dtype)
+        w = self.short_weight.to(device=ls.device, dtype=ls.dtype)
+        rho = rho.reshape(rho.shape + (1,) * max(extra, 0))
+        w = w.reshape(w.shape + (1,) * max(extra, 0))
+        c1 = -0.5 / ls.square()
+        return c1, c1 / rho.square(), w
+
+    def radial(self, s: torch.Tensor, ls: torch.Tensor, order: int) -> list[torch.Tensor]:
+        """``psi_n = (1 - w) c_1^n exp(c_1 s) + w c_2^n exp(c_2 s)``."""
+        c1, c2, w = self._parts(ls)
+        a, b = (1.0 - w) * torch.exp(c1 * s), w * torch.exp(c2 * s)
+        out = [a + b]
+        for _ in range(order):
+            a, b = a * c1, b * c2
+            out.append(a + b)
+        return out
+
+    def slope_length(self) -> torch.Tensor:
+        """``1 / sqrt((1 - w) / l^2 + w / (rho l)^2)``: the gradient variance is ``s2 / l_g^2``."""
+        rho, w = self.short_ratio, self.short_weight
+        return self.length_scale / ((1.0 - w) + w / rho.square()).sqrt()
+
+    def hyper_state(self) -> dict[str, torch.Tensor]:
+        """Length scale, variance, ratio and weight as constructor keywords (detached)."""
+        return {**super().hyper_state(), **self.scale_free_hyper()}
+
+    def scale_free_hyper(self) -> dict[str, torch.Tensor]:
+        """``short_ratio`` and ``short_weight`` (unchanged when lengths are rescaled)."""
+        return {
+            "short_ratio": self.short_ratio.detach(),
+            "short_weight": self.short_weight.detach(),
+        }
+
+    def mean_terms(self, xq, x, av, ag, order: int, *, direct: bool = False) -> list[torch.Tensor]:
+        """As :meth:`StationaryKernel.mean_terms`; order 2 sums the two expanded SE parts."""
+        if order != 2 or direct:
+            return super().mean_terms(xq, x, av, ag, order, direct=direct)
+        ls, s2 = self.hyper(xq, 2)
+        c1, c2, w = self._parts(ls)
+        one = self._hessian_expanded(xq, x, av, ag, c1, s2 * (1.0 - w))
+        two = self._hessian_expanded(xq, x, av, ag, c2, s2 * w)
+        return [p + q for p, q in zip(one, two, strict=True)]
+
+
+__all__ = ["Matern52", "SquaredExponential", "StationaryKernel", "TwoScaleSquaredExponential"]
