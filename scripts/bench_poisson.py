@@ -58,6 +58,9 @@ from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
 from torch_gpis.gp.estimator import estimate_shape, fit_shape
 
 MESHES = ["bunny", "duck", "random_urdfs/003/003.obj", "random_urdfs/004/004.obj"]
+# the variance is computed where P could be non-saturated under this calibration (or the
+# one used): --recalibrate is exact for calibrations no wider than it
+WIDEST = InsideCalibration(1.0, 0.15)
 # the calibration is tuned on these (--tune) and reported on MESHES
 TUNE_MESHES = ["random_urdfs/006/006.obj", "random_urdfs/008/008.obj", "random_urdfs/010/010.obj"]
 DEPTHS = (4, 5, 6, 7, 8)
@@ -170,6 +173,76 @@ def _parse_calibration(values) -> dict[bool, InsideCalibration]:
     return {True: InsideCalibration(a, b), False: InsideCalibration(c, d)}
 
 
+def calibrated_measures(mean, var, truth, near, cal: InsideCalibration) -> dict:
+    """The calibration entries of a results row: P(inside) of ``cal`` on the grid `(R, G)`."""
+    prob = cal(mean, var)
+    rel = reliability(prob, truth)
+    return {
+        "ece": expected_calibration_error(prob, truth).tolist(),
+        "ece_near": expected_calibration_error(prob, truth, near).tolist(),
+        "flagged_wrong": flagged_wrong_fraction(prob, truth).tolist(),
+        # mistakes the GP is sure of: claimed inside (P > .98) or outside (< .02)
+        "sure_false_inside": ((prob > 0.98) & ~truth).sum(-1).tolist(),
+        "sure_false_outside": ((prob < 0.02) & truth).sum(-1).tolist(),
+        "rel_count": rel.count.sum(0).tolist(),
+        "rel_conf_sum": (rel.confidence * rel.count).sum(0).tolist(),
+        "rel_freq_sum": (rel.frequency * rel.count).sum(0).tolist(),
+    }
+
+
+def recalibrate(args, cals) -> None:
+    """Redo the calibration entries of --out's results from its saved fields with ``cals``."""
+    with open(os.path.join(args.out, "results.json")) as fh:
+        saved = json.load(fh)
+    fields = torch.load(os.path.join(args.out, "fields.pt"))
+    rows = saved["rows"]
+    for row in rows:
+        f = fields[f"{row['mesh']}/{row['n']}/{row['normals']}"]
+        row.update(
+            calibrated_measures(f["mean"], f["var"], f["truth"], f["near"], cals[row["normals"]])
+        )
+    args.counts = sorted({r["n"] for r in rows})
+    print_rows(rows)
+    print_reliability(rows, args.counts)
+    saved["rows"] = rows
+    saved["calibration"] = {str(k): vars(c) for k, c in cals.items()}
+    with open(os.path.join(args.out, "results.json"), "w") as fh:
+        json.dump(saved, fh, indent=1)
+    plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
+
+
+HEAD = (
+    f"{'mesh':8} {'N':>4} {'normals':7} {'sim GP':>6} {'old':>6} {'sim P':>6} {'depth':>5} "
+    f"{'ECE':>5} {'raw':>5} {'near':>5} {'flag':>5} {'raw':>5} {'wrong':>6}  "
+    f"{'t fit':>6} {'t grid':>6} {'t P':>5} {'t P all':>7}"
+)
+
+
+def print_row(r) -> None:
+    """One line of medians over the draws (see the module docs)."""
+
+    def med(key):
+        v = r.get(key)
+        return math.nan if v is None or len(v) == 0 else float(np.median(v))
+
+    print(
+        f"{r['mesh']:8} {r['n']:4d} {'yes' if r['normals'] else 'est/no':7} "
+        f"{med('sim_gp'):6.3f} {med('sim_old'):6.3f} {med('sim_poisson'):6.3f} "
+        f"{med('depth'):5.0f} {med('ece'):5.3f} {med('ece_raw'):5.3f} {med('ece_near'):5.3f} "
+        f"{med('flagged_wrong'):5.2f} {med('flagged_wrong_raw'):5.2f} "
+        f"{int(med('wrong_cells')):6d}  {r['t_fit']:6.2f} {r['t_grid']:6.2f} "
+        f"{r['t_poisson']:5.2f} {r['t_poisson_all']:7.2f}",
+        flush=True,
+    )
+
+
+def print_rows(rows) -> None:
+    """The table of :func:`print_row` lines."""
+    print(HEAD)
+    for r in rows:
+        print_row(r)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--meshes", nargs="+", default=None, help="default: MESHES (TUNE_MESHES)")
@@ -194,7 +267,15 @@ def main() -> None:
         help="std scale and floor with normals, then without (default FIT_SHAPE_CALIBRATION)",
     )
     ap.add_argument("--no-old", action="store_true", help="skip estimate_shape's defaults")
+    ap.add_argument(
+        "--recalibrate",
+        action="store_true",
+        help="redo the calibration measures of --out's run (its fields.pt) with --calibration",
+    )
     args = ap.parse_args()
+    if args.recalibrate:
+        recalibrate(args, _parse_calibration(args.calibration))
+        return
     if args.replot:
         with open(os.path.join(args.out, "results.json")) as fh:
             rows = json.load(fh)["rows"]
@@ -209,13 +290,8 @@ def main() -> None:
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
 
-    rows, tune = [], {True: [], False: []}
-    head = (
-        f"{'mesh':8} {'N':>4} {'normals':7} {'sim GP':>6} {'old':>6} {'sim P':>6} {'depth':>5} "
-        f"{'ECE':>5} {'raw':>5} {'near':>5} {'flag':>5} {'raw':>5} {'wrong':>6}  "
-        f"{'t fit':>6} {'t grid':>6} {'t P':>5} {'t P all':>7}"
-    )
-    print(head, flush=True)
+    rows, tune, fields = [], {True: [], False: []}, {}
+    print(HEAD, flush=True)
     for name in meshes:
         mesh = load_pybullet_mesh(name, size=args.size)
         short = _short(name)
@@ -233,21 +309,18 @@ def main() -> None:
                 post = fit_shape(pts, nr)
                 t_fit = (time.perf_counter() - t0) / args.repeats
                 t0 = time.perf_counter()
-                mean, var = gp_mean_variance(post, grid, [InsideCalibration(), *cals.values()])
+                mean, var = gp_mean_variance(post, grid, [WIDEST, *cals.values()])
                 t_grid = (time.perf_counter() - t0) / args.repeats
                 if args.tune:
                     tune[with_normals].append((mean, var, truth.expand(mean.shape)))
+                key = f"{short}/{n}/{with_normals}"
+                fields[key] = {"mean": mean, "var": var, "truth": truth, "near": near}
                 raw = inside_probability(mean, var)
-                prob = cals[with_normals](mean, var)
                 sim_gp = similarity_from_inside(mean < 0, truth)
                 sim_old = None
                 if not args.no_old:
                     old = estimate_shape(pts, nr).posterior
                     sim_old = similarity_from_inside(old.mean(grid) < 0, truth)
-                ece = expected_calibration_error(prob, truth)
-                ece_near = expected_calibration_error(prob, truth, near)
-                flag = flagged_wrong_fraction(prob, truth)
-                rel = reliability(prob, truth)
                 pois = []
                 if o3d is not None:
                     pois = [
@@ -269,38 +342,17 @@ def main() -> None:
                     "sim_old": None if sim_old is None else sim_old.tolist(),
                     "sim_poisson": sim_p.tolist(),
                     "depth": [p[1] for p in pois],
-                    "ece": ece.tolist(),
                     "ece_raw": expected_calibration_error(raw, truth).tolist(),
-                    "ece_near": ece_near.tolist(),
-                    "flagged_wrong": flag.tolist(),
                     "flagged_wrong_raw": flagged_wrong_fraction(raw, truth).tolist(),
                     "wrong_cells": ((mean < 0) != truth).sum(-1).tolist(),
-                    # mistakes the GP is sure of: claimed inside (P > .98) or outside (< .02)
-                    "sure_false_inside": ((prob > 0.98) & ~truth).sum(-1).tolist(),
-                    "sure_false_outside": ((prob < 0.02) & truth).sum(-1).tolist(),
-                    "rel_count": rel.count.sum(0).tolist(),
-                    "rel_conf_sum": (rel.confidence * rel.count).sum(0).tolist(),
-                    "rel_freq_sum": (rel.frequency * rel.count).sum(0).tolist(),
                     "t_fit": t_fit,
                     "t_grid": t_grid,
                     "t_poisson": float(np.median([p[2] for p in pois])) if pois else math.nan,
                     "t_poisson_all": float(np.median([p[3] for p in pois])) if pois else math.nan,
                 }
+                row.update(calibrated_measures(mean, var, truth, near, cals[with_normals]))
                 rows.append(row)
-                med = float(np.median(row["depth"])) if pois else math.nan
-                so = math.nan if sim_old is None else float(sim_old.median())
-                print(
-                    f"{short:8} {n:4d} {'yes' if with_normals else 'est/no':7} "
-                    f"{float(sim_gp.median()):6.3f} {so:6.3f} {float(np.median(sim_p)):6.3f} "
-                    f"{med:5.0f} {float(ece.median()):5.3f} "
-                    f"{float(np.median(row['ece_raw'])):5.3f} {float(ece_near.median()):5.3f} "
-                    f"{float(flag.median()):5.2f} "
-                    f"{float(np.median(row['flagged_wrong_raw'])):5.2f} "
-                    f"{int(np.median(row['wrong_cells'])):6d}  "
-                    f"{t_fit:6.2f} {t_grid:6.2f} {row['t_poisson']:5.2f} "
-                    f"{row['t_poisson_all']:7.2f}",
-                    flush=True,
-                )
+                print_row(row)
     print_reliability(rows, args.counts)
     fitted = {}
     if args.tune:
@@ -317,6 +369,7 @@ def main() -> None:
                 f"ECE max {float(ece.max()):.3f} median {float(ece.median()):.3f}, flagged "
                 f"min {float(flag.min()):.2f} median {float(flag.median()):.2f}"
             )
+    torch.save(fields, os.path.join(args.out, "fields.pt"))
     with open(os.path.join(args.out, "results.json"), "w") as fh:
         out = {"args": vars(args), "rows": rows}
         out["calibration"] = {str(k): vars(c) for k, c in (fitted or cals).items()}

@@ -5,6 +5,7 @@ import torch
 
 from tests.helpers import randn
 from torch_gpis import GPIS, SquaredExponential, fit_hyperparameters
+from torch_gpis.gp.kernels import TwoScaleSquaredExponential
 from torch_gpis.errors import InputDataError
 from torch_gpis.gp.constraints import Interval, Positive
 from torch_gpis.gp.fit import FitConfig, mean_slope, normal_scale
@@ -73,6 +74,36 @@ def test_fit_with_normals_increases_likelihood_and_stops_on_its_tolerance():
     assert abs(h[-1] - h[-2]) < 1e-4 * max(abs(h[-1]), 1.0)
     # the initial kernel is copied, never modified
     assert float(kern.length_scale) == pytest.approx(2.0) and not kern.requires_grad
+
+
+def test_two_scale_fit_learns_every_hyperparameter():
+    """Values drawn from a sum of a long and a short SE: the fitter moves all four raw
+    parameters, puts most of the variance back on the long scale, and ties the slope to the
+    kernel's slope length (the prior's mean gradient norm)."""
+    x = torch.rand(100, 2, generator=torch.Generator().manual_seed(6), dtype=torch.float64) * 3
+    long = SquaredExponential(1.0, 1.0)(x, x)
+    short = SquaredExponential(0.15, 0.1)(x, x)
+    K = long + short + 1e-4 * torch.eye(100, dtype=x.dtype)
+    z = torch.randn(100, generator=torch.Generator().manual_seed(7), dtype=x.dtype)
+    y = 1.0 + torch.linalg.cholesky(K) @ z
+    kern = TwoScaleSquaredExponential(0.5, 0.5, short_ratio=0.5, short_weight=0.5, **LOG)
+    res = fit_hyperparameters(x, values=y, kernel=kern, config=FitConfig(max_iterations=100))
+    fitted = res.kernel
+    assert res.history[-1] < res.history[0]
+    for name in ("length_scale", "variance", "short_ratio", "short_weight"):
+        assert not torch.equal(getattr(fitted, name), getattr(kern, name)), name
+    # the truth: l = 1, rho = 0.15, w = 0.1 / 1.1
+    assert 0.6 < float(fitted.length_scale) < 1.6
+    assert 0.05 < float(fitted.short_ratio) < 0.35
+    assert float(fitted.short_weight) < 0.3
+    gvar = fitted.prior_grad_variance(x)
+    torch.testing.assert_close(res.normal_scale, mean_slope(2) * gvar.sqrt())
+    # the returned posterior is the GP with the fitted kernel
+    ref = GPIS(TwoScaleSquaredExponential(**fitted.hyper_state())).condition(
+        x, values=y, point_noise=res.point_noise
+    )
+    xq = randn(5, 2, seed=8).abs()
+    torch.testing.assert_close(res.posterior.mean(xq), ref.mean(xq))
 
 
 def test_iteration_cap_reports_not_converged():
