@@ -1,14 +1,19 @@
 """fit_shape against Open3D's screened Poisson reconstruction, with the GP's calibration.
 
 Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50 100 200 400]
-           [--repeats 3] [--out bench_poisson]
+           [--repeats 3] [--out bench_poisson] [--calibration A_N B_N A_P B_P] [--no-old]
+       python scripts/bench_poisson.py --tune [--out DIR]     (fit the calibration, GP only)
+       python scripts/bench_poisson.py --recalibrate --calibration ... --out DIR
+       python scripts/bench_poisson.py --time-fit 400          (seconds of one fit)
 Needs the optional benchmark dependency open3d (pip install open3d) besides the mesh, sim and
-viz extras.
+viz extras (not for --tune and --time-fit).
 
 For each pybullet_data mesh (scaled to --size, default 0.1 m), point count and draw (all draws of
 a count are one batch for the GP), from the same surface points:
 
 * ``gp``: ``fit_shape(points, normals)`` and ``fit_shape(points)`` (without normals);
+* ``old``: ``estimate_shape`` with its defaults (the single squared exponential that
+  ``fit_shape`` used before), similarity only;
 * ``poisson``: Open3D's screened Poisson from the same points and true face normals, its octree
   depth (4-8) picked per draw with the ground truth: the best similarity of the five, an
   *oracle* advantage no real user has;
@@ -17,17 +22,19 @@ a count are one batch for the GP), from the same surface points:
   chosen so that most normals point away from the centroid: no ground truth used).
 
 Similarity is the paper's Fig. 6 measure on a ``--resolution``^3 grid over 1.2 times the size.
-For the GP, P(inside) = Phi(-mean / std) on the same grid gives the expected calibration error
-over the non-saturated cells (0.02 <= P <= 0.98, 10 bins) and the fraction of wrongly
-classified cells that are flagged uncertain (P in [0.02, 0.98]); torch_gpis.geometry.calibration.
-Printed: medians over the draws of the similarities, the Poisson depth, the ECE, the ECE within
-2 grid cells of the true surface ("near"), the share of the non-saturated cells outside that
-band ("far%"), the flagged-wrong fraction and the GP's wrong cells; times are seconds per draw
-(GP: fit and conditioning, then P(inside) on the grid; Poisson: the chosen depth with its
-normal estimation, and all five depths); then the reliability pooled over meshes and draws per
-count, with the mistakes the GP is sure of (P > 0.98 outside / P < 0.02 inside). Writes
-``results.json`` and ``bench_poisson.png`` (similarity, calibration and pooled reliability
-diagrams) into --out.
+For the GP, P(inside) on the same grid is the calibrated ``Phi(-mean / sqrt(a^2 var + b^2))``
+(:class:`~torch_gpis.geometry.calibration.InsideCalibration`, default ``FIT_SHAPE_CALIBRATION``,
+fitted with ``--tune`` on TUNE_MESHES, never on the reported MESHES); "raw" columns are the
+posterior's own ``Phi(-mean / std)``. Printed: medians over the draws of the similarities, the
+Poisson depth, the expected calibration error over the non-saturated cells (0.02 <= P <= 0.98,
+10 bins; calibrated, raw, and calibrated within 2 grid cells of the true surface, "near"), the
+fraction of wrongly classified cells flagged uncertain (P in [0.02, 0.98]; calibrated, raw) and
+the GP's wrong cells; times are seconds per draw (GP: fit and conditioning, then mean and
+variance on the grid; Poisson: the chosen depth with its normal estimation, and all five depths);
+then the calibrated reliability pooled over meshes and draws per count, with the mistakes the GP
+is sure of (P > 0.98 outside / P < 0.02 inside). Writes ``results.json``, the grid fields
+``fields.pt`` (for --recalibrate) and ``bench_poisson.png`` (similarity, calibration and pooled
+reliability diagrams) into --out.
 """
 
 from __future__ import annotations
@@ -243,6 +250,26 @@ def print_rows(rows) -> None:
         print_row(r)
 
 
+def time_fit(n: int, size: float, repeats: int = 5) -> None:
+    """Seconds of one ``fit_shape`` (and the old default) of ``n`` points with normals."""
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(2)
+    mesh = load_pybullet_mesh("bunny", size=size)
+    pts, nrm = sample_mesh_surface([mesh], n, generator=torch.Generator().manual_seed(0))
+    pts, nrm = pts[0], nrm[0]
+    times = {}
+    for name, fn in (("fit_shape", fit_shape), ("old default", estimate_shape)):
+        fn(pts, nrm)  # warm-up
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn(pts, nrm)
+            ts.append(time.perf_counter() - t0)
+        times[name] = statistics.median(ts)
+        print(f"{name:12} {n} points with normals: {times[name]:.2f} s (median of {repeats})")
+    print(f"ratio fit_shape / old default: {times['fit_shape'] / times['old default']:.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--meshes", nargs="+", default=None, help="default: MESHES (TUNE_MESHES)")
@@ -272,7 +299,17 @@ def main() -> None:
         action="store_true",
         help="redo the calibration measures of --out's run (its fields.pt) with --calibration",
     )
+    ap.add_argument(
+        "--time-fit",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only time one fit of N bunny points with normals on 2 threads (new and old)",
+    )
     args = ap.parse_args()
+    if args.time_fit:
+        time_fit(args.time_fit, args.size)
+        return
     if args.recalibrate:
         recalibrate(args, _parse_calibration(args.calibration))
         return

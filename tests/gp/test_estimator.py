@@ -163,3 +163,28 @@ def test_config_bounds_the_points_only_length_scale_and_fits_report_convergence(
         assert all(c for c, i in zip(fit.converged, fit.iterations, strict=True) if i < 60)
     one = estimate_shape(p, None, remedy="none", steps=7)
     assert len(one.iterations) == 1 and one.iterations[0] <= 7
+
+
+def test_fit_shape_defaults_and_estimate_shape_unchanged():
+    """fit_shape takes the two-scale kernel with normals and Matern 5/2 without; estimate_shape
+    keeps its single squared exponential, and an explicit keyword overrides the defaults."""
+    from torch_gpis.gp.estimator import FIT_SHAPE_DEFAULTS
+    from torch_gpis.gp.kernels import Matern52, SquaredExponential, TwoScaleSquaredExponential
+
+    p, n = _ellipsoid_points(30)
+    kw = {"steps": 5, "fit_points": 24}
+    assert type(fit_shape(p, n, **kw).kernel) is TwoScaleSquaredExponential
+    assert type(fit_shape(p, None, **kw).kernel) is Matern52
+    assert type(estimate_shape(p, n, **kw).posterior.kernel) is SquaredExponential
+    post = fit_shape(p, n, kernel_class=SquaredExponential, **kw)
+    assert type(post.kernel) is SquaredExponential
+    # the two-scale fit keeps its fitted ratio and weight in the caller's coordinates
+    fit = estimate_shape(0.05 * p, n, **FIT_SHAPE_DEFAULTS[True], **kw)
+    unit = estimate_shape(p, n, **FIT_SHAPE_DEFAULTS[True], **kw)
+    k, ku = fit.posterior.kernel, unit.posterior.kernel
+    torch.testing.assert_close(k.short_ratio, ku.short_ratio)
+    torch.testing.assert_close(k.length_scale, 0.05 * ku.length_scale)
+    q = torch.randn(8, 3, generator=gen(9), dtype=torch.float64)
+    torch.testing.assert_close(
+        fit.posterior.mean(0.05 * q), unit.posterior.mean(q), atol=1e-8, rtol=1e-6
+    )

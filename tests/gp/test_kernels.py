@@ -255,3 +255,13 @@ def test_bad_hyperparameters(bad):
 def test_mismatched_dimensions():
     with pytest.raises(ShapeError, match="share d"):
         SquaredExponential()(randn(3, 2), randn(3, 3))
+
+
+def test_two_scale_random_features_refused_clearly():
+    """Pathwise samples need a known spectral density: the two-scale kernel gets a clear error."""
+    from torch_gpis import GPIS
+    from torch_gpis.errors import ArgumentTypeError
+
+    post = GPIS(TwoScaleSquaredExponential(0.5, 1.0)).condition(randn(4, 3, seed=70))
+    with pytest.raises(ArgumentTypeError, match="TwoScaleSquaredExponential"):
+        post.sample_paths(2)
