@@ -1,9 +1,9 @@
 """fit_shape against Open3D's screened Poisson reconstruction, with the GP's calibration.
 
 Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50 100 200 400]
-           [--repeats 3] [--out bench_poisson] [--calibration A_N B_N A_P B_P] [--no-old]
+           [--repeats 3] [--out bench_poisson] [--calibration RESULTS_JSON] [--no-old]
        python scripts/bench_poisson.py --tune [--out DIR]     (fit the calibration, GP only)
-       python scripts/bench_poisson.py --recalibrate --calibration ... --out DIR
+       python scripts/bench_poisson.py --recalibrate --calibration TUNED_JSON --out DIR
        python scripts/bench_poisson.py --time-fit 400          (seconds of one fit)
 Needs the optional benchmark dependency open3d (pip install open3d) besides the mesh, sim and
 viz extras (not for --tune and --time-fit).
@@ -22,19 +22,18 @@ a count are one batch for the GP), from the same surface points:
   chosen so that most normals point away from the centroid: no ground truth used).
 
 Similarity is the paper's Fig. 6 measure on a ``--resolution``^3 grid over 1.2 times the size.
-For the GP, P(inside) on the same grid is the calibrated ``Phi(-mean / sqrt(a^2 var + b^2))``
-(:class:`~torch_gpis.geometry.calibration.InsideCalibration`, default ``FIT_SHAPE_CALIBRATION``,
-fitted with ``--tune`` on TUNE_MESHES, never on the reported MESHES); "raw" columns are the
-posterior's own ``Phi(-mean / std)``. Printed: medians over the draws of the similarities, the
-Poisson depth, the expected calibration error over the non-saturated cells (0.02 <= P <= 0.98,
-10 bins; calibrated, raw, and calibrated within 2 grid cells of the true surface, "near"), the
-fraction of wrongly classified cells flagged uncertain (P in [0.02, 0.98]; calibrated, raw) and
-the GP's wrong cells; times are seconds per draw (GP: fit and conditioning, then mean and
-variance on the grid; Poisson: the chosen depth with its normal estimation, and all five depths);
-then the calibrated reliability pooled over meshes and draws per count, with the mistakes the GP
-is sure of (P > 0.98 outside / P < 0.02 inside). Writes ``results.json``, the grid fields
-``fields.pt`` (for --recalibrate) and ``bench_poisson.png`` (similarity, calibration and pooled
-reliability diagrams) into --out.
+For the GP, P(inside) on the same grid is the posterior's own ``Phi(-mean / std)`` ("raw" columns)
+mapped by a monotone calibration (:class:`~torch_gpis.geometry.calibration.InsideCalibration`,
+default ``FIT_SHAPE_CALIBRATION``, fitted with ``--tune`` on TUNE_MESHES, never on the reported
+MESHES). Printed: medians over the draws of the similarities, the Poisson depth, the expected
+calibration error over the non-saturated cells (0.02 <= P <= 0.98, 10 bins; calibrated, raw, and
+calibrated within 2 grid cells of the true surface, "near"), the fraction of wrongly classified
+cells flagged uncertain (P in [0.02, 0.98]; calibrated, raw) and the GP's wrong cells; times are
+seconds per draw (GP: fit and conditioning, then mean and variance on the grid; Poisson: the chosen
+depth with its normal estimation, and all five depths); then the calibrated reliability pooled over
+meshes and draws per count, with the mistakes the GP is sure of (P > 0.98 outside / P < 0.02
+inside). Writes ``results.json``, the grid fields ``fields.pt`` (for --recalibrate) and
+``bench_poisson.png`` (similarity, calibration and pooled reliability diagrams) into --out.
 """
 
 from __future__ import annotations
@@ -46,6 +45,7 @@ import math
 import os
 import statistics
 import time
+from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -53,10 +53,10 @@ import torch
 from torch_gpis._optional import pyplot
 from torch_gpis.geometry import grid_points, inside, similarity_from_inside
 from torch_gpis.geometry.calibration import (
-    FIT_SHAPE_CALIBRATION,
     InsideCalibration,
     expected_calibration_error,
     fit_inside_calibration,
+    fit_shape_calibration,
     flagged_wrong_fraction,
     inside_probability,
     reliability,
@@ -65,9 +65,6 @@ from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
 from torch_gpis.gp.estimator import estimate_shape, fit_shape
 
 MESHES = ["bunny", "duck", "random_urdfs/003/003.obj", "random_urdfs/004/004.obj"]
-# the variance is computed where P could be non-saturated under this calibration (or the
-# one used): --recalibrate is exact for calibrations no wider than it
-WIDEST = InsideCalibration(1.0, 0.15)
 # the calibration is tuned on these (--tune) and reported on MESHES
 TUNE_MESHES = ["random_urdfs/006/006.obj", "random_urdfs/008/008.obj", "random_urdfs/010/010.obj"]
 DEPTHS = (4, 5, 6, 7, 8)
@@ -110,25 +107,24 @@ def surface_band(truth: torch.Tensor, resolution: int, cells: int = 2) -> torch.
     return (grow != shrink).reshape(-1)
 
 
-def gp_mean_variance(post, grid: torch.Tensor, cals, low: float = 0.02, high: float = 0.98):
+def gp_mean_variance(post, grid: torch.Tensor, low: float = 0.02, high: float = 0.98):
     """Mean and variance `(R, G)` on a shared grid; the variance only where P can be unsaturated.
 
     The posterior variance never exceeds the prior's ``k(x, x)``, so a cell with
-    ``|mean| >= z sd`` (``z = Phi^-1(high)``, ``-Phi^-1(low)``, ``sd`` the largest calibrated
-    std ``k(x, x)`` can give over the calibrations ``cals``) has P outside ``[low, high]``
-    whatever its variance: it gets variance 0 (P = 1{mean < 0}). That changes no measure here
-    (ECE and reliability use only non-saturated cells; flagged-wrong only the side and whether
-    P is saturated) and skips most of the grid's triangular solves.
+    ``|mean| >= z sqrt(k(x, x))`` (``z = Phi^-1(high)``, ``-Phi^-1(low)``) has P outside
+    ``[low, high]`` whatever its variance: it gets variance 0 (P = 1{mean < 0}). That changes no
+    measure here (ECE and reliability use only non-saturated cells, the calibration keeps
+    saturated cells saturated; flagged-wrong uses only the side and whether P is saturated) and
+    skips most of the grid's triangular solves.
     """
     z = max(statistics.NormalDist().inv_cdf(high), -statistics.NormalDist().inv_cdf(low))
     mean = post.mean(grid)  # (R, G)
-    kxx = post.kernel.prior_variance(grid).unsqueeze(-1)  # (R, 1)
-    sd = torch.stack([c.variance(kxx) for c in cals]).amax(0).sqrt()
+    sd = post.kernel.prior_variance(grid).unsqueeze(-1).sqrt()  # (R, 1)
     band = (mean.abs() < z * sd).any(0)  # cells where some draw may be non-saturated
     var = torch.zeros_like(mean)
-    for i in range(0, int(band.sum()), 4096):
-        idx = band.nonzero().squeeze(-1)[i : i + 4096]
-        var[:, idx] = post.mean_and_variance(grid[idx])[1]
+    idx = band.nonzero().squeeze(-1)
+    for i in range(0, len(idx), 4096):
+        var[:, idx[i : i + 4096]] = post.mean_and_variance(grid[idx[i : i + 4096]])[1]
     return mean, var
 
 
@@ -173,11 +169,26 @@ def _short(name: str) -> str:
     return f"rnd{short}" if "random_urdfs" in name else short
 
 
-def _parse_calibration(values) -> dict[bool, InsideCalibration]:
-    if values is None:
-        return dict(FIT_SHAPE_CALIBRATION)
-    a, b, c, d = values
-    return {True: InsideCalibration(a, b), False: InsideCalibration(c, d)}
+# the calibration buckets: fewest points of each (as FIT_SHAPE_CALIBRATION's keys)
+BUCKETS = (0, 150)
+
+
+def _bucket(n: int) -> int:
+    return max(b for b in BUCKETS if b <= n)
+
+
+def _load_calibration(path: str | None):
+    """``(normals, n) -> InsideCalibration``: FIT_SHAPE_CALIBRATION's or a --tune run's."""
+    if path is None:
+        return fit_shape_calibration
+    with open(path) as fh:
+        saved = json.load(fh)["calibration"]
+    cals = {}
+    for key, v in saved.items():
+        normals, bucket = key.split("/")
+        v = {**v, "knots": tuple(v["knots"]), "values": tuple(v["values"])}
+        cals[(normals == "True", int(bucket))] = InsideCalibration(**v)
+    return lambda normals, n: cals[(bool(normals), _bucket(n))]
 
 
 def calibrated_measures(mean, var, truth, near, cal: InsideCalibration) -> dict:
@@ -205,14 +216,12 @@ def recalibrate(args, cals) -> None:
     rows = saved["rows"]
     for row in rows:
         f = fields[f"{row['mesh']}/{row['n']}/{row['normals']}"]
-        row.update(
-            calibrated_measures(f["mean"], f["var"], f["truth"], f["near"], cals[row["normals"]])
-        )
+        cal = cals(row["normals"], row["n"])
+        row.update(calibrated_measures(f["mean"], f["var"], f["truth"], f["near"], cal))
     args.counts = sorted({r["n"] for r in rows})
     print_rows(rows)
     print_reliability(rows, args.counts)
     saved["rows"] = rows
-    saved["calibration"] = {str(k): vars(c) for k, c in cals.items()}
     with open(os.path.join(args.out, "results.json"), "w") as fh:
         json.dump(saved, fh, indent=1)
     plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
@@ -287,11 +296,9 @@ def main() -> None:
     )
     ap.add_argument(
         "--calibration",
-        nargs=4,
-        type=float,
         default=None,
-        metavar=("A_N", "B_N", "A_P", "B_P"),
-        help="std scale and floor with normals, then without (default FIT_SHAPE_CALIBRATION)",
+        metavar="RESULTS_JSON",
+        help="the calibration a --tune run wrote (default FIT_SHAPE_CALIBRATION)",
     )
     ap.add_argument("--no-old", action="store_true", help="skip estimate_shape's defaults")
     ap.add_argument(
@@ -311,7 +318,7 @@ def main() -> None:
         time_fit(args.time_fit, args.size)
         return
     if args.recalibrate:
-        recalibrate(args, _parse_calibration(args.calibration))
+        recalibrate(args, _load_calibration(args.calibration))
         return
     if args.replot:
         with open(os.path.join(args.out, "results.json")) as fh:
@@ -322,12 +329,12 @@ def main() -> None:
         return
     meshes = args.meshes or (TUNE_MESHES if args.tune else MESHES)
     o3d = None if args.tune else _open3d()
-    cals = _parse_calibration(args.calibration)
+    cals = _load_calibration(args.calibration)
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
 
-    rows, tune, fields = [], {True: [], False: []}, {}
+    rows, tune, fields = [], {}, {}
     print(HEAD, flush=True)
     for name in meshes:
         mesh = load_pybullet_mesh(name, size=args.size)
@@ -346,10 +353,11 @@ def main() -> None:
                 post = fit_shape(pts, nr)
                 t_fit = (time.perf_counter() - t0) / args.repeats
                 t0 = time.perf_counter()
-                mean, var = gp_mean_variance(post, grid, [WIDEST, *cals.values()])
+                mean, var = gp_mean_variance(post, grid)
                 t_grid = (time.perf_counter() - t0) / args.repeats
                 if args.tune:
-                    tune[with_normals].append((mean, var, truth.expand(mean.shape)))
+                    case = (mean, var, truth.expand(mean.shape))
+                    tune.setdefault((with_normals, _bucket(n)), []).append(case)
                 key = f"{short}/{n}/{with_normals}"
                 fields[key] = {"mean": mean, "var": var, "truth": truth, "near": near}
                 raw = inside_probability(mean, var)
@@ -387,29 +395,28 @@ def main() -> None:
                     "t_poisson": float(np.median([p[2] for p in pois])) if pois else math.nan,
                     "t_poisson_all": float(np.median([p[3] for p in pois])) if pois else math.nan,
                 }
-                row.update(calibrated_measures(mean, var, truth, near, cals[with_normals]))
+                cal = cals(with_normals, n)
+                row.update(calibrated_measures(mean, var, truth, near, cal))
                 rows.append(row)
                 print_row(row)
     print_reliability(rows, args.counts)
     fitted = {}
-    if args.tune:
-        for with_normals, cases in tune.items():
-            m, v, t = (torch.stack([c[k] for c in cases]) for k in range(3))
-            cal, _ = fit_inside_calibration(m, v, t)
-            fitted[with_normals] = cal
-            p = cal(m, v)
+    for (with_normals, bucket), cases in tune.items():
+        m, v, t = (torch.stack([c[k] for c in cases]) for k in range(3))
+        raw = inside_probability(m, v)
+        cal = fitted[f"{with_normals}/{bucket}"] = fit_inside_calibration(raw, t)
+        tag = f"{'with' if with_normals else 'without'} normals, >= {bucket} points"
+        for label, p in (("raw", raw), ("calibrated (in-sample)", cal.map(raw))):
             ece = expected_calibration_error(p, t).median(-1).values
-            flag = flagged_wrong_fraction(p, t).median(-1).values
             print(
-                f"calibration {'with' if with_normals else 'without'} normals: "
-                f"InsideCalibration({cal.std_scale:.4g}, {cal.std_floor:.4g}); over the cases "
-                f"ECE max {float(ece.max()):.3f} median {float(ece.median()):.3f}, flagged "
-                f"min {float(flag.min()):.2f} median {float(flag.median()):.2f}"
+                f"{tag}, {label}: ECE over the cases max {float(ece.max()):.3f} "
+                f"median {float(ece.median()):.3f}"
             )
+        print(f"  {cal}")
     torch.save(fields, os.path.join(args.out, "fields.pt"))
     with open(os.path.join(args.out, "results.json"), "w") as fh:
         out = {"args": vars(args), "rows": rows}
-        out["calibration"] = {str(k): vars(c) for k, c in (fitted or cals).items()}
+        out["calibration"] = {k: asdict(c) for k, c in fitted.items()}
         json.dump(out, fh, indent=1)
     plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
 

@@ -227,38 +227,48 @@ def test_device_follows_inputs():
     assert float(ece) == pytest.approx(float(expected_calibration_error(prob, truth)), abs=1e-12)
 
 
-def test_inside_calibration_values_and_identity():
-    mean = torch.tensor([-0.2, 0.0, 0.3, 1.0], dtype=torch.float64)
-    var = torch.tensor([0.04, 0.0, 0.01, 0.25], dtype=torch.float64)
-    torch.testing.assert_close(InsideCalibration()(mean, var), inside_probability(mean, var))
-    cal = InsideCalibration(std_scale=0.5, std_floor=0.1)
-    want = [phi(0.2 / math.sqrt(0.01 + 0.01)), 0.5, phi(-0.3 / math.sqrt(0.0025 + 0.01))]
-    want.append(phi(-1.0 / math.sqrt(0.0625 + 0.01)))
-    torch.testing.assert_close(cal(mean, var), torch.tensor(want, dtype=torch.float64))
-    for bad in ({"std_scale": 0.0}, {"std_floor": -0.1}, {"std_scale": float("nan")}):
-        with pytest.raises(InputDataError, match=next(iter(bad))):
+def test_inside_calibration_map_values_and_identity():
+    mean = torch.tensor([-0.2, 0.0, 0.3, 1.0, -3.0], dtype=torch.float64)
+    var = torch.tensor([0.04, 0.01, 0.01, 0.25, 0.01], dtype=torch.float64)
+    raw = inside_probability(mean, var)
+    torch.testing.assert_close(InsideCalibration()(mean, var), raw)
+    cal = InsideCalibration(knots=(0.3, 0.6), values=(0.1, 0.9))
+    p = torch.tensor([0.0, 0.01, 0.02, 0.16, 0.3, 0.45, 0.6, 0.79, 0.98, 0.99, 1.0])
+    want = [0.0, 0.01, 0.02, 0.06, 0.1, 0.5, 0.9, 0.94, 0.98, 0.99, 1.0]
+    torch.testing.assert_close(cal.map(p.double()), torch.tensor(want, dtype=torch.float64))
+    torch.testing.assert_close(cal(mean, var), cal.map(raw))
+    for bad in (
+        {"knots": (0.3,), "values": ()},
+        {"knots": (0.5, 0.4), "values": (0.3, 0.4)},
+        {"knots": (0.01,), "values": (0.3,)},
+        {"knots": (0.3, 0.5), "values": (0.4, 0.3)},
+        {"knots": (0.3,), "values": (0.99,)},
+    ):
+        with pytest.raises(InputDataError):
             InsideCalibration(**bad)
 
 
-def test_fit_inside_calibration_recovers_the_generating_noise():
-    """Cells whose true potential is mean + e, e ~ N(0, 0.5^2 var + 0.2^2): the fit finds a
-    calibration near (0.5, 0.2) with a small ECE, where the posterior's own P is far off."""
-    g = torch.Generator().manual_seed(0)
-    n = 20000
-    mean = 1.2 * torch.rand(2, n, generator=g, dtype=torch.float64) - 0.6
-    var = 0.5 * torch.rand(2, n, generator=g, dtype=torch.float64)
-    e = torch.randn(2, n, generator=g, dtype=torch.float64) * (0.25 * var + 0.04).sqrt()
-    truth = mean + e < 0
-    scales = torch.tensor([0.25, 0.5, 1.0, 2.0], dtype=torch.float64)
-    floors = torch.tensor([0.0, 0.1, 0.2, 0.4], dtype=torch.float64)
-    cal, table = fit_inside_calibration(mean, var, truth, scales=scales, floors=floors, flagged=0.0)
-    assert table.shape == (4, 4, 2)
-    assert (cal.std_scale, cal.std_floor) == (0.5, 0.2)
-    assert float(expected_calibration_error(cal(mean, var), truth).max()) < 0.02
-    assert float(expected_calibration_error(inside_probability(mean, var), truth).max()) > 0.05
-    # demanding that every wrong cell be flagged picks a wider calibration
-    wide, _ = fit_inside_calibration(mean, var, truth, scales=scales, floors=floors, flagged=1.0)
-    p = wide(mean, var)
-    assert float(flagged_wrong_fraction(p, truth).min()) >= float(
-        flagged_wrong_fraction(cal(mean, var), truth).min()
-    )
+def test_fit_inside_calibration_is_monotone_and_calibrates_held_out_cells():
+    """Posteriors whose P is too timid, P = Phi(z / 2) where Phi(z) is the truth's chance:
+    the isotonic fit on one set of cells calibrates another (ECE well below the raw one) and
+    keeps the saturated cells and the flagged-wrong fraction as they were."""
+
+    def cells(seed):
+        g = torch.Generator().manual_seed(seed)
+        z = 3.0 * torch.randn(4, 20000, generator=g, dtype=torch.float64)
+        truth = torch.rand(4, 20000, generator=g, dtype=torch.float64) < 0.5 * torch.erfc(
+            -z / math.sqrt(2.0)
+        )
+        return 0.5 * torch.erfc(-(z / 2.0) / math.sqrt(2.0)), truth
+
+    p_fit, t_fit = cells(0)
+    cal = fit_inside_calibration(p_fit, t_fit)
+    assert len(cal.knots) >= 10
+    assert all(b >= a for a, b in zip(cal.values, cal.values[1:], strict=False))
+    p, t = cells(1)
+    q = cal.map(p)
+    assert float(expected_calibration_error(q, t).max()) < 0.02
+    assert float(expected_calibration_error(p, t).min()) > 0.05
+    sat = (p < 0.02) | (p > 0.98)
+    torch.testing.assert_close(q[sat], p[sat], rtol=1e-12, atol=1e-15)
+    assert bool(((q >= 0.02) & (q <= 0.98))[~sat].all())

@@ -14,13 +14,11 @@ inside mask of the object (:func:`~torch_gpis.geometry.grid.inside` of a mesh or
   admits doubt at all.
 
 A posterior's variance is that of its model; where the model is wrong (a length scale that
-cannot follow the detail, a prior mean that is too fat) the mistakes sit where the variance is
-small. :class:`InsideCalibration` is a two-parameter map of ``(mean, variance)`` to a
-calibrated ``P(inside) = Phi(-mean / sqrt(a^2 variance + b^2))``: ``a`` rescales the model's
-std (far from the data, where only the prior's variance is left, ``a < 1`` lets the bias win)
-and ``b`` (in units of ``f``) is the doubt the model does not know about near its zero set.
-:func:`fit_inside_calibration` picks ``a`` and ``b`` on shapes with known insides; report it on
-other shapes (docs/experiments.md).
+cannot follow the detail, a prior mean that is too fat) its ``P`` is off in a way that repeats
+from shape to shape (docs/experiments.md). :class:`InsideCalibration` is a monotone map of the
+posterior's ``P`` to a calibrated one that keeps ``low`` and ``high`` fixed, so it changes
+neither the saturated cells nor the flagged-wrong fraction; :func:`fit_inside_calibration` fits
+it by isotonic regression on shapes with known insides. Report it on other shapes.
 
 Only *non-saturated* cells, ``low <= P <= high`` (default 0.02 and 0.98), enter the ECE and the
 reliability data: far from the surface nearly every cell has ``P`` at 0 or 1 and is right, which
@@ -51,6 +49,7 @@ __all__ = [
     "Reliability",
     "expected_calibration_error",
     "fit_inside_calibration",
+    "fit_shape_calibration",
     "flagged_wrong_fraction",
     "inside_probability",
     "posterior_inside_probability",
@@ -287,105 +286,315 @@ def _bins_range(bins, low, high) -> None:
 
 @dataclass(frozen=True)
 class InsideCalibration:
-    """``P(inside) = Phi(-mean / sqrt(std_scale^2 variance + std_floor^2))``.
+    """A monotone map of the posterior's ``P = Phi(-mean / std)`` to a calibrated probability.
 
-    ``InsideCalibration()`` (scale 1, floor 0) is the posterior's own :func:`inside_probability`.
+    Piecewise linear through the points ``(knots[i], values[i])``, which always include
+    ``(0, 0)``, ``(low, low)``, ``(high, high)`` and ``(1, 1)``: a cell the posterior is sure
+    about stays sure and one it doubts stays in ``[low, high]``, so the calibration moves no
+    cell into or out of the non-saturated set (only doubted cells can change side of 1/2).
+    ``InsideCalibration()`` is the identity.
 
     Attributes:
-        std_scale: ``a``, the factor on the posterior's std (> 0).
-        std_floor: ``b``, a std added in quadrature, in units of ``f`` (>= 0).
+        knots: Interior knots, increasing, strictly inside ``(low, high)``.
+        values: Calibrated probabilities at the knots, non-decreasing, in ``[low, high]``.
+        low: Smallest non-saturated ``P``.
+        high: Largest non-saturated ``P``.
     """
 
-    std_scale: float = 1.0
-    std_floor: float = 0.0
+    knots: tuple[float, ...] = ()
+    values: tuple[float, ...] = ()
+    low: float = 0.02
+    high: float = 0.98
 
     def __post_init__(self) -> None:
-        for name, lo in (("std_scale", 0.0), ("std_floor", -1.0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise InputDataError(f"`{name}` must be a finite number, got {v!r}")
-            if not v > lo or (name == "std_floor" and v < 0):
-                raise InputDataError(f"`{name}` must be {'> 0' if lo == 0 else '>= 0'}, got {v}")
-
-    def variance(self, variance: torch.Tensor) -> torch.Tensor:
-        """The calibrated variance ``a^2 variance + b^2`` (same shape)."""
-        return self.std_scale**2 * variance + self.std_floor**2
+        _bins_range(1, self.low, self.high)
+        k, v = tuple(self.knots), tuple(self.values)
+        if len(k) != len(v):
+            raise InputDataError(f"`knots` and `values` differ in length: {len(k)} != {len(v)}")
+        for name, t in (("knots", k), ("values", v)):
+            if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in t):
+                raise InputDataError(f"`{name}` must hold finite numbers, got {t!r}")
+        if any(not self.low < x < self.high for x in k) or any(
+            b <= a for a, b in zip(k, k[1:], strict=False)
+        ):
+            raise InputDataError(f"`knots` must increase strictly inside (low, high), got {k!r}")
+        if any(not self.low <= x <= self.high for x in v) or any(
+            b < a for a, b in zip(v, v[1:], strict=False)
+        ):
+            raise InputDataError(f"`values` must be non-decreasing in [low, high], got {v!r}")
 
     def __call__(self, mean: torch.Tensor, variance: torch.Tensor) -> torch.Tensor:
         """Calibrated ``P(inside)`` `(..., G)` from the posterior's mean and variance `(..., G)`."""
-        check_floating("variance", variance)
-        return inside_probability(mean, self.variance(variance))
+        return self.map(inside_probability(mean, variance))
+
+    def map(self, prob: torch.Tensor) -> torch.Tensor:
+        """The calibrated probability of the posterior's own ``prob`` `(..., G)`."""
+        xs = (0.0, self.low, *self.knots, self.high, 1.0)
+        ys = (0.0, self.low, *self.values, self.high, 1.0)
+        x = torch.tensor(xs, dtype=prob.dtype, device=prob.device)
+        y = torch.tensor(ys, dtype=prob.dtype, device=prob.device)
+        i = torch.searchsorted(x, prob.detach().contiguous(), right=True).clamp(1, len(xs) - 1)
+        x0, x1, y0, y1 = x[i - 1], x[i], y[i - 1], y[i]
+        return y0 + (y1 - y0) * (prob - x0) / (x1 - x0)
 
 
 def fit_inside_calibration(
-    mean: torch.Tensor,
-    variance: torch.Tensor,
+    prob: torch.Tensor,
     truth: torch.Tensor,
     mask: torch.Tensor | None = None,
     *,
-    scales: torch.Tensor | None = None,
-    floors: torch.Tensor | None = None,
-    flagged: float = 0.9,
-    bins: int = 10,
+    bins: int = 20,
     low: float = 0.02,
     high: float = 0.98,
-) -> tuple[InsideCalibration, torch.Tensor]:
-    """The :class:`InsideCalibration` of least ECE whose flagged-wrong fraction is ``>= flagged``.
+) -> InsideCalibration:
+    """Fit the :class:`InsideCalibration` of the posteriors' ``prob`` on shapes with known insides.
 
-    A grid search over ``std_scale`` x ``std_floor`` (both small 1-D grids; a smooth loss such
-    as the cells' log likelihood is dominated by the easy far field). The inputs are cases of
-    draws, `(..., R, G)`: each candidate's ECE and flagged-wrong fraction are taken per draw,
-    their medians over the ``R`` draws per case, and the worst case decides (the largest ECE,
-    the smallest fraction). Among the candidates that flag at least ``flagged`` of the wrong
-    cells in every case the least worst ECE wins; if none does, the one that flags the most.
+    Isotonic regression on binned data: the non-saturated cells are split into ``bins`` equal
+    bins of ``prob`` over ``[low, high]``; each bin's mean ``prob`` becomes a knot and its
+    fraction truly inside the value, and adjacent bins that violate the order are pooled
+    (weighted by their counts) until the values are non-decreasing. Values are clipped into
+    ``[low, high]``. Report the calibration on other shapes than it was fitted on.
 
     Args:
-        mean: Posterior means `(..., R, G)` on grids of objects with known insides.
-        variance: Their variances `(..., G)`.
+        prob: ``P(inside) = Phi(-mean / std)`` `(..., G)` of posteriors, pooled over ``...``.
         truth: Bool `(..., G)` true inside masks.
         mask: Optional bool `(..., G)` of the cells that count.
-        scales: Candidate ``std_scale`` values (default 16 from 0.25 to 4, log-spaced).
-        floors: Candidate ``std_floor`` values (default 0 and 15 from 0.005 to 0.5).
-        flagged: Required flagged-wrong fraction.
-        bins: Bins of the ECE.
+        bins: Number of bins.
         low: Smallest non-saturated ``P``.
         high: Largest non-saturated ``P``.
 
     Returns:
-        The best calibration and a `(len(scales), len(floors), 2)` table of the worst ECE and
-        the worst flagged-wrong fraction of every candidate.
+        The fitted calibration.
     """
-    check_floating("mean", mean)
-    opts = {"dtype": mean.dtype, "device": mean.device}
-    if scales is None:
-        scales = torch.logspace(math.log10(0.25), math.log10(4.0), 16, **opts)
-    if floors is None:
-        floors = torch.cat([torch.zeros(1, **opts), torch.logspace(-2.3, -0.3, 15, **opts)])
-    table = torch.zeros(len(scales), len(floors), 2, **opts)
-    for i, a in enumerate(scales.tolist()):
-        for j, b in enumerate(floors.tolist()):
-            p = InsideCalibration(a, b)(mean, variance)
-            ece = expected_calibration_error(p, truth, mask, bins=bins, low=low, high=high)
-            flag = flagged_wrong_fraction(p, truth, mask, low=low, high=high)
-            if ece.dim() == 0:
-                ece, flag = ece.reshape(1), flag.reshape(1)
-            ece, flag = ece.median(-1).values, flag.median(-1).values
-            table[i, j, 0], table[i, j, 1] = ece.max(), flag.min()
-    ok = table[..., 1] >= flagged
-    if bool(ok.any()):
-        score = torch.where(ok, table[..., 0], torch.full_like(table[..., 0], math.inf))
-    else:
-        score = -table[..., 1]
-    k = int(score.flatten().argmin())
-    i, j = divmod(k, len(floors))
-    return InsideCalibration(float(scales[i]), float(floors[j])), table
+    p, t, m = _inputs(prob, truth, mask)
+    _bins_range(bins, low, high)
+    keep = m & (p >= low) & (p <= high)
+    p, t = p[keep].double(), t[keep].double()
+    idx = ((p - low) / (high - low) * bins).floor().long().clamp(0, bins - 1)
+    cnt = torch.zeros(bins, dtype=torch.float64).scatter_add(0, idx.cpu(), torch.ones_like(p).cpu())
+    sp = torch.zeros(bins, dtype=torch.float64).scatter_add(0, idx.cpu(), p.cpu())
+    st = torch.zeros(bins, dtype=torch.float64).scatter_add(0, idx.cpu(), t.cpu())
+    blocks = [[float(c), float(a), float(b)] for c, a, b in zip(cnt, sp, st, strict=True) if c > 0]
+    pooled: list[list[float]] = []  # pool adjacent violators on the fractions inside
+    for blk in blocks:
+        pooled.append(list(blk))
+        while len(pooled) > 1 and pooled[-2][2] / pooled[-2][0] > pooled[-1][2] / pooled[-1][0]:
+            c, a, b = pooled.pop()
+            pooled[-1] = [pooled[-1][0] + c, pooled[-1][1] + a, pooled[-1][2] + b]
+    knots, values = [], []
+    for c, a, b in pooled:
+        k = a / c
+        if low < k < high and (not knots or k > knots[-1]):
+            knots.append(k)
+            values.append(min(max(b / c, low), high))
+    for i in range(1, len(values)):  # clipping can only restore the order, never break it
+        values[i] = max(values[i], values[i - 1])
+    return InsideCalibration(tuple(knots), tuple(values), low, high)
 
 
-#: The calibration of :func:`~torch_gpis.gp.estimator.fit_shape`'s posteriors, keyed by whether
-#: normals were observed: fitted by ``python scripts/bench_poisson.py --tune`` on three
-#: pybullet_data meshes (random_urdfs 006, 008, 010 at 0.1 m, 25-400 points, 3 draws) and
-#: reported on others (docs/experiments.md).
-FIT_SHAPE_CALIBRATION: dict[bool, InsideCalibration] = {
-    True: InsideCalibration(1.0, 0.0),
-    False: InsideCalibration(1.0, 0.0),
+#: The calibrations of :func:`~torch_gpis.gp.estimator.fit_shape`'s posteriors, keyed by
+#: (normals observed, fewest points): fitted by ``python scripts/bench_poisson.py --tune`` (the
+#: isotonic fit of :func:`fit_inside_calibration`) on three pybullet_data meshes (random_urdfs
+#: 006, 008 and 010 at 0.1 m; 25, 50, 100 points for the sparse maps, 200 and 400 for the
+#: dense ones; 3 draws each) and reported on others (docs/experiments.md). Read them through
+#: :func:`fit_shape_calibration`.
+FIT_SHAPE_CALIBRATION: dict[tuple[bool, int], InsideCalibration] = {
+    (True, 0): InsideCalibration(
+        knots=(
+            0.0377,
+            0.0887,
+            0.1380,
+            0.1868,
+            0.2350,
+            0.2830,
+            0.3314,
+            0.3792,
+            0.4275,
+            0.4757,
+            0.5236,
+            0.5714,
+            0.6199,
+            0.6677,
+            0.7159,
+            0.7638,
+            0.8119,
+            0.8606,
+            0.9086,
+            0.9582,
+        ),
+        values=(
+            0.0200,
+            0.0200,
+            0.0290,
+            0.0529,
+            0.0774,
+            0.1105,
+            0.1584,
+            0.1994,
+            0.2477,
+            0.3108,
+            0.3733,
+            0.4341,
+            0.5241,
+            0.5804,
+            0.6599,
+            0.7063,
+            0.7718,
+            0.8301,
+            0.8716,
+            0.9469,
+        ),
+    ),
+    (True, 150): InsideCalibration(
+        knots=(
+            0.0375,
+            0.0893,
+            0.1386,
+            0.1872,
+            0.2345,
+            0.2836,
+            0.3316,
+            0.3793,
+            0.4279,
+            0.4758,
+            0.5243,
+            0.5716,
+            0.6197,
+            0.6673,
+            0.7163,
+            0.7638,
+            0.8125,
+            0.8604,
+            0.9095,
+            0.9587,
+        ),
+        values=(
+            0.0200,
+            0.0353,
+            0.0669,
+            0.0938,
+            0.1571,
+            0.2436,
+            0.3265,
+            0.4573,
+            0.5546,
+            0.6366,
+            0.7427,
+            0.7818,
+            0.8213,
+            0.8437,
+            0.8774,
+            0.9193,
+            0.9368,
+            0.9551,
+            0.9770,
+            0.9800,
+        ),
+    ),
+    (False, 0): InsideCalibration(
+        knots=(
+            0.0376,
+            0.0892,
+            0.1382,
+            0.1868,
+            0.2352,
+            0.2832,
+            0.3315,
+            0.3796,
+            0.4279,
+            0.4759,
+            0.5240,
+            0.5718,
+            0.6200,
+            0.6673,
+            0.7157,
+            0.7633,
+            0.8110,
+            0.8597,
+            0.9078,
+            0.9573,
+        ),
+        values=(
+            0.0200,
+            0.0209,
+            0.0410,
+            0.0681,
+            0.1056,
+            0.1481,
+            0.2001,
+            0.2917,
+            0.4236,
+            0.5603,
+            0.6816,
+            0.7665,
+            0.8204,
+            0.8595,
+            0.8962,
+            0.9211,
+            0.9271,
+            0.9320,
+            0.9570,
+            0.9800,
+        ),
+    ),
+    (False, 150): InsideCalibration(
+        knots=(
+            0.0386,
+            0.0897,
+            0.1383,
+            0.1869,
+            0.2349,
+            0.2835,
+            0.3311,
+            0.3797,
+            0.4284,
+            0.4783,
+            0.5226,
+            0.5715,
+            0.6192,
+            0.6671,
+            0.7156,
+            0.7633,
+            0.8336,
+            0.9071,
+            0.9556,
+        ),
+        values=(
+            0.0200,
+            0.0200,
+            0.0200,
+            0.0200,
+            0.0200,
+            0.0245,
+            0.0470,
+            0.1237,
+            0.3239,
+            0.5655,
+            0.7994,
+            0.9267,
+            0.9646,
+            0.9800,
+            0.9800,
+            0.9800,
+            0.9800,
+            0.9800,
+            0.9800,
+        ),
+    ),
 }
+
+
+def fit_shape_calibration(normals: bool, points: int) -> InsideCalibration:
+    """The :data:`FIT_SHAPE_CALIBRATION` entry for a fit with or without normals of ``points``.
+
+    Args:
+        normals: Whether the fit observed normals.
+        points: Number of surface points it observed.
+
+    Returns:
+        The calibration of the largest bucket whose fewest points is at most ``points``.
+    """
+    keys = [k for k in FIT_SHAPE_CALIBRATION if k[0] == bool(normals) and k[1] <= points]
+    if not keys:
+        raise InputDataError(f"`points` must be >= 0, got {points!r}")
+    return FIT_SHAPE_CALIBRATION[max(keys, key=lambda k: k[1])]
