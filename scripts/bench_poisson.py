@@ -4,7 +4,7 @@ Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50
            [--repeats 3] [--out bench_poisson] [--calibration RESULTS_JSON] [--no-old]
        python scripts/bench_poisson.py --tune [--out DIR]     (fit the calibration, GP only)
        python scripts/bench_poisson.py --recalibrate --calibration TUNED_JSON --out DIR
-       python scripts/bench_poisson.py --time-fit 400          (seconds of one fit)
+       python scripts/bench_poisson.py --time-fit 400 [--threads 2]   (seconds of one fit)
 Needs the optional benchmark dependency open3d (pip install open3d) besides the mesh, sim and
 viz extras (not for --tune and --time-fit).
 
@@ -259,10 +259,10 @@ def print_rows(rows) -> None:
         print_row(r)
 
 
-def time_fit(n: int, size: float, repeats: int = 5) -> None:
+def time_fit(n: int, size: float, threads: int, repeats: int = 5) -> None:
     """Seconds of one ``fit_shape`` (and the old default) of ``n`` points with normals."""
     torch.set_default_dtype(torch.float64)
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)
     mesh = load_pybullet_mesh("bunny", size=size)
     pts, nrm = sample_mesh_surface([mesh], n, generator=torch.Generator().manual_seed(0))
     pts, nrm = pts[0], nrm[0]
@@ -275,7 +275,10 @@ def time_fit(n: int, size: float, repeats: int = 5) -> None:
             fn(pts, nrm)
             ts.append(time.perf_counter() - t0)
         times[name] = statistics.median(ts)
-        print(f"{name:12} {n} points with normals: {times[name]:.2f} s (median of {repeats})")
+        print(
+            f"{name:12} {n} points with normals, {threads} thread(s): {times[name]:.2f} s "
+            f"(median of {repeats})"
+        )
     print(f"ratio fit_shape / old default: {times['fit_shape'] / times['old default']:.2f}")
 
 
@@ -311,11 +314,12 @@ def main() -> None:
         type=int,
         default=0,
         metavar="N",
-        help="only time one fit of N bunny points with normals on 2 threads (new and old)",
+        help="only time one fit of N bunny points with normals (new and old), --threads threads",
     )
+    ap.add_argument("--threads", type=int, default=2, help="torch threads of --time-fit")
     args = ap.parse_args()
     if args.time_fit:
-        time_fit(args.time_fit, args.size)
+        time_fit(args.time_fit, args.size, args.threads)
         return
     if args.recalibrate:
         recalibrate(args, _load_calibration(args.calibration))

@@ -10,9 +10,11 @@ import torch
 from torch_gpis import GPIS, SquaredExponential
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.geometry.calibration import (
+    FIT_SHAPE_CALIBRATION,
     InsideCalibration,
     expected_calibration_error,
     fit_inside_calibration,
+    fit_shape_calibration,
     flagged_wrong_fraction,
     inside_probability,
     posterior_inside_probability,
@@ -272,3 +274,18 @@ def test_fit_inside_calibration_is_monotone_and_calibrates_held_out_cells():
     sat = (p < 0.02) | (p > 0.98)
     torch.testing.assert_close(q[sat], p[sat], rtol=1e-12, atol=1e-15)
     assert bool(((q >= 0.02) & (q <= 0.98))[~sat].all())
+
+
+def test_fit_shape_calibration_buckets():
+    """Each stored map is a valid monotone calibration; the lookup takes the densest bucket
+    whose fewest points the count reaches."""
+    for (normals, fewest), cal in FIT_SHAPE_CALIBRATION.items():
+        assert fit_shape_calibration(normals, fewest) is cal
+        assert fit_shape_calibration(normals, fewest + 10) in FIT_SHAPE_CALIBRATION.values()
+        p = torch.linspace(0, 1, 101, dtype=torch.float64)
+        q = cal.map(p)
+        assert bool((q[1:] >= q[:-1]).all())
+    assert fit_shape_calibration(True, 400) is FIT_SHAPE_CALIBRATION[(True, 150)]
+    assert fit_shape_calibration(False, 25) is FIT_SHAPE_CALIBRATION[(False, 0)]
+    with pytest.raises(InputDataError, match="points"):
+        fit_shape_calibration(True, -1)
