@@ -5,10 +5,10 @@ import torch
 
 from tests.helpers import randn
 from torch_gpis import GPIS, SquaredExponential, fit_hyperparameters
-from torch_gpis.gp.kernels import TwoScaleSquaredExponential
 from torch_gpis.errors import InputDataError
 from torch_gpis.gp.constraints import Interval, Positive
 from torch_gpis.gp.fit import FitConfig, mean_slope, normal_scale
+from torch_gpis.gp.kernels import TwoScaleSquaredExponential
 
 LOG = {"length_scale_constraint": Positive(log=True), "variance_constraint": Positive(log=True)}
 

@@ -209,8 +209,11 @@ class LocalGPIS:
             return torch.broadcast_to(v.to(data.x.device), batch).reshape(B)[obj]
 
         if self.kernel.batch_shape != torch.Size():
+            extra = {k: per_cell(v) for k, v in kernel.scale_free_hyper().items()}
             kernel = type(kernel)(
-                length_scale=per_cell(kernel.length_scale), variance=per_cell(kernel.variance)
+                length_scale=per_cell(kernel.length_scale),
+                variance=per_cell(kernel.variance),
+                **extra,
             )
         return GPIS(kernel, per_cell(self.prior_mean))
 
