@@ -1,14 +1,19 @@
 """fit_shape against Open3D's screened Poisson reconstruction, with the GP's calibration.
 
 Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50 100 200 400]
-           [--repeats 3] [--out bench_poisson]
+           [--repeats 3] [--out bench_poisson] [--calibration RESULTS_JSON] [--no-old]
+       python scripts/bench_poisson.py --tune [--out DIR]     (fit the calibration, GP only)
+       python scripts/bench_poisson.py --recalibrate --calibration TUNED_JSON --out DIR
+       python scripts/bench_poisson.py --time-fit 400 [--threads 2]   (seconds of one fit)
 Needs the optional benchmark dependency open3d (pip install open3d) besides the mesh, sim and
-viz extras.
+viz extras (not for --tune and --time-fit).
 
 For each pybullet_data mesh (scaled to --size, default 0.1 m), point count and draw (all draws of
 a count are one batch for the GP), from the same surface points:
 
 * ``gp``: ``fit_shape(points, normals)`` and ``fit_shape(points)`` (without normals);
+* ``old``: ``estimate_shape`` with its defaults (the single squared exponential that
+  ``fit_shape`` used before), similarity only;
 * ``poisson``: Open3D's screened Poisson from the same points and true face normals, its octree
   depth (4-8) picked per draw with the ground truth: the best similarity of the five, an
   *oracle* advantage no real user has;
@@ -17,17 +22,18 @@ a count are one batch for the GP), from the same surface points:
   chosen so that most normals point away from the centroid: no ground truth used).
 
 Similarity is the paper's Fig. 6 measure on a ``--resolution``^3 grid over 1.2 times the size.
-For the GP, P(inside) = Phi(-mean / std) on the same grid gives the expected calibration error
-over the non-saturated cells (0.02 <= P <= 0.98, 10 bins) and the fraction of wrongly
-classified cells that are flagged uncertain (P in [0.02, 0.98]); torch_gpis.geometry.calibration.
-Printed: medians over the draws of the similarities, the Poisson depth, the ECE, the ECE within
-2 grid cells of the true surface ("near"), the share of the non-saturated cells outside that
-band ("far%"), the flagged-wrong fraction and the GP's wrong cells; times are seconds per draw
-(GP: fit and conditioning, then P(inside) on the grid; Poisson: the chosen depth with its
-normal estimation, and all five depths); then the reliability pooled over meshes and draws per
-count, with the mistakes the GP is sure of (P > 0.98 outside / P < 0.02 inside). Writes
-``results.json`` and ``bench_poisson.png`` (similarity, calibration and pooled reliability
-diagrams) into --out.
+For the GP, P(inside) on the same grid is the posterior's own ``Phi(-mean / std)`` ("raw" columns)
+mapped by a monotone calibration (:class:`~torch_gpis.geometry.calibration.InsideCalibration`,
+default ``FIT_SHAPE_CALIBRATION``, fitted with ``--tune`` on TUNE_MESHES, never on the reported
+MESHES). Printed: medians over the draws of the similarities, the Poisson depth, the expected
+calibration error over the non-saturated cells (0.02 <= P <= 0.98, 10 bins; calibrated, raw, and
+calibrated within 2 grid cells of the true surface, "near"), the fraction of wrongly classified
+cells flagged uncertain (P in [0.02, 0.98]; calibrated, raw) and the GP's wrong cells; times are
+seconds per draw (GP: fit and conditioning, then mean and variance on the grid; Poisson: the chosen
+depth with its normal estimation, and all five depths); then the calibrated reliability pooled over
+meshes and draws per count, with the mistakes the GP is sure of (P > 0.98 outside / P < 0.02
+inside). Writes ``results.json``, the grid fields ``fields.pt`` (for --recalibrate) and
+``bench_poisson.png`` (similarity, calibration and pooled reliability diagrams) into --out.
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ import math
 import os
 import statistics
 import time
+from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -46,15 +53,20 @@ import torch
 from torch_gpis._optional import pyplot
 from torch_gpis.geometry import grid_points, inside, similarity_from_inside
 from torch_gpis.geometry.calibration import (
+    InsideCalibration,
     expected_calibration_error,
+    fit_inside_calibration,
+    fit_shape_calibration,
     flagged_wrong_fraction,
-    posterior_inside_probability,
+    inside_probability,
     reliability,
 )
 from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
-from torch_gpis.gp.estimator import fit_shape
+from torch_gpis.gp.estimator import estimate_shape, fit_shape
 
 MESHES = ["bunny", "duck", "random_urdfs/003/003.obj", "random_urdfs/004/004.obj"]
+# the calibration is tuned on these (--tune) and reported on MESHES
+TUNE_MESHES = ["random_urdfs/006/006.obj", "random_urdfs/008/008.obj", "random_urdfs/010/010.obj"]
 DEPTHS = (4, 5, 6, 7, 8)
 
 
@@ -95,27 +107,25 @@ def surface_band(truth: torch.Tensor, resolution: int, cells: int = 2) -> torch.
     return (grow != shrink).reshape(-1)
 
 
-def gp_inside_probability(post, grid: torch.Tensor, low: float = 0.02, high: float = 0.98):
-    """P(inside) `(R, G)` on a shared grid; the variance only where P can be non-saturated.
+def gp_mean_variance(post, grid: torch.Tensor, low: float = 0.02, high: float = 0.98):
+    """Mean and variance `(R, G)` on a shared grid; the variance only where P can be unsaturated.
 
     The posterior variance never exceeds the prior's ``k(x, x)``, so a cell with
     ``|mean| >= z sqrt(k(x, x))`` (``z = Phi^-1(high)``, ``-Phi^-1(low)``) has P outside
-    ``[low, high]`` whatever its variance: it gets P = 1{mean < 0}. That changes no measure here
-    (ECE and reliability use only non-saturated cells; flagged-wrong only the side and whether
-    P is saturated) and skips most of the grid's triangular solves. Posteriors without a
-    kernel's ``prior_variance`` get the full computation.
+    ``[low, high]`` whatever its variance: it gets variance 0 (P = 1{mean < 0}). That changes no
+    measure here (ECE and reliability use only non-saturated cells, the calibration keeps
+    saturated cells saturated; flagged-wrong uses only the side and whether P is saturated) and
+    skips most of the grid's triangular solves.
     """
-    prior_var = getattr(getattr(post, "kernel", None), "prior_variance", None)
-    if prior_var is None:
-        return posterior_inside_probability(post, grid)
     z = max(statistics.NormalDist().inv_cdf(high), -statistics.NormalDist().inv_cdf(low))
     mean = post.mean(grid)  # (R, G)
-    bound = z * prior_var(grid).sqrt().unsqueeze(-1)  # (R, 1)
-    band = (mean.abs() < bound).any(0)  # cells where some draw may be non-saturated
-    prob = (mean < 0).to(mean.dtype)
-    if bool(band.any()):
-        prob[:, band] = posterior_inside_probability(post, grid[band])
-    return prob
+    sd = post.kernel.prior_variance(grid).unsqueeze(-1).sqrt()  # (R, 1)
+    band = (mean.abs() < z * sd).any(0)  # cells where some draw may be non-saturated
+    var = torch.zeros_like(mean)
+    idx = band.nonzero().squeeze(-1)
+    for i in range(0, len(idx), 4096):
+        var[:, idx[i : i + 4096]] = post.mean_and_variance(grid[idx[i : i + 4096]])[1]
+    return mean, var
 
 
 def poisson_oracle(o3d, pts: np.ndarray, nrm: np.ndarray | None, grid32, truth: torch.Tensor):
@@ -154,9 +164,127 @@ def poisson_oracle(o3d, pts: np.ndarray, nrm: np.ndarray | None, grid32, truth: 
     return best[0], best[1], best[2], t_all
 
 
+def _short(name: str) -> str:
+    short = os.path.splitext(os.path.basename(name))[0]
+    return f"rnd{short}" if "random_urdfs" in name else short
+
+
+# the calibration buckets: fewest points of each (as FIT_SHAPE_CALIBRATION's keys)
+BUCKETS = (0, 150)
+
+
+def _bucket(n: int) -> int:
+    return max(b for b in BUCKETS if b <= n)
+
+
+def _load_calibration(path: str | None):
+    """``(normals, n) -> InsideCalibration``: FIT_SHAPE_CALIBRATION's or a --tune run's."""
+    if path is None:
+        return fit_shape_calibration
+    with open(path) as fh:
+        saved = json.load(fh)["calibration"]
+    cals = {}
+    for key, v in saved.items():
+        normals, bucket = key.split("/")
+        v = {**v, "knots": tuple(v["knots"]), "values": tuple(v["values"])}
+        cals[(normals == "True", int(bucket))] = InsideCalibration(**v)
+    return lambda normals, n: cals[(bool(normals), _bucket(n))]
+
+
+def calibrated_measures(mean, var, truth, near, cal: InsideCalibration) -> dict:
+    """The calibration entries of a results row: P(inside) of ``cal`` on the grid `(R, G)`."""
+    prob = cal(mean, var)
+    rel = reliability(prob, truth)
+    return {
+        "ece": expected_calibration_error(prob, truth).tolist(),
+        "ece_near": expected_calibration_error(prob, truth, near).tolist(),
+        "flagged_wrong": flagged_wrong_fraction(prob, truth).tolist(),
+        # mistakes the GP is sure of: claimed inside (P > .98) or outside (< .02)
+        "sure_false_inside": ((prob > 0.98) & ~truth).sum(-1).tolist(),
+        "sure_false_outside": ((prob < 0.02) & truth).sum(-1).tolist(),
+        "rel_count": rel.count.sum(0).tolist(),
+        "rel_conf_sum": (rel.confidence * rel.count).sum(0).tolist(),
+        "rel_freq_sum": (rel.frequency * rel.count).sum(0).tolist(),
+    }
+
+
+def recalibrate(args, cals) -> None:
+    """Redo the calibration entries of --out's results from its saved fields with ``cals``."""
+    with open(os.path.join(args.out, "results.json")) as fh:
+        saved = json.load(fh)
+    fields = torch.load(os.path.join(args.out, "fields.pt"))
+    rows = saved["rows"]
+    for row in rows:
+        f = fields[f"{row['mesh']}/{row['n']}/{row['normals']}"]
+        cal = cals(row["normals"], row["n"])
+        row.update(calibrated_measures(f["mean"], f["var"], f["truth"], f["near"], cal))
+    args.counts = sorted({r["n"] for r in rows})
+    print_rows(rows)
+    print_reliability(rows, args.counts)
+    saved["rows"] = rows
+    with open(os.path.join(args.out, "results.json"), "w") as fh:
+        json.dump(saved, fh, indent=1)
+    plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
+
+
+HEAD = (
+    f"{'mesh':8} {'N':>4} {'normals':7} {'sim GP':>6} {'old':>6} {'sim P':>6} {'depth':>5} "
+    f"{'ECE':>5} {'raw':>5} {'near':>5} {'flag':>5} {'raw':>5} {'wrong':>6}  "
+    f"{'t fit':>6} {'t grid':>6} {'t P':>5} {'t P all':>7}"
+)
+
+
+def print_row(r) -> None:
+    """One line of medians over the draws (see the module docs)."""
+
+    def med(key):
+        v = r.get(key)
+        return math.nan if v is None or len(v) == 0 else float(np.median(v))
+
+    print(
+        f"{r['mesh']:8} {r['n']:4d} {'yes' if r['normals'] else 'est/no':7} "
+        f"{med('sim_gp'):6.3f} {med('sim_old'):6.3f} {med('sim_poisson'):6.3f} "
+        f"{med('depth'):5.0f} {med('ece'):5.3f} {med('ece_raw'):5.3f} {med('ece_near'):5.3f} "
+        f"{med('flagged_wrong'):5.2f} {med('flagged_wrong_raw'):5.2f} "
+        f"{int(med('wrong_cells')):6d}  {r['t_fit']:6.2f} {r['t_grid']:6.2f} "
+        f"{r['t_poisson']:5.2f} {r['t_poisson_all']:7.2f}",
+        flush=True,
+    )
+
+
+def print_rows(rows) -> None:
+    """The table of :func:`print_row` lines."""
+    print(HEAD)
+    for r in rows:
+        print_row(r)
+
+
+def time_fit(n: int, size: float, threads: int, repeats: int = 5) -> None:
+    """Seconds of one ``fit_shape`` (and the old default) of ``n`` points with normals."""
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(threads)
+    mesh = load_pybullet_mesh("bunny", size=size)
+    pts, nrm = sample_mesh_surface([mesh], n, generator=torch.Generator().manual_seed(0))
+    pts, nrm = pts[0], nrm[0]
+    times = {}
+    for name, fn in (("fit_shape", fit_shape), ("old default", estimate_shape)):
+        fn(pts, nrm)  # warm-up
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn(pts, nrm)
+            ts.append(time.perf_counter() - t0)
+        times[name] = statistics.median(ts)
+        print(
+            f"{name:12} {n} points with normals, {threads} thread(s): {times[name]:.2f} s "
+            f"(median of {repeats})"
+        )
+    print(f"ratio fit_shape / old default: {times['fit_shape'] / times['old default']:.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--meshes", nargs="+", default=MESHES)
+    ap.add_argument("--meshes", nargs="+", default=None, help="default: MESHES (TUNE_MESHES)")
     ap.add_argument("--counts", nargs="+", type=int, default=[25, 50, 100, 200, 400])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--size", type=float, default=0.1)
@@ -164,7 +292,38 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="bench_poisson")
     ap.add_argument("--replot", action="store_true", help="only redraw --out's results.json")
+    ap.add_argument(
+        "--tune",
+        action="store_true",
+        help="fit the P(inside) calibration on --meshes (default TUNE_MESHES), GP only",
+    )
+    ap.add_argument(
+        "--calibration",
+        default=None,
+        metavar="RESULTS_JSON",
+        help="the calibration a --tune run wrote (default FIT_SHAPE_CALIBRATION)",
+    )
+    ap.add_argument("--no-old", action="store_true", help="skip estimate_shape's defaults")
+    ap.add_argument(
+        "--recalibrate",
+        action="store_true",
+        help="redo the calibration measures of --out's run (its fields.pt) with --calibration",
+    )
+    ap.add_argument(
+        "--time-fit",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only time one fit of N bunny points with normals (new and old), --threads threads",
+    )
+    ap.add_argument("--threads", type=int, default=2, help="torch threads of --time-fit")
     args = ap.parse_args()
+    if args.time_fit:
+        time_fit(args.time_fit, args.size, args.threads)
+        return
+    if args.recalibrate:
+        recalibrate(args, _load_calibration(args.calibration))
+        return
     if args.replot:
         with open(os.path.join(args.out, "results.json")) as fh:
             rows = json.load(fh)["rows"]
@@ -172,95 +331,97 @@ def main() -> None:
         print_reliability(rows, args.counts)
         plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
         return
-    o3d = _open3d()
+    meshes = args.meshes or (TUNE_MESHES if args.tune else MESHES)
+    o3d = None if args.tune else _open3d()
+    cals = _load_calibration(args.calibration)
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
 
-    rows = []
-    head = (
-        f"{'mesh':8} {'N':>4} {'normals':7} {'sim GP':>6} {'sim P':>6} {'depth':>5} "
-        f"{'ECE':>5} {'near':>5} {'far%':>4} {'flag':>5} {'wrong':>6}  "
-        f"{'t fit':>6} {'t grid':>6} {'t P':>5} {'t P all':>7}"
-    )
-    print(head, flush=True)
-    for name in args.meshes:
+    rows, tune, fields = [], {}, {}
+    print(HEAD, flush=True)
+    for name in meshes:
         mesh = load_pybullet_mesh(name, size=args.size)
-        short = os.path.splitext(os.path.basename(name))[0]
-        short = f"rnd{short}" if "random_urdfs" in name else short
+        short = _short(name)
         half = 0.6 * args.size
         grid, _, _ = grid_points(-half, half, args.resolution, dim=3)
-        grid32 = o3d.core.Tensor(grid.numpy().astype(np.float32))
         truth = inside(mesh, grid)
         near = surface_band(truth, args.resolution)
+        grid32 = None if o3d is None else o3d.core.Tensor(grid.numpy().astype(np.float32))
         for n in args.counts:
             gen = torch.Generator().manual_seed(args.seed + n)
             pts, nrm = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
             for with_normals in (True, False):
+                nr = nrm if with_normals else None
                 t0 = time.perf_counter()
-                post = fit_shape(pts, nrm if with_normals else None)
+                post = fit_shape(pts, nr)
                 t_fit = (time.perf_counter() - t0) / args.repeats
                 t0 = time.perf_counter()
-                prob = gp_inside_probability(post, grid)  # (R, G)
+                mean, var = gp_mean_variance(post, grid)
                 t_grid = (time.perf_counter() - t0) / args.repeats
-                sim_gp = similarity_from_inside(prob > 0.5, truth)
-                ece = expected_calibration_error(prob, truth)
-                ece_near = expected_calibration_error(prob, truth, near)
-                flag = flagged_wrong_fraction(prob, truth)
-                rel = reliability(prob, truth)
-                pois = [
-                    poisson_oracle(
-                        o3d,
-                        pts[r].numpy(),
-                        nrm[r].numpy() if with_normals else None,
-                        grid32,
-                        truth,
-                    )
-                    for r in range(args.repeats)
-                ]
-                sim_p = np.array([p[0] for p in pois])
+                if args.tune:
+                    case = (mean, var, truth.expand(mean.shape))
+                    tune.setdefault((with_normals, _bucket(n)), []).append(case)
+                key = f"{short}/{n}/{with_normals}"
+                fields[key] = {"mean": mean, "var": var, "truth": truth, "near": near}
+                raw = inside_probability(mean, var)
+                sim_gp = similarity_from_inside(mean < 0, truth)
+                sim_old = None
+                if not args.no_old:
+                    old = estimate_shape(pts, nr).posterior
+                    sim_old = similarity_from_inside(old.mean(grid) < 0, truth)
+                pois = []
+                if o3d is not None:
+                    pois = [
+                        poisson_oracle(
+                            o3d,
+                            pts[r].numpy(),
+                            nrm[r].numpy() if with_normals else None,
+                            grid32,
+                            truth,
+                        )
+                        for r in range(args.repeats)
+                    ]
+                sim_p = np.array([p[0] for p in pois]) if pois else np.full(1, np.nan)
                 row = {
                     "mesh": short,
                     "n": n,
                     "normals": with_normals,
                     "sim_gp": sim_gp.tolist(),
+                    "sim_old": None if sim_old is None else sim_old.tolist(),
                     "sim_poisson": sim_p.tolist(),
                     "depth": [p[1] for p in pois],
-                    "ece": ece.tolist(),
-                    "ece_near": ece_near.tolist(),
-                    # share of the non-saturated cells that lie away from the surface band
-                    "far_share": (
-                        (((prob >= 0.02) & (prob <= 0.98) & ~near).sum(-1))
-                        / ((prob >= 0.02) & (prob <= 0.98)).sum(-1).clamp_min(1)
-                    ).tolist(),
-                    "flagged_wrong": flag.tolist(),
-                    "wrong_cells": ((prob > 0.5) != truth).sum(-1).tolist(),
-                    # mistakes the GP is sure of: claimed inside (P > .98) or outside (< .02)
-                    "sure_false_inside": ((prob > 0.98) & ~truth).sum(-1).tolist(),
-                    "sure_false_outside": ((prob < 0.02) & truth).sum(-1).tolist(),
-                    "rel_count": rel.count.sum(0).tolist(),
-                    "rel_conf_sum": (rel.confidence * rel.count).sum(0).tolist(),
-                    "rel_freq_sum": (rel.frequency * rel.count).sum(0).tolist(),
+                    "ece_raw": expected_calibration_error(raw, truth).tolist(),
+                    "flagged_wrong_raw": flagged_wrong_fraction(raw, truth).tolist(),
+                    "wrong_cells": ((mean < 0) != truth).sum(-1).tolist(),
                     "t_fit": t_fit,
                     "t_grid": t_grid,
-                    "t_poisson": float(np.median([p[2] for p in pois])),
-                    "t_poisson_all": float(np.median([p[3] for p in pois])),
+                    "t_poisson": float(np.median([p[2] for p in pois])) if pois else math.nan,
+                    "t_poisson_all": float(np.median([p[3] for p in pois])) if pois else math.nan,
                 }
+                cal = cals(with_normals, n)
+                row.update(calibrated_measures(mean, var, truth, near, cal))
                 rows.append(row)
-                med = float(np.median(row["depth"]))
-                print(
-                    f"{short:8} {n:4d} {'yes' if with_normals else 'est/no':7} "
-                    f"{float(sim_gp.median()):6.3f} {float(np.median(sim_p)):6.3f} {med:5.0f} "
-                    f"{float(ece.median()):5.3f} {float(ece_near.median()):5.3f} "
-                    f"{100 * float(np.median(row['far_share'])):4.0f} {float(flag.median()):5.2f} "
-                    f"{int(np.median(row['wrong_cells'])):6d}  "
-                    f"{t_fit:6.2f} {t_grid:6.2f} {row['t_poisson']:5.2f} "
-                    f"{row['t_poisson_all']:7.2f}",
-                    flush=True,
-                )
+                print_row(row)
     print_reliability(rows, args.counts)
+    fitted = {}
+    for (with_normals, bucket), cases in tune.items():
+        m, v, t = (torch.stack([c[k] for c in cases]) for k in range(3))
+        raw = inside_probability(m, v)
+        cal = fitted[f"{with_normals}/{bucket}"] = fit_inside_calibration(raw, t)
+        tag = f"{'with' if with_normals else 'without'} normals, >= {bucket} points"
+        for label, p in (("raw", raw), ("calibrated (in-sample)", cal.map(raw))):
+            ece = expected_calibration_error(p, t).median(-1).values
+            print(
+                f"{tag}, {label}: ECE over the cases max {float(ece.max()):.3f} "
+                f"median {float(ece.median()):.3f}"
+            )
+        print(f"  {cal}")
+    torch.save(fields, os.path.join(args.out, "fields.pt"))
     with open(os.path.join(args.out, "results.json"), "w") as fh:
-        json.dump({"args": vars(args), "rows": rows}, fh, indent=1)
+        out = {"args": vars(args), "rows": rows}
+        out["calibration"] = {k: asdict(c) for k, c in fitted.items()}
+        json.dump(out, fh, indent=1)
     plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
 
 
@@ -312,7 +473,7 @@ def plot(rows, args, path: str) -> None:
             ax.plot(ns, po, "C3" + style, marker="s", label=f"oracle Poisson, {ptag}")
         _count_axis(ax, args.counts)
         ax.set_title(m)
-        lows = [min(np.median(r["sim_gp"]), np.median(r["sim_poisson"])) for r in rows]
+        lows = [np.nanmin([np.median(r["sim_gp"]), np.median(r["sim_poisson"])]) for r in rows]
         ax.set_ylim(max(-1.0, min(0.0, min(lows) - 0.05)), 1)  # below -1: off the plot
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("similarity (median)")

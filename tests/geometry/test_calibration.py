@@ -10,7 +10,11 @@ import torch
 from torch_gpis import GPIS, SquaredExponential
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.geometry.calibration import (
+    FIT_SHAPE_CALIBRATION,
+    InsideCalibration,
     expected_calibration_error,
+    fit_inside_calibration,
+    fit_shape_calibration,
     flagged_wrong_fraction,
     inside_probability,
     posterior_inside_probability,
@@ -223,3 +227,65 @@ def test_device_follows_inputs():
     ece = expected_calibration_error(prob.cuda(), truth.cuda())
     assert ece.is_cuda
     assert float(ece) == pytest.approx(float(expected_calibration_error(prob, truth)), abs=1e-12)
+
+
+def test_inside_calibration_map_values_and_identity():
+    mean = torch.tensor([-0.2, 0.0, 0.3, 1.0, -3.0], dtype=torch.float64)
+    var = torch.tensor([0.04, 0.01, 0.01, 0.25, 0.01], dtype=torch.float64)
+    raw = inside_probability(mean, var)
+    torch.testing.assert_close(InsideCalibration()(mean, var), raw)
+    cal = InsideCalibration(knots=(0.3, 0.6), values=(0.1, 0.9))
+    p = torch.tensor([0.0, 0.01, 0.02, 0.16, 0.3, 0.45, 0.6, 0.79, 0.98, 0.99, 1.0])
+    want = [0.0, 0.01, 0.02, 0.06, 0.1, 0.5, 0.9, 0.94, 0.98, 0.99, 1.0]
+    torch.testing.assert_close(cal.map(p.double()), torch.tensor(want, dtype=torch.float64))
+    torch.testing.assert_close(cal(mean, var), cal.map(raw))
+    for bad in (
+        {"knots": (0.3,), "values": ()},
+        {"knots": (0.5, 0.4), "values": (0.3, 0.4)},
+        {"knots": (0.01,), "values": (0.3,)},
+        {"knots": (0.3, 0.5), "values": (0.4, 0.3)},
+        {"knots": (0.3,), "values": (0.99,)},
+    ):
+        with pytest.raises(InputDataError):
+            InsideCalibration(**bad)
+
+
+def test_fit_inside_calibration_is_monotone_and_calibrates_held_out_cells():
+    """Posteriors whose P is too timid, P = Phi(z / 2) where Phi(z) is the truth's chance:
+    the isotonic fit on one set of cells calibrates another (ECE well below the raw one) and
+    keeps the saturated cells and the flagged-wrong fraction as they were."""
+
+    def cells(seed):
+        g = torch.Generator().manual_seed(seed)
+        z = 3.0 * torch.randn(4, 20000, generator=g, dtype=torch.float64)
+        truth = torch.rand(4, 20000, generator=g, dtype=torch.float64) < 0.5 * torch.erfc(
+            -z / math.sqrt(2.0)
+        )
+        return 0.5 * torch.erfc(-(z / 2.0) / math.sqrt(2.0)), truth
+
+    p_fit, t_fit = cells(0)
+    cal = fit_inside_calibration(p_fit, t_fit)
+    assert len(cal.knots) >= 10
+    assert all(b >= a for a, b in zip(cal.values, cal.values[1:], strict=False))
+    p, t = cells(1)
+    q = cal.map(p)
+    assert float(expected_calibration_error(q, t).max()) < 0.02
+    assert float(expected_calibration_error(p, t).min()) > 0.05
+    sat = (p < 0.02) | (p > 0.98)
+    torch.testing.assert_close(q[sat], p[sat], rtol=1e-12, atol=1e-15)
+    assert bool(((q >= 0.02) & (q <= 0.98))[~sat].all())
+
+
+def test_fit_shape_calibration_buckets():
+    """Each stored map is a valid monotone calibration; the lookup takes the densest bucket
+    whose fewest points the count reaches."""
+    for (normals, fewest), cal in FIT_SHAPE_CALIBRATION.items():
+        assert fit_shape_calibration(normals, fewest) is cal
+        assert fit_shape_calibration(normals, fewest + 10) in FIT_SHAPE_CALIBRATION.values()
+        p = torch.linspace(0, 1, 101, dtype=torch.float64)
+        q = cal.map(p)
+        assert bool((q[1:] >= q[:-1]).all())
+    assert fit_shape_calibration(True, 400) is FIT_SHAPE_CALIBRATION[(True, 150)]
+    assert fit_shape_calibration(False, 25) is FIT_SHAPE_CALIBRATION[(False, 0)]
+    with pytest.raises(InputDataError, match="points"):
+        fit_shape_calibration(True, -1)

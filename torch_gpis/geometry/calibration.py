@@ -13,6 +13,13 @@ inside mask of the object (:func:`~torch_gpis.geometry.grid.inside` of a mesh or
   iff ``P > 1/2``, i.e. ``mean < 0``, the convention of the similarity), the fraction whose ``P``
   admits doubt at all.
 
+A posterior's variance is that of its model; where the model is wrong (a length scale that
+cannot follow the detail, a prior mean that is too fat) its ``P`` is off in a way that repeats
+from shape to shape (docs/experiments.md). :class:`InsideCalibration` is a monotone map of the
+posterior's ``P`` to a calibrated one that keeps ``low`` and ``high`` fixed, so it changes
+neither the saturated cells nor the flagged-wrong fraction; :func:`fit_inside_calibration` fits
+it by isotonic regression on shapes with known insides. Report it on other shapes.
+
 Only *non-saturated* cells, ``low <= P <= high`` (default 0.02 and 0.98), enter the ECE and the
 reliability data: far from the surface nearly every cell has ``P`` at 0 or 1 and is right, which
 would hide any miscalibration near the surface. Saturated cells that are wrong are what
@@ -37,8 +44,12 @@ from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.geometry.grid import CHUNK
 
 __all__ = [
+    "FIT_SHAPE_CALIBRATION",
+    "InsideCalibration",
     "Reliability",
     "expected_calibration_error",
+    "fit_inside_calibration",
+    "fit_shape_calibration",
     "flagged_wrong_fraction",
     "inside_probability",
     "posterior_inside_probability",
@@ -267,3 +278,323 @@ def _bins_range(bins, low, high) -> None:
             raise InputDataError(f"`{name}` must be a number in [0, 1], got {v!r}")
     if not low < high:
         raise InputDataError(f"`low` must be < `high`, got low={low!r}, high={high!r}")
+
+
+# ------------------------------------------------------------------------------------------------
+# a fitted calibration of P(inside)
+
+
+@dataclass(frozen=True)
+class InsideCalibration:
+    """A monotone map of the posterior's ``P = Phi(-mean / std)`` to a calibrated probability.
+
+    Piecewise linear through the points ``(knots[i], values[i])``, which always include
+    ``(0, 0)``, ``(low, low)``, ``(high, high)`` and ``(1, 1)``: a cell the posterior is sure
+    about stays sure and one it doubts stays in ``[low, high]``, so the calibration moves no
+    cell into or out of the non-saturated set (only doubted cells can change side of 1/2).
+    ``InsideCalibration()`` is the identity.
+
+    Attributes:
+        knots: Interior knots, increasing, strictly inside ``(low, high)``.
+        values: Calibrated probabilities at the knots, non-decreasing, in ``[low, high]``.
+        low: Smallest non-saturated ``P``.
+        high: Largest non-saturated ``P``.
+    """
+
+    knots: tuple[float, ...] = ()
+    values: tuple[float, ...] = ()
+    low: float = 0.02
+    high: float = 0.98
+
+    def __post_init__(self) -> None:
+        _bins_range(1, self.low, self.high)
+        k, v = tuple(self.knots), tuple(self.values)
+        if len(k) != len(v):
+            raise InputDataError(f"`knots` and `values` differ in length: {len(k)} != {len(v)}")
+        for name, t in (("knots", k), ("values", v)):
+            if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in t):
+                raise InputDataError(f"`{name}` must hold finite numbers, got {t!r}")
+        if any(not self.low < x < self.high for x in k) or any(
+            b <= a for a, b in zip(k, k[1:], strict=False)
+        ):
+            raise InputDataError(f"`knots` must increase strictly inside (low, high), got {k!r}")
+        if any(not self.low <= x <= self.high for x in v) or any(
+            b < a for a, b in zip(v, v[1:], strict=False)
+        ):
+            raise InputDataError(f"`values` must be non-decreasing in [low, high], got {v!r}")
+
+    def __call__(self, mean: torch.Tensor, variance: torch.Tensor) -> torch.Tensor:
+        """Calibrated ``P(inside)`` `(..., G)` from the posterior's mean and variance `(..., G)`."""
+        return self.map(inside_probability(mean, variance))
+
+    def map(self, prob: torch.Tensor) -> torch.Tensor:
+        """The calibrated probability of the posterior's own ``prob`` `(..., G)`."""
+        xs = (0.0, self.low, *self.knots, self.high, 1.0)
+        ys = (0.0, self.low, *self.values, self.high, 1.0)
+        x = torch.tensor(xs, dtype=prob.dtype, device=prob.device)
+        y = torch.tensor(ys, dtype=prob.dtype, device=prob.device)
+        i = torch.searchsorted(x, prob.detach().contiguous(), right=True).clamp(1, len(xs) - 1)
+        x0, x1, y0, y1 = x[i - 1], x[i], y[i - 1], y[i]
+        return y0 + (y1 - y0) * (prob - x0) / (x1 - x0)
+
+
+def fit_inside_calibration(
+    prob: torch.Tensor,
+    truth: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    bins: int = 20,
+    low: float = 0.02,
+    high: float = 0.98,
+) -> InsideCalibration:
+    """Fit the :class:`InsideCalibration` of the posteriors' ``prob`` on shapes with known insides.
+
+    Isotonic regression on binned data: the non-saturated cells are split into ``bins`` equal
+    bins of ``prob`` over ``[low, high]``; each bin's mean ``prob`` becomes a knot and its
+    fraction truly inside the value, and adjacent bins that violate the order are pooled
+    (weighted by their counts) until the values are non-decreasing. Values are clipped into
+    ``[low, high]``. Report the calibration on other shapes than it was fitted on.
+
+    Args:
+        prob: ``P(inside) = Phi(-mean / std)`` `(..., G)` of posteriors, pooled over ``...``.
+        truth: Bool `(..., G)` true inside masks.
+        mask: Optional bool `(..., G)` of the cells that count.
+        bins: Number of bins.
+        low: Smallest non-saturated ``P``.
+        high: Largest non-saturated ``P``.
+
+    Returns:
+        The fitted calibration.
+    """
+    p, t, m = _inputs(prob, truth, mask)
+    _bins_range(bins, low, high)
+    keep = m & (p >= low) & (p <= high)
+    p, t = p[keep].double(), t[keep].double()
+    idx = ((p - low) / (high - low) * bins).floor().long().clamp(0, bins - 1)
+    cnt = torch.zeros(bins, dtype=torch.float64).scatter_add(0, idx.cpu(), torch.ones_like(p).cpu())
+    sp = torch.zeros(bins, dtype=torch.float64).scatter_add(0, idx.cpu(), p.cpu())
+    st = torch.zeros(bins, dtype=torch.float64).scatter_add(0, idx.cpu(), t.cpu())
+    blocks = [[float(c), float(a), float(b)] for c, a, b in zip(cnt, sp, st, strict=True) if c > 0]
+    pooled: list[list[float]] = []  # pool adjacent violators on the fractions inside
+    for blk in blocks:
+        pooled.append(list(blk))
+        while len(pooled) > 1 and pooled[-2][2] / pooled[-2][0] > pooled[-1][2] / pooled[-1][0]:
+            c, a, b = pooled.pop()
+            pooled[-1] = [pooled[-1][0] + c, pooled[-1][1] + a, pooled[-1][2] + b]
+    knots, values = [], []
+    for c, a, b in pooled:
+        k = a / c
+        if low < k < high and (not knots or k > knots[-1]):
+            knots.append(k)
+            values.append(min(max(b / c, low), high))
+    for i in range(1, len(values)):  # clipping can only restore the order, never break it
+        values[i] = max(values[i], values[i - 1])
+    return InsideCalibration(tuple(knots), tuple(values), low, high)
+
+
+#: The calibrations of :func:`~torch_gpis.gp.estimator.fit_shape`'s posteriors, keyed by
+#: (normals observed, fewest points): fitted by ``python scripts/bench_poisson.py --tune`` (the
+#: isotonic fit of :func:`fit_inside_calibration`) on three pybullet_data meshes (random_urdfs
+#: 006, 008 and 010 at 0.1 m; 25, 50, 100 points for the sparse maps, 200 and 400 for the
+#: dense ones; 3 draws each) and reported on others (docs/experiments.md). Read them through
+#: :func:`fit_shape_calibration`.
+FIT_SHAPE_CALIBRATION: dict[tuple[bool, int], InsideCalibration] = {
+    (True, 0): InsideCalibration(
+        knots=(
+            0.0377,
+            0.0887,
+            0.1380,
+            0.1868,
+            0.2350,
+            0.2830,
+            0.3314,
+            0.3792,
+            0.4275,
+            0.4757,
+            0.5236,
+            0.5714,
+            0.6199,
+            0.6677,
+            0.7159,
+            0.7638,
+            0.8119,
+            0.8606,
+            0.9086,
+            0.9582,
+        ),
+        values=(
+            0.0200,
+            0.0200,
+            0.0290,
+            0.0529,
+            0.0774,
+            0.1105,
+            0.1584,
+            0.1994,
+            0.2477,
+            0.3108,
+            0.3733,
+            0.4341,
+            0.5241,
+            0.5804,
+            0.6599,
+            0.7063,
+            0.7718,
+            0.8301,
+            0.8716,
+            0.9469,
+        ),
+    ),
+    (True, 150): InsideCalibration(
+        knots=(
+            0.0375,
+            0.0893,
+            0.1386,
+            0.1872,
+            0.2345,
+            0.2836,
+            0.3316,
+            0.3793,
+            0.4279,
+            0.4758,
+            0.5243,
+            0.5716,
+            0.6197,
+            0.6673,
+            0.7163,
+            0.7638,
+            0.8125,
+            0.8604,
+            0.9095,
+            0.9587,
+        ),
+        values=(
+            0.0200,
+            0.0353,
+            0.0669,
+            0.0938,
+            0.1571,
+            0.2436,
+            0.3265,
+            0.4573,
+            0.5546,
+            0.6366,
+            0.7427,
+            0.7818,
+            0.8213,
+            0.8437,
+            0.8774,
+            0.9193,
+            0.9368,
+            0.9551,
+            0.9770,
+            0.9800,
+        ),
+    ),
+    (False, 0): InsideCalibration(
+        knots=(
+            0.0376,
+            0.0892,
+            0.1382,
+            0.1868,
+            0.2352,
+            0.2832,
+            0.3315,
+            0.3796,
+            0.4279,
+            0.4759,
+            0.5240,
+            0.5718,
+            0.6200,
+            0.6673,
+            0.7157,
+            0.7633,
+            0.8110,
+            0.8597,
+            0.9078,
+            0.9573,
+        ),
+        values=(
+            0.0200,
+            0.0209,
+            0.0410,
+            0.0681,
+            0.1056,
+            0.1481,
+            0.2001,
+            0.2917,
+            0.4236,
+            0.5603,
+            0.6816,
+            0.7665,
+            0.8204,
+            0.8595,
+            0.8962,
+            0.9211,
+            0.9271,
+            0.9320,
+            0.9570,
+            0.9800,
+        ),
+    ),
+    (False, 150): InsideCalibration(
+        knots=(
+            0.0386,
+            0.0897,
+            0.1383,
+            0.1869,
+            0.2349,
+            0.2835,
+            0.3311,
+            0.3797,
+            0.4284,
+            0.4783,
+            0.5226,
+            0.5715,
+            0.6192,
+            0.6671,
+            0.7156,
+            0.7633,
+            0.8336,
+            0.9071,
+            0.9556,
+        ),
+        values=(
+            0.0200,
+            0.0200,
+            0.0200,
+            0.0200,
+            0.0200,
+            0.0245,
+            0.0470,
+            0.1237,
+            0.3239,
+            0.5655,
+            0.7994,
+            0.9267,
+            0.9646,
+            0.9800,
+            0.9800,
+            0.9800,
+            0.9800,
+            0.9800,
+            0.9800,
+        ),
+    ),
+}
+
+
+def fit_shape_calibration(normals: bool, points: int) -> InsideCalibration:
+    """The :data:`FIT_SHAPE_CALIBRATION` entry for a fit with or without normals of ``points``.
+
+    Args:
+        normals: Whether the fit observed normals.
+        points: Number of surface points it observed.
+
+    Returns:
+        The calibration of the largest bucket whose fewest points is at most ``points``.
+    """
+    keys = [k for k in FIT_SHAPE_CALIBRATION if k[0] == bool(normals) and k[1] <= points]
+    if not keys:
+        raise InputDataError(f"`points` must be >= 0, got {points!r}")
+    return FIT_SHAPE_CALIBRATION[max(keys, key=lambda k: k[1])]
