@@ -77,7 +77,9 @@ def test_equals_dense_when_every_cell_sees_all_data(dtype, batch):
     k = SquaredExponential(0.6, 1.3)
     # queries within 5.1 of every point: each cell serving them sees all data
     xq = 5.0 * torch.rand(*batch, 9, 2, generator=torch.Generator().manual_seed(5)).to(dtype) - 2.5
-    loc = LocalGPIS(k, cell_size=1.0, overlap=5.2).condition(x, n, mask=mask, normal_scale=1.2)
+    # (no coarse level: it would count the data twice, once in it and once in the experts)
+    loc = LocalGPIS(k, cell_size=1.0, overlap=5.2, coarse=False)
+    loc = loc.condition(x, n, mask=mask, normal_scale=1.2)
     den = GPIS(k).condition(x, n, mask=mask, normal_scale=1.2)
     assert loc.num_cells > 4 * max(1, torch.Size(batch).numel())
     assert loc.batch_shape == torch.Size(batch) and loc.dim == 2
@@ -110,9 +112,40 @@ def test_accuracy_against_dense_with_real_overlap(dtype):
     assert loc.num_cells > 20 and float(loc.cell_counts.double().mean()) < 0.5 * 300
     v, vd = loc.variance(xq), den.variance(xq)
     assert float((v - vd).abs().max()) < 1e-3
-    # a thin overlap is measurably worse: the test can tell
-    thin = LocalGPIS(k, overlap=0.5 * ls).condition(x, n)
-    assert float((thin.mean(xq) - fd).abs().max()) > 2e-3
+    # without the coarse level the same cells miss the dense posterior's far tail: the test can
+    # tell, and the coarse level is what makes the small overlap work
+    bare = LocalGPIS(k, coarse=False).condition(x, n)
+    assert float((bare.mean(xq) - fd).abs().max()) > 2e-3
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_local_coarse_levels_batched_with_masks_against_dense(dtype):
+    # coarse_dense_max forces a local coarse level (its own coarse level dense): the chain used
+    # beyond ~2000 observations, here on two padded, masked objects of different sizes
+    ls = 0.2
+    th = torch.linspace(0, 6.283185307179586, 401, dtype=dtype)[:-1]
+    n = torch.stack([th.cos(), th.sin()], -1)
+    x = torch.stack([n * 1.0, n * torch.tensor([1.3, 0.8], dtype=dtype)])
+    n2 = torch.stack([n, unit(n / torch.tensor([1.3, 0.8], dtype=dtype))])
+    mask = torch.ones(2, 400, dtype=torch.bool)
+    mask[1, 1::3] = False
+    k = SquaredExponential(ls, 1.0)
+    loc = LocalGPIS(k, coarse_dense_max=40).condition(x, n2, mask=mask)
+    assert isinstance(loc.coarse, type(loc)) and not isinstance(loc.coarse.coarse, type(loc))
+    g0 = torch.Generator().manual_seed(3)
+    u = torch.randint(0, 400, (2, 300), generator=g0)
+    t = (4 * torch.rand(2, 300, 1, generator=g0).to(dtype) - 2) * ls
+    b = torch.arange(2).unsqueeze(-1)
+    xq = x[b, u] + t * n2[b, u]
+    f, g = loc.mean_and_grad(xq)
+    for i in range(2):
+        den = GPIS(k).condition(x[i, mask[i]], n2[i, mask[i]])
+        fd, gd = den.mean_and_grad(xq[i])
+        assert float((f[i] - fd).abs().max()) < 2e-3
+        rel = (g[i] - gd).norm(dim=-1) / gd.norm(dim=-1)
+        assert float(rel.quantile(0.99)) < 1e-2
+        v, vd = loc.variance(xq[i : i + 1].expand(2, -1, -1))[i], den.variance(xq[i])
+        assert float((v - vd).abs().max()) < 1e-3
 
 
 def test_batched_equals_loop_with_masks_and_batched_hyperparameters():
@@ -124,15 +157,14 @@ def test_batched_equals_loop_with_masks_and_batched_hyperparameters():
     pm = torch.tensor([1.0, 0.8, 1.2], dtype=torch.float64)
     k = SquaredExponential(ls, torch.tensor([1.0, 1.1, 0.9], dtype=torch.float64))
     xq = 2 * randn(3, 11, 2, seed=2)
-    loc = LocalGPIS(k, prior_mean=pm, cell_size=0.6, overlap=0.8).condition(x, n, mask=mask)
+    kw = {"cell_size": 0.6, "overlap": 0.8, "coarse_spacing": 0.3}
+    loc = LocalGPIS(k, prior_mean=pm, **kw).condition(x, n, mask=mask)
     f, g, h = loc.mean_grad_hess(xq)
     v = loc.variance(xq)
     for b in range(3):
         kb = SquaredExponential(float(ls[b]), float(k.variance[b]))
         m = mask[b]
-        one = LocalGPIS(kb, prior_mean=float(pm[b]), cell_size=0.6, overlap=0.8).condition(
-            x[b, m], n[b, m]
-        )
+        one = LocalGPIS(kb, prior_mean=float(pm[b]), **kw).condition(x[b, m], n[b, m])
         fb, gb, hb = one.mean_grad_hess(xq[b])
         torch.testing.assert_close(f[b], fb, **F64)
         torch.testing.assert_close(g[b], gb, **F64)
@@ -162,7 +194,8 @@ def test_continuous_across_cell_faces_and_ramp_ends():
     # a face and the ends of its ramp: shrinking the step 100x shrinks every jump ~100x
     x, n = circle(60)
     c, b = 0.6, 0.15
-    loc = LocalGPIS(SquaredExponential(0.4), cell_size=c, overlap=0.3, blend=b).condition(x, n)
+    loc = LocalGPIS(SquaredExponential(0.4), cell_size=c, overlap=0.3, blend=b, coarse=False)
+    loc = loc.condition(x, n)
     y = torch.linspace(-1.4, 1.4, 15, dtype=torch.float64)
 
     def jumps(x0, eps):
@@ -188,7 +221,7 @@ def test_continuous_across_cell_faces_and_ramp_ends():
 def test_update_equals_conditioning_on_all(batch):
     x, n = circle(40, batch, seed=4)
     k = SquaredExponential(0.4)
-    model = LocalGPIS(k, cell_size=0.5, overlap=0.6)
+    model = LocalGPIS(k, cell_size=0.5, overlap=0.6, coarse=False)
     pn = torch.full(batch + (40,), 2e-4, dtype=torch.float64)
     full = model.condition(x, n, point_noise=pn)
     # new points reach into cells that did not exist before (the far side of the circle)
@@ -228,7 +261,7 @@ def test_without_normals_values_and_full_noise():
     k = SquaredExponential(0.5)
     xq = 2 * randn(7, 2, seed=4)
     for kw in ({"values": vals}, {"normals": n, "normal_noise": Sg}):
-        loc = LocalGPIS(k, cell_size=1.0, overlap=9.0).condition(x, **kw)
+        loc = LocalGPIS(k, cell_size=1.0, overlap=9.0, coarse=False).condition(x, **kw)
         assert_matches(loc, GPIS(k).condition(x, **kw), xq, {"atol": 1e-10, "rtol": 1e-8})
 
 
@@ -285,14 +318,19 @@ def test_cuda_matches_cpu_and_dense(dtype):
     torch.testing.assert_close(gpu.variance(xq.cuda()).cpu(), cpu.variance(xq), **tol)
     up = gpu.update(x[:, :3].cuda() * 1.1, n[:, :3].cuda())
     torch.testing.assert_close(
+        up.mean(xq.cuda()).cpu(), cpu.update(x[:, :3] * 1.1, n[:, :3]).mean(xq), **tol
+    )
+    exact = LocalGPIS(k, cell_size=0.5, overlap=0.6, coarse=False)
+    up = exact.condition(x.cuda(), n.cuda()).update(x[:, :3].cuda() * 1.1, n[:, :3].cuda())
+    torch.testing.assert_close(
         up.mean(xq.cuda()).cpu(),
-        LocalGPIS(k, cell_size=0.5, overlap=0.6)
+        LocalGPIS(k, cell_size=0.5, overlap=0.6, coarse=False)
         .condition(torch.cat([x, x[:, :3] * 1.1], 1), torch.cat([n, n[:, :3]], 1))
         .mean(xq),
         **tol,
     )
     dense = GPIS(k, prior_mean=1.0).condition(x.cuda(), n.cuda())
-    wide = LocalGPIS(k, cell_size=0.5, overlap=10.0).condition(x.cuda(), n.cuda())
+    wide = LocalGPIS(k, cell_size=0.5, overlap=10.0, coarse=False).condition(x.cuda(), n.cuda())
     torch.testing.assert_close(wide.mean(xq.cuda()), dense.mean(xq.cuda()), **tol)
 
 
@@ -323,7 +361,8 @@ def test_shaped_prior_mean_and_all_masked_batch():
     prior = Sphere(torch.zeros(2, dtype=torch.float64), 1.4)
     k = SquaredExponential(0.3)
     xq = 4 * torch.rand(15, 2, generator=torch.Generator().manual_seed(12)).double() - 2
-    loc = LocalGPIS(k, prior_mean=prior, cell_size=1.0, overlap=4.5).condition(x, n)
+    loc = LocalGPIS(k, prior_mean=prior, cell_size=1.0, overlap=4.5, coarse=False)
+    loc = loc.condition(x, n)
     den = GPIS(k, prior_mean=prior).condition(x, n)
     for a, b in zip(loc.mean_grad_hess(xq), den.mean_grad_hess(xq), strict=True):
         torch.testing.assert_close(a, b, **F64)

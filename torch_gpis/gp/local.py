@@ -49,7 +49,7 @@ from torch_gpis.gp.gpis import GPIS
 from torch_gpis.gp.kernels import StationaryKernel
 from torch_gpis.gp.local_cache import ExpertGroup, FactorCache
 from torch_gpis.gp.local_data import LocalData, prepare, update_kwargs
-from torch_gpis.gp.partition import data_cells, query_cells
+from torch_gpis.gp.partition import data_cells, query_cells, thin
 from torch_gpis.potential import Potential
 
 # Largest number of Gram-matrix entries conditioned at once (a group of cells): bounds the peak
@@ -60,6 +60,10 @@ BUCKET_ELEMENTS = 2**25
 PAD_RATIO = 0.8
 # Pairwise (query, observation) entries evaluated per chunk of a group's queries.
 QUERY_ELEMENTS = 2**24
+# From one level to the next coarser one the thinning spacing, cells and ramps grow by this
+# factor (the data get ~COARSE_GROWTH^2 sparser on a surface) and the overlap by the second.
+COARSE_GROWTH = 2.0
+COARSE_OVERLAP_GROWTH = 4.0
 
 
 def _hyper_max(v) -> float:
@@ -94,6 +98,9 @@ class LocalGPIS:
         overlap: float | None = None,
         blend: float | None = None,
         cache_bytes: int | None = 2**32,
+        coarse: bool = True,
+        coarse_spacing: float | None = None,
+        coarse_dense_max: int = 1500,
     ):
         self.gp = GPIS(kernel, prior_mean)  # validates kernel and prior mean
         if isinstance(prior_mean, Potential) and math.prod(
@@ -104,10 +111,19 @@ class LocalGPIS:
                 "evaluated at every cell's observations); fit one per object instead"
             )
         ls = _hyper_max(kernel.length_scale)
-        self.cell_size = 2.0 * ls if cell_size is None else float(cell_size)
-        self.overlap = 2.0 * ls if overlap is None else float(overlap)
-        self.blend = 0.25 * self.cell_size if blend is None else float(blend)
-        for name, v in (("cell_size", self.cell_size), ("blend", self.blend)):
+        self.cell_size = 3.0 * ls if cell_size is None else float(cell_size)
+        self.overlap = 0.75 * ls if overlap is None else float(overlap)
+        self.blend = self.cell_size / 6.0 if blend is None else float(blend)
+        self.coarse = bool(coarse)
+        self.coarse_spacing = 0.7 * ls if coarse_spacing is None else float(coarse_spacing)
+        self.coarse_dense_max = int(coarse_dense_max)
+        if self.coarse_dense_max < 1:
+            raise InputDataError(f"`coarse_dense_max` must be >= 1, got {coarse_dense_max}")
+        for name, v in (
+            ("cell_size", self.cell_size),
+            ("blend", self.blend),
+            ("coarse_spacing", self.coarse_spacing),
+        ):
             if not math.isfinite(v) or v <= 0:
                 raise InputDataError(f"`{name}` must be finite and > 0, got {v}")
         if not math.isfinite(self.overlap) or self.overlap < 0:
@@ -133,7 +149,8 @@ class LocalGPIS:
     def __repr__(self) -> str:
         return (
             f"LocalGPIS({self.kernel!r}, prior_mean={self.prior_mean}, "
-            f"cell_size={self.cell_size:g}, overlap={self.overlap:g}, blend={self.blend:g})"
+            f"cell_size={self.cell_size:g}, overlap={self.overlap:g}, blend={self.blend:g}, "
+            f"coarse={self.coarse}, coarse_spacing={self.coarse_spacing:g})"
         )
 
     # ----------------------------------------------------------------------------------------
@@ -179,7 +196,54 @@ class LocalGPIS:
             normal_scale,
             shapes=self._shapes(),
         )
-        return LocalPosterior._build(self, batch, data, None, None)
+        return self._posterior(batch, data)
+
+    # ----------------------------------------------------------------------------------------
+    def _posterior(self, batch: torch.Size, data: LocalData) -> LocalPosterior:
+        """The coarse level (if any), its mean at the observations, then the local experts."""
+        coarse = self._coarse(batch, data) if self.coarse else None
+        if coarse is not None:
+            data.pv, data.pg = _coarse_at(coarse, data)
+        return LocalPosterior._build(self, batch, data, None, None, coarse)
+
+    def _coarse(self, batch: torch.Size, data: LocalData):
+        """The posterior on a spatially thinned subset: dense if small enough, else local.
+
+        Returns:
+            A :class:`~torch_gpis.gp.gpis.Posterior` of batch `(B,)`, a :class:`LocalPosterior`
+            of the model's batch shape, or None when every observation is masked.
+        """
+        B = data.x.shape[0]
+        keep = thin(data.x, data.m, self.coarse_spacing)
+        n = int(keep.sum(-1).max())
+        if n == 0:
+            return None
+        idx = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)[:, :n]
+        sub = data.take(idx, keep.gather(1, idx))
+        if n <= self.coarse_dense_max:
+            gp = self._cell_gp(data, batch, torch.arange(B, device=data.x.device))
+            return gp.condition(
+                sub.x,
+                sub.n,
+                point_noise=sub.pn,
+                normal_noise=sub.nn,
+                mask=sub.m,
+                normal_mask=sub.nm,
+                values=sub.y,
+                normal_scale=sub.scale,
+            )
+        g, go = COARSE_GROWTH, COARSE_OVERLAP_GROWTH
+        model = LocalGPIS(
+            self.kernel,
+            self.prior_mean,
+            cell_size=g * self.cell_size,
+            overlap=go * self.overlap,
+            blend=g * self.blend,
+            coarse_spacing=g * self.coarse_spacing,
+            coarse_dense_max=self.coarse_dense_max,
+        )
+        model._cache = self._cache  # one byte budget for all levels
+        return model._posterior(batch, sub)
 
     # ----------------------------------------------------------------------------------------
     def _assign(self, data: LocalData, start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -198,8 +262,11 @@ class LocalGPIS:
         flat = b_idx[k] * N + i_idx[k]
         return flat, torch.cat([b_idx[k].unsqueeze(-1), cells], -1)
 
-    def _cell_gp(self, data: LocalData, batch: torch.Size, obj: torch.Tensor) -> GPIS:
-        """A GPIS whose batch is the given cells' objects (hyperparameters gathered per cell)."""
+    def _cell_gp(self, data: LocalData, batch: torch.Size, obj: torch.Tensor, prior=None) -> GPIS:
+        """A GPIS whose batch is the given cells' objects (hyperparameters gathered per cell).
+
+        ``prior`` replaces the model's prior mean (the coarse level at the cells' points).
+        """
         kernel = self.kernel
         B = data.x.shape[0]
 
@@ -212,7 +279,7 @@ class LocalGPIS:
             kernel = type(kernel)(
                 length_scale=per_cell(kernel.length_scale), variance=per_cell(kernel.variance)
             )
-        return GPIS(kernel, per_cell(self.prior_mean))
+        return GPIS(kernel, per_cell(self.prior_mean) if prior is None else prior)
 
     def _condition_cells(self, data: LocalData, batch: torch.Size, obj, idx, valid):
         """Condition cells given their observations' flat indices `(C, n)` (``valid`` mask)."""
@@ -234,7 +301,8 @@ class LocalGPIS:
             values=g(data.y),
             normal_scale=data.scale[obj],
         )
-        return self._cell_gp(data, batch, obj).condition(g(data.x), **kwargs)
+        prior = None if data.pv is None else _AtSites(g(data.pv), g(data.pg), data.x.shape[-1])
+        return self._cell_gp(data, batch, obj, prior).condition(g(data.x), **kwargs)
 
 
 class LocalPosterior(Potential):
@@ -248,8 +316,9 @@ class LocalPosterior(Potential):
         groups: The experts' groups; each conditions on first use (see ``cache_bytes``).
     """
 
-    def __init__(self, model, batch, data, keys, cell_rows, cell_group, cell_slot, groups):
+    def __init__(self, model, batch, data, keys, cell_rows, cell_group, cell_slot, groups, coarse):
         self.model = model
+        self.coarse = coarse  # the coarse level (the experts' prior mean) or None
         self._batch = batch
         self.data = data
         self.keys = keys  # (C,) sorted int64 keys of the built cells
@@ -269,7 +338,9 @@ class LocalPosterior(Potential):
         return torch.where(ok, (rel * strides).sum(-1), -1)
 
     @classmethod
-    def _build(cls, model: LocalGPIS, batch, data: LocalData, old: LocalPosterior | None, start):
+    def _build(
+        cls, model: LocalGPIS, batch, data: LocalData, old: LocalPosterior | None, start, coarse
+    ):
         """Assign observations to cells and condition the cells that need it.
 
         With ``old`` given, only cells that receive an observation from index ``start`` on are
@@ -336,7 +407,7 @@ class LocalPosterior(Potential):
                 cell_slot[cells] = torch.arange(cells.shape[0], device=dev)
                 groups.append(ExpertGroup(model, data, batch, cells, nmax, obj, idx, valid))
                 i = j
-        out = cls(model, batch, data, keys, cell_rows, cell_group, cell_slot, groups)
+        out = cls(model, batch, data, keys, cell_rows, cell_group, cell_slot, groups, coarse)
         out._base, out._span, out.cell_counts = base, span, counts
         return out
 
@@ -393,6 +464,11 @@ class LocalPosterior(Potential):
 
     def _prior(self, x: torch.Tensor, order: int) -> list[torch.Tensor]:
         """Prior mean terms at ``x`` `(batch..., M, d)`: ``[m, grad m, hess m][: order + 1]``."""
+        if self.coarse is not None:
+            B = math.prod(self._batch)
+            M, d = x.shape[-2:]
+            out = _coarse_terms(self.coarse, x.reshape(B, M, d), order)
+            return [t.reshape(self._batch + t.shape[1:]) for t in out]
         pm = self.model.prior_mean
         if isinstance(pm, Potential):
             out = (
@@ -465,14 +541,12 @@ class LocalPosterior(Potential):
                 sl, rk = slot[inch], rank[inch] - s
                 xq = xf.new_zeros(Cg, e - s, d)
                 xq[sl, rk] = xf[q[ps]]
-                if variance:
-                    res = [post.variance(xq)]
-                elif order == 0:
-                    res = [post.mean(xq)]
-                elif order == 1:
-                    res = list(post.mean_and_grad(xq))
-                else:
-                    res = list(post.mean_grad_hess(xq))
+                if variance:  # (the dense variance without its mean: no prior evaluated)
+                    prior = post.kernel.prior_variance(xq)
+                    v = post._explained(post._cross(xq, None)).square().sum(-1)
+                    res = [(prior.reshape(prior.shape + (1,)) - v).clamp_min(0.0)]
+                else:  # the expert's data term: its mean minus its (the shared) prior mean
+                    res = post.kernel.mean_terms(xq, *post._term, order)
                 for o, r in zip(outs, res, strict=True):
                     o[ps] = r[sl, rk]
         return outs
@@ -483,8 +557,7 @@ class LocalPosterior(Potential):
         prior = self._prior(x, order)
         xf, q, cell, w = self._pairs(x, order)
         fe = self._expert_terms(xf, q, cell, order)
-        pf = [t.reshape((-1,) + t.shape[len(self._batch) + 1 :]) for t in prior]
-        r = [e - p[q] for e, p in zip(fe, pf, strict=True)]  # experts' residuals to the prior
+        r = fe  # the experts' departures from the shared prior mean
         QM = xf.shape[0]
         out = []
         f = torch.zeros(QM, dtype=x.dtype, device=x.device).index_add(0, q, w[0] * r[0])
@@ -519,7 +592,11 @@ class LocalPosterior(Potential):
         return f, g, h
 
     def variance(self, x: torch.Tensor) -> torch.Tensor:
-        """Blend of the experts' posterior variances `(..., M)` (prior variance far away)."""
+        """Posterior variance `(..., M)`: the experts' blend, capped by the coarse level's.
+
+        Both are variances given subsets of the observations, hence upper bounds of the dense
+        posterior's; far from all data the prior variance.
+        """
         x = self._check_query(x)
         M = x.shape[-2]
         xf, q, cell, w = self._pairs(x, 0)
@@ -527,8 +604,16 @@ class LocalPosterior(Potential):
         B = math.prod(self._batch)
         prior = self.model.kernel.prior_variance(x)
         prior = torch.broadcast_to(prior, self._batch).reshape(B).repeat_interleave(M)
-        v = prior.index_add(0, q, w[0] * (ve - prior[q]))
-        return v.reshape(self._batch + (M,))
+        v = prior.index_add(0, q, w[0] * (ve - prior[q])).reshape(self._batch + (M,))
+        if self.coarse is not None:
+            # each is the exact variance given a subset of the data, so each bounds the dense
+            # variance from above: the smaller is the better bound (the experts' near the data,
+            # the coarse level's beyond the experts' data)
+            xc = x.reshape(B, M, self.dim)
+            if isinstance(self.coarse, LocalPosterior):
+                xc = xc.reshape(self.coarse.batch_shape + (M, self.dim))
+            v = torch.minimum(v, self.coarse.variance(xc).reshape(v.shape))
+        return v
 
     # ----------------------------------------------------------------------------------------
     def update(
@@ -556,5 +641,72 @@ class LocalPosterior(Potential):
             )
         _, new = prepare(points, normals, batch=self._batch, **update_kwargs(kwargs))
         new.scale = self.data.scale
+        if self.coarse is not None:
+            new.pv, new.pg = _coarse_at(self.coarse, new)
         data = self.data.cat(new)
-        return LocalPosterior._build(self.model, self._batch, data, self, self.data.x.shape[1])
+        return LocalPosterior._build(
+            self.model, self._batch, data, self, self.data.x.shape[1], self.coarse
+        )
+
+
+def _coarse_terms(coarse, x: torch.Tensor, order: int) -> list[torch.Tensor]:
+    """The coarse level's mean terms at per-object queries `(B, M, d)`, each `(B, M, ...)`."""
+    B, M, d = x.shape
+    if isinstance(coarse, LocalPosterior):
+        x = x.reshape(coarse.batch_shape + (M, d))
+    if order == 0:
+        out = [coarse.mean(x)]
+    elif order == 1:
+        out = list(coarse.mean_and_grad(x))
+    else:
+        out = list(coarse.mean_grad_hess(x))
+    return [t.reshape((B, M) + (d,) * k) for k, t in enumerate(out)]
+
+
+def _coarse_at(coarse, data: LocalData) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The coarse mean `(B, N)` and, with normals, gradient `(B, N, d)` at the observations."""
+    x = torch.where(data.m.unsqueeze(-1), data.x, 0.0)  # masked sites may hold NaN
+    out = _coarse_terms(coarse, x, 0 if data.n is None else 1)
+    return out[0], (out[1] if len(out) > 1 else None)
+
+
+class _AtSites(Potential):
+    """A prior mean known only at one set of sites: the coarse level at a group's observations.
+
+    The local experts evaluate their prior mean only where they condition (their predictions
+    take the data term alone and the blend adds the coarse level once per query).
+    """
+
+    def __init__(self, v: torch.Tensor, g: torch.Tensor | None, d: int):
+        self.v, self.g, self.d = v, g, d
+
+    @property
+    def dim(self) -> int:
+        return self.d
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.v.shape[:-1]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.v.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.v.device
+
+    def _check(self, x: torch.Tensor) -> None:
+        if x.shape[:-1] != self.v.shape:
+            raise ShapeError("the coarse prior is known at the experts' observations only")
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        self._check(x)
+        return self.v
+
+    def mean_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        self._check(x)
+        return self.v, self.g
+
+    def mean_grad_hess(self, x: torch.Tensor):
+        raise ShapeError("the coarse prior has no Hessian at the experts' observations")

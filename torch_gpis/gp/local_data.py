@@ -27,9 +27,26 @@ NORMAL_TOL = {torch.float64: 1e-6, torch.float32: 1e-4}
 class LocalData:
     """All observations of all objects, flattened to `(B, N, ...)` with a per-object prior."""
 
-    def __init__(self, x, n, pn, nn, m, nm, y, scale):
+    def __init__(self, x, n, pn, nn, m, nm, y, scale, pv=None, pg=None):
         self.x, self.n, self.pn, self.nn = x, n, pn, nn
         self.m, self.nm, self.y, self.scale = m, nm, y, scale
+        # the coarse level's mean `(B, N)` and gradient `(B, N, d)` at the points (or None):
+        # the prior mean of the local experts
+        self.pv, self.pg = pv, pg
+
+    def take(self, idx: torch.Tensor, valid: torch.Tensor) -> LocalData:
+        """The observations at per-object indices ``idx`` `(B, n)`; ``valid`` `(B, n)` the mask."""
+
+        def t(a):
+            if a is None:
+                return None
+            i = idx.reshape(idx.shape + (1,) * (a.dim() - 2)).expand(idx.shape + a.shape[2:])
+            return a.gather(1, i)
+
+        nm = None if self.n is None else t(self.nm) & valid
+        return LocalData(
+            t(self.x), t(self.n), t(self.pn), t(self.nn), valid, nm, t(self.y), self.scale
+        )
 
     def cat(self, other: LocalData) -> LocalData:
         """These observations followed by ``other``'s (same batch), along N."""
@@ -57,6 +74,8 @@ class LocalData:
             c(self.nm, other.nm),
             c(self.y, other.y),
             self.scale,
+            c(self.pv, other.pv),
+            c(self.pg, other.pg),
         )
 
 

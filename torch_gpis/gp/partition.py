@@ -143,3 +143,35 @@ def data_cells(
         idx_out.append(i + s)
         cell_out.append(cells[i, k])
     return torch.cat(idx_out), torch.cat(cell_out)
+
+
+def thin(points: torch.Tensor, mask: torch.Tensor, spacing: float) -> torch.Tensor:
+    """A spatially even subset: per object, the unmasked point nearest each occupied cube's centre.
+
+    Cubes of side ``spacing`` tile space from the origin (as the cells do), so the subset keeps
+    about one point per ``spacing^2`` of a sampled surface, whatever the sampling density.
+
+    Args:
+        points: `(B, N, d)` observation sites.
+        mask: `(B, N)` bool, True where the observation is real.
+        spacing: Side of the cubes, > 0.
+
+    Returns:
+        `(B, N)` bool, True for the kept points (a subset of ``mask``).
+    """
+    B, N, d = points.shape
+    b, i = mask.nonzero(as_tuple=True)
+    keep = torch.zeros(B, N, dtype=torch.bool, device=points.device)
+    if b.numel() == 0:
+        return keep
+    p = points[b, i]
+    j = torch.floor(p / spacing)
+    dist = (p - (j + 0.5) * spacing).norm(dim=-1)
+    rows = torch.cat([b.unsqueeze(-1), j.long()], -1)
+    _, inv = torch.unique(rows, dim=0, return_inverse=True)
+    o = torch.argsort(dist, stable=True)
+    o = o[torch.argsort(inv[o], stable=True)]  # by cube, nearest to its centre first
+    first = torch.ones_like(o, dtype=torch.bool)
+    first[1:] = inv[o][1:] != inv[o][:-1]
+    keep[b[o[first]], i[o[first]]] = True
+    return keep
