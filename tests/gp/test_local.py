@@ -5,7 +5,7 @@ from tests.helpers import BATCH_SHAPES, DTYPES, TOL, autograd_grad_hess, randn, 
 from torch_gpis import GPIS, SquaredExponential
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.gp.local import LocalGPIS
-from torch_gpis.gp.partition import query_cells, smoothstep
+from torch_gpis.gp.partition import query_cells, smoothstep, thin
 
 F64 = TOL[torch.float64]
 
@@ -274,6 +274,10 @@ def test_bad_input_names_the_argument():
         LocalGPIS(k, cell_size=1.0, blend=0.6)
     with pytest.raises(InputDataError, match="overlap"):
         LocalGPIS(k, overlap=float("nan"))
+    with pytest.raises(InputDataError, match="coarse_spacing"):
+        LocalGPIS(k, coarse_spacing=0.0)
+    with pytest.raises(InputDataError, match="coarse_dense_max"):
+        LocalGPIS(k, coarse_dense_max=0)
     with pytest.raises(TypeError, match="kernel"):
         LocalGPIS("rbf")
     model = LocalGPIS(k)
@@ -332,6 +336,63 @@ def test_cuda_matches_cpu_and_dense(dtype):
     dense = GPIS(k, prior_mean=1.0).condition(x.cuda(), n.cuda())
     wide = LocalGPIS(k, cell_size=0.5, overlap=10.0, coarse=False).condition(x.cuda(), n.cuda())
     torch.testing.assert_close(wide.mean(xq.cuda()), dense.mean(xq.cuda()), **tol)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_cuda_coarse_chain_matches_cpu(dtype):
+    # the thinning, a local coarse level over a dense one, masks and a batch, on the GPU
+    x, n = circle(120, (2,), dtype, seed=3)
+    mask = torch.ones(2, 120, dtype=torch.bool)
+    mask[1, 80:] = False
+    k = SquaredExponential(0.3)
+    xq = 2 * randn(2, 23, 2, seed=4, dtype=dtype)
+    model = LocalGPIS(k, coarse_dense_max=8)
+    cpu = model.condition(x, n, mask=mask)
+    gpu = model.condition(x.cuda(), n.cuda(), mask=mask.cuda())
+    assert gpu.coarse.coarse.device.type == "cuda"
+    tol = {"atol": 1e-10, "rtol": 1e-8} if dtype == torch.float64 else TOL[dtype]
+    for a, b in zip(gpu.mean_grad_hess(xq.cuda()), cpu.mean_grad_hess(xq), strict=True):
+        assert a.device.type == "cuda"
+        torch.testing.assert_close(a.cpu(), b, **tol)
+    torch.testing.assert_close(gpu.variance(xq.cuda()).cpu(), cpu.variance(xq), **tol)
+    keep = thin(x.cuda(), mask.cuda(), 0.2)
+    assert keep.device.type == "cuda" and torch.equal(keep.cpu(), thin(x, mask, 0.2))
+
+
+def test_thin_keeps_one_point_per_cube_nearest_its_centre():
+    x = 3 * torch.rand(2, 400, 3, generator=torch.Generator().manual_seed(0)).double()
+    mask = torch.rand(2, 400, generator=torch.Generator().manual_seed(1)) > 0.2
+    h = 0.7
+    keep = thin(x, mask, h)
+    assert not bool((keep & ~mask).any())
+    for b in range(2):
+        cube = torch.floor(x[b] / h).long()
+        dist = (x[b] - (cube + 0.5) * h).norm(dim=-1)
+        for c in torch.unique(cube[mask[b]], dim=0):
+            inside = (cube == c).all(-1) & mask[b]
+            kept = inside & keep[b]
+            assert int(kept.sum()) == 1  # exactly one per occupied cube
+            assert float(dist[kept]) == float(dist[inside].min())
+    assert not bool(thin(x, torch.zeros_like(mask), h).any())
+
+
+def test_coarse_level_update_touches_only_new_cells_and_stays_accurate():
+    ls = 0.2
+    th = torch.linspace(0, 6.283185307179586, 301, dtype=torch.float64)[:-1]
+    n = torch.stack([th.cos(), th.sin()], -1)
+    x = n.clone()
+    k = SquaredExponential(ls)
+    part = LocalGPIS(k).condition(x[:250], n[:250])
+    up = part.update(x[250:], n[250:])
+    assert up.coarse is part.coarse  # the shared prior mean is fixed at condition time
+    assert all(a is b for a, b in zip(up.groups, part.groups, strict=False))
+    xq = torch.stack([th.cos(), th.sin()], -1)[::7] * (1 + ls * torch.linspace(-2, 2, 43)[:, None])
+    f, g = up.mean_and_grad(xq)
+    fd, gd = GPIS(k).condition(x, n).mean_and_grad(xq)
+    assert float((f - fd).abs().max()) < 2e-3
+    assert float(((g - gd).norm(dim=-1) / gd.norm(dim=-1)).quantile(0.99)) < 1e-2
 
 
 def test_cache_budget_bounds_the_kept_factors_without_changing_results():

@@ -5,31 +5,36 @@ observations with normals. :class:`LocalGPIS` partitions space into a regular gr
 (:mod:`torch_gpis.gp.partition`); each cell conditions a dense :class:`~torch_gpis.gp.gpis.GPIS`
 on the observations within ``overlap`` of the region it serves, and predictions blend the cells
 with a C2 partition of unity. Cost is linear in the observations (for a fixed density) and in
-the queries.
+the queries. See docs/model.md (Local experts) for the model and docs/experiments.md for the
+measured accuracy and scaling.
 
+- **A shared coarse prior mean.** Off the surface the dense mean's tail towards the prior
+  depends on data many length scales away (an expert that sees every observation within 7 l of
+  its query still misses the dense gradient there by ~3e-4), so experts with a constant prior
+  each revert to it at their own rate and disagree. All experts therefore share one prior mean:
+  a GP on a spatially thinned subset (one point per cube of side ``coarse_spacing``), dense
+  when that subset has at most ``coarse_dense_max`` points per object, else itself a
+  :class:`LocalGPIS` (cells, ramps and thinning twice as coarse, overlap four times) with its
+  own coarse level. The experts condition on the residuals to it and model only the local
+  detail, whose reach is short.
 - All cells of all objects are conditioned as batched, padded, masked dense posteriors. Cells
   are sorted by size and grouped so that each group pads to its own largest cell and its Gram
   matrices stay within :data:`BUCKET_ELEMENTS`.
 - A query is evaluated only in the ``<= 2^d`` cells whose support holds it (a gather), and the
-  blend ``f = m + sum_j w_j (f_j - m)`` (``m`` the prior mean, ``sum_j w_j = 1``) gets its
-  gradient and Hessian by the product rule, so they are the exact derivatives of the blended
-  mean and are continuous across cell faces.
+  blend ``f = m + sum_j w_j r_j`` (``m`` the shared prior mean, ``r_j`` expert ``j``'s data
+  term, ``sum_j w_j = 1``) gets its gradient and Hessian by the product rule, so they are the
+  exact derivatives of the blended mean and are continuous across cell faces.
 - Cells whose data region holds no observation are not built: there the mean is the prior
-  mean, i.e. beyond about ``overlap`` from all data.
-- Accuracy against the dense posterior is set by ``overlap`` (the data each expert sees beyond
-  the points it serves) and ``blend``. With the defaults (cells of 2, overlap 2, ramps 0.5
-  length scales) the value stays within ~2e-3 and the gradient within ~1e-2 (99th percentile,
-  relative) from two length scales inside an observed surface to one outside; further out,
-  the dense mean's small tail towards the prior (a few 1e-3, with a nearly vanishing gradient)
-  needs data from further away than the experts see (``scripts/bench_local.py`` measures it).
-- The price is redundancy: every observation sits in the data regions of about
-  ``((cell_size + 2 (blend + overlap)) / cell_size)^d`` cells, so on an object only ~10
-  length scales across the experts together cost more than one dense posterior; they pay off
-  on larger scenes, and keep cost linear in N and memory bounded (``cache_bytes``: experts
-  are conditioned on first use and the least recently used factors are dropped).
-- The variance is the blend of the experts' variances (prior variance where no cell is built).
+  mean (the coarse level, or the model's prior beyond it).
+- The variance is the blend of the experts' variances, capped by the coarse level's: each is
+  the exact posterior variance given a subset of the observations, so each bounds the dense
+  variance from above and the smaller is kept (continuous, not smooth where they cross).
 - :meth:`LocalPosterior.update` re-conditions only the cells whose data regions the new
-  observations fall in; the other cells' posteriors are shared, not recomputed.
+  observations fall in; the other cells' posteriors are shared, not recomputed. The coarse
+  level is kept (it is the prior mean fixed at condition time), so an update equals
+  conditioning on all observations up to the coarse level's choice of points.
+- Memory is bounded (``cache_bytes``): experts are conditioned on first use and the least
+  recently used factors are dropped.
 """
 
 from __future__ import annotations
@@ -78,16 +83,23 @@ class LocalGPIS:
             batched over objects).
         prior_mean: The bias far from any object, a float or `batch_shape` tensor, or an
             unbatched :class:`~torch_gpis.potential.Potential`.
-        cell_size: Side of the grid's cells; default two length scales.
+        cell_size: Side of the grid's cells; default 3 length scales.
         overlap: Data margin of each cell: an expert conditions on every observation within
-            this distance of the region it serves; default 2 length scales.
+            this distance of the region it serves; default 0.75 length scales (enough with
+            the coarse level; without it even 2 length scales miss the far tail).
         blend: Half-width of the ramps between neighbouring cells, ``<= cell_size / 2``;
-            default ``cell_size / 4`` (the blend's gradient error is the experts'
+            default ``cell_size / 6`` (the blend's gradient error is the experts'
             disagreement times ``~1 / blend``; wider ramps cost larger data regions).
-        cache_bytes: Bound on the memory of the experts' Cholesky factors kept between calls.
-            Experts are conditioned on first use; beyond the bound the least recently used are
-            dropped and conditioned again when next needed (so memory stays bounded at any N,
-            at the price of recomputation). None keeps all.
+        cache_bytes: Bound on the memory of the experts' Cholesky factors kept between calls
+            (shared by all levels). Experts are conditioned on first use; beyond the bound the
+            least recently used are dropped and conditioned again when next needed (so memory
+            stays bounded at any N, at the price of recomputation). None keeps all.
+        coarse: Use the coarse level as the experts' shared prior mean (the default; False:
+            the model's prior mean, as when every expert sees all data).
+        coarse_spacing: Side of the cubes the coarse level thins the data with (one point per
+            cube and object); default 0.5 length scales.
+        coarse_dense_max: Largest thinned subset (points per object) conditioned densely;
+            beyond it the coarse level is a :class:`LocalGPIS` itself.
     """
 
     def __init__(
@@ -115,7 +127,7 @@ class LocalGPIS:
         self.overlap = 0.75 * ls if overlap is None else float(overlap)
         self.blend = self.cell_size / 6.0 if blend is None else float(blend)
         self.coarse = bool(coarse)
-        self.coarse_spacing = 0.7 * ls if coarse_spacing is None else float(coarse_spacing)
+        self.coarse_spacing = 0.5 * ls if coarse_spacing is None else float(coarse_spacing)
         self.coarse_dense_max = int(coarse_dense_max)
         if self.coarse_dense_max < 1:
             raise InputDataError(f"`coarse_dense_max` must be >= 1, got {coarse_dense_max}")
@@ -314,6 +326,9 @@ class LocalPosterior(Potential):
     Attributes:
         cell_counts: Observations (points) per expert `(num_cells,)`.
         groups: The experts' groups; each conditions on first use (see ``cache_bytes``).
+        coarse: The coarse level, the experts' shared prior mean: a dense
+            :class:`~torch_gpis.gp.gpis.Posterior` of batch `(B,)` (objects flattened), a
+            :class:`LocalPosterior` or None (no coarse level, or every observation masked).
     """
 
     def __init__(self, model, batch, data, keys, cell_rows, cell_group, cell_slot, groups, coarse):
