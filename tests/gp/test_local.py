@@ -378,21 +378,28 @@ def test_thin_keeps_one_point_per_cube_nearest_its_centre():
     assert not bool(thin(x, torch.zeros_like(mask), h).any())
 
 
-def test_coarse_level_update_touches_only_new_cells_and_stays_accurate():
+def test_coarse_level_update_keeps_it_and_stays_accurate_where_it_saw_data():
+    # an update keeps the coarse level (the prior mean fixed at condition time): densifying a
+    # scanned region stays as accurate as conditioning on all; an update confined to an arc
+    # rebuilds only the cells there
     ls = 0.2
     th = torch.linspace(0, 6.283185307179586, 301, dtype=torch.float64)[:-1]
     n = torch.stack([th.cos(), th.sin()], -1)
     x = n.clone()
     k = SquaredExponential(ls)
-    part = LocalGPIS(k).condition(x[:250], n[:250])
-    up = part.update(x[250:], n[250:])
-    assert up.coarse is part.coarse  # the shared prior mean is fixed at condition time
-    assert all(a is b for a, b in zip(up.groups, part.groups, strict=False))
-    xq = torch.stack([th.cos(), th.sin()], -1)[::7] * (1 + ls * torch.linspace(-2, 2, 43)[:, None])
+    part = LocalGPIS(k).condition(x[::2], n[::2])
+    up = part.update(x[1::2], n[1::2])
+    assert up.coarse is part.coarse
+    xq = n[::7, None] * (1 + ls * torch.linspace(-2, 2, 43, dtype=torch.float64)[:, None])
+    xq = xq.reshape(-1, 2)
     f, g = up.mean_and_grad(xq)
     fd, gd = GPIS(k).condition(x, n).mean_and_grad(xq)
     assert float((f - fd).abs().max()) < 2e-3
     assert float(((g - gd).norm(dim=-1) / gd.norm(dim=-1)).quantile(0.99)) < 1e-2
+    arc = part.update(x[1:40:2], n[1:40:2])
+    shared = sum(a is b for a, b in zip(arc.groups, part.groups, strict=False))
+    assert shared == len(part.groups) and len(arc.groups) > len(part.groups)
+    assert int(arc.cell_counts.sum()) > int(part.cell_counts.sum())
 
 
 def test_cache_budget_bounds_the_kept_factors_without_changing_results():

@@ -31,8 +31,10 @@ measured accuracy and scaling.
   variance from above and the smaller is kept (continuous, not smooth where they cross).
 - :meth:`LocalPosterior.update` re-conditions only the cells whose data regions the new
   observations fall in; the other cells' posteriors are shared, not recomputed. The coarse
-  level is kept (it is the prior mean fixed at condition time), so an update equals
-  conditioning on all observations up to the coarse level's choice of points.
+  level is kept (it is the prior mean fixed at condition time): an update that densifies a
+  region it saw is as accurate as conditioning on all, but in a region it did not see the
+  experts have only the model's prior as far field (as with ``coarse=False``); condition
+  again to refresh it.
 - Memory is bounded (``cache_bytes``): experts are conditioned on first use and the least
   recently used factors are dropped.
 """
@@ -112,7 +114,7 @@ class LocalGPIS:
         cache_bytes: int | None = 2**32,
         coarse: bool = True,
         coarse_spacing: float | None = None,
-        coarse_dense_max: int = 1500,
+        coarse_dense_max: int = 2000,
     ):
         self.gp = GPIS(kernel, prior_mean)  # validates kernel and prior mean
         if isinstance(prior_mean, Potential) and math.prod(
