@@ -14,9 +14,10 @@ measured accuracy and scaling.
   each revert to it at their own rate and disagree. All experts therefore share one prior mean:
   a GP on a spatially thinned subset (one point per cube of side ``coarse_spacing``), dense
   when that subset has at most ``coarse_dense_max`` points per object, else itself a
-  :class:`LocalGPIS` (cells, ramps and thinning twice as coarse, overlap four times) with its
-  own coarse level. The experts condition on the residuals to it and model only the local
-  detail, whose reach is short.
+  :class:`LocalGPIS` (cells, ramps and thinning twice as coarse; overlap four times the
+  experts' at the first coarse level, twice the previous beyond) with its own coarse level.
+  The experts condition on the residuals to it and model only the local detail, whose reach
+  is short.
 - All cells of all objects are conditioned as batched, padded, masked dense posteriors. Cells
   are sorted by size and grouped so that each group pads to its own largest cell and its Gram
   matrices stay within :data:`BUCKET_ELEMENTS`.
@@ -68,7 +69,9 @@ PAD_RATIO = 0.8
 # Pairwise (query, observation) entries evaluated per chunk of a group's queries.
 QUERY_ELEMENTS = 2**24
 # From one level to the next coarser one the thinning spacing, cells and ramps grow by this
-# factor (the data get ~COARSE_GROWTH^2 sparser on a surface) and the overlap by the second.
+# factor (the data get ~COARSE_GROWTH^2 sparser on a surface); the overlap grows by the second
+# from the model to its first coarse level (whose far field the experts rely on) and by the
+# first beyond it (so every coarse expert holds about the same number of points).
 COARSE_GROWTH = 2.0
 COARSE_OVERLAP_GROWTH = 4.0
 
@@ -145,6 +148,7 @@ class LocalGPIS:
         if cache_bytes is not None and cache_bytes < 0:
             raise InputDataError(f"`cache_bytes` must be >= 0 or None, got {cache_bytes}")
         self._cache = FactorCache(cache_bytes)
+        self._level = 0  # 0: the user's model; k: its k-th coarse level
         if self.blend > 0.5 * self.cell_size:
             raise InputDataError(
                 f"`blend` must be <= cell_size / 2 = {0.5 * self.cell_size:g}, got {self.blend:g}"
@@ -246,7 +250,8 @@ class LocalGPIS:
                 values=sub.y,
                 normal_scale=sub.scale,
             )
-        g, go = COARSE_GROWTH, COARSE_OVERLAP_GROWTH
+        g = COARSE_GROWTH
+        go = COARSE_OVERLAP_GROWTH if self._level == 0 else g
         model = LocalGPIS(
             self.kernel,
             self.prior_mean,
@@ -257,6 +262,7 @@ class LocalGPIS:
             coarse_dense_max=self.coarse_dense_max,
         )
         model._cache = self._cache  # one byte budget for all levels
+        model._level = self._level + 1
         return model._posterior(batch, sub)
 
     # ----------------------------------------------------------------------------------------
