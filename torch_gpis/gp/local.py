@@ -14,8 +14,8 @@ measured accuracy and scaling.
   each revert to it at their own rate and disagree. All experts therefore share one prior mean:
   a GP on a spatially thinned subset (one point per cube of side ``coarse_spacing``), dense
   when that subset has at most ``coarse_dense_max`` points per object, else itself a
-  :class:`LocalGPIS` (the same cells, thinning and overlap twice as wide) with its own
-  coarse level.
+  :class:`LocalGPIS` (cells, ramps and thinning twice as coarse; overlap four times the
+  experts' at the first coarse level, twice the previous beyond) with its own coarse level.
   The experts condition on the residuals to it and model only the local detail, whose reach
   is short.
 - All cells of all objects are conditioned as batched, padded, masked dense posteriors. Cells
@@ -68,10 +68,12 @@ BUCKET_ELEMENTS = 2**25
 PAD_RATIO = 0.8
 # Pairwise (query, observation) entries evaluated per chunk of a group's queries.
 QUERY_ELEMENTS = 2**24
-# From one level to the next coarser one the thinning spacing and the overlap grow by this
-# factor (the data get ~COARSE_GROWTH^2 sparser on a surface, so the experts of every level
-# hold about as many points or fewer); cells and ramps stay those of the model.
+# From one level to the next coarser one the thinning spacing, cells and ramps grow by this
+# factor (the data get ~COARSE_GROWTH^2 sparser on a surface); the overlap grows by the second
+# from the model to its first coarse level (whose far field the experts rely on) and by the
+# first beyond it (so every coarse expert holds about the same number of points).
 COARSE_GROWTH = 2.0
+COARSE_OVERLAP_GROWTH = 4.0
 
 
 def _hyper_max(v) -> float:
@@ -249,12 +251,13 @@ class LocalGPIS:
                 normal_scale=sub.scale,
             )
         g = COARSE_GROWTH
+        go = COARSE_OVERLAP_GROWTH if self._level == 0 else g
         model = LocalGPIS(
             self.kernel,
             self.prior_mean,
-            cell_size=self.cell_size,
-            overlap=g * self.overlap,
-            blend=self.blend,
+            cell_size=g * self.cell_size,
+            overlap=go * self.overlap,
+            blend=g * self.blend,
             coarse_spacing=g * self.coarse_spacing,
             coarse_dense_max=self.coarse_dense_max,
         )
