@@ -175,7 +175,8 @@ def main() -> None:
         return
     print(f"\n2. scaling with the default cells, {args.queries_per_point} queries per point")
     print(
-        f"  {'N':>8} {'queries':>9} {'levels':>6} {'cells':>7} {'n/cell':>6} {'time s':>8} {'peak':>12}"
+        f"  {'N':>8} {'queries':>9} {'levels':>6} {'cells':>7} {'n/cell':>6} {'time s':>8} "
+        f"{'peak':>12}"
     )
     times = []
     for N in args.sizes:
