@@ -5,7 +5,7 @@ from tests.helpers import BATCH_SHAPES, DTYPES, TOL, autograd_grad_hess, randn, 
 from torch_gpis import GPIS, SquaredExponential
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.gp.local import LocalGPIS
-from torch_gpis.gp.partition import query_cells, smoothstep
+from torch_gpis.gp.partition import query_cells, smoothstep, thin
 
 F64 = TOL[torch.float64]
 
@@ -77,7 +77,9 @@ def test_equals_dense_when_every_cell_sees_all_data(dtype, batch):
     k = SquaredExponential(0.6, 1.3)
     # queries within 5.1 of every point: each cell serving them sees all data
     xq = 5.0 * torch.rand(*batch, 9, 2, generator=torch.Generator().manual_seed(5)).to(dtype) - 2.5
-    loc = LocalGPIS(k, cell_size=1.0, overlap=5.2).condition(x, n, mask=mask, normal_scale=1.2)
+    # (no coarse level: it would count the data twice, once in it and once in the experts)
+    loc = LocalGPIS(k, cell_size=1.0, overlap=5.2, coarse=False)
+    loc = loc.condition(x, n, mask=mask, normal_scale=1.2)
     den = GPIS(k).condition(x, n, mask=mask, normal_scale=1.2)
     assert loc.num_cells > 4 * max(1, torch.Size(batch).numel())
     assert loc.batch_shape == torch.Size(batch) and loc.dim == 2
@@ -110,9 +112,40 @@ def test_accuracy_against_dense_with_real_overlap(dtype):
     assert loc.num_cells > 20 and float(loc.cell_counts.double().mean()) < 0.5 * 300
     v, vd = loc.variance(xq), den.variance(xq)
     assert float((v - vd).abs().max()) < 1e-3
-    # a thin overlap is measurably worse: the test can tell
-    thin = LocalGPIS(k, overlap=0.5 * ls).condition(x, n)
-    assert float((thin.mean(xq) - fd).abs().max()) > 2e-3
+    # without the coarse level the same cells miss the dense posterior's far tail: the test can
+    # tell, and the coarse level is what makes the small overlap work
+    bare = LocalGPIS(k, coarse=False).condition(x, n)
+    assert float((bare.mean(xq) - fd).abs().max()) > 2e-3
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_local_coarse_levels_batched_with_masks_against_dense(dtype):
+    # coarse_dense_max forces a local coarse level (its own coarse level dense): the chain used
+    # beyond ~2000 observations, here on two padded, masked objects of different sizes
+    ls = 0.2
+    th = torch.linspace(0, 6.283185307179586, 401, dtype=dtype)[:-1]
+    n = torch.stack([th.cos(), th.sin()], -1)
+    x = torch.stack([n * 1.0, n * torch.tensor([1.3, 0.8], dtype=dtype)])
+    n2 = torch.stack([n, unit(n / torch.tensor([1.3, 0.8], dtype=dtype))])
+    mask = torch.ones(2, 400, dtype=torch.bool)
+    mask[1, 1::3] = False
+    k = SquaredExponential(ls, 1.0)
+    loc = LocalGPIS(k, coarse_dense_max=40).condition(x, n2, mask=mask)
+    assert isinstance(loc.coarse, type(loc)) and not isinstance(loc.coarse.coarse, type(loc))
+    g0 = torch.Generator().manual_seed(3)
+    u = torch.randint(0, 400, (2, 300), generator=g0)
+    t = (4 * torch.rand(2, 300, 1, generator=g0).to(dtype) - 2) * ls
+    b = torch.arange(2).unsqueeze(-1)
+    xq = x[b, u] + t * n2[b, u]
+    f, g = loc.mean_and_grad(xq)
+    for i in range(2):
+        den = GPIS(k).condition(x[i, mask[i]], n2[i, mask[i]])
+        fd, gd = den.mean_and_grad(xq[i])
+        assert float((f[i] - fd).abs().max()) < 2e-3
+        rel = (g[i] - gd).norm(dim=-1) / gd.norm(dim=-1)
+        assert float(rel.quantile(0.99)) < 1e-2
+        v, vd = loc.variance(xq[i : i + 1].expand(2, -1, -1))[i], den.variance(xq[i])
+        assert float((v - vd).abs().max()) < 1e-3
 
 
 def test_batched_equals_loop_with_masks_and_batched_hyperparameters():
@@ -124,15 +157,14 @@ def test_batched_equals_loop_with_masks_and_batched_hyperparameters():
     pm = torch.tensor([1.0, 0.8, 1.2], dtype=torch.float64)
     k = SquaredExponential(ls, torch.tensor([1.0, 1.1, 0.9], dtype=torch.float64))
     xq = 2 * randn(3, 11, 2, seed=2)
-    loc = LocalGPIS(k, prior_mean=pm, cell_size=0.6, overlap=0.8).condition(x, n, mask=mask)
+    kw = {"cell_size": 0.6, "overlap": 0.8, "coarse_spacing": 0.3}
+    loc = LocalGPIS(k, prior_mean=pm, **kw).condition(x, n, mask=mask)
     f, g, h = loc.mean_grad_hess(xq)
     v = loc.variance(xq)
     for b in range(3):
         kb = SquaredExponential(float(ls[b]), float(k.variance[b]))
         m = mask[b]
-        one = LocalGPIS(kb, prior_mean=float(pm[b]), cell_size=0.6, overlap=0.8).condition(
-            x[b, m], n[b, m]
-        )
+        one = LocalGPIS(kb, prior_mean=float(pm[b]), **kw).condition(x[b, m], n[b, m])
         fb, gb, hb = one.mean_grad_hess(xq[b])
         torch.testing.assert_close(f[b], fb, **F64)
         torch.testing.assert_close(g[b], gb, **F64)
@@ -162,7 +194,8 @@ def test_continuous_across_cell_faces_and_ramp_ends():
     # a face and the ends of its ramp: shrinking the step 100x shrinks every jump ~100x
     x, n = circle(60)
     c, b = 0.6, 0.15
-    loc = LocalGPIS(SquaredExponential(0.4), cell_size=c, overlap=0.3, blend=b).condition(x, n)
+    loc = LocalGPIS(SquaredExponential(0.4), cell_size=c, overlap=0.3, blend=b, coarse=False)
+    loc = loc.condition(x, n)
     y = torch.linspace(-1.4, 1.4, 15, dtype=torch.float64)
 
     def jumps(x0, eps):
@@ -188,7 +221,7 @@ def test_continuous_across_cell_faces_and_ramp_ends():
 def test_update_equals_conditioning_on_all(batch):
     x, n = circle(40, batch, seed=4)
     k = SquaredExponential(0.4)
-    model = LocalGPIS(k, cell_size=0.5, overlap=0.6)
+    model = LocalGPIS(k, cell_size=0.5, overlap=0.6, coarse=False)
     pn = torch.full(batch + (40,), 2e-4, dtype=torch.float64)
     full = model.condition(x, n, point_noise=pn)
     # new points reach into cells that did not exist before (the far side of the circle)
@@ -228,7 +261,7 @@ def test_without_normals_values_and_full_noise():
     k = SquaredExponential(0.5)
     xq = 2 * randn(7, 2, seed=4)
     for kw in ({"values": vals}, {"normals": n, "normal_noise": Sg}):
-        loc = LocalGPIS(k, cell_size=1.0, overlap=9.0).condition(x, **kw)
+        loc = LocalGPIS(k, cell_size=1.0, overlap=9.0, coarse=False).condition(x, **kw)
         assert_matches(loc, GPIS(k).condition(x, **kw), xq, {"atol": 1e-10, "rtol": 1e-8})
 
 
@@ -241,6 +274,10 @@ def test_bad_input_names_the_argument():
         LocalGPIS(k, cell_size=1.0, blend=0.6)
     with pytest.raises(InputDataError, match="overlap"):
         LocalGPIS(k, overlap=float("nan"))
+    with pytest.raises(InputDataError, match="coarse_spacing"):
+        LocalGPIS(k, coarse_spacing=0.0)
+    with pytest.raises(InputDataError, match="coarse_dense_max"):
+        LocalGPIS(k, coarse_dense_max=0)
     with pytest.raises(TypeError, match="kernel"):
         LocalGPIS("rbf")
     model = LocalGPIS(k)
@@ -285,15 +322,84 @@ def test_cuda_matches_cpu_and_dense(dtype):
     torch.testing.assert_close(gpu.variance(xq.cuda()).cpu(), cpu.variance(xq), **tol)
     up = gpu.update(x[:, :3].cuda() * 1.1, n[:, :3].cuda())
     torch.testing.assert_close(
+        up.mean(xq.cuda()).cpu(), cpu.update(x[:, :3] * 1.1, n[:, :3]).mean(xq), **tol
+    )
+    exact = LocalGPIS(k, cell_size=0.5, overlap=0.6, coarse=False)
+    up = exact.condition(x.cuda(), n.cuda()).update(x[:, :3].cuda() * 1.1, n[:, :3].cuda())
+    torch.testing.assert_close(
         up.mean(xq.cuda()).cpu(),
-        LocalGPIS(k, cell_size=0.5, overlap=0.6)
+        LocalGPIS(k, cell_size=0.5, overlap=0.6, coarse=False)
         .condition(torch.cat([x, x[:, :3] * 1.1], 1), torch.cat([n, n[:, :3]], 1))
         .mean(xq),
         **tol,
     )
     dense = GPIS(k, prior_mean=1.0).condition(x.cuda(), n.cuda())
-    wide = LocalGPIS(k, cell_size=0.5, overlap=10.0).condition(x.cuda(), n.cuda())
+    wide = LocalGPIS(k, cell_size=0.5, overlap=10.0, coarse=False).condition(x.cuda(), n.cuda())
     torch.testing.assert_close(wide.mean(xq.cuda()), dense.mean(xq.cuda()), **tol)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_cuda_coarse_chain_matches_cpu(dtype):
+    # the thinning, a local coarse level over a dense one, masks and a batch, on the GPU
+    x, n = circle(120, (2,), dtype, seed=3)
+    mask = torch.ones(2, 120, dtype=torch.bool)
+    mask[1, 80:] = False
+    k = SquaredExponential(0.3)
+    xq = 2 * randn(2, 23, 2, seed=4, dtype=dtype)
+    model = LocalGPIS(k, coarse_dense_max=8)
+    cpu = model.condition(x, n, mask=mask)
+    gpu = model.condition(x.cuda(), n.cuda(), mask=mask.cuda())
+    assert gpu.coarse.coarse.device.type == "cuda"
+    tol = {"atol": 1e-10, "rtol": 1e-8} if dtype == torch.float64 else TOL[dtype]
+    for a, b in zip(gpu.mean_grad_hess(xq.cuda()), cpu.mean_grad_hess(xq), strict=True):
+        assert a.device.type == "cuda"
+        torch.testing.assert_close(a.cpu(), b, **tol)
+    torch.testing.assert_close(gpu.variance(xq.cuda()).cpu(), cpu.variance(xq), **tol)
+    keep = thin(x.cuda(), mask.cuda(), 0.2)
+    assert keep.device.type == "cuda" and torch.equal(keep.cpu(), thin(x, mask, 0.2))
+
+
+def test_thin_keeps_one_point_per_cube_nearest_its_centre():
+    x = 3 * torch.rand(2, 400, 3, generator=torch.Generator().manual_seed(0)).double()
+    mask = torch.rand(2, 400, generator=torch.Generator().manual_seed(1)) > 0.2
+    h = 0.7
+    keep = thin(x, mask, h)
+    assert not bool((keep & ~mask).any())
+    for b in range(2):
+        cube = torch.floor(x[b] / h).long()
+        dist = (x[b] - (cube + 0.5) * h).norm(dim=-1)
+        for c in torch.unique(cube[mask[b]], dim=0):
+            inside = (cube == c).all(-1) & mask[b]
+            kept = inside & keep[b]
+            assert int(kept.sum()) == 1  # exactly one per occupied cube
+            assert float(dist[kept]) == float(dist[inside].min())
+    assert not bool(thin(x, torch.zeros_like(mask), h).any())
+
+
+def test_coarse_level_update_keeps_it_and_stays_accurate_where_it_saw_data():
+    # an update keeps the coarse level (the prior mean fixed at condition time): densifying a
+    # scanned region stays as accurate as conditioning on all; an update confined to an arc
+    # rebuilds only the cells there
+    ls = 0.2
+    th = torch.linspace(0, 6.283185307179586, 301, dtype=torch.float64)[:-1]
+    n = torch.stack([th.cos(), th.sin()], -1)
+    x = n.clone()
+    k = SquaredExponential(ls)
+    part = LocalGPIS(k).condition(x[::2], n[::2])
+    up = part.update(x[1::2], n[1::2])
+    assert up.coarse is part.coarse
+    xq = n[::7, None] * (1 + ls * torch.linspace(-2, 2, 43, dtype=torch.float64)[:, None])
+    xq = xq.reshape(-1, 2)
+    f, g = up.mean_and_grad(xq)
+    fd, gd = GPIS(k).condition(x, n).mean_and_grad(xq)
+    assert float((f - fd).abs().max()) < 2e-3
+    assert float(((g - gd).norm(dim=-1) / gd.norm(dim=-1)).quantile(0.99)) < 1e-2
+    arc = part.update(x[1:40:2], n[1:40:2])
+    shared = sum(a is b for a, b in zip(arc.groups, part.groups, strict=False))
+    assert shared == len(part.groups) and len(arc.groups) > len(part.groups)
+    assert int(arc.cell_counts.sum()) > int(part.cell_counts.sum())
 
 
 def test_cache_budget_bounds_the_kept_factors_without_changing_results():
@@ -323,7 +429,8 @@ def test_shaped_prior_mean_and_all_masked_batch():
     prior = Sphere(torch.zeros(2, dtype=torch.float64), 1.4)
     k = SquaredExponential(0.3)
     xq = 4 * torch.rand(15, 2, generator=torch.Generator().manual_seed(12)).double() - 2
-    loc = LocalGPIS(k, prior_mean=prior, cell_size=1.0, overlap=4.5).condition(x, n)
+    loc = LocalGPIS(k, prior_mean=prior, cell_size=1.0, overlap=4.5, coarse=False)
+    loc = loc.condition(x, n)
     den = GPIS(k, prior_mean=prior).condition(x, n)
     for a, b in zip(loc.mean_grad_hess(xq), den.mean_grad_hess(xq), strict=True):
         torch.testing.assert_close(a, b, **F64)
