@@ -83,11 +83,14 @@ from torch_gpis.sim.tactile import (
     read_tactile,
 )
 
-REACH, GUARD, CLOSE, LIFT, HOLD, DONE = range(6)
+REACH, GUARD, CLOSE, LIFT, HOLD, DONE, RETREAT, EXPLORE = range(8)
 #: An epsilon at most this is qhull's round-off of 0: no force closure (as in
 #: :func:`~torch_gpis.geometry.grasp_quality.force_closure`).
 CLOSURE_TOL = 1e-9
-PHASES = ("reach", "guard", "close", "lift", "hold", "done")
+# New phases are appended, so that the recorded phase numbers of the first six stay.
+PHASES = ("reach", "guard", "close", "lift", "hold", "done", "retreat", "explore")
+#: Phases whose ticks an outcome counts.
+TICKED = tuple(p for p in PHASES if p != "done")
 
 
 @dataclass
@@ -154,6 +157,22 @@ class EpisodeConfig:
         quality_edges: Friction-cone edges per contact of the quality metric (8: the inscribed
             polygon keeps cos(pi/8) = 92 % of the cone's tangential force, 48 wrenches per
             grasp for qhull).
+        attempts: Grasp attempts (item *regrasp* of docs/episodes.md): a closing that ends
+            with no finger pressed or without force closure (``closure_check``), or a lift
+            that loses the object (``slip_*``, from the pads only), opens the hand, backs it
+            off and reaches again from the estimate refined by the contacts, at most this many
+            attempts in all. None: 3 for the GP sources, 1 for ``parametric`` (its fitted
+            shape learns nothing from a contact).
+        closure_check: A closing whose sensed grasp (the pad model's contacts, as
+            ``epsilon``) is not in force closure counts as failed and is retried.
+        slip_pressure: A finger presses while its pad pressure is at least this (Pa).
+        slip_fraction: During the lift and the hold, the grasp is lost when the pads' summed
+            force falls below this share of the force at the start of the lift, or fewer
+            fingers press than ``min(2, pressing at the start)``.
+        slip_ticks: ... for this many consecutive ticks (a single noisy reading is no slip).
+        retreat_distance: A regrasp backs the hand off this far (metres), away from the
+            estimate's centre, while the fingers open.
+        retreat_time: Duration of that retreat (s; a cosine profile).
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         scene: Physics settings.
         camera: Camera settings.
@@ -191,6 +210,13 @@ class EpisodeConfig:
     contact_force: float = 0.1
     grasp_friction: float = 0.8
     quality_edges: int = 8
+    attempts: int | None = None
+    closure_check: bool = True
+    slip_pressure: float = 500.0
+    slip_fraction: float = 0.2
+    slip_ticks: int = 3
+    retreat_distance: float = 0.06
+    retreat_time: float = 1.0
     record_frames: bool = False
     scene: SceneConfig = field(default_factory=SceneConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -210,6 +236,21 @@ class EpisodeConfig:
             raise InputDataError(f"`grasp_friction` must be >= 0, got {self.grasp_friction!r}")
         if self.quality_edges < 3:
             raise InputDataError(f"`quality_edges` must be >= 3, got {self.quality_edges!r}")
+        if self.attempts is not None and not (
+            isinstance(self.attempts, int) and self.attempts >= 1
+        ):
+            raise InputDataError(f"`attempts` must be an int >= 1 or None, got {self.attempts!r}")
+        if self.slip_ticks < 1 or not self.retreat_time > 0 or self.retreat_distance < 0:
+            raise InputDataError(
+                "`slip_ticks` must be >= 1, `retreat_time` > 0 and `retreat_distance` >= 0"
+            )
+
+    @property
+    def max_attempts(self) -> int:
+        """``attempts`` resolved: 3 for a GP source, 1 for ``parametric`` when None."""
+        if self.attempts is not None:
+            return self.attempts
+        return 1 if self.shape_source == "parametric" else 3
 
 
 @dataclass
@@ -241,6 +282,12 @@ class Outcome:
             (simulator diagnostic); None if the episode never lifted.
         force_closure: The sensed grasp is in force closure (``epsilon > 0``); None if the
             episode never lifted.
+        attempts: One dict per grasp attempt, in order (the last one is the outcome above):
+            ``attempt`` (1, 2, ...), ``reason`` (why it was given up, or the episode's reason
+            for the last; None on success), ``touches`` (tactile observations it added),
+            ``contacts`` (pad-model contact points ``[x, y, z]`` at the end of its closing),
+            ``pressed`` (fingers above ``pressure_threshold`` then), ``epsilon`` (the sensed
+            quality then, None if not computed) and ``ticks`` (per phase).
     """
 
     success: bool
@@ -263,6 +310,7 @@ class Outcome:
     epsilon: float | None = None
     epsilon_true: float | None = None
     force_closure: bool | None = None
+    attempts: list[dict] = field(default_factory=list)
 
 
 @dataclass
@@ -297,7 +345,7 @@ class _Env:
         self.spec = spec  # read again only by the parametric baseline (its class)
         self.phase = REACH
         self.reason: str | None = None
-        self.ticks = {p: 0 for p in PHASES[:5]}
+        self.ticks = {p: 0 for p in TICKED}
         self.retries = 0
         self.guard_misses = 0
         self.first_contact: float | None = None
@@ -314,6 +362,19 @@ class _Env:
         self.final = None  # the TactileReading at the end of the hold
         self.grasp: TactileReading | None = None  # the reading at the start of the lift
         self.true_friction = 0.0  # PyBullet's pad-object coefficient (diagnostic)
+        # Regrasp bookkeeping: ``ticks`` counts the current attempt, ``ticks_done`` the
+        # earlier ones; ``log`` holds one record per finished attempt.
+        self.attempt = 1
+        self.log: list[dict] = []
+        self.ticks_done = {p: 0 for p in TICKED}
+        self.touches0 = 0  # touches before this attempt
+        self.close_record: dict = {}
+        self.lift_force0 = 0.0
+        self.lift_fingers0 = 0
+        self.slip_count = 0
+        self.pending: list[tuple[np.ndarray, np.ndarray]] = []  # ``camera``: for a regrasp
+        self.retreat: tuple | None = None  # (hand points, unit direction) of a retreat
+        self.given_up: str | None = None  # why the attempt being retreated from failed
 
     def fail(self, reason: str) -> None:
         self.phase, self.reason = DONE, reason
@@ -466,6 +527,8 @@ class GraspEpisodes:
         tick_wall: list[float] = []
         lo, hi = robot.limits()
         lift_ticks = max(1, round(cfg.lift_time / cfg.control_dt))
+        retreat_ticks = max(1, round(cfg.retreat_time / cfg.control_dt))
+        self.approach = approach
         hold_ticks = round(cfg.hold_time / cfg.control_dt)
         tick = 0
         last_costs: dict[str, torch.Tensor] = {}
@@ -514,6 +577,10 @@ class GraspEpisodes:
             # Touch updates of the GP (one batched update for all environments).
             if cfg.shape_source == "camera+touch":
                 potential = self._touch_update(potential, readings, alive)
+            elif cfg.shape_source == "camera" and cfg.max_attempts > 1:
+                # A camera-only estimate takes the contacts only at a regrasp.
+                for i, rows in enumerate(self._collect_touches(readings, alive)):
+                    self.envs[alive[i]].pending.extend(rows)
             # One batched controller call per tick while any environment still reaches (the
             # closing, lift and hold phases do not use it).
             if any(self.envs[b].phase in (REACH, GUARD) for b in alive):
@@ -524,6 +591,9 @@ class GraspEpisodes:
             actuate: list[int] = []  # rows whose world steps this tick
             missed: list[int] = []  # rows whose guarded move passed the estimate untouched
             lifting: list[tuple[int, float]] = []  # (row, height): one batched IK below
+            regrasp: list[tuple[int, str]] = []  # (row, why): attempts given up this tick
+            retreating: list[tuple[int, float]] = []  # (row, share of the retreat done)
+            restarted: list[int] = []  # rows whose retreat ends: reach again
             for i, b in enumerate(alive):
                 env = self.envs[b]
                 if env.phase == DONE:
@@ -595,11 +665,23 @@ class GraspEpisodes:
                     timeout = env.ticks["close"] >= cfg.max_close_ticks
                     if bool(settled.all()) or timeout:
                         env.closing_timed_out = not bool(passed.any())
+                        why = self._closing_failed(env, rd, passed)
+                        if why is not None and env.attempt < cfg.max_attempts:
+                            regrasp.append((i, why))
+                            actuate.append(i)
+                            continue
                         env.phase = LIFT
                         env.lift_start = (self._hand_points(q_cmd[i]), _object_in_palm(env.scene))
                         env.grasp = rd
                         env.true_friction = self._true_friction(env.scene)
                         self._frame(b, "grasp")
+                elif env.phase in (LIFT, HOLD) and self._lost_grasp(env, rd):
+                    regrasp.append((i, f"lost the object during the {PHASES[env.phase]}"))
+                elif env.phase == RETREAT:
+                    s = min(1.0, env.ticks["retreat"] / retreat_ticks)
+                    retreating.append((i, 0.5 * (1 - math.cos(math.pi * s))))
+                    if env.ticks["retreat"] >= retreat_ticks:
+                        restarted.append(i)
                 elif env.phase == LIFT:
                     s = min(1.0, env.ticks["lift"] / lift_ticks)
                     lifting.append((i, cfg.lift_height * 0.5 * (1 - math.cos(math.pi * s))))
@@ -612,6 +694,13 @@ class GraspEpisodes:
                 actuate.append(i)
             if missed:
                 potential = self._miss_update(potential, missed, q_meas)
+            if regrasp:
+                potential = self._begin_regrasp(potential, regrasp, alive, q_cmd, q_meas)
+            if retreating:
+                q_cmd = self._retreat_ik(retreating, alive, q_cmd)
+            for i in restarted:
+                self._restart(alive[i], i)
+                velocity[i] = 0.0
             if lifting:
                 rows = [i for i, _ in lifting]
                 start = torch.stack([self.envs[alive[i]].lift_start[0] for i in rows])
@@ -696,6 +785,10 @@ class GraspEpisodes:
 
     def _touch_update(self, potential, readings, alive):
         """Pad-model contacts (:mod:`torch_gpis.sim.tactile`) as one batched GP update."""
+        return self._rows_update(potential, self._collect_touches(readings, alive), alive)
+
+    def _collect_touches(self, readings, alive) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        """New pad-model contacts ``(point, normal)`` per row (``touch_spacing`` apart)."""
         cfg = self.config
         new: list[list[tuple[np.ndarray, np.ndarray]]] = []
         for i, b in enumerate(alive):
@@ -709,8 +802,13 @@ class GraspEpisodes:
                     if last is None or np.linalg.norm(p - last) > cfg.touch_spacing:
                         env.last_touch[k] = p
                         rows.append((p, rd.normals[0, k].numpy()))
-                env.touches += len(rows)
             new.append(rows)
+        return new
+
+    def _rows_update(self, potential, new, alive):
+        """Contacts ``(point, normal)`` per row `(B,)` as one batched pad-model GP update."""
+        for i, b in enumerate(alive):
+            self.envs[b].touches += len(new[i])
         kmax = max(len(r) for r in new)
         if kmax == 0:
             return potential
@@ -737,6 +835,115 @@ class GraspEpisodes:
         kw["point_noise"] = noise
         return potential.update(p, None, **kw)
 
+    # ----------------------------------------------------------------------------- regrasp
+    def _sensed_epsilon(self, reading: TactileReading) -> float:
+        """Ferrari-Canny epsilon of one hand's pad-model contacts (0 without force closure)."""
+        cfg = self.config
+        pts, nrm, mask = grasp_contacts(reading)
+        eps = float(epsilon_quality(pts, nrm, cfg.grasp_friction, edges=cfg.quality_edges,
+                                    mask=mask)[0])  # fmt: skip
+        return eps if eps > CLOSURE_TOL else 0.0
+
+    def _closing_failed(self, env: _Env, rd: TactileReading, passed: torch.Tensor) -> str | None:
+        """Record the end of a closing; why it failed (None when the hand may lift).
+
+        Reads the pads only: no finger passed ``pressure_threshold``, or (``closure_check``)
+        the sensed contacts are not in force closure.
+        """
+        cfg = self.config
+        mask = rd.mask[0]
+        eps = self._sensed_epsilon(rd) if bool(mask.any()) else 0.0
+        env.close_record = {
+            "contacts": rd.points[0][mask].tolist(),
+            "pressed": int(passed.sum()),
+            "epsilon": eps,
+        }
+        env.lift_force0 = float(rd.force[0].sum())
+        env.lift_fingers0 = int((rd.finger_pressure()[0] >= cfg.slip_pressure).sum())
+        env.slip_count = 0
+        if not bool(passed.any()):
+            return "no finger pressed"
+        if cfg.closure_check and eps <= 0.0:
+            return "no force closure"
+        return None
+
+    def _lost_grasp(self, env: _Env, rd: TactileReading) -> bool:
+        """Lift or hold: the pads lost the object (and an attempt is left to retry).
+
+        From the pad readings only (a robot does not see the object's pose in its hand): the
+        summed pad force fell below ``slip_fraction`` of the force at the start of the lift,
+        or fewer fingers press than ``min(2, pressing then)``, ``slip_ticks`` ticks in a row.
+        """
+        cfg = self.config
+        if env.attempt >= cfg.max_attempts:
+            return False
+        force = float(rd.force[0].sum())
+        pressing = int((rd.finger_pressure()[0] >= cfg.slip_pressure).sum())
+        lost = force < cfg.slip_fraction * env.lift_force0 or pressing < min(2, env.lift_fingers0)
+        env.slip_count = env.slip_count + 1 if lost else 0
+        return env.slip_count >= cfg.slip_ticks
+
+    def _attempt_record(self, env: _Env, reason: str | None) -> dict:
+        """The JSON-ready record of the current attempt (see :attr:`Outcome.attempts`)."""
+        rec = {"attempt": env.attempt, "reason": reason, "touches": env.touches - env.touches0}
+        rec.update({"contacts": [], "pressed": 0, "epsilon": None})
+        rec.update(env.close_record)
+        rec["ticks"] = dict(env.ticks)
+        return rec
+
+    def _begin_regrasp(self, potential, rows: list[tuple[int, str]], alive, q_cmd, q_meas):
+        """Give up the attempts of ``rows``: log them, add their contacts, open and back off.
+
+        ``camera+touch`` has added its contacts online; a ``camera`` estimate takes the
+        contacts of the failed attempt now (one batched update). The hand then retreats
+        ``retreat_distance`` away from the approach point (the estimate's centre) while the
+        fingers open to the start posture.
+        """
+        home = self.robot.home(like=q_cmd)
+        hand = slice(7, None)
+        pending = [[] for _ in alive]
+        for i, why in rows:
+            env = self.envs[alive[i]]
+            env.given_up = why  # logged when the retreat ends (with its ticks)
+            pending[i], env.pending = env.pending, []
+            points = self._hand_points(q_meas[i])
+            away = points[0] - self.approach[i].to(points)
+            away = away / away.norm().clamp_min(1e-9)
+            env.retreat = (points, away)
+            q_cmd[i] = q_meas[i]
+            q_cmd[i, hand] = home[hand]
+            env.phase = RETREAT
+        if any(pending):
+            potential = self._rows_update(potential, pending, alive)
+        return potential
+
+    def _retreat_ik(self, rows: list[tuple[int, float]], alive, q_cmd):
+        """Arm joints for the retreating rows ``(row, share done)``: one batched IK."""
+        idx = [i for i, _ in rows]
+        start = torch.stack([self.envs[alive[i]].retreat[0] for i in idx])
+        shift = torch.stack([self.envs[alive[i]].retreat[1] * s for i, s in rows])
+        q_cmd[idx] = self._shift_ik(start, q_cmd[idx], self.config.retreat_distance * shift)
+        return q_cmd
+
+    def _restart(self, b: int, i: int) -> None:
+        """The next attempt of environment ``b`` (row ``i``) reaches from where the hand is."""
+        env = self.envs[b]
+        env.log.append(self._attempt_record(env, env.given_up))
+        for k, v in env.ticks.items():
+            env.ticks_done[k] += v
+        env.ticks = {p: 0 for p in TICKED}
+        env.attempt += 1
+        env.touches0 = env.touches
+        env.phase = REACH
+        env.retries = 0
+        env.gripped = set()
+        env.last_touch = {}
+        env.closing_timed_out = False
+        env.lift_start = env.grasp = env.retreat = None
+        env.close_record = {}
+        env.slip_count = 0
+        self.offsets[i] = self.base_offsets[i]
+
     _LIFT_POINTS = ("palm", "palm_corner_0", "palm_corner_1")
 
     def _hand_points(self, q: torch.Tensor) -> torch.Tensor:
@@ -745,7 +952,13 @@ class GraspEpisodes:
         return self.robot.forward(q[None], jacobian=False).pos[0, idx].clone()
 
     def _lift_ik(self, start: torch.Tensor, q: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
-        """Arm joints `(k, Q)` that put the hand points `(k, 3, 3)` ``dz`` `(k,)` higher.
+        """Arm joints `(k, Q)` that put the hand points `(k, 3, 3)` ``dz`` `(k,)` higher."""
+        shift = torch.zeros(dz.shape[0], 3, dtype=q.dtype)
+        shift[:, 2] = dz
+        return self._shift_ik(start, q, shift)
+
+    def _shift_ik(self, start: torch.Tensor, q: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """Arm joints `(k, Q)` that move the hand points `(k, 3, 3)` by ``shift`` `(k, 3)`.
 
         Damped least squares on the three points, batched over the ``k`` lifting worlds. A
         joint at its limit is held there and drops out of the next iteration's Jacobian, so
@@ -754,8 +967,7 @@ class GraspEpisodes:
         """
         idx = self.robot.index(*self._LIFT_POINTS)
         lo, hi = (b[:7] for b in self.robot.limits(like=q))
-        target = start.clone()
-        target[..., 2] += dz[:, None]
+        target = start + shift[:, None]
         q = q.clone()
         k = q.shape[0]
         damp = 1e-4 * torch.eye(3 * len(idx), dtype=q.dtype)
@@ -842,13 +1054,14 @@ class GraspEpisodes:
                     slip=env.slip,
                     lift=env.lifted,
                     time_to_contact=env.first_contact,
-                    ticks=dict(env.ticks),
+                    ticks={k: env.ticks_done[k] + v for k, v in env.ticks.items()},
                     closing_timed_out=env.closing_timed_out,
                     touch_observations=env.touches,
                     wall_time=env.wall,
                     epsilon=eps,
                     epsilon_true=eps_true,
                     force_closure=None if eps is None else eps > 0.0,
+                    attempts=[*env.log, self._attempt_record(env, env.reason)],
                 )
             )
             if env.scene is not None:

@@ -1,0 +1,85 @@
+"""Regrasp (docs/episodes.md): a lost grasp is retried from the refined estimate, and recorded."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pb = pytest.importorskip("pybullet")
+
+from torch_gpis.control.robot import Robot  # noqa: E402
+from torch_gpis.errors import InputDataError  # noqa: E402
+from torch_gpis.sim.episode import PHASES, EpisodeConfig, GraspEpisodes  # noqa: E402
+from torch_gpis.sim.scene import ObjectSpec  # noqa: E402
+
+SHORT = {"hold_time": 0.3, "max_reach_ticks": 60, "gp_max_points": 60, "retreat_time": 0.5}
+RETREAT = PHASES.index("retreat")
+
+
+class ForcedSlip:
+    """Fault hook: once the object is 1 cm up, its friction is off for ``ticks`` ticks.
+
+    The object slides out of the closed hand as in a slip and lands on the table; then its
+    friction comes back. The episode learns of it only through the pads (the hook reads the
+    object's pose, the episode does not).
+    """
+
+    def __init__(self, ticks: int = 40) -> None:
+        self.tick: int | None = None
+        self.ticks = ticks
+
+    def __call__(self, tick, scenes) -> None:
+        s = scenes[0]
+        if self.tick is None:
+            pos, _ = pb.getBasePositionAndOrientation(s.object_id, physicsClientId=s.client)
+            if pos[2] > s.object_start[0][2] + 0.01:
+                self.friction = pb.getDynamicsInfo(s.object_id, -1, physicsClientId=s.client)[1]
+                pb.changeDynamics(s.object_id, -1, lateralFriction=0.0, physicsClientId=s.client)
+                self.tick = tick
+        elif tick == self.tick + self.ticks:
+            pb.changeDynamics(s.object_id, -1, lateralFriction=self.friction,
+                              physicsClientId=s.client)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def slipped():
+    fault = ForcedSlip()
+    cfg = EpisodeConfig(shape_source="camera+touch", attempts=2, **SHORT)
+    res = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(),
+                        fault=fault).run()  # fmt: skip
+    return fault, res
+
+
+def test_a_forced_slip_is_detected_and_regrasped(slipped):
+    fault, res = slipped
+    assert fault.tick is not None  # the first attempt lifted the box 2 cm
+    o = res.outcomes[0]
+    assert len(o.attempts) == 2
+    first, second = o.attempts
+    assert first["attempt"] == 1 and first["reason"] == "lost the object during the lift"
+    # The first attempt closed on the box: its pads pressed and its contacts entered the GP.
+    assert first["pressed"] >= 2 and len(first["contacts"]) >= 2 and first["touches"] > 0
+    assert all(len(p) == 3 for p in first["contacts"])
+    assert first["ticks"]["lift"] > 0 and first["ticks"]["retreat"] > 0
+    # The second attempt reached again and ends the episode with its outcome.
+    assert second["attempt"] == 2 and second["reason"] == o.reason
+    assert second["ticks"]["reach"] > 0
+    assert o.ticks["retreat"] == first["ticks"]["retreat"]
+    assert o.ticks["reach"] == first["ticks"]["reach"] + second["ticks"]["reach"]
+    assert o.touch_observations == first["touches"] + second["touches"]
+    json.dumps(o.attempts)  # JSON-ready
+    # The retreat happened after the slip and before the second reach.
+    phase = res.trajectory["phase"][:, 0]
+    ret = np.flatnonzero(phase == RETREAT)
+    assert ret.size == first["ticks"]["retreat"] and ret[0] > fault.tick
+    assert (phase[ret[-1] + 1 :] != RETREAT).all() and phase[ret[-1] + 1] == PHASES.index("reach")
+
+
+def test_attempts_default_by_source_and_bad_value():
+    assert EpisodeConfig(shape_source="camera+touch").max_attempts == 3
+    assert EpisodeConfig(shape_source="parametric").max_attempts == 1
+    assert EpisodeConfig(shape_source="parametric", attempts=2).max_attempts == 2
+    with pytest.raises(InputDataError, match="attempts"):
+        EpisodeConfig(attempts=0)
