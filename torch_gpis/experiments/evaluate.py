@@ -74,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="batch function 'module:function' (advanced)",
     )
     parser.add_argument("--no-progress", action="store_true")
+    from torch_gpis.experiments.grasp import add_episode_options
+
+    add_episode_options(parser)
     _args.add_device(parser, "controller (the PyBullet episodes run on cpu only)")
 
 
@@ -120,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the evaluation; returns the exit code."""
     from torch_gpis.evaluation import format_table, make_specs, run_evaluation, summarize
     from torch_gpis.evaluation.summary import plot
+    from torch_gpis.experiments.grasp import episode_options
 
     specs = make_specs(
         list(args.objects),
@@ -128,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
         args.seeds,
         _region(args),
         base_seed=args.base_seed,
+        extra=episode_options(args) or None,  # none given: the episode ids stay as before
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

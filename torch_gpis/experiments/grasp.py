@@ -67,10 +67,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pressure-threshold", type=_args.positive, default=3000.0,
                         help="per-finger pad pressure that ends the closing (Pa)")  # fmt: skip
     parser.add_argument("--seed", type=_args.nonnegative_int, default=0, help="camera noise seed")
+    add_episode_options(parser)
     parser.add_argument("--gui", action="store_true", help="show the (first) scene in a GUI")
     parser.add_argument("--out", type=Path, default=Path("out/grasp"),
                         help="output folder (default out/grasp)")  # fmt: skip
     _args.add_device(parser, "controller (the PyBullet episodes run on cpu only)")
+
+
+def add_episode_options(parser: argparse.ArgumentParser) -> None:
+    """``--attempts`` and ``--touches`` (shared with ``torch-gpis evaluate``)."""
+    parser.add_argument(
+        "--attempts", type=_args.positive_int, default=None,
+        help="grasp attempts: a failed closing or a lost lift opens the hand and regrasps from "
+        "the refined estimate (default 3 for the GP sources, 1 for parametric)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--touches", type=_args.nonnegative_int, default=None,
+        help="exploratory touches before the reach (shape source camera+explore; default 4)",
+    )  # fmt: skip
+
+
+def episode_options(args: argparse.Namespace) -> dict:
+    """The given ``--attempts``/``--touches`` as EpisodeConfig keywords."""
+    return {k: getattr(args, k) for k in ("attempts", "touches") if getattr(args, k) is not None}
 
 
 def _objects(text: str) -> list[str]:
@@ -159,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
         pressure_threshold=args.pressure_threshold,
         record_frames=True,
         scene=SceneConfig(table_height=args.table_height),
+        **episode_options(args),
     )
     result = run_episodes(specs, config, gui=args.gui)
     out: Path = args.out
@@ -176,6 +196,8 @@ def run(args: argparse.Namespace) -> int:
             "seed": args.seed,
             "table_height": args.table_height,
             "pressure_threshold": args.pressure_threshold,
+            "attempts": config.max_attempts,
+            "touches": config.touches,
             "lift_height": config.lift_height,
             "hold_time": config.hold_time,
             "control_dt": config.control_dt,
@@ -192,14 +214,14 @@ def run(args: argparse.Namespace) -> int:
     Image = require("PIL.Image", extra="viz")
     for i, (label, frame) in enumerate(result.frames):
         Image.fromarray(frame.rgb).save(out / f"frame_{i}_{label}.png")
-    print(f"{'object':>10} {'success':>8} {'lift cm':>8} {'slip mm':>8} {'contact s':>9} "
-          f"{'pressures kPa (f1 f2 f3)':>26}  reason")  # fmt: skip
+    print(f"{'object':>10} {'success':>8} {'tries':>5} {'lift cm':>8} {'slip mm':>8} "
+          f"{'contact s':>9} {'pressures kPa (f1 f2 f3)':>26}  reason")  # fmt: skip
     for o in result.outcomes:
         p = " ".join(f"{v / 1000:6.1f}" for v in o.finger_pressure)
         lift = f"{o.lift * 100:8.1f}" if o.lift is not None else f"{'-':>8}"
         slip = f"{o.slip * 1000:8.1f}" if o.slip is not None else f"{'-':>8}"
         ttc = f"{o.time_to_contact:9.2f}" if o.time_to_contact is not None else f"{'-':>9}"
-        print(f"{Path(o.object).name:>10} {str(o.success):>8} {lift} {slip} {ttc} {p:>26}  "
-              f"{o.reason or ''}")  # fmt: skip
+        print(f"{Path(o.object).name:>10} {str(o.success):>8} {len(o.attempts):>5} {lift} {slip} "
+              f"{ttc} {p:>26}  {o.reason or ''}")  # fmt: skip
     print(f"wrote {out / 'summary.json'}")
     return 0 if summary["success"] else 1

@@ -6,7 +6,11 @@
 :class:`~torch_gpis.sim.episode.GraspEpisodes` (B PyBullet clients, one controller call per
 tick) and returns one JSON-ready outcome per episode. All episodes of a batch share a shape
 source (the runner groups them so); each keeps its own seed, so its outcome does not depend on
-its batch mates. Per-episode options may be given in ``extra``: ``size``, ``mass``, ``friction``.
+its batch mates. Per-episode options may be given in ``extra``: ``size``, ``mass``, ``friction``;
+episode settings shared by the batch: ``attempts`` (:attr:`EpisodeConfig.attempts`) and
+``touches`` (:attr:`EpisodeConfig.touches`). The outcome's per-attempt records
+(:attr:`Outcome.attempts`) are returned as ``grasp_attempts``: the evaluation runner's own
+``attempts`` field counts its tries of a batch.
 """
 
 from __future__ import annotations
@@ -19,6 +23,22 @@ from torch_gpis.sim.scene import ObjectSpec
 
 # the shape source names of the evaluation, as the episodes call them
 SOURCE_ALIASES = {"gp": "camera+touch", "gp_touch": "camera+touch", "gp_camera": "camera"}
+
+
+#: ``extra`` keys that set EpisodeConfig fields (the same for every episode of a batch).
+SHARED_SETTINGS = ("attempts", "touches")
+
+
+def _shared_settings(episodes: list[dict]) -> dict:
+    out = {}
+    for key in SHARED_SETTINGS:
+        values = {e.get("extra", {}).get(key) for e in episodes}
+        if len(values) != 1:
+            raise InputDataError(f"a batch must share one `{key}`, got {sorted(map(str, values))}")
+        value = values.pop()
+        if value is not None:
+            out[key] = int(value)
+    return out
 
 
 def run_episode_records(episodes: list[dict]) -> list[dict]:
@@ -41,12 +61,13 @@ def run_episode_records(episodes: list[dict]) -> list[dict]:
                 friction=float(extra.get("friction", 0.8)),
             )
         )
-    config = EpisodeConfig(shape_source=sources.pop())
+    config = EpisodeConfig(shape_source=sources.pop(), **_shared_settings(episodes))
     result = GraspEpisodes(objects, config, seeds=[int(e["seed"]) for e in episodes]).run()
     out = []
     for o in result.outcomes:
         d = dataclasses.asdict(o)
         d["failure_reason"] = d.pop("reason")
+        d["grasp_attempts"] = d.pop("attempts")
         # the spec's own fields (object, position, ...) stay authoritative in the record
         for k in ("object", "position", "yaw", "shape_source", "seed"):
             d.pop(k, None)

@@ -163,6 +163,8 @@ class EpisodeConfig:
             off and reaches again from the estimate refined by the contacts, at most this many
             attempts in all. None: 3 for the GP sources, 1 for ``parametric`` (its fitted
             shape learns nothing from a contact).
+        touches: ``camera+explore``: exploratory touches before the reach (the explore
+            phase of docs/episodes.md; 0 skips it).
         closure_check: A closing whose sensed grasp (the pad model's contacts, as
             ``epsilon``) is not in force closure counts as failed and is retried.
         slip_pressure: A finger presses while its pad pressure is at least this (Pa).
@@ -211,6 +213,7 @@ class EpisodeConfig:
     grasp_friction: float = 0.8
     quality_edges: int = 8
     attempts: int | None = None
+    touches: int = 4
     closure_check: bool = True
     slip_pressure: float = 500.0
     slip_fraction: float = 0.2
