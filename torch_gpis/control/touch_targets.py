@@ -143,6 +143,7 @@ def touch_targets(
     min_reach: float = 0.25,
     shoulder: str = "arm_2_link",
     ray_samples: int = 8,
+    exclude: torch.Tensor | None = None,
 ) -> TouchTargets:
     """The ``k`` best reachable touch targets per object (see the module docstring).
 
@@ -169,6 +170,8 @@ def touch_targets(
         min_reach: Smallest distance of a target from the shoulder (metres).
         shoulder: The frame whose origin is the arm's shoulder.
         ray_samples: Samples of the free-side ray.
+        exclude: Optional points `(B, E, 3)` (earlier touches): candidates within
+            ``separation`` of them are dropped (pad with far-away points).
 
     Returns:
         :class:`TouchTargets`.
@@ -217,6 +220,12 @@ def touch_targets(
     for p in (x, tip0):
         d = (p - base[:, None]).norm(dim=-1)
         ok &= (d <= reach * length) & (d >= min_reach)
+
+    if exclude is not None:
+        if exclude.dim() != 3 or exclude.shape[0] != b or exclude.shape[-1] != 3:
+            raise ShapeError(f"`exclude` must be (B, E, 3), got {tuple(exclude.shape)}")
+        near = (x[:, :, None] - exclude.to(**opts)[:, None]).norm(dim=-1) < separation
+        ok &= ~near.any(-1)
 
     # the k best, greedily `separation` apart
     remaining = torch.where(ok, score, torch.full_like(score, -math.inf))

@@ -72,7 +72,7 @@ from torch_gpis.shapes import Sphere
 from torch_gpis.shapes.combinators import concat_shapes, inflate
 from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
 from torch_gpis.sim.camera_gp import batch_estimates, camera_estimate, free_space
-from torch_gpis.sim.perception import SHAPE_SOURCES, fit_parametric
+from torch_gpis.sim.perception import SHAPE_SOURCES, TOUCH_SOURCES, fit_parametric
 from torch_gpis.sim.scene import TABLE_X, TABLE_Y, ObjectSpec, Scene, SceneConfig
 from torch_gpis.sim.standoff import StandoffPotential
 from torch_gpis.sim.tactile import (
@@ -98,7 +98,8 @@ class EpisodeConfig:
     """Settings of a batch of grasp-and-lift episodes.
 
     Attributes:
-        shape_source: ``"parametric"``, ``"camera"`` or ``"camera+touch"``.
+        shape_source: ``"parametric"``, ``"camera"``, ``"camera+touch"`` or
+            ``"camera+explore"``.
         seed: Base seed of the camera noise.
         control_dt: Control period (s); the physics takes ``control_dt / time_step`` steps.
         max_reach_ticks: Tick limit of the reach phase (a GP source then starts its guarded
@@ -165,6 +166,27 @@ class EpisodeConfig:
             shape learns nothing from a contact).
         touches: ``camera+explore``: exploratory touches before the reach (the explore
             phase of docs/episodes.md; 0 skips it).
+        explore_approach: A touch starts this far off the estimated surface (metres) and moves
+            along the inward normal at ``guard_step`` per tick until a pad feels
+            ``contact_force`` or the tip is ``guard_margin`` past the estimate (a miss: free
+            space at the tip); then it backs off to the start.
+        explore_speed: Fingertip speed between touches (metres per tick).
+        explore_ticks: Tick limit of one touch (then it is given up).
+        explore_clearance: Touch targets lie at least this high above the table (metres).
+        explore_lift: Between touches the fingertip rises this far above the estimate's top
+            (metres).
+        explore_lag: A fingertip this far (metres) plus one tick's motion from its last
+            command is blocked (proprioception: a link without a pad touches something); the
+            touch stops and backs off.
+        explore_hand: Hand joints while exploring: ``explore_finger`` straight, the other two
+            bent back out of its way; the knuckle at 45 degrees turns its pad to (+x, +y), the
+            sides the camera (at +x, +y) does not see.
+        explore_finger: The finger that touches. The hand keeps its start orientation (it
+            translates, by the lift's IK), so a target qualifies when this finger's pad faces
+            its surface within 60 degrees.
+        explore_choices: Best targets asked of
+            :func:`~torch_gpis.control.touch_targets.touch_targets` per touch; the first one
+            the pad faces is touched.
         closure_check: A closing whose sensed grasp (the pad model's contacts, as
             ``epsilon``) is not in force closure counts as failed and is retried.
         slip_pressure: A finger presses while its pad pressure is at least this (Pa).
@@ -214,6 +236,15 @@ class EpisodeConfig:
     quality_edges: int = 8
     attempts: int | None = None
     touches: int = 4
+    explore_approach: float = 0.05
+    explore_speed: float = 0.008
+    explore_ticks: int = 150
+    explore_clearance: float = 0.03
+    explore_lift: float = 0.03
+    explore_lag: float = 0.01
+    explore_hand: tuple[float, ...] = (0.785, -1.5, 0.0, 0.0, 0.0, -1.5, 0.0)
+    explore_finger: str = "f2"
+    explore_choices: int = 8
     closure_check: bool = True
     slip_pressure: float = 500.0
     slip_fraction: float = 0.2
@@ -243,6 +274,10 @@ class EpisodeConfig:
             isinstance(self.attempts, int) and self.attempts >= 1
         ):
             raise InputDataError(f"`attempts` must be an int >= 1 or None, got {self.attempts!r}")
+        if self.touches < 0 or self.explore_ticks < 1 or not self.explore_speed > 0:
+            raise InputDataError(
+                "`touches` must be >= 0, `explore_ticks` >= 1 and `explore_speed` > 0"
+            )
         if self.slip_ticks < 1 or not self.retreat_time > 0 or self.retreat_distance < 0:
             raise InputDataError(
                 "`slip_ticks` must be >= 1, `retreat_time` > 0 and `retreat_distance` >= 0"
@@ -291,6 +326,11 @@ class Outcome:
             ``contacts`` (pad-model contact points ``[x, y, z]`` at the end of its closing),
             ``pressed`` (fingers above ``pressure_threshold`` then), ``epsilon`` (the sensed
             quality then, None if not computed) and ``ticks`` (per phase).
+        explore: ``camera+explore``: ``targets`` (the touch targets ``[x, y, z]``, in order),
+            ``normals`` (their estimated outward normals), ``scores`` (their posterior
+            distance variances, m^2, when chosen), ``scores_after`` (the same at the end of
+            the exploration), ``contacts`` (per target: a pad felt it) and ``touches``
+            (tactile observations the exploration added); else None.
     """
 
     success: bool
@@ -314,6 +354,7 @@ class Outcome:
     epsilon_true: float | None = None
     force_closure: bool | None = None
     attempts: list[dict] = field(default_factory=list)
+    explore: dict | None = None
 
 
 @dataclass
@@ -378,11 +419,25 @@ class _Env:
         self.pending: list[tuple[np.ndarray, np.ndarray]] = []  # ``camera``: for a regrasp
         self.retreat: tuple | None = None  # (hand points, unit direction) of a retreat
         self.given_up: str | None = None  # why the attempt being retreated from failed
+        # Exploration: the record, the current touch (target, normal, waypoints, stage) and
+        # the touches left.
+        self.explore: dict | None = None
+        self.touch: dict | None = None
+        self.touches_left = 0
+        self.explore_frame: tuple | None = None  # hand points, tip, pad normal at the start
 
     def fail(self, reason: str) -> None:
         self.phase, self.reason = DONE, reason
         if self.scene is not None:
             self.scene.close()
+
+
+def _towards(touch: dict, goal: torch.Tensor, speed: float) -> bool:
+    """Move a touch's commanded tip point ``speed`` towards ``goal``; True once there."""
+    d = goal - touch["cmd"]
+    n = float(d.norm())
+    touch["cmd"] = goal.clone() if n <= speed else touch["cmd"] + d * (speed / n)
+    return n <= speed
 
 
 def _finger_joints(robot: Robot) -> list[list[int]]:
@@ -532,6 +587,8 @@ class GraspEpisodes:
         lift_ticks = max(1, round(cfg.lift_time / cfg.control_dt))
         retreat_ticks = max(1, round(cfg.retreat_time / cfg.control_dt))
         self.approach = approach
+        if cfg.shape_source == "camera+explore" and cfg.touches > 0:
+            self._start_explore(alive, q_cmd)
         hold_ticks = round(cfg.hold_time / cfg.control_dt)
         tick = 0
         last_costs: dict[str, torch.Tensor] = {}
@@ -578,7 +635,7 @@ class GraspEpisodes:
                 if env.phase == DONE:
                     readings[i] = None
             # Touch updates of the GP (one batched update for all environments).
-            if cfg.shape_source == "camera+touch":
+            if cfg.shape_source in TOUCH_SOURCES:
                 potential = self._touch_update(potential, readings, alive)
             elif cfg.shape_source == "camera" and cfg.max_attempts > 1:
                 # A camera-only estimate takes the contacts only at a regrasp.
@@ -597,6 +654,7 @@ class GraspEpisodes:
             regrasp: list[tuple[int, str]] = []  # (row, why): attempts given up this tick
             retreating: list[tuple[int, float]] = []  # (row, share of the retreat done)
             restarted: list[int] = []  # rows whose retreat ends: reach again
+            exploring: list[int] = []  # rows touching the estimate: one batched IK below
             for i, b in enumerate(alive):
                 env = self.envs[b]
                 if env.phase == DONE:
@@ -640,6 +698,8 @@ class GraspEpisodes:
                                 env.phase = REACH
                             else:
                                 self._start_close(i, b, q_cmd, q_meas)
+                elif env.phase == EXPLORE:
+                    exploring.append(i)
                 elif env.phase == CLOSE:
                     for k, joints in enumerate(self.fingers):
                         if bool(passed[k]) and k not in env.gripped:
@@ -697,6 +757,10 @@ class GraspEpisodes:
                 actuate.append(i)
             if missed:
                 potential = self._miss_update(potential, missed, q_meas)
+            if exploring:
+                potential, ended = self._explore_tick(potential, exploring, alive, q_cmd,
+                                                      q_meas, readings)  # fmt: skip
+                velocity[ended] = 0.0  # the reach starts from rest
             if regrasp:
                 potential = self._begin_regrasp(potential, regrasp, alive, q_cmd, q_meas)
             if retreating:
@@ -796,7 +860,7 @@ class GraspEpisodes:
         new: list[list[tuple[np.ndarray, np.ndarray]]] = []
         for i, b in enumerate(alive):
             env, rd, rows = self.envs[b], readings[i], []
-            if rd is not None and env.phase in (REACH, GUARD, CLOSE):
+            if rd is not None and env.phase in (REACH, GUARD, CLOSE, EXPLORE):
                 for k in range(rd.mask.shape[1]):
                     if not bool(rd.mask[0, k]):
                         continue
@@ -836,6 +900,154 @@ class GraspEpisodes:
         noise = obs.point_noise.reshape(mask.shape)
         p, _, kw = self._gp_kwargs(pos, None, mask, 0.0, 0.0, values=values.clone())
         kw["point_noise"] = noise
+        return potential.update(p, None, **kw)
+
+    # ----------------------------------------------------------------------------- explore
+    def _start_explore(self, alive: list[int], q_cmd: torch.Tensor) -> None:
+        """Every environment explores first, its hand in ``explore_hand``."""
+        cfg = self.config
+        q_cmd[:, 7:] = torch.tensor(cfg.explore_hand, dtype=q_cmd.dtype)
+        for b in alive:
+            env = self.envs[b]
+            env.phase, env.touches_left = EXPLORE, cfg.touches
+            env.explore = {"targets": [], "normals": [], "scores": [], "contacts": [],
+                           "touches": 0}  # fmt: skip
+
+    def _next_touches(self, potential, rows: list[int], alive, q_meas, q_cmd) -> None:
+        """New touch targets for ``rows`` (one batched call), or the end of their exploring."""
+        from torch_gpis.control.touch_targets import touch_targets
+
+        cfg = self.config
+        done = [self.envs[b].explore["targets"] for b in alive]
+        exclude = torch.zeros(len(alive), max(1, max(map(len, done))), 3, dtype=q_meas.dtype)
+        for i, pts in enumerate(done):
+            if pts:
+                exclude[i, : len(pts)] = torch.tensor(pts, dtype=q_meas.dtype)
+            exclude[i, len(pts) :] = math.inf  # padding: far from every candidate
+        tt = touch_targets(potential, self.robot, q_meas, self.centers, self.radii,
+                           k=cfg.explore_choices, slope=self.slopes,
+                           table_height=cfg.scene.table_height, approach=cfg.explore_approach,
+                           exclude=exclude, table_clearance=cfg.explore_clearance)  # fmt: skip
+        tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
+        kin = self.robot.forward(q_meas, jacobian=False)
+        for i in rows:
+            env = self.envs[alive[i]]
+            if env.explore_frame is None:
+                # The hand keeps this orientation while it explores (the lift's IK moves it):
+                # its hand points, the touching tip and that tip's pad normal.
+                env.explore_frame = (self._hand_points(q_meas[i]), kin.pos[i, tip].clone(),
+                                     kin.z[i, tip].clone())  # fmt: skip
+            pad = env.explore_frame[2]
+            # The best-scoring target whose surface the pad faces (within 60 degrees).
+            faces = tt.valid[i] & (tt.normals[i] @ pad < -0.5)
+            if env.touches_left == 0 or not bool(faces.any()):
+                self._end_explore(potential, i, env, q_cmd)
+                continue
+            j = int(torch.nonzero(faces)[0, 0])
+            env.touches_left -= 1
+            p, n = tt.points[i, j], tt.normals[i, j]
+            start = p + cfg.explore_approach * n
+            # Up over the estimate's top, over the start, down to it: never through it.
+            safe = float(self.centers[i, 2] + self.radii[i]) + cfg.explore_lift
+            safe = max(safe, float(start[2]))
+            now = kin.pos[i, tip].clone()
+            up = now.clone()
+            up[2] = max(safe, float(up[2]))
+            over = start.clone()
+            over[2] = safe
+            env.touch = {"p": p, "n": n, "cmd": now, "way": [up, over, start],
+                         "stage": "transit", "ticks": 0, "back": start}  # fmt: skip
+            rec = env.explore
+            rec["targets"].append(p.tolist())
+            rec["normals"].append(n.tolist())
+            rec["scores"].append(float(tt.scores[i, j]))
+            rec["contacts"].append(False)
+
+    def _end_explore(self, potential, i: int, env: _Env, q_cmd: torch.Tensor) -> None:
+        env.phase, env.touch = REACH, None
+        rec = env.explore
+        rec["touches"] = env.touches
+        if rec["targets"]:  # what the touches taught: the variance at the targets now
+            x = torch.zeros(len(self.slopes), len(rec["targets"]), 3, dtype=q_cmd.dtype)
+            x[i] = torch.tensor(rec["targets"], dtype=q_cmd.dtype)
+            var = potential.variance(x)[i] / self.slopes[i].square()
+            rec["scores_after"] = var.tolist()
+        q_cmd[i, 7:] = self.robot.home(like=q_cmd)[7:]
+
+    def _explore_tick(self, potential, rows, alive, q_cmd, q_meas, readings):
+        """One tick of the touches of ``rows``: targets, guarded moves, one batched IK.
+
+        Returns the potential (misses added as free space) and the rows that end exploring.
+        """
+        cfg = self.config
+        # A new touch starts once the hand has settled into ``explore_hand`` (its joints move
+        # the fingertip the arm's IK positions).
+        settled = (q_meas[:, 7:] - q_cmd[:, 7:]).abs().amax(-1) < 0.05
+        need = [i for i in rows if self.envs[alive[i]].touch is None and bool(settled[i])]
+        if need:
+            self._next_touches(potential, need, alive, q_meas, q_cmd)
+        tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
+        tips = self.robot.forward(q_meas, jacobian=False).pos[:, tip]
+        # Where the last arm command puts the tip with the hand as measured (the hand's own
+        # joints move the tip while they settle into ``explore_hand``).
+        told = torch.cat([q_cmd[:, :7], q_meas[:, 7:]], 1)
+        told = self.robot.forward(told, jacobian=False).pos[:, tip]
+        moving, starts, shifts, misses = [], [], [], []
+        for i in rows:
+            env = self.envs[alive[i]]
+            t = env.touch
+            if t is None:
+                continue
+            t["ticks"] += 1
+            pressed = float(readings[i].force[0].max()) >= cfg.contact_force
+            # The tip lags its command: something the pads do not feel blocks the hand.
+            speed = cfg.guard_step if t["stage"] == "approach" else cfg.explore_speed
+            lag = float((tips[i] - told[i]).norm()) > cfg.explore_lag + speed
+            if t["stage"] == "transit":
+                if pressed or (lag and t["ticks"] > 1):
+                    # Stopped on the way (a pad contact is a touch too): back off upwards.
+                    env.explore["contacts"][-1] = pressed
+                    t["stage"], t["back"] = "retract", tips[i] + t["n"].new_tensor([0, 0, 0.03])
+                    t["cmd"] = tips[i].clone()
+                elif _towards(t, t["way"][0], cfg.explore_speed):
+                    t["way"].pop(0)
+                    if not t["way"]:
+                        t["stage"] = "approach"
+            elif t["stage"] == "approach":
+                if pressed or lag:
+                    env.explore["contacts"][-1] = pressed
+                    t["stage"], t["cmd"] = "retract", tips[i].clone()
+                else:
+                    t["cmd"] = t["cmd"] - cfg.guard_step * t["n"]
+                    if float((t["cmd"] - t["p"]) @ t["n"]) < -cfg.guard_margin:
+                        misses.append(i)
+                        t["stage"] = "retract"
+            elif _towards(t, t["back"], cfg.explore_speed):
+                env.touch = None  # backed off: the next target
+            if env.touch is not None and t["ticks"] >= cfg.explore_ticks:
+                t["stage"] = "retract"
+            moving.append(i)
+            frame = env.explore_frame
+            starts.append(frame[0])
+            shifts.append(t["cmd"] - frame[1])
+        if misses:
+            potential = self._free_update(potential, misses, tips)
+        if moving:
+            # The hand translates without turning: the lift's IK on its three points.
+            q_cmd[moving] = self._shift_ik(torch.stack(starts), q_cmd[moving],
+                                           torch.stack(shifts))  # fmt: skip
+        ended = [i for i in rows if self.envs[alive[i]].phase != EXPLORE]
+        return potential, ended
+
+    def _free_update(self, potential, rows: list[int], points: torch.Tensor):
+        """Free space at ``points`` `(B, 3)` of ``rows`` (a touch that found nothing)."""
+        pos = points[:, None]
+        mask = torch.zeros(pos.shape[:2], dtype=torch.bool)
+        mask[rows] = True
+        values = (self.slopes * self.config.free_value)[:, None]
+        obs = free_space(pos.reshape(-1, 3), values.reshape(-1))
+        p, _, kw = self._gp_kwargs(pos, None, mask, 0.0, 0.0, values=values.clone())
+        kw["point_noise"] = obs.point_noise.reshape(mask.shape)
         return potential.update(p, None, **kw)
 
     # ----------------------------------------------------------------------------- regrasp
@@ -1065,6 +1277,7 @@ class GraspEpisodes:
                     epsilon_true=eps_true,
                     force_closure=None if eps is None else eps > 0.0,
                     attempts=[*env.log, self._attempt_record(env, env.reason)],
+                    explore=env.explore,
                 )
             )
             if env.scene is not None:

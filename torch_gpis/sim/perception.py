@@ -14,6 +14,9 @@ Three sources, as in the grasp episodes:
   reads the class, pose, size or mesh.
 * ``camera+touch``: that GP updated online (:meth:`Posterior.update`) with the pads' contacts
   (:mod:`torch_gpis.sim.tactile`'s pad model) during the reach and the closing.
+* ``camera+explore``: ``camera+touch`` after an exploration: before the reach, one fingertip
+  touches the estimate where it is least sure
+  (:func:`~torch_gpis.control.touch_targets.touch_targets`), ``EpisodeConfig.touches`` times.
 """
 
 from __future__ import annotations
@@ -24,7 +27,9 @@ import torch
 
 from torch_gpis.shapes import Box, Cylinder, ParametricShape, Sphere
 
-SHAPE_SOURCES = ("parametric", "camera", "camera+touch")
+SHAPE_SOURCES = ("parametric", "camera", "camera+touch", "camera+explore")
+#: The sources whose GP takes the pads' contacts online.
+TOUCH_SOURCES = ("camera+touch", "camera+explore")
 
 
 def _rect_fit(xy: torch.Tensor) -> tuple[torch.Tensor, float, torch.Tensor]:
