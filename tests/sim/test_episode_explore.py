@@ -1,0 +1,60 @@
+"""Exploration before the reach (shape source ``camera+explore``, docs/episodes.md)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from torch_gpis.control.robot import Robot  # noqa: E402
+from torch_gpis.errors import InputDataError  # noqa: E402
+from torch_gpis.sim.episode import PHASES, EpisodeConfig, GraspEpisodes  # noqa: E402
+from torch_gpis.sim.scene import ObjectSpec  # noqa: E402
+
+# The exploration runs in full; the grasp after it is cut short (this test is about touches).
+SHORT = {"hold_time": 0.1, "max_reach_ticks": 5, "max_close_ticks": 5, "lift_time": 0.1,
+         "lift_height": 0.01, "gp_max_points": 80, "attempts": 1}  # fmt: skip
+EXPLORE = PHASES.index("explore")
+
+
+@pytest.fixture(scope="module")
+def explored():
+    cfg = EpisodeConfig(shape_source="camera+explore", touches=1, **SHORT)
+    spec = ObjectSpec("box", position=(0.55, 0.03), yaw=0.4)
+    return GraspEpisodes([spec], cfg, robot=Robot()).run()
+
+
+def test_touches_lower_the_variance_where_they_touched(explored):
+    o = explored.outcomes[0]
+    rec = o.explore
+    json.dumps(rec)  # JSON-ready
+    assert len(rec["targets"]) == 1 and len(rec["scores_after"]) == 1
+    assert rec["contacts"] == [True]  # the guarded move ended at a pad contact
+    assert rec["touches"] >= 1 and o.touch_observations >= rec["touches"]
+    before, after = np.array(rec["scores"]), np.array(rec["scores_after"])
+    # scores are the posterior distance variance (m^2): the one view leaves a few mm of
+    # standard deviation there, about the pad's own 4 mm noise, and the touch removes a good
+    # part of it (the contact lands near, not exactly at, the target)
+    assert (before > 0).all() and (after < 0.7 * before).all()
+    # the targets are on the unseen sides (the camera looks from +x, +y) the pad faces
+    n = np.array(rec["normals"])
+    assert (n[:, 0] + n[:, 1] < 0).all()
+
+
+def test_exploring_comes_first_and_does_not_push_the_object(explored):
+    tr = explored.trajectory
+    phase = tr["phase"][:, 0]
+    ex = np.flatnonzero(phase == EXPLORE)
+    assert ex[0] == 0 and (np.diff(ex) == 1).all()  # one block at the start
+    assert phase[ex[-1] + 1] == PHASES.index("reach")
+    assert explored.outcomes[0].ticks["explore"] == ex.size
+    obj = tr["object"][: ex[-1] + 1, 0]
+    assert np.linalg.norm(obj - obj[0], axis=-1).max() < 0.005  # gentle touches
+
+
+def test_bad_touches():
+    with pytest.raises(InputDataError, match="touches"):
+        EpisodeConfig(shape_source="camera+explore", touches=-1)
