@@ -188,7 +188,10 @@ class EpisodeConfig:
             :func:`~torch_gpis.control.touch_targets.touch_targets` per touch; the first one
             the pad faces is touched.
         closure_check: A closing whose sensed grasp (the pad model's contacts, as
-            ``epsilon``) is not in force closure counts as failed and is retried.
+            ``epsilon``) is not in force closure counts as failed and is retried. Off by
+            default: on the development set many grasps with a sensed ``epsilon`` of 0 hold
+            (the pad model's normals are the pads' own), and retrying them lost more lifts
+            than it won (docs/episodes.md).
         slip_pressure: A finger presses while its pad pressure is at least this (Pa).
         slip_fraction: During the lift and the hold, the grasp is lost when the pads' summed
             force falls below this share of the force at the start of the lift, or fewer
@@ -245,7 +248,7 @@ class EpisodeConfig:
     explore_hand: tuple[float, ...] = (0.785, -1.5, 0.0, 0.0, 0.0, -1.5, 0.0)
     explore_finger: str = "f2"
     explore_choices: int = 8
-    closure_check: bool = True
+    closure_check: bool = False
     slip_pressure: float = 500.0
     slip_fraction: float = 0.2
     slip_ticks: int = 3
@@ -1110,7 +1113,8 @@ class GraspEpisodes:
         """Give up the attempts of ``rows``: log them, add their contacts, open and back off.
 
         ``camera+touch`` has added its contacts online; a ``camera`` estimate takes the
-        contacts of the failed attempt now (one batched update). The hand then retreats
+        contacts of the failed attempt now (one batched update). A closing without a pressed
+        finger adds its fingertips' end positions as free space. The hand then retreats
         ``retreat_distance`` away from the approach point (the estimate's centre) while the
         fingers open to the start posture.
         """
@@ -1130,6 +1134,11 @@ class GraspEpisodes:
             env.phase = RETREAT
         if any(pending):
             potential = self._rows_update(potential, pending, alive)
+        # A closing that pressed nothing swept free space: where its fingertips ended, the
+        # estimate has no object (else the next attempt repeats the same miss).
+        empty = [i for i, why in rows if why == "no finger pressed"]
+        if empty:
+            potential = self._miss_update(potential, empty, q_meas)
         return potential
 
     def _retreat_ik(self, rows: list[tuple[int, float]], alive, q_cmd):
