@@ -40,6 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--touches", type=_args.positive_int, default=40,
                         help="touches (point+normal) per object")  # fmt: skip
     parser.add_argument("--seed", type=_args.nonnegative_int, default=0)
+    parser.add_argument("--attempts", type=_args.positive_int, default=None,
+                        help="grasp attempts (regrasps) per episode; default 3 for the GP "
+                        "sources, 1 for parametric")  # fmt: skip
+    parser.add_argument("--explore-touches", type=_args.nonnegative_int, default=0,
+                        help="also grasp with camera+explore after this many touches "
+                        "(default 0: not)")  # fmt: skip
     parser.add_argument("--resolution", type=_resolution, default=48,
                         help="grid cells per axis (>= 4)")  # fmt: skip
     parser.add_argument("--skip-grasp", action="store_true", help="only the shape estimation")
@@ -100,17 +106,25 @@ def observe(objects, n_points: int, n_touch: int, gen: torch.Generator):
 GRASP_SOURCES = ("parametric", "camera+touch")
 
 
-def grasp_part(out: Path, seed: int) -> dict:
-    """Run ``torch-gpis grasp --object paper`` for each shape source; their summaries."""
+def grasp_part(out: Path, seed: int, attempts: int | None = None, touches: int = 0) -> dict:
+    """Run ``torch-gpis grasp --object paper`` for each shape source; their summaries.
+
+    ``touches > 0`` adds ``camera+explore`` with that many touches; ``attempts`` is passed on.
+    """
     from torch_gpis.experiments import grasp
 
     results = {}
-    for src in GRASP_SOURCES:
+    sources = GRASP_SOURCES + (("camera+explore",) if touches > 0 else ())
+    for src in sources:
         parser = argparse.ArgumentParser()
         grasp.add_arguments(parser)
         folder = out / f"grasp_{src.replace('+', '_')}"
+        extra = ["--attempts", str(attempts)] if attempts is not None else []
+        if src == "camera+explore":
+            extra += ["--touches", str(touches)]
         gargs = parser.parse_args(
             ["--object", "paper", "--shape-source", src, "--seed", str(seed), "--out", str(folder)]
+            + extra
         )
         print(f"== grasping the paper's objects, shape source: {src}")
         grasp.run(gargs)  # its exit code says whether all succeeded; the demo goes on
@@ -123,7 +137,9 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
-    grasps = {} if args.skip_grasp else grasp_part(root, args.seed)
+    grasps = (
+        {} if args.skip_grasp else grasp_part(root, args.seed, args.attempts, args.explore_touches)
+    )
     out = root / "shapes"
     out.mkdir(parents=True, exist_ok=True)
     print("== shape estimation from touches")

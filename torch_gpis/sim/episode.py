@@ -11,6 +11,9 @@ targets and advances every world by ``control_dt``. Phases per environment:
    class (:mod:`torch_gpis.sim.perception`); the GP sources see only the depth and
    segmentation images, the camera pose and the table (:mod:`torch_gpis.sim.camera_gp`), and
    the approach point is the estimate's centre.
+1b. *explore* (``camera+explore``): ``touches`` guarded fingertip touches of the next-best
+   targets (:func:`~torch_gpis.control.touch_targets.touch_targets`); each contact enters the
+   GP through the pad model, each miss as free space (docs/episodes.md).
 2. *reach*: the paper's controller (Algorithm 1) from the measured joints, driven on the
    estimate moved out by a standoff (``standoff``/``round_standoff`` on a parametric shape;
    ``gp_standoff`` on a GP, through :class:`~torch_gpis.sim.standoff.StandoffPotential`): a
@@ -39,6 +42,10 @@ targets and advances every world by ``control_dt``. Phases per environment:
    fingers keep their targets.
 6. *hold*: ``hold_time`` with constant targets. Success: the object is at least
    ``success_fraction * lift_height`` above its start and does not touch the table.
+
+Regrasp: a closing without a pressed finger, or a lift or hold that loses the object (read from
+the pads), opens the hand, backs it off (*retreat*) and reaches again from the refined estimate,
+up to ``attempts`` attempts; ``Outcome.attempts`` records each.
 
 Grasp quality: the pad reading at the start of the lift (the end of closing) gives the
 Ferrari-Canny ``epsilon`` of the sensed grasp (:mod:`torch_gpis.geometry.grasp_quality`; the
