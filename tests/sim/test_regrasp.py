@@ -83,3 +83,37 @@ def test_attempts_default_by_source_and_bad_value():
     assert EpisodeConfig(shape_source="parametric", attempts=2).max_attempts == 2
     with pytest.raises(InputDataError, match="attempts"):
         EpisodeConfig(attempts=0)
+
+
+@pytest.mark.parametrize(
+    ("argv", "option"),
+    [(["grasp", "--attempts", "0"], "--attempts"), (["grasp", "--touches", "-1"], "--touches"),
+     (["evaluate", "--attempts", "x"], "--attempts"), (["demo", "--attempts", "0"], "--attempts"),
+     (["demo", "--explore-touches", "-2"], "--explore-touches")],
+)  # fmt: skip
+def test_bad_attempts_or_touches_are_usage_errors(argv, option, tmp_path, capsys):
+    from torch_gpis.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"torch-gpis {argv[0]}: error: argument {option}")
+
+
+def test_evaluate_passes_attempts_and_touches_to_the_episodes():
+    from torch_gpis.cli import build_parser
+    from torch_gpis.evaluation import make_specs
+    from torch_gpis.experiments.grasp import episode_options
+    from torch_gpis.sim.batch import _shared_settings
+
+    args = build_parser("evaluate").parse_args(["evaluate", "--attempts", "2", "--touches", "3"])
+    assert episode_options(args) == {"attempts": 2, "touches": 3}
+    assert episode_options(build_parser("evaluate").parse_args(["evaluate"])) == {}
+    specs = make_specs(["box"], 2, ["camera+explore"], 1, ((0.45, 0.65), (-0.1, 0.1)),
+                       extra=episode_options(args))  # fmt: skip
+    eps = [s.to_dict() for s in specs]
+    assert _shared_settings(eps) == {"attempts": 2, "touches": 3}
+    eps[1]["extra"] = {"attempts": 1}
+    with pytest.raises(InputDataError, match="attempts"):
+        _shared_settings(eps)
