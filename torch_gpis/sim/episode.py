@@ -11,6 +11,9 @@ targets and advances every world by ``control_dt``. Phases per environment:
    class (:mod:`torch_gpis.sim.perception`); the GP sources see only the depth and
    segmentation images, the camera pose and the table (:mod:`torch_gpis.sim.camera_gp`), and
    the approach point is the estimate's centre.
+1b. *explore* (``camera+explore``): ``touches`` guarded fingertip touches of the next-best
+   targets (:func:`~torch_gpis.control.touch_targets.touch_targets`); each contact enters the
+   GP through the pad model, each miss as free space (docs/episodes.md).
 2. *reach*: the paper's controller (Algorithm 1) from the measured joints, driven on the
    estimate moved out by a standoff (``standoff``/``round_standoff`` on a parametric shape;
    ``gp_standoff`` on a GP, through :class:`~torch_gpis.sim.standoff.StandoffPotential`): a
@@ -41,6 +44,10 @@ targets and advances every world by ``control_dt``. Phases per environment:
    fingers keep their targets.
 6. *hold*: ``hold_time`` with constant targets. Success: the object is at least
    ``success_fraction * lift_height`` above its start and does not touch the table.
+
+Regrasp: a closing without a pressed finger, or a lift or hold that loses the object (read from
+the pads), opens the hand, backs it off (*retreat*) and reaches again from the refined estimate,
+up to ``attempts`` attempts; ``Outcome.attempts`` records each.
 
 Grasp quality: the pad reading at the start of the lift (the end of closing) gives the
 Ferrari-Canny ``epsilon`` of the sensed grasp (:mod:`torch_gpis.geometry.grasp_quality`; the
@@ -74,7 +81,7 @@ from torch_gpis.shapes import Sphere
 from torch_gpis.shapes.combinators import concat_shapes, inflate
 from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
 from torch_gpis.sim.camera_gp import batch_estimates, camera_estimate, free_space
-from torch_gpis.sim.perception import SHAPE_SOURCES, fit_parametric
+from torch_gpis.sim.perception import SHAPE_SOURCES, TOUCH_SOURCES, fit_parametric
 from torch_gpis.sim.scene import TABLE_X, TABLE_Y, ObjectSpec, Scene, SceneConfig
 from torch_gpis.sim.standoff import StandoffPotential
 from torch_gpis.sim.tactile import (
@@ -85,11 +92,14 @@ from torch_gpis.sim.tactile import (
     read_tactile,
 )
 
-REACH, GUARD, CLOSE, LIFT, HOLD, DONE = range(6)
+REACH, GUARD, CLOSE, LIFT, HOLD, DONE, RETREAT, EXPLORE = range(8)
 #: An epsilon at most this is qhull's round-off of 0: no force closure (as in
 #: :func:`~torch_gpis.geometry.grasp_quality.force_closure`).
 CLOSURE_TOL = 1e-9
-PHASES = ("reach", "guard", "close", "lift", "hold", "done")
+# New phases are appended, so that the recorded phase numbers of the first six stay.
+PHASES = ("reach", "guard", "close", "lift", "hold", "done", "retreat", "explore")
+#: Phases whose ticks an outcome counts.
+TICKED = tuple(p for p in PHASES if p != "done")
 
 
 @dataclass
@@ -97,7 +107,8 @@ class EpisodeConfig:
     """Settings of a batch of grasp-and-lift episodes.
 
     Attributes:
-        shape_source: ``"parametric"``, ``"camera"`` or ``"camera+touch"``.
+        shape_source: ``"parametric"``, ``"camera"``, ``"camera+touch"`` or
+            ``"camera+explore"``.
         seed: Base seed of the camera noise.
         control_dt: Control period (s); the physics takes ``control_dt / time_step`` steps.
         max_reach_ticks: Tick limit of the reach phase (a GP source then starts its guarded
@@ -160,6 +171,48 @@ class EpisodeConfig:
         quality_edges: Friction-cone edges per contact of the quality metric (8: the inscribed
             polygon keeps cos(pi/8) = 92 % of the cone's tangential force, 48 wrenches per
             grasp for qhull).
+        attempts: Grasp attempts (item *regrasp* of docs/episodes.md): a closing that ends
+            with no finger pressed or without force closure (``closure_check``), or a lift
+            that loses the object (``slip_*``, from the pads only), opens the hand, backs it
+            off and reaches again from the estimate refined by the contacts, at most this many
+            attempts in all. None: 3 for the GP sources, 1 for ``parametric`` (its fitted
+            shape learns nothing from a contact).
+        touches: ``camera+explore``: exploratory touches before the reach (the explore
+            phase of docs/episodes.md; 0 skips it).
+        explore_approach: A touch starts this far off the estimated surface (metres) and moves
+            along the inward normal at ``guard_step`` per tick until a pad feels
+            ``contact_force`` or the tip is ``guard_margin`` past the estimate (a miss: free
+            space at the tip); then it backs off to the start.
+        explore_speed: Fingertip speed between touches (metres per tick).
+        explore_ticks: Tick limit of one touch (then it is given up).
+        explore_clearance: Touch targets lie at least this high above the table (metres).
+        explore_lift: Between touches the fingertip rises this far above the estimate's top
+            (metres).
+        explore_lag: A fingertip this far (metres) plus one tick's motion from its last
+            command is blocked (proprioception: a link without a pad touches something); the
+            touch stops and backs off.
+        explore_hand: Hand joints while exploring: ``explore_finger`` straight, the other two
+            bent back out of its way; the knuckle at 45 degrees turns its pad to (+x, +y), the
+            sides the camera (at +x, +y) does not see.
+        explore_finger: The finger that touches. The hand keeps its start orientation (it
+            translates, by the lift's IK), so a target qualifies when this finger's pad faces
+            its surface within 60 degrees.
+        explore_choices: Best targets asked of
+            :func:`~torch_gpis.control.touch_targets.touch_targets` per touch; the first one
+            the pad faces is touched.
+        closure_check: A closing whose sensed grasp (the pad model's contacts, as
+            ``epsilon``) is not in force closure counts as failed and is retried. Off by
+            default: on the development set many grasps with a sensed ``epsilon`` of 0 hold
+            (the pad model's normals are the pads' own), and retrying them lost more lifts
+            than it won (docs/episodes.md).
+        slip_pressure: A finger presses while its pad pressure is at least this (Pa).
+        slip_fraction: During the lift and the hold, the grasp is lost when the pads' summed
+            force falls below this share of the force at the start of the lift, or fewer
+            fingers press than ``min(2, pressing at the start)``.
+        slip_ticks: ... for this many consecutive ticks (a single noisy reading is no slip).
+        retreat_distance: A regrasp backs the hand off this far (metres), away from the
+            estimate's centre, while the fingers open.
+        retreat_time: Duration of that retreat (s; a cosine profile).
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         scene: Physics settings.
         camera: Camera settings.
@@ -199,6 +252,23 @@ class EpisodeConfig:
     contact_force: float = 0.1
     grasp_friction: float = 0.8
     quality_edges: int = 8
+    attempts: int | None = None
+    touches: int = 4
+    explore_approach: float = 0.05
+    explore_speed: float = 0.008
+    explore_ticks: int = 150
+    explore_clearance: float = 0.03
+    explore_lift: float = 0.03
+    explore_lag: float = 0.01
+    explore_hand: tuple[float, ...] = (0.785, -1.5, 0.0, 0.0, 0.0, -1.5, 0.0)
+    explore_finger: str = "f2"
+    explore_choices: int = 8
+    closure_check: bool = False
+    slip_pressure: float = 500.0
+    slip_fraction: float = 0.2
+    slip_ticks: int = 3
+    retreat_distance: float = 0.06
+    retreat_time: float = 1.0
     record_frames: bool = False
     scene: SceneConfig = field(default_factory=SceneConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -218,6 +288,25 @@ class EpisodeConfig:
             raise InputDataError(f"`grasp_friction` must be >= 0, got {self.grasp_friction!r}")
         if self.quality_edges < 3:
             raise InputDataError(f"`quality_edges` must be >= 3, got {self.quality_edges!r}")
+        if self.attempts is not None and not (
+            isinstance(self.attempts, int) and self.attempts >= 1
+        ):
+            raise InputDataError(f"`attempts` must be an int >= 1 or None, got {self.attempts!r}")
+        if self.touches < 0 or self.explore_ticks < 1 or not self.explore_speed > 0:
+            raise InputDataError(
+                "`touches` must be >= 0, `explore_ticks` >= 1 and `explore_speed` > 0"
+            )
+        if self.slip_ticks < 1 or not self.retreat_time > 0 or self.retreat_distance < 0:
+            raise InputDataError(
+                "`slip_ticks` must be >= 1, `retreat_time` > 0 and `retreat_distance` >= 0"
+            )
+
+    @property
+    def max_attempts(self) -> int:
+        """``attempts`` resolved: 3 for a GP source, 1 for ``parametric`` when None."""
+        if self.attempts is not None:
+            return self.attempts
+        return 1 if self.shape_source == "parametric" else 3
 
 
 @dataclass
@@ -249,6 +338,17 @@ class Outcome:
             (simulator diagnostic); None if the episode never lifted.
         force_closure: The sensed grasp is in force closure (``epsilon > 0``); None if the
             episode never lifted.
+        attempts: One dict per grasp attempt, in order (the last one is the outcome above):
+            ``attempt`` (1, 2, ...), ``reason`` (why it was given up, or the episode's reason
+            for the last; None on success), ``touches`` (tactile observations it added),
+            ``contacts`` (pad-model contact points ``[x, y, z]`` at the end of its closing),
+            ``pressed`` (fingers above ``pressure_threshold`` then), ``epsilon`` (the sensed
+            quality then, None if not computed) and ``ticks`` (per phase).
+        explore: ``camera+explore``: ``targets`` (the touch targets ``[x, y, z]``, in order),
+            ``normals`` (their estimated outward normals), ``scores`` (their posterior
+            distance variances, m^2, when chosen), ``scores_after`` (the same at the end of
+            the exploration), ``contacts`` (per target: a pad felt it) and ``touches``
+            (tactile observations the exploration added); else None.
     """
 
     success: bool
@@ -271,6 +371,8 @@ class Outcome:
     epsilon: float | None = None
     epsilon_true: float | None = None
     force_closure: bool | None = None
+    attempts: list[dict] = field(default_factory=list)
+    explore: dict | None = None
 
 
 @dataclass
@@ -305,7 +407,7 @@ class _Env:
         self.spec = spec  # read again only by the parametric baseline (its class)
         self.phase = REACH
         self.reason: str | None = None
-        self.ticks = {p: 0 for p in PHASES[:5]}
+        self.ticks = {p: 0 for p in TICKED}
         self.retries = 0
         self.guard_misses = 0
         self.guard: tuple | None = None  # (hand points at its start, approach axis, travel)
@@ -323,11 +425,38 @@ class _Env:
         self.final = None  # the TactileReading at the end of the hold
         self.grasp: TactileReading | None = None  # the reading at the start of the lift
         self.true_friction = 0.0  # PyBullet's pad-object coefficient (diagnostic)
+        # Regrasp bookkeeping: ``ticks`` counts the current attempt, ``ticks_done`` the
+        # earlier ones; ``log`` holds one record per finished attempt.
+        self.attempt = 1
+        self.log: list[dict] = []
+        self.ticks_done = {p: 0 for p in TICKED}
+        self.touches0 = 0  # touches before this attempt
+        self.close_record: dict = {}
+        self.lift_force0 = 0.0
+        self.lift_fingers0 = 0
+        self.slip_count = 0
+        self.pending: list[tuple[np.ndarray, np.ndarray]] = []  # ``camera``: for a regrasp
+        self.retreat: tuple | None = None  # (hand points, unit direction) of a retreat
+        self.given_up: str | None = None  # why the attempt being retreated from failed
+        # Exploration: the record, the current touch (target, normal, waypoints, stage) and
+        # the touches left.
+        self.explore: dict | None = None
+        self.touch: dict | None = None
+        self.touches_left = 0
+        self.explore_frame: tuple | None = None  # hand points, tip, pad normal at the start
 
     def fail(self, reason: str) -> None:
         self.phase, self.reason = DONE, reason
         if self.scene is not None:
             self.scene.close()
+
+
+def _towards(touch: dict, goal: torch.Tensor, speed: float) -> bool:
+    """Move a touch's commanded tip point ``speed`` towards ``goal``; True once there."""
+    d = goal - touch["cmd"]
+    n = float(d.norm())
+    touch["cmd"] = goal.clone() if n <= speed else touch["cmd"] + d * (speed / n)
+    return n <= speed
 
 
 def _finger_joints(robot: Robot) -> list[list[int]]:
@@ -475,6 +604,10 @@ class GraspEpisodes:
         tick_wall: list[float] = []
         lo, hi = robot.limits()
         lift_ticks = max(1, round(cfg.lift_time / cfg.control_dt))
+        retreat_ticks = max(1, round(cfg.retreat_time / cfg.control_dt))
+        self.approach = approach
+        if cfg.shape_source == "camera+explore" and cfg.touches > 0:
+            self._start_explore(alive, q_cmd)
         hold_ticks = round(cfg.hold_time / cfg.control_dt)
         tick = 0
         last_costs: dict[str, torch.Tensor] = {}
@@ -521,8 +654,12 @@ class GraspEpisodes:
                 if env.phase == DONE:
                     readings[i] = None
             # Touch updates of the GP (one batched update for all environments).
-            if cfg.shape_source == "camera+touch":
+            if cfg.shape_source in TOUCH_SOURCES:
                 potential = self._touch_update(potential, readings, alive)
+            elif cfg.shape_source == "camera" and cfg.max_attempts > 1:
+                # A camera-only estimate takes the contacts only at a regrasp.
+                for i, rows in enumerate(self._collect_touches(readings, alive)):
+                    self.envs[alive[i]].pending.extend(rows)
             # One batched controller call per tick while any environment still reaches (the
             # closing, lift and hold phases do not use it).
             if any(self.envs[b].phase in (REACH, GUARD) for b in alive):
@@ -534,6 +671,10 @@ class GraspEpisodes:
             missed: list[int] = []  # rows whose guarded move passed the estimate untouched
             lifting: list[tuple[int, float]] = []  # (row, height): one batched IK below
             guarding: list[int] = []  # rows of a guarded move: one batched IK below
+            regrasp: list[tuple[int, str]] = []  # (row, why): attempts given up this tick
+            retreating: list[tuple[int, float]] = []  # (row, share of the retreat done)
+            restarted: list[int] = []  # rows whose retreat ends: reach again
+            exploring: list[int] = []  # rows touching the estimate: one batched IK below
             for i, b in enumerate(alive):
                 env = self.envs[b]
                 if env.phase == DONE:
@@ -582,6 +723,8 @@ class GraspEpisodes:
                                 self._start_close(i, b, q_cmd, q_meas)
                         else:
                             guarding.append(i)
+                elif env.phase == EXPLORE:
+                    exploring.append(i)
                 elif env.phase == CLOSE:
                     for k, joints in enumerate(self.fingers):
                         if bool(passed[k]) and k not in env.gripped:
@@ -610,11 +753,23 @@ class GraspEpisodes:
                     timeout = env.ticks["close"] >= cfg.max_close_ticks
                     if bool(settled.all()) or timeout:
                         env.closing_timed_out = not bool(passed.any())
+                        why = self._closing_failed(env, rd, passed)
+                        if why is not None and env.attempt < cfg.max_attempts:
+                            regrasp.append((i, why))
+                            actuate.append(i)
+                            continue
                         env.phase = LIFT
                         env.lift_start = (self._hand_points(q_cmd[i]), _object_in_palm(env.scene))
                         env.grasp = rd
                         env.true_friction = self._true_friction(env.scene)
                         self._frame(b, "grasp")
+                elif env.phase in (LIFT, HOLD) and self._lost_grasp(env, rd):
+                    regrasp.append((i, f"lost the object during the {PHASES[env.phase]}"))
+                elif env.phase == RETREAT:
+                    s = min(1.0, env.ticks["retreat"] / retreat_ticks)
+                    retreating.append((i, 0.5 * (1 - math.cos(math.pi * s))))
+                    if env.ticks["retreat"] >= retreat_ticks:
+                        restarted.append(i)
                 elif env.phase == LIFT:
                     s = min(1.0, env.ticks["lift"] / lift_ticks)
                     lifting.append((i, cfg.lift_height * 0.5 * (1 - math.cos(math.pi * s))))
@@ -632,6 +787,17 @@ class GraspEpisodes:
                 start = torch.stack([e.guard[0] for e in envs])
                 shift = torch.stack([e.guard[1] * e.guard[2] for e in envs])
                 q_cmd[guarding] = self._shift_ik(start, q_meas[guarding], shift)
+            if exploring:
+                potential, ended = self._explore_tick(potential, exploring, alive, q_cmd,
+                                                      q_meas, readings)  # fmt: skip
+                velocity[ended] = 0.0  # the reach starts from rest
+            if regrasp:
+                potential = self._begin_regrasp(potential, regrasp, alive, q_cmd, q_meas)
+            if retreating:
+                q_cmd = self._retreat_ik(retreating, alive, q_cmd)
+            for i in restarted:
+                self._restart(alive[i], i)
+                velocity[i] = 0.0
             if lifting:
                 rows = [i for i, _ in lifting]
                 start = torch.stack([self.envs[alive[i]].lift_start[0] for i in rows])
@@ -716,11 +882,15 @@ class GraspEpisodes:
 
     def _touch_update(self, potential, readings, alive):
         """Pad-model contacts (:mod:`torch_gpis.sim.tactile`) as one batched GP update."""
+        return self._rows_update(potential, self._collect_touches(readings, alive), alive)
+
+    def _collect_touches(self, readings, alive) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        """New pad-model contacts ``(point, normal)`` per row (``touch_spacing`` apart)."""
         cfg = self.config
         new: list[list[tuple[np.ndarray, np.ndarray]]] = []
         for i, b in enumerate(alive):
             env, rd, rows = self.envs[b], readings[i], []
-            if rd is not None and env.phase in (REACH, GUARD, CLOSE):
+            if rd is not None and env.phase in (REACH, GUARD, CLOSE, EXPLORE):
                 for k in range(rd.mask.shape[1]):
                     if not bool(rd.mask[0, k]):
                         continue
@@ -729,8 +899,13 @@ class GraspEpisodes:
                     if last is None or np.linalg.norm(p - last) > cfg.touch_spacing:
                         env.last_touch[k] = p
                         rows.append((p, rd.normals[0, k].numpy()))
-                env.touches += len(rows)
             new.append(rows)
+        return new
+
+    def _rows_update(self, potential, new, alive):
+        """Contacts ``(point, normal)`` per row `(B,)` as one batched pad-model GP update."""
+        for i, b in enumerate(alive):
+            self.envs[b].touches += len(new[i])
         kmax = max(len(r) for r in new)
         if kmax == 0:
             return potential
@@ -756,6 +931,269 @@ class GraspEpisodes:
         p, _, kw = self._gp_kwargs(pos, None, mask, 0.0, 0.0, values=values.clone())
         kw["point_noise"] = noise
         return potential.update(p, None, **kw)
+
+    # ----------------------------------------------------------------------------- explore
+    def _start_explore(self, alive: list[int], q_cmd: torch.Tensor) -> None:
+        """Every environment explores first, its hand in ``explore_hand``."""
+        cfg = self.config
+        q_cmd[:, 7:] = torch.tensor(cfg.explore_hand, dtype=q_cmd.dtype)
+        for b in alive:
+            env = self.envs[b]
+            env.phase, env.touches_left = EXPLORE, cfg.touches
+            env.explore = {"targets": [], "normals": [], "scores": [], "contacts": [],
+                           "touches": 0}  # fmt: skip
+
+    def _next_touches(self, potential, rows: list[int], alive, q_meas, q_cmd) -> None:
+        """New touch targets for ``rows`` (one batched call), or the end of their exploring."""
+        from torch_gpis.control.touch_targets import touch_targets
+
+        cfg = self.config
+        done = [self.envs[b].explore["targets"] for b in alive]
+        exclude = torch.zeros(len(alive), max(1, max(map(len, done))), 3, dtype=q_meas.dtype)
+        for i, pts in enumerate(done):
+            if pts:
+                exclude[i, : len(pts)] = torch.tensor(pts, dtype=q_meas.dtype)
+            exclude[i, len(pts) :] = math.inf  # padding: far from every candidate
+        tt = touch_targets(potential, self.robot, q_meas, self.centers, self.radii,
+                           k=cfg.explore_choices, slope=self.slopes,
+                           table_height=cfg.scene.table_height, approach=cfg.explore_approach,
+                           exclude=exclude, table_clearance=cfg.explore_clearance)  # fmt: skip
+        tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
+        kin = self.robot.forward(q_meas, jacobian=False)
+        for i in rows:
+            env = self.envs[alive[i]]
+            if env.explore_frame is None:
+                # The hand keeps this orientation while it explores (the lift's IK moves it):
+                # its hand points, the touching tip and that tip's pad normal.
+                env.explore_frame = (self._hand_points(q_meas[i]), kin.pos[i, tip].clone(),
+                                     kin.z[i, tip].clone())  # fmt: skip
+            pad = env.explore_frame[2]
+            # The best-scoring target whose surface the pad faces (within 60 degrees).
+            faces = tt.valid[i] & (tt.normals[i] @ pad < -0.5)
+            if env.touches_left == 0 or not bool(faces.any()):
+                self._end_explore(potential, i, env, q_cmd)
+                continue
+            j = int(torch.nonzero(faces)[0, 0])
+            env.touches_left -= 1
+            p, n = tt.points[i, j], tt.normals[i, j]
+            start = p + cfg.explore_approach * n
+            # Up over the estimate's top, over the start, down to it: never through it.
+            safe = float(self.centers[i, 2] + self.radii[i]) + cfg.explore_lift
+            safe = max(safe, float(start[2]))
+            now = kin.pos[i, tip].clone()
+            up = now.clone()
+            up[2] = max(safe, float(up[2]))
+            over = start.clone()
+            over[2] = safe
+            env.touch = {"p": p, "n": n, "cmd": now, "way": [up, over, start],
+                         "stage": "transit", "ticks": 0, "back": start}  # fmt: skip
+            rec = env.explore
+            rec["targets"].append(p.tolist())
+            rec["normals"].append(n.tolist())
+            rec["scores"].append(float(tt.scores[i, j]))
+            rec["contacts"].append(False)
+
+    def _end_explore(self, potential, i: int, env: _Env, q_cmd: torch.Tensor) -> None:
+        env.phase, env.touch = REACH, None
+        rec = env.explore
+        rec["touches"] = env.touches
+        if rec["targets"]:  # what the touches taught: the variance at the targets now
+            x = torch.zeros(len(self.slopes), len(rec["targets"]), 3, dtype=q_cmd.dtype)
+            x[i] = torch.tensor(rec["targets"], dtype=q_cmd.dtype)
+            var = potential.variance(x)[i] / self.slopes[i].square()
+            rec["scores_after"] = var.tolist()
+        q_cmd[i, 7:] = self.robot.home(like=q_cmd)[7:]
+
+    def _explore_tick(self, potential, rows, alive, q_cmd, q_meas, readings):
+        """One tick of the touches of ``rows``: targets, guarded moves, one batched IK.
+
+        Returns the potential (misses added as free space) and the rows that end exploring.
+        """
+        cfg = self.config
+        # A new touch starts once the hand has settled into ``explore_hand`` (its joints move
+        # the fingertip the arm's IK positions).
+        settled = (q_meas[:, 7:] - q_cmd[:, 7:]).abs().amax(-1) < 0.05
+        need = [i for i in rows if self.envs[alive[i]].touch is None and bool(settled[i])]
+        if need:
+            self._next_touches(potential, need, alive, q_meas, q_cmd)
+        tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
+        tips = self.robot.forward(q_meas, jacobian=False).pos[:, tip]
+        # Where the last arm command puts the tip with the hand as measured (the hand's own
+        # joints move the tip while they settle into ``explore_hand``).
+        told = torch.cat([q_cmd[:, :7], q_meas[:, 7:]], 1)
+        told = self.robot.forward(told, jacobian=False).pos[:, tip]
+        moving, starts, shifts, misses = [], [], [], []
+        for i in rows:
+            env = self.envs[alive[i]]
+            t = env.touch
+            if t is None:
+                continue
+            t["ticks"] += 1
+            pressed = float(readings[i].force[0].max()) >= cfg.contact_force
+            # The tip lags its command: something the pads do not feel blocks the hand.
+            speed = cfg.guard_step if t["stage"] == "approach" else cfg.explore_speed
+            lag = float((tips[i] - told[i]).norm()) > cfg.explore_lag + speed
+            if t["stage"] == "transit":
+                if pressed or (lag and t["ticks"] > 1):
+                    # Stopped on the way (a pad contact is a touch too): back off upwards.
+                    env.explore["contacts"][-1] = pressed
+                    t["stage"], t["back"] = "retract", tips[i] + t["n"].new_tensor([0, 0, 0.03])
+                    t["cmd"] = tips[i].clone()
+                elif _towards(t, t["way"][0], cfg.explore_speed):
+                    t["way"].pop(0)
+                    if not t["way"]:
+                        t["stage"] = "approach"
+            elif t["stage"] == "approach":
+                if pressed or lag:
+                    env.explore["contacts"][-1] = pressed
+                    t["stage"], t["cmd"] = "retract", tips[i].clone()
+                else:
+                    t["cmd"] = t["cmd"] - cfg.guard_step * t["n"]
+                    if float((t["cmd"] - t["p"]) @ t["n"]) < -cfg.guard_margin:
+                        misses.append(i)
+                        t["stage"] = "retract"
+            elif _towards(t, t["back"], cfg.explore_speed):
+                env.touch = None  # backed off: the next target
+            if env.touch is not None and t["ticks"] >= cfg.explore_ticks:
+                t["stage"] = "retract"
+            moving.append(i)
+            frame = env.explore_frame
+            starts.append(frame[0])
+            shifts.append(t["cmd"] - frame[1])
+        if misses:
+            potential = self._free_update(potential, misses, tips)
+        if moving:
+            # The hand translates without turning: the lift's IK on its three points.
+            q_cmd[moving] = self._shift_ik(torch.stack(starts), q_cmd[moving],
+                                           torch.stack(shifts))  # fmt: skip
+        ended = [i for i in rows if self.envs[alive[i]].phase != EXPLORE]
+        return potential, ended
+
+    def _free_update(self, potential, rows: list[int], points: torch.Tensor):
+        """Free space at ``points`` `(B, 3)` of ``rows`` (a touch that found nothing)."""
+        pos = points[:, None]
+        mask = torch.zeros(pos.shape[:2], dtype=torch.bool)
+        mask[rows] = True
+        values = (self.slopes * self.config.free_value)[:, None]
+        obs = free_space(pos.reshape(-1, 3), values.reshape(-1))
+        p, _, kw = self._gp_kwargs(pos, None, mask, 0.0, 0.0, values=values.clone())
+        kw["point_noise"] = obs.point_noise.reshape(mask.shape)
+        return potential.update(p, None, **kw)
+
+    # ----------------------------------------------------------------------------- regrasp
+    def _sensed_epsilon(self, reading: TactileReading) -> float:
+        """Ferrari-Canny epsilon of one hand's pad-model contacts (0 without force closure)."""
+        cfg = self.config
+        pts, nrm, mask = grasp_contacts(reading)
+        eps = float(epsilon_quality(pts, nrm, cfg.grasp_friction, edges=cfg.quality_edges,
+                                    mask=mask)[0])  # fmt: skip
+        return eps if eps > CLOSURE_TOL else 0.0
+
+    def _closing_failed(self, env: _Env, rd: TactileReading, passed: torch.Tensor) -> str | None:
+        """Record the end of a closing; why it failed (None when the hand may lift).
+
+        Reads the pads only: no finger passed ``pressure_threshold``, or (``closure_check``)
+        the sensed contacts are not in force closure.
+        """
+        cfg = self.config
+        mask = rd.mask[0]
+        eps = self._sensed_epsilon(rd) if bool(mask.any()) else 0.0
+        env.close_record = {
+            "contacts": rd.points[0][mask].tolist(),
+            "pressed": int(passed.sum()),
+            "epsilon": eps,
+        }
+        env.lift_force0 = float(rd.force[0].sum())
+        env.lift_fingers0 = int((rd.finger_pressure()[0] >= cfg.slip_pressure).sum())
+        env.slip_count = 0
+        if not bool(passed.any()):
+            return "no finger pressed"
+        if cfg.closure_check and eps <= 0.0:
+            return "no force closure"
+        return None
+
+    def _lost_grasp(self, env: _Env, rd: TactileReading) -> bool:
+        """Lift or hold: the pads lost the object (and an attempt is left to retry).
+
+        From the pad readings only (a robot does not see the object's pose in its hand): the
+        summed pad force fell below ``slip_fraction`` of the force at the start of the lift,
+        or fewer fingers press than ``min(2, pressing then)``, ``slip_ticks`` ticks in a row.
+        """
+        cfg = self.config
+        if env.attempt >= cfg.max_attempts:
+            return False
+        force = float(rd.force[0].sum())
+        pressing = int((rd.finger_pressure()[0] >= cfg.slip_pressure).sum())
+        lost = force < cfg.slip_fraction * env.lift_force0 or pressing < min(2, env.lift_fingers0)
+        env.slip_count = env.slip_count + 1 if lost else 0
+        return env.slip_count >= cfg.slip_ticks
+
+    def _attempt_record(self, env: _Env, reason: str | None) -> dict:
+        """The JSON-ready record of the current attempt (see :attr:`Outcome.attempts`)."""
+        rec = {"attempt": env.attempt, "reason": reason, "touches": env.touches - env.touches0}
+        rec.update({"contacts": [], "pressed": 0, "epsilon": None})
+        rec.update(env.close_record)
+        rec["ticks"] = dict(env.ticks)
+        return rec
+
+    def _begin_regrasp(self, potential, rows: list[tuple[int, str]], alive, q_cmd, q_meas):
+        """Give up the attempts of ``rows``: log them, add their contacts, open and back off.
+
+        ``camera+touch`` has added its contacts online; a ``camera`` estimate takes the
+        contacts of the failed attempt now (one batched update). A closing without a pressed
+        finger adds its fingertips' end positions as free space. The hand then retreats
+        ``retreat_distance`` away from the approach point (the estimate's centre) while the
+        fingers open to the start posture.
+        """
+        home = self.robot.home(like=q_cmd)
+        hand = slice(7, None)
+        pending = [[] for _ in alive]
+        for i, why in rows:
+            env = self.envs[alive[i]]
+            env.given_up = why  # logged when the retreat ends (with its ticks)
+            pending[i], env.pending = env.pending, []
+            points = self._hand_points(q_meas[i])
+            away = points[0] - self.approach[i].to(points)
+            away = away / away.norm().clamp_min(1e-9)
+            env.retreat = (points, away)
+            q_cmd[i] = q_meas[i]
+            q_cmd[i, hand] = home[hand]
+            env.phase = RETREAT
+        if any(pending):
+            potential = self._rows_update(potential, pending, alive)
+        # A closing that pressed nothing swept free space: where its fingertips ended, the
+        # estimate has no object (else the next attempt repeats the same miss).
+        empty = [i for i, why in rows if why == "no finger pressed"]
+        if empty:
+            potential = self._miss_update(potential, empty, q_meas)
+        return potential
+
+    def _retreat_ik(self, rows: list[tuple[int, float]], alive, q_cmd):
+        """Arm joints for the retreating rows ``(row, share done)``: one batched IK."""
+        idx = [i for i, _ in rows]
+        start = torch.stack([self.envs[alive[i]].retreat[0] for i in idx])
+        shift = torch.stack([self.envs[alive[i]].retreat[1] * s for i, s in rows])
+        q_cmd[idx] = self._shift_ik(start, q_cmd[idx], self.config.retreat_distance * shift)
+        return q_cmd
+
+    def _restart(self, b: int, i: int) -> None:
+        """The next attempt of environment ``b`` (row ``i``) reaches from where the hand is."""
+        env = self.envs[b]
+        env.log.append(self._attempt_record(env, env.given_up))
+        for k, v in env.ticks.items():
+            env.ticks_done[k] += v
+        env.ticks = {p: 0 for p in TICKED}
+        env.attempt += 1
+        env.touches0 = env.touches
+        env.phase = REACH
+        env.retries = 0
+        env.gripped = set()
+        env.last_touch = {}
+        env.closing_timed_out = False
+        env.lift_start = env.grasp = env.retreat = None
+        env.close_record = {}
+        env.slip_count = 0
+        self.offsets[i] = self.base_offsets[i]
 
     _LIFT_POINTS = ("palm", "palm_corner_0", "palm_corner_1")
 
@@ -880,13 +1318,15 @@ class GraspEpisodes:
                     slip=env.slip,
                     lift=env.lifted,
                     time_to_contact=env.first_contact,
-                    ticks=dict(env.ticks),
+                    ticks={k: env.ticks_done[k] + v for k, v in env.ticks.items()},
                     closing_timed_out=env.closing_timed_out,
                     touch_observations=env.touches,
                     wall_time=env.wall,
                     epsilon=eps,
                     epsilon_true=eps_true,
                     force_closure=None if eps is None else eps > 0.0,
+                    attempts=[*env.log, self._attempt_record(env, env.reason)],
+                    explore=env.explore,
                 )
             )
             if env.scene is not None:
