@@ -8,6 +8,9 @@ the way real workers do, to exercise the runner's recovery:
 - ``"raise": True`` - the batch raises;
 - ``"hang_marker": PATH`` - the first attempt writes its pid to PATH and sleeps ``extra["hang"]``
   seconds (long enough to be killed or time out); later attempts (PATH exists) run normally.
+
+With ``record_data`` every episode also returns arrays (:func:`arrays`) under ``"_arrays"``, as
+the grasp episodes do: variable-length sets and fixed fields, a function of the episode alone.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ import math
 import os
 import time
 from pathlib import Path
+
+import numpy as np
 
 
 def outcome(episode: dict) -> bool:
@@ -32,7 +37,24 @@ def outcome(episode: dict) -> bool:
     return u < p
 
 
-def run_batch(episodes: list[dict]) -> list[dict]:
+def arrays(episode: dict) -> dict[str, np.ndarray]:
+    """Deterministic synthetic episode data (shapes as the grasp episodes record them)."""
+    key = episode["episode_id"] if "episode_id" in episode else json.dumps(episode, sort_keys=True)
+    rng = np.random.default_rng(int(hashlib.sha256(key.encode()).hexdigest()[:8], 16))
+    n, k = int(rng.integers(5, 40)), int(rng.integers(0, 6))
+    return {
+        "cam_points": rng.normal(size=(n, 3)).astype(np.float32),
+        "cam_normal_noise": rng.normal(size=(n, 3, 3)).astype(np.float32),
+        "cam_normal_mask": rng.random(n) < 0.7,
+        "touch_points": rng.normal(size=(k, 3)).astype(np.float32),
+        "touch_pad": rng.integers(0, 6, size=k).astype(np.int32),
+        "q_close": rng.normal(size=14).astype(np.float32),
+        "lift_force": rng.random(6).astype(np.float32),
+        "gp_radius": np.array(rng.random(), dtype=np.float32),
+    }
+
+
+def run_batch(episodes: list[dict], record_data: bool = False) -> list[dict]:
     """Synthetic batch function (see the module docs)."""
     extra = episodes[0].get("extra", {}) if episodes else {}
     if extra.get("raise"):
@@ -48,4 +70,6 @@ def run_batch(episodes: list[dict]) -> list[dict]:
     for ep in episodes:
         ok = outcome(ep)
         out.append({"success": ok, "failure_reason": None if ok else "synthetic miss"})
+        if record_data:
+            out[-1]["_arrays"] = arrays(ep)
     return out

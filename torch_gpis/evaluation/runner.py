@@ -5,10 +5,12 @@ call of the *batch function* (for grasping: one PyBullet client per episode step
 batched controller call per tick). The batch function is named by ``"module:function"`` so
 that spawned processes and Ray workers import it themselves; it takes a list of episode dicts
 (:meth:`EpisodeSpec.to_dict`) and returns one result dict per episode, in order, each with at
-least ``"success"`` (bool). Per-episode failures (a simulator that dies, an object thrown off
-the table) are the batch function's to record; a batch that crashes its worker, raises or runs
-past ``timeout`` is retried ``retries`` times and then recorded as failed, episode by episode,
-with the reason.
+least ``"success"`` (bool), and, with ``record_data``, the episode's arrays under
+``"_arrays"``, which the runner writes to a per-batch sidecar
+(:mod:`torch_gpis.evaluation.episode_data`). Per-episode failures (a simulator that dies, an
+object thrown off the table) are the batch function's to record; a batch that crashes its
+worker, raises or runs past ``timeout`` is retried ``retries`` times and then recorded as
+failed, episode by episode, with the reason.
 
 Batches are formed in spec order from the episodes still missing, so a resumed run may batch
 differently: the batch function must make each episode's outcome independent of its batch
@@ -27,6 +29,7 @@ from pathlib import Path
 
 from torch_gpis._optional import require
 from torch_gpis.errors import InputDataError
+from torch_gpis.evaluation.episode_data import prune, write_batch
 from torch_gpis.evaluation.results import ResultsFile
 from torch_gpis.evaluation.specs import EpisodeSpec
 
@@ -44,8 +47,10 @@ def load_function(path: str) -> Callable:
         raise InputDataError(f"cannot import batch function {path!r}: {exc}") from exc
 
 
-def run_batch(batch_fn: str, episodes: list[dict]) -> list[dict]:
+def run_batch(batch_fn: str, episodes: list[dict], options: dict | None = None) -> list[dict]:
     """Worker entry point: run one batch and check the batch function's answer.
+
+    ``options`` are keyword arguments of the batch function (e.g. ``record_data=True``).
 
     Torch runs single-threaded in every worker, on both backends (Ray sets that for its
     workers anyway): W workers then share the cores without oversubscription, and the same
@@ -55,7 +60,7 @@ def run_batch(batch_fn: str, episodes: list[dict]) -> list[dict]:
 
     torch.set_num_threads(1)
     t = time.perf_counter()
-    results = load_function(batch_fn)(episodes)
+    results = load_function(batch_fn)(episodes, **(options or {}))
     if len(results) != len(episodes):
         raise RuntimeError(f"batch function returned {len(results)} results for {len(episodes)}")
     wall = time.perf_counter() - t
@@ -92,7 +97,12 @@ def _batches(todo: list[dict], size: int, group_key: str | None) -> list[list[di
 
 
 def _local(
-    batch_fn: str, batches: list[list[dict]], workers: int, timeout: float, retries: int
+    batch_fn: str,
+    batches: list[list[dict]],
+    workers: int,
+    timeout: float,
+    retries: int,
+    options: dict,
 ) -> Iterator[list[dict]]:
     """Pebble process pool: per-batch timeouts and crash isolation (a dead worker is replaced)."""
     import multiprocessing
@@ -106,10 +116,8 @@ def _local(
         while queue or running:
             while queue and len(running) < workers:
                 b, attempt = queue.pop(0)
-                running[pool.schedule(run_batch, args=(batch_fn, b), timeout=timeout)] = (
-                    b,
-                    attempt,
-                )
+                job = pool.schedule(run_batch, args=(batch_fn, b, options), timeout=timeout)
+                running[job] = (b, attempt)
             done = next(iter(_wait_any(running)))
             b, attempt = running.pop(done)
             try:
@@ -142,6 +150,7 @@ def _ray(
     timeout: float,
     retries: int,
     address: str | None,
+    options: dict,
 ) -> Iterator[list[dict]]:
     """The same batches as Ray tasks (a local instance with ``workers`` CPUs, or a cluster)."""
     try:
@@ -161,7 +170,7 @@ def _ray(
         while queue or running:
             while queue and len(running) < workers:
                 b, attempt = queue.pop(0)
-                running[task.remote(batch_fn, b)] = (b, attempt, time.monotonic())
+                running[task.remote(batch_fn, b, options)] = (b, attempt, time.monotonic())
             ready, _ = ray.wait(list(running), num_returns=1, timeout=1.0)
             reason = None
             if ready:
@@ -204,6 +213,8 @@ def run_evaluation(
     retries: int = 1,
     progress: bool = True,
     group_key: str | None = "shape_source",
+    record_data: bool = False,
+    batch_options: dict | None = None,
 ) -> list[dict]:
     """Run the episodes that are not yet in ``out/episodes.jsonl`` and return all records.
 
@@ -221,6 +232,11 @@ def run_evaluation(
         progress: Show a tqdm progress bar (episodes/s, success rate).
         group_key: Episode field a batch must not mix (one shape source per batched
             controller call); None batches purely in spec order.
+        record_data: Ask the batch function for each episode's arrays
+            (``record_data=True``) and keep them in ``out/data/batch-<id>.npz``, named by the
+            records' ``data_file`` (:mod:`torch_gpis.evaluation.episode_data`).
+        batch_options: Further keyword arguments of the batch function (plain values: they
+            travel to the workers).
 
     Returns:
         One record per spec, in spec order.
@@ -237,13 +253,16 @@ def run_evaluation(
     if results.path.exists() and not resume:
         raise InputDataError(f"{results.path} exists: pass resume=True (--resume) or another --out")
     done = results.load()
+    # sidecars of batches whose records never made it to disk (killed run) go before a rerun
+    prune(out, done)
+    options = {**(batch_options or {}), **({"record_data": True} if record_data else {})}
     unique = {s.episode_id: s for s in specs}
     todo = [s.to_dict() for i, s in unique.items() if i not in done]
     batches = _batches(todo, batch_size, group_key)
     if backend == "local":
-        stream = _local(batch_fn, batches, workers, timeout, retries)
+        stream = _local(batch_fn, batches, workers, timeout, retries, options)
     else:
-        stream = _ray(batch_fn, batches, workers, timeout, retries, ray_address)
+        stream = _ray(batch_fn, batches, workers, timeout, retries, ray_address, options)
     tqdm = require("tqdm", extra="eval").tqdm
 
     bar = tqdm(total=len(unique), initial=len(unique) - len(todo), disable=not progress, unit="ep")
@@ -253,6 +272,7 @@ def run_evaluation(
         sum(bool(r["success"]) for r in done.values() if r["episode_id"] in unique),
     )
     for recs in stream:
+        write_batch(out, recs)  # the arrays first: a record names a whole file
         results.append(recs)
         for r in recs:
             done[r["episode_id"]] = r

@@ -4,7 +4,9 @@ Episodes = objects x placements x shape sources x seeds. Results are appended to
 ``--out/episodes.jsonl`` as batches finish (``--resume`` runs exactly the missing ones); at the
 end ``summary.json`` (success rate with 95 % Wilson intervals, overall, per object, per shape
 source), a printed table and plots are written. Load the records for learning with
-:func:`torch_gpis.evaluation.load_episodes`.
+:func:`torch_gpis.evaluation.load_episodes`; with ``--record-data`` every episode's arrays
+(what it perceived and did) go to ``--out/data/*.npz``, read by
+:class:`torch_gpis.evaluation.GraspDataset`.
 """
 
 from __future__ import annotations
@@ -73,6 +75,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_EPISODE_FN,
         help="batch function 'module:function' (advanced)",
     )
+    parser.add_argument(
+        "--record-data", action="store_true",
+        help="also keep what each episode perceived and did (camera observations, touches, "
+        "joints, lift-off contacts) in per-batch sidecars OUT/data/*.npz, for learning",
+    )  # fmt: skip
     parser.add_argument("--no-progress", action="store_true")
     _args.add_device(parser, "controller (the PyBullet episodes run on cpu only)")
 
@@ -142,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
         resume=args.resume,
         timeout=args.timeout,
         progress=not args.no_progress,
+        record_data=args.record_data,
     )
     summary = summarize(records)
     summary["parameters"] = {

@@ -19,10 +19,23 @@ from torch_gpis.sim.scene import ObjectSpec
 
 # the shape source names of the evaluation, as the episodes call them
 SOURCE_ALIASES = {"gp": "camera+touch", "gp_touch": "camera+touch", "gp_camera": "camera"}
+#: Result key of an episode's arrays (``record_data``); the runner moves them to the batch's
+#: sidecar file (:mod:`torch_gpis.evaluation.episode_data`), never into the JSON record.
+ARRAYS_KEY = "_arrays"
 
 
-def run_episode_records(episodes: list[dict]) -> list[dict]:
-    """Run one batch of grasp episodes; returns one outcome dict per episode, in order."""
+def run_episode_records(
+    episodes: list[dict], record_data: bool = False, config: dict | None = None
+) -> list[dict]:
+    """Run one batch of grasp episodes; returns one outcome dict per episode, in order.
+
+    Args:
+        episodes: Episode dicts (:meth:`~torch_gpis.evaluation.EpisodeSpec.to_dict`).
+        record_data: Also return each episode's arrays
+            (:attr:`~torch_gpis.sim.episode.EpisodeResult.data`) under :data:`ARRAYS_KEY`.
+        config: :class:`~torch_gpis.sim.episode.EpisodeConfig` fields to override (plain
+            values, e.g. ``{"hold_time": 0.5}``).
+    """
     if not episodes:
         return []
     sources = {SOURCE_ALIASES.get(e["shape_source"], e["shape_source"]) for e in episodes}
@@ -41,14 +54,21 @@ def run_episode_records(episodes: list[dict]) -> list[dict]:
                 friction=float(extra.get("friction", 0.8)),
             )
         )
-    config = EpisodeConfig(shape_source=sources.pop())
+    try:
+        config = EpisodeConfig(
+            **{**(config or {}), "shape_source": sources.pop(), "record_data": record_data}
+        )
+    except TypeError as exc:
+        raise InputDataError(f"`config`: {exc}") from exc
     result = GraspEpisodes(objects, config, seeds=[int(e["seed"]) for e in episodes]).run()
     out = []
-    for o in result.outcomes:
+    for k, o in enumerate(result.outcomes):
         d = dataclasses.asdict(o)
         d["failure_reason"] = d.pop("reason")
         # the spec's own fields (object, position, ...) stay authoritative in the record
-        for k in ("object", "position", "yaw", "shape_source", "seed"):
-            d.pop(k, None)
+        for key in ("object", "position", "yaw", "shape_source", "seed"):
+            d.pop(key, None)
+        if result.data is not None:
+            d[ARRAYS_KEY] = result.data[k]
         out.append(d)
     return out

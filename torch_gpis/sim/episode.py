@@ -65,7 +65,7 @@ import pybullet as pb
 import torch
 
 from torch_gpis.control import ControllerConfig, ReachGraspController
-from torch_gpis.control.robot import FINGERS, Robot
+from torch_gpis.control.robot import FINGERS, PADS, Robot
 from torch_gpis.errors import InputDataError
 from torch_gpis.geometry.grasp_quality import epsilon_quality
 from torch_gpis.shapes import Sphere
@@ -88,6 +88,8 @@ REACH, GUARD, CLOSE, LIFT, HOLD, DONE = range(6)
 #: :func:`~torch_gpis.geometry.grasp_quality.force_closure`).
 CLOSURE_TOL = 1e-9
 PHASES = ("reach", "guard", "close", "lift", "hold", "done")
+#: Rows and columns of a pad's cell map (:func:`~torch_gpis.sim.tactile.read_tactile`).
+CELLS = (5, 3)
 
 
 @dataclass
@@ -155,6 +157,8 @@ class EpisodeConfig:
             polygon keeps cos(pi/8) = 92 % of the cone's tangential force, 48 wrenches per
             grasp for qhull).
         record_frames: Render RGB frames at the phase changes (environment 0 only).
+        record_data: Keep what each episode perceived and did as arrays
+            (:attr:`EpisodeResult.data`, the fields of docs/evaluation.md#episode-data).
         scene: Physics settings.
         camera: Camera settings.
         controller: Controller settings (its ``table_height`` is set from the scene).
@@ -192,6 +196,7 @@ class EpisodeConfig:
     grasp_friction: float = 0.8
     quality_edges: int = 8
     record_frames: bool = False
+    record_data: bool = False
     scene: SceneConfig = field(default_factory=SceneConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     controller: ControllerConfig | None = None
@@ -278,12 +283,15 @@ class EpisodeResult:
             `(T,)`, and ``cost_<task>`` `(T, B)`.
         frames: ``(label, Frame)`` pairs rendered for environment 0 when requested.
         tick_wall: Wall time of every tick (s).
+        data: With ``record_data``, one dict of arrays per environment (camera observations,
+            touches, joints, lift-off contacts; docs/evaluation.md#episode-data), else None.
     """
 
     outcomes: list[Outcome]
     trajectory: dict[str, np.ndarray]
     frames: list[tuple[str, Frame]]
     tick_wall: list[float]
+    data: list[dict[str, np.ndarray]] | None = None
 
 
 class _Env:
@@ -314,6 +322,7 @@ class _Env:
         self.final = None  # the TactileReading at the end of the hold
         self.grasp: TactileReading | None = None  # the reading at the start of the lift
         self.true_friction = 0.0  # PyBullet's pad-object coefficient (diagnostic)
+        self.data: dict[str, list] = {}  # record_data: what the episode perceived and did
 
     def fail(self, reason: str) -> None:
         self.phase, self.reason = DONE, reason
@@ -448,6 +457,7 @@ class GraspEpisodes:
         """Run all episodes to the end; never raises for a simulator failure."""
         cfg, robot = self.config, self.robot
         found, alive = self._perceive()
+        self._record_camera(found, alive)
         if not alive:
             return self._result({}, [])
         # Environments that failed in perception are dropped from the controller's batch.
@@ -598,6 +608,7 @@ class GraspEpisodes:
                         env.phase = LIFT
                         env.lift_start = (self._hand_points(q_cmd[i]), _object_in_palm(env.scene))
                         env.grasp = rd
+                        self._record_grasp(env, i, potential, rd)
                         env.true_friction = self._true_friction(env.scene)
                         self._frame(b, "grasp")
                 elif env.phase == LIFT:
@@ -673,6 +684,7 @@ class GraspEpisodes:
     def _start_close(self, i: int, b: int, q_cmd: torch.Tensor, q_meas: torch.Tensor) -> None:
         self.envs[b].phase = CLOSE
         q_cmd[i] = q_meas[i]
+        self._record(self.envs[b], "q_close", q_meas[i])
         self._frame(b, "contact")
 
     def _gp_kwargs(self, points, normals, mask, point_std, normal_std, values=None):
@@ -709,6 +721,7 @@ class GraspEpisodes:
                     if last is None or np.linalg.norm(p - last) > cfg.touch_spacing:
                         env.last_touch[k] = p
                         rows.append((p, rd.normals[0, k].numpy()))
+                        self._record_touch(env, i, k, p, rows[-1][1])
                 env.touches += len(rows)
             new.append(rows)
         kmax = max(len(r) for r in new)
@@ -735,6 +748,7 @@ class GraspEpisodes:
         noise = obs.point_noise.reshape(mask.shape)
         p, _, kw = self._gp_kwargs(pos, None, mask, 0.0, 0.0, values=values.clone())
         kw["point_noise"] = noise
+        self._record_misses(rows, pos, values, noise)
         return potential.update(p, None, **kw)
 
     _LIFT_POINTS = ("palm", "palm_corner_0", "palm_corner_1")
@@ -813,6 +827,7 @@ class GraspEpisodes:
                 )
             env.success = ok
             env.final = read_tactile(env.scene)
+            self._record(env, "q_hold", env.scene.joint_positions())
         except pb.error as exc:
             env.fail(f"lost connection to the simulator: {exc}")
             return
@@ -853,7 +868,102 @@ class GraspEpisodes:
             )
             if env.scene is not None:
                 env.scene.close()
-        return EpisodeResult(outcomes, trajectory, self.frames, tick_wall)
+        data = [self._episode_data(env) for env in self.envs] if cfg.record_data else None
+        return EpisodeResult(outcomes, trajectory, self.frames, tick_wall, data)
+
+    # --------------------------------------------------- episode data (``record_data``)
+    # Filled at a few places of the loop, each a single call; all no-ops unless
+    # ``record_data``. Field names and shapes: docs/evaluation.md#episode-data.
+    def _record_camera(self, found, alive: list[int]) -> None:
+        """The camera observations each GP was conditioned on, its prior and hyperparameters."""
+        self._alive = alive  # environments by controller row (fixed after perception)
+        if not self.config.record_data or self.config.shape_source == "parametric":
+            return
+        for b, e in zip(alive, found, strict=True):
+            kw, d = e.kwargs, self.envs[b].data
+            n = kw["points"].shape[0]
+            rows = kw["mask"] if kw.get("mask") is not None else torch.ones(n, dtype=torch.bool)
+            for key in ("points", "normals", "point_noise", "normal_noise", "values"):
+                d[f"cam_{key}"] = kw[key][rows].numpy()
+            d["cam_normal_mask"] = kw["normal_mask"][rows].numpy()
+            d["gp_prior_points"] = e.prior_points.numpy()
+            d["gp_hyper"] = np.array([e.length_scale, e.variance, e.normal_scale])
+            d["gp_center"] = e.center.numpy()
+            d["gp_radius"] = np.array(e.radius)
+
+    def _record(self, env: _Env, key: str, value) -> None:
+        if self.config.record_data:
+            env.data[key] = np.array(value, dtype=np.float64)
+
+    def _record_touch(self, env: _Env, i: int, pad: int, point, normal) -> None:
+        """One tactile observation of row ``i``, with the noise the GP update gives it."""
+        if not self.config.record_data:
+            return
+        _, _, kw = self._gp_kwargs(None, True, None, PAD_POINT_STD, PAD_NORMAL_STD)
+        # every environment ticks once per control tick from tick 0 until it is done
+        tick = sum(env.ticks.values())
+        for key, v in (("touch_points", point), ("touch_normals", normal), ("touch_pad", pad),
+                       ("touch_tick", tick), ("touch_point_noise", float(kw["point_noise"][i, 0])),
+                       ("touch_normal_noise", float(kw["normal_noise"][i, 0]))):  # fmt: skip
+            env.data.setdefault(key, []).append(v)
+
+    def _record_misses(self, rows: list[int], pos, values, noise) -> None:
+        """Free-space observations of the fingertips after a missed guarded move."""
+        if not self.config.record_data:
+            return
+        for i in rows:
+            env = self.envs[self._alive[i]]
+            for key, v in (("free_points", pos[i]), ("free_values", values[i]),
+                           ("free_point_noise", noise[i])):  # fmt: skip
+                env.data.setdefault(key, []).extend(v.numpy())
+            env.data.setdefault("free_tick", []).extend([sum(env.ticks.values())] * len(pos[i]))
+
+    def _record_grasp(self, env: _Env, i: int, potential, rd: TactileReading) -> None:
+        """The pad reading at lift-off and the estimate's features at its contact points."""
+        if not self.config.record_data:
+            return
+        d = env.data
+        for key in ("points", "normals", "mask", "force", "pressure", "cells"):
+            d[f"lift_{key}"] = getattr(rd, key)[0].numpy().copy()
+        if self.config.shape_source != "parametric":
+            x = torch.zeros(len(self._alive), *rd.points.shape[1:], dtype=rd.points.dtype)
+            x[i] = rd.points[0]
+            f, g = potential.mean_and_grad(x)
+            var = potential.variance(x)
+            off = ~rd.mask[0].numpy()  # no contact: no feature (the point is a placeholder)
+            for key, v in (("lift_f", f), ("lift_grad", g), ("lift_var", var)):
+                d[key] = v[i].detach().numpy().copy()
+                d[key][off] = np.nan
+
+    def _episode_data(self, env: _Env) -> dict[str, np.ndarray]:
+        """Every field for every episode (empty sets, NaN where a phase was never reached)."""
+        q, p = self.robot.home().numel(), len(PADS)
+        shapes = {
+            "cam_points": (-1, 3), "cam_normals": (-1, 3), "cam_point_noise": (-1,),
+            "cam_normal_noise": (-1, 3, 3), "cam_values": (-1,), "cam_normal_mask": (-1,),
+            "gp_prior_points": (-1, 3), "gp_hyper": (3,), "gp_center": (3,), "gp_radius": (),
+            "touch_points": (-1, 3), "touch_normals": (-1, 3), "touch_pad": (-1,),
+            "touch_tick": (-1,), "touch_point_noise": (-1,), "touch_normal_noise": (-1,),
+            "free_points": (-1, 3), "free_values": (-1,), "free_point_noise": (-1,),
+            "free_tick": (-1,), "q_close": (q,), "q_hold": (q,),
+            "lift_points": (p, 3), "lift_normals": (p, 3), "lift_mask": (p,),
+            "lift_force": (p,), "lift_pressure": (p,), "lift_cells": (p, *CELLS),
+            "lift_f": (p,), "lift_grad": (p, 3), "lift_var": (p,),
+        }  # fmt: skip
+        out = {}
+        for key, shape in shapes.items():
+            if key.endswith("_mask"):
+                dtype, fill = np.bool_, False
+            elif key in ("touch_pad", "touch_tick", "free_tick"):
+                dtype, fill = np.int32, 0
+            else:
+                dtype, fill = np.float32, np.nan
+            v = env.data.get(key)
+            if v is None:
+                v = np.full([0 if n < 0 else n for n in shape], fill, dtype=dtype)
+            out[key] = np.asarray(v, dtype=dtype).reshape(shape)
+        out["grasped"] = np.array("lift_points" in env.data)
+        return out
 
 
 def run_episodes(

@@ -1,0 +1,65 @@
+"""The shape estimate a recorded episode lifted with, rebuilt from its arrays.
+
+A ``--record-data`` episode stores every observation its GP was given: the camera's (with
+their noise, the prior's points and the hyperparameters), the touches and the free-space points
+of missed guarded moves (docs/evaluation.md#episode-data). Conditioning on them again gives the
+posterior the episode had at lift-off, so a learning pipeline can query the estimate anywhere
+(its mean, gradient and variance at other points than the recorded contacts). Float32 storage
+keeps it equal to the episode's own to about 1e-5 in potential units.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from torch_gpis.errors import InputDataError
+from torch_gpis.gp.gpis import Posterior
+from torch_gpis.sim.camera_gp import CameraEstimate, batch_estimates
+
+
+def episode_posterior(data: dict, dtype: torch.dtype = torch.float64) -> Posterior:
+    """The episode's GP posterior `(1,)` from its recorded arrays.
+
+    Args:
+        data: One episode's arrays (:func:`~torch_gpis.evaluation.episode_data.
+            load_episode_data` or a :class:`~torch_gpis.evaluation.GraspDataset` item).
+        dtype: Floating dtype of the posterior.
+
+    Returns:
+        A batched posterior with one member: query it with points `(1, M, 3)`.
+    """
+    if int(np.asarray(data.get("cam_points", np.zeros((0, 3)))).shape[0]) == 0:
+        raise InputDataError("`data` holds no camera observations (a parametric episode?)")
+
+    def t(key):
+        v = torch.as_tensor(np.asarray(data[key]))
+        return v if v.dtype == torch.bool else v.to(dtype)
+
+    ls, var, c = t("gp_hyper").tolist()
+    n = t("cam_points").shape[0]
+    kw = {
+        "points": t("cam_points"),
+        "normals": t("cam_normals"),
+        "point_noise": t("cam_point_noise"),
+        "normal_noise": t("cam_normal_noise"),
+        "mask": torch.ones(n, dtype=torch.bool),
+        "normal_mask": t("cam_normal_mask"),
+        "values": t("cam_values"),
+        "normal_scale": c,
+    }
+    est = CameraEstimate(kwargs=kw, prior_points=t("gp_prior_points"), length_scale=ls,
+                         variance=var, normal_scale=c, center=t("gp_center"),
+                         half_extent=torch.zeros(3, dtype=dtype), top=0.0,
+                         radius=float(t("gp_radius")), n_points=n)  # fmt: skip
+    post = batch_estimates([est])
+    scale = torch.tensor([c], dtype=dtype)
+    if t("touch_points").shape[0]:
+        noise = {"point_noise": t("touch_point_noise")[None],
+                 "normal_noise": t("touch_normal_noise")[None]}  # fmt: skip
+        post = post.update(t("touch_points")[None], t("touch_normals")[None], normal_scale=scale,
+                           **noise)  # fmt: skip
+    if t("free_points").shape[0]:
+        post = post.update(t("free_points")[None], None, values=t("free_values")[None],
+                           point_noise=t("free_point_noise")[None], normal_scale=scale)  # fmt: skip
+    return post
