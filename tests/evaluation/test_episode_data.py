@@ -106,9 +106,7 @@ def test_prune_drops_orphans_and_episodes_of_torn_records(tmp_path):
     assert stored_ids(out) == Counter({e["episode_id"]: 1 for e in eps[:2]})
     assert prune(out, done) == 0  # idempotent
     # the resumed run reruns the four missing episodes: each has its data exactly once
-    run_evaluation(
-        specs(1), FN, out, batch_size=3, resume=True, progress=False, record_data=True
-    )
+    run_evaluation(specs(1), FN, out, batch_size=3, resume=True, progress=False, record_data=True)
     assert_data_exactly_once(out, 6)
 
 

@@ -45,6 +45,8 @@ STRING_FIELDS = ("episode_id", "object", "shape_source", "folder")
 
 
 def _set_of(name: str) -> str | None:
+    if name in RECORD_FIELDS:  # e.g. touch_observations: a count, not a set
+        return None
     return next((p for p in SETS if name.startswith(p)), None)
 
 
@@ -105,7 +107,7 @@ class GraspDataset(Dataset):
         for k, v in load_episode_data(folder, r).items():
             if k in item:
                 raise InputDataError(f"recorded field {k!r} clashes with a record field")
-            item[k] = torch.from_numpy(np.ascontiguousarray(v))
+            item[k] = torch.from_numpy(np.array(v))  # (ascontiguousarray makes 0-d 1-d)
         return item
 
     @property
