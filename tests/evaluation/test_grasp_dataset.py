@@ -100,3 +100,36 @@ def test_folder_without_data(tmp_path):
         GraspDataset(tmp_path, skip_missing=False)
     with pytest.raises(FileNotFoundError):
         GraspDataset(tmp_path / "nothing")
+
+
+def test_split_of_a_subset_takes_its_objects(synthetic):
+    root, _ = synthetic
+    ds = GraspDataset(root / "a")
+    keep = [i for i in range(len(ds)) if ds.records[i]["shape_source"] == "gp"]
+    sub = torch.utils.data.Subset(ds, keep)
+    objs = [ds.objects[i] for i in keep]
+    a, b = split_by_object(sub, (0.5, 0.5), objects=objs)
+    assert {objs[i] for i in a.indices}.isdisjoint({objs[i] for i in b.indices})
+    assert sorted(a.indices + b.indices) == list(range(len(keep)))
+    with pytest.raises(InputDataError, match="objects"):
+        split_by_object(sub, (0.5, 0.5), objects=objs[1:])
+
+
+def test_round_trip_of_a_thousand_episodes(tmp_path):
+    # 1 008 synthetic episodes (84 objects x 6 placements x 2 sources), 2 workers
+    objects = [f"obj{k:02d}" for k in range(84)]
+    sp = make_specs(objects, 6, ["parametric", "gp"], 1, REGION)
+    run_evaluation(sp, FN, tmp_path, batch_size=48, workers=2, progress=False, record_data=True)
+    ds = GraspDataset(tmp_path)
+    assert len(ds) == len(sp) == 1008
+    ids = set()
+    for batch in DataLoader(ds, batch_size=100, collate_fn=collate_episodes, num_workers=2):
+        for b, eid in enumerate(batch["episode_id"]):
+            ids.add(eid)
+            for k, v in arrays({"episode_id": eid}).items():
+                got = batch[k][b]
+                mask = {"cam": batch["cam_mask"], "touch": batch["touch_mask"]}.get(k.split("_")[0])
+                if mask is not None:
+                    got = got[mask[b]]
+                assert equal(got, v), k
+    assert ids == {s.episode_id for s in sp}

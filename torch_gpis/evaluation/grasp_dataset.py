@@ -150,21 +150,29 @@ def collate_episodes(items: list[dict]) -> dict:
 
 
 def split_by_object(
-    dataset: GraspDataset, fractions: tuple[float, ...] = (0.8, 0.2), seed: int = 0
+    dataset: Dataset,
+    fractions: tuple[float, ...] = (0.8, 0.2),
+    seed: int = 0,
+    objects: list[str] | None = None,
 ) -> tuple[Subset, ...]:
     """Disjoint subsets by object: every episode of an object lands in the same part.
 
     Args:
-        dataset: The episodes.
+        dataset: The episodes (a :class:`GraspDataset`, or any dataset with ``objects``).
         fractions: Share of the *objects* in each part (positive, summing to 1).
         seed: Seed of the object permutation.
+        objects: The object of every item (default ``dataset.objects``), e.g. for a
+            :class:`~torch.utils.data.Subset` of a :class:`GraspDataset`.
 
     Returns:
         One :class:`~torch.utils.data.Subset` per fraction.
     """
     if not fractions or any(f <= 0 for f in fractions) or abs(sum(fractions) - 1) > 1e-9:
         raise InputDataError(f"`fractions` must be positive and sum to 1, got {fractions}")
-    objects = sorted(set(dataset.objects))
+    per_item = list(dataset.objects if objects is None else objects)
+    if len(per_item) != len(dataset):
+        raise InputDataError(f"`objects` must name {len(dataset)} items, got {len(per_item)}")
+    objects = sorted(set(per_item))
     if len(objects) < len(fractions):
         raise InputDataError(
             f"`fractions`: {len(fractions)} parts need as many objects, got {len(objects)}"
@@ -176,6 +184,6 @@ def split_by_object(
         cuts[p] = min(max(cuts[p], cuts[p - 1] + 1), n - (k - p))
     part = {objects[j]: p for p in range(k) for j in perm[cuts[p] : cuts[p + 1]]}
     idx: list[list[int]] = [[] for _ in fractions]
-    for i, obj in enumerate(dataset.objects):
+    for i, obj in enumerate(per_item):
         idx[part[obj]].append(i)
     return tuple(Subset(dataset, ix) for ix in idx)
