@@ -10,7 +10,6 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from tests.evaluation.synthetic import arrays
 from tests.evaluation.test_runner import FN, ROOT, cli, specs
@@ -49,9 +48,7 @@ def assert_data_exactly_once(out: Path, n: int) -> None:
 
 def test_record_data_writes_one_sidecar_per_batch(tmp_path):
     sp = specs()
-    recs = run_evaluation(
-        sp, FN, tmp_path, batch_size=4, workers=2, progress=False, record_data=True
-    )
+    recs = run_evaluation(sp, FN, tmp_path, batch_size=4, progress=False, record_data=True)
     assert len(recs) == 24
     assert all(ARRAYS_KEY not in r for r in recs)  # arrays never reach the JSON lines
     assert ARRAYS_KEY not in (tmp_path / "episodes.jsonl").read_text()
@@ -61,14 +58,6 @@ def test_record_data_writes_one_sidecar_per_batch(tmp_path):
         first = Path(f).stem.removeprefix("batch-")
         assert f == f"{DATA_DIR}/batch-{first}.npz" and any(r["episode_id"] == first for r in recs)
     assert_data_exactly_once(tmp_path, 24)
-
-
-def test_plain_run_writes_no_data(tmp_path):
-    recs = run_evaluation(specs(1), FN, tmp_path, batch_size=3, progress=False)
-    assert all("data_file" not in r for r in recs)
-    assert not (tmp_path / DATA_DIR).exists()
-    with pytest.raises(KeyError, match="no recorded data"):
-        load_episode_data(tmp_path, recs[0])
 
 
 def test_failed_batch_has_no_data_and_others_keep_theirs(tmp_path):

@@ -15,6 +15,7 @@ from torch_gpis.evaluation import (
     run_evaluation,
     split_by_object,
 )
+from torch_gpis.evaluation.episode_data import load_episode_data
 
 REGION = ((0.4, 0.7), (-0.25, 0.25))
 
@@ -94,7 +95,10 @@ def test_split_by_object_never_shares_an_object(synthetic):
 
 def test_folder_without_data(tmp_path):
     sp = make_specs(["box"], 2, ["gp"], 1, REGION)
-    run_evaluation(sp, FN, tmp_path, batch_size=2, progress=False)
+    recs = run_evaluation(sp, FN, tmp_path, batch_size=2, progress=False)
+    assert all("data_file" not in r for r in recs) and not (tmp_path / "data").exists()
+    with pytest.raises(KeyError, match="no recorded data"):
+        load_episode_data(tmp_path, recs[0])
     assert len(GraspDataset(tmp_path)) == 0
     with pytest.raises(InputDataError, match="record-data"):
         GraspDataset(tmp_path, skip_missing=False)

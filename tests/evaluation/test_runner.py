@@ -6,11 +6,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from tests.evaluation.synthetic import outcome
+from tests.evaluation.synthetic import arrays, outcome
 from torch_gpis.errors import InputDataError
 from torch_gpis.evaluation import load_episodes, make_specs, run_evaluation, summarize
+from torch_gpis.evaluation.episode_data import load_episode_data
 
 FN = "tests.evaluation.synthetic:run_batch"
 REGION = ((0.4, 0.7), (-0.25, 0.25))
@@ -146,8 +148,11 @@ def test_ray_backend_matches_local(tmp_path):
     pytest.importorskip("ray")
     sp = specs(2)
     local = run_evaluation(sp, FN, tmp_path / "local", batch_size=4, workers=2, progress=False)
-    ray_ = run_evaluation(
-        sp, FN, tmp_path / "ray", batch_size=4, workers=2, backend="ray", progress=False
-    )
+    ray_ = run_evaluation(sp, FN, tmp_path / "ray", batch_size=4, workers=2, backend="ray",
+                          progress=False, record_data=True)  # fmt: skip
     assert outcomes(ray_) == outcomes(local)
     assert summarize(ray_)["per_object"] == summarize(local)["per_object"]
+    # the episodes' arrays come back from the Ray workers into the driver's sidecars
+    for r in ray_:
+        got, want = load_episode_data(tmp_path / "ray", r), arrays(r)
+        assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
