@@ -10,9 +10,11 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tests.evaluation.synthetic import arrays
 from tests.evaluation.test_runner import FN, ROOT, cli, specs
+from torch_gpis.errors import InputDataError
 from torch_gpis.evaluation import load_episodes, run_evaluation
 from torch_gpis.evaluation.episode_data import (
     ARRAYS_KEY,
@@ -58,6 +60,8 @@ def test_record_data_writes_one_sidecar_per_batch(tmp_path):
         first = Path(f).stem.removeprefix("batch-")
         assert f == f"{DATA_DIR}/batch-{first}.npz" and any(r["episode_id"] == first for r in recs)
     assert_data_exactly_once(tmp_path, 24)
+    with pytest.raises(InputDataError, match="record-data"):
+        run_evaluation(sp, FN, tmp_path, resume=True, progress=False)  # data on, then off
 
 
 def test_failed_batch_has_no_data_and_others_keep_theirs(tmp_path):

@@ -253,6 +253,11 @@ def run_evaluation(
     if results.path.exists() and not resume:
         raise InputDataError(f"{results.path} exists: pass resume=True (--resume) or another --out")
     done = results.load()
+    if not record_data and any(r.get("data_file") for r in done.values()):
+        raise InputDataError(
+            f"{results.path} is a run with recorded data: resume it with record_data=True "
+            "(--record-data), or its new episodes would have none"
+        )
     # sidecars of batches whose records never made it to disk (killed run) go before a rerun
     prune(out, done)
     options = {**(batch_options or {}), **({"record_data": True} if record_data else {})}
