@@ -110,6 +110,15 @@ class Scorer(nn.Module):
         return self.net((x - self.mean) / self.std).squeeze(-1)
 
 
+def load_scorer(path: str) -> Scorer:
+    """The checkpoint's model (score a collated batch with ``sigmoid(model(features))``)."""
+    ck = torch.load(path, weights_only=True)
+    n = len(ck["features"])
+    model = Scorer(n, ck["hidden"], torch.zeros(n), torch.ones(n))
+    model.load_state_dict(ck["state_dict"])
+    return model.eval()
+
+
 def train(x: torch.Tensor, y: torch.Tensor, args) -> Scorer:
     torch.manual_seed(args.seed)
     mean, std = x.mean(0), x.std(0).clamp_min(1e-6)
@@ -187,7 +196,8 @@ def main() -> None:
     print(f"{f'80/20 split ({len(te_i)} test eps)':28s} {split_m:8.3f} {split_e:8.3f}")
     torch.save(
         {"state_dict": model.state_dict(), "features": names, "hidden": args.hidden,
-         "train_objects": sorted(set(objects[tr_i])), "test_objects": sorted(set(objects[te_i])),
+         "train_objects": sorted(map(str, set(objects[tr_i]))),
+         "test_objects": sorted(map(str, set(objects[te_i]))),
          "auc": {"cv_scorer": auc_m, "cv_epsilon": auc_e, "split_scorer": split_m,
                  "split_epsilon": split_e},
          "folders": [str(f) for f in args.folders]},
