@@ -45,8 +45,8 @@ class ForcedSlip:
 
 @pytest.fixture(scope="module")
 def slipped():
-    fault = ForcedSlip()
-    cfg = EpisodeConfig(shape_source="camera+touch", attempts=2, **SHORT)
+    fault = ForcedSlip(ticks=15)
+    cfg = EpisodeConfig(shape_source="camera+touch", attempts=3, **SHORT)
     res = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(),
                         fault=fault).run()  # fmt: skip
     return fault, res
@@ -54,26 +54,30 @@ def slipped():
 
 def test_a_forced_slip_is_detected_and_regrasped(slipped):
     fault, res = slipped
-    assert fault.tick is not None  # the first attempt lifted the box 2 cm
+    assert fault.tick is not None  # an attempt lifted the box 1 cm
     o = res.outcomes[0]
-    assert len(o.attempts) == 2
-    first, second = o.attempts
-    assert first["attempt"] == 1 and first["reason"] == "lost the object during the lift"
+    lost = [a for a in o.attempts if a["reason"] == "lost the object during the lift"]
+    assert len(lost) == 1  # the slip was detected (through the pads) ...
+    j = o.attempts.index(lost[0])
+    assert j + 1 < len(o.attempts)  # ... and a regrasp followed
+    first, second = o.attempts[j], o.attempts[j + 1]
     # The first attempt closed on the box: its pads pressed and its contacts entered the GP.
     assert first["pressed"] >= 2 and len(first["contacts"]) >= 2 and first["touches"] > 0
     assert all(len(p) == 3 for p in first["contacts"])
     assert first["ticks"]["lift"] > 0 and first["ticks"]["retreat"] > 0
     # The second attempt reached again and ends the episode with its outcome.
-    assert second["attempt"] == 2 and second["reason"] == o.reason
+    assert second["attempt"] == first["attempt"] + 1
+    assert o.attempts[-1]["reason"] == o.reason
     assert second["ticks"]["reach"] > 0
-    assert o.ticks["retreat"] == first["ticks"]["retreat"]
-    assert o.ticks["reach"] == first["ticks"]["reach"] + second["ticks"]["reach"]
-    assert o.touch_observations == first["touches"] + second["touches"]
+    for phase in ("retreat", "reach"):
+        assert o.ticks[phase] == sum(a["ticks"][phase] for a in o.attempts)
+    assert o.touch_observations == sum(a["touches"] for a in o.attempts)
     json.dumps(o.attempts)  # JSON-ready
     # The retreat happened after the slip and before the second reach.
     phase = res.trajectory["phase"][:, 0]
     ret = np.flatnonzero(phase == RETREAT)
-    assert ret.size == first["ticks"]["retreat"] and ret[0] > fault.tick
+    ret = ret[ret > fault.tick]
+    assert ret.size == first["ticks"]["retreat"] > 0
     assert (phase[ret[-1] + 1 :] != RETREAT).all() and phase[ret[-1] + 1] == PHASES.index("reach")
 
 

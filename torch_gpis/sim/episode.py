@@ -1379,7 +1379,7 @@ class GraspEpisodes:
             return
         _, _, kw = self._gp_kwargs(None, True, None, PAD_POINT_STD, PAD_NORMAL_STD)
         # every environment ticks once per control tick from tick 0 until it is done
-        tick = sum(env.ticks.values())
+        tick = sum(env.ticks.values()) + sum(env.ticks_done.values())
         for key, v in (("touch_points", point), ("touch_normals", normal), ("touch_pad", pad),
                        ("touch_tick", tick), ("touch_point_noise", float(kw["point_noise"][i, 0])),
                        ("touch_normal_noise", float(kw["normal_noise"][i, 0]))):  # fmt: skip
