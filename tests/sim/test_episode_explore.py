@@ -50,7 +50,8 @@ def test_exploring_comes_first_and_does_not_push_the_object(explored):
     ex = np.flatnonzero(phase == EXPLORE)
     assert ex[0] == 0 and (np.diff(ex) == 1).all()  # one block at the start
     assert phase[ex[-1] + 1] == PHASES.index("reach")
-    assert explored.outcomes[0].ticks["explore"] == ex.size
+    # the tick that ends exploring counts as explore and is recorded with the next phase
+    assert explored.outcomes[0].ticks["explore"] == ex.size + 1
     obj = tr["object"][: ex[-1] + 1, 0]
     assert np.linalg.norm(obj - obj[0], axis=-1).max() < 0.005  # gentle touches
 
