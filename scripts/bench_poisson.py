@@ -5,8 +5,8 @@ Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50
        python scripts/bench_poisson.py --tune [--out DIR]     (fit the calibration, GP only)
        python scripts/bench_poisson.py --recalibrate --calibration TUNED_JSON --out DIR
        python scripts/bench_poisson.py --time-fit 400 [--threads 2]   (seconds of one fit)
-Needs the optional benchmark dependency open3d (pip install open3d) besides the mesh, sim and
-viz extras (not for --tune and --time-fit).
+Needs the optional benchmark dependency open3d (pip install open3d, or the `bench` extra)
+besides the mesh, sim and viz extras (not for --tune and --time-fit).
 
 For each pybullet_data mesh (scaled to --size, default 0.1 m), point count and draw (all draws of
 a count are one batch for the GP), from the same surface points:
