@@ -90,7 +90,8 @@ def test_extras():
     everything = extras["all"][0]
     assert everything.startswith("torch_gpis[")
     named = set(everything[len("torch_gpis[") : -1].split(","))
-    assert named == set(extras) - {"all", "cli"}
+    # bench (open3d, a benchmark baseline) is large and stays out of all
+    assert named == set(extras) - {"all", "cli", "bench"}
     assert set(EXTRAS.values()) <= set(extras)
     assert PYPROJECT["project"]["scripts"] == {"torch-gpis": "torch_gpis.cli:main"}
 

@@ -2,9 +2,7 @@
 
 import json
 import os
-import signal
 import subprocess
-import time
 import zipfile
 from collections import Counter
 from pathlib import Path
@@ -13,7 +11,7 @@ import numpy as np
 import pytest
 
 from tests.evaluation.synthetic import arrays
-from tests.evaluation.test_runner import FN, ROOT, cli, specs
+from tests.evaluation.test_runner import FN, ROOT, cli, kill_after_records, specs
 from torch_gpis.errors import InputDataError
 from torch_gpis.evaluation import load_episodes, run_evaluation
 from torch_gpis.evaluation.episode_data import (
@@ -106,20 +104,7 @@ def test_prune_drops_orphans_and_episodes_of_torn_records(tmp_path):
 def test_sigkill_then_resume_has_each_episodes_data_exactly_once(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(
-        cli(out, "--workers", "1", "--record-data"),
-        env=env | {"TORCH_GPIS_SYNTHETIC_SECONDS": "0.3"},
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    results = out / "episodes.jsonl"
-    for _ in range(600):
-        if results.exists() and len(results.read_text().splitlines()) >= 4:
-            break
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    results = kill_after_records(cli(out, "--workers", "1", "--record-data"), env, out)
     partial = [json.loads(x) for x in results.read_text().splitlines()]
     assert 4 <= len(partial) < 24 and all(r.get("data_file") for r in partial)
     subprocess.run(cli(out, "--resume", "--record-data"), check=True, env=env,

@@ -109,14 +109,10 @@ def cli(out, *extra):
     ]
 
 
-def test_sigkill_parent_then_resume_equals_uninterrupted(tmp_path):
-    ref_out, out = tmp_path / "ref", tmp_path / "run"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    subprocess.run(cli(ref_out), check=True, env=env, capture_output=True)
-    # a slow run (0.3 s per episode) killed once some batches are on disk
-    slow = cli(out, "--workers", "1")
+def kill_after_records(cmd: list[str], env: dict, out: Path, records: int = 4) -> Path:
+    """Start a slow run (0.3 s per episode), SIGKILL it once ``records`` are on disk."""
     proc = subprocess.Popen(
-        slow,
+        cmd,
         env=env | {"TORCH_GPIS_SYNTHETIC_SECONDS": "0.3"},
         start_new_session=True,
         stdout=subprocess.DEVNULL,
@@ -124,11 +120,20 @@ def test_sigkill_parent_then_resume_equals_uninterrupted(tmp_path):
     )
     results = out / "episodes.jsonl"
     for _ in range(600):
-        if results.exists() and len(results.read_text().splitlines()) >= 4:
+        if results.exists() and len(results.read_text().splitlines()) >= records:
             break
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+    return results
+
+
+def test_sigkill_parent_then_resume_equals_uninterrupted(tmp_path):
+    ref_out, out = tmp_path / "ref", tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    subprocess.run(cli(ref_out), check=True, env=env, capture_output=True)
+    # a slow run (0.3 s per episode) killed once some batches are on disk
+    results = kill_after_records(cli(out, "--workers", "1"), env, out)
     partial = len(results.read_text().splitlines())
     assert 4 <= partial < 24
     subprocess.run(cli(out, "--resume"), check=True, env=env, capture_output=True)

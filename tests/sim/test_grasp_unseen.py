@@ -24,9 +24,9 @@ PLACEMENTS = [
     ("random_urdfs/017/017.urdf", (0.56, 0.03), 1.1),
 ]
 # Known failures (strict: a fix makes them pass and the marker must then go). Outcomes are
-# deterministic for a thread count but sensitive to round-off: after the GP core's new fitter
-# and the fused controller step, the can and the blob lift and the second box does not.
-KNOWN = {1: "the box: no finger passes the pressure threshold before closing stops"}
+# deterministic for a thread count but sensitive to round-off. Since the Cartesian guarded move
+# and the regrasp, all five lift.
+KNOWN: dict[int, str] = {}
 
 
 @pytest.fixture(scope="module")
