@@ -25,13 +25,16 @@ targets and advances every world by ``control_dt``. Phases per environment:
    and when the object moved by ``moved_limit``, simulator ground truth it may read), or after
    ``max_reach_ticks``.
 3. *guard* (GP sources): the controller has converged on the estimate (fingertips within
-   ``converge_tip`` of the driven surface, joints at rest) but no pad touches. The hand moves
-   straight on along its approach axis (palm to fingertips), ``guard_step`` per tick (a
-   Cartesian move, not a deeper level of the estimate: a one-view estimate can be flat for
-   centimetres above a face, and a controller driven deeper into a flat potential stalls),
-   until a pad touches (then *close*), the hand has travelled ``guard_travel`` or a fingertip
-   is ``guard_table`` above the table; then the tips' positions enter the GP as free space,
-   the reach resumes (``guard_retries`` times) and after that the hand closes where it is.
+   ``converge_tip`` of the driven surface, joints at rest) but no pad touches. The first
+   guarded move shrinks the standoff by ``guard_step`` per tick, so every tip keeps going
+   towards the estimate (right where the tips surround the object) until a pad touches (then
+   *close*) or the tips are ``guard_margin`` inside it. A retry (after the tips' positions
+   entered the GP as free space and the reach resumed, ``guard_retries`` times) moves the hand
+   straight on along its approach axis (palm to fingertips), ``guard_step`` per tick, by
+   damped least squares (a one-view estimate can be flat for centimetres above a face, where
+   a controller driven deeper stalls), until a pad touches, the hand has travelled
+   ``guard_travel`` or a fingertip is ``guard_table`` above the table. After the last miss
+   the hand closes where it is.
 4. *close*: the arm holds; each finger whose pressure is still below ``pressure_threshold``
    flexes its proximal joint by ``close_rate`` per tick (touch updates continue). A finger that
    passes the threshold keeps its target ``grip_lead`` beyond that posture, so its motor goes
@@ -146,11 +149,12 @@ class EpisodeConfig:
             :func:`~torch_gpis.sim.camera_gp.voxel_subsample` picks them): 150 points with
             normals and their mirror images plus free space make about 1 500 rows, a
             factorisation of a fraction of a second.
-        guard_step: GP sources: the guarded move advances the hand this much per tick
+        guard_step: GP sources: the guarded move shrinks the standoff (first try) or
+            advances the hand along its approach (retries) this much per tick
             (metres; 4 cm/s, slow enough that the first pad contact stops the hand before
             it shoves the object).
-        guard_margin: Margin past the estimated surface (metres) at which a guarded move
-            along an estimated normal gives up (the one-view estimate's typical error).
+        guard_margin: Margin past the estimated surface (metres) at which the first guarded
+            move and an exploring touch give up (the one-view estimate's typical error).
         guard_travel: The guarded move along the approach gives up after this travel
             (metres): the standoff plus the one-view estimate's error on a face it saw
             obliquely.
@@ -717,13 +721,27 @@ class GraspEpisodes:
                             # In the air (converged on the estimate, or out of reach time):
                             # keep going, guarded.
                             env.phase = GUARD
-                            env.guard = (self._hand_points(q_meas[i]),
-                                         self._approach_axis(q_meas[i]), 0.0)  # fmt: skip
+                            # The first guarded move closes the standoff (each tip towards
+                            # the estimate: right when the tips surround the object); a
+                            # retry moves the hand along its approach axis (right where the
+                            # estimate is flat above a face and the first one stalled).
+                            env.guard = (
+                                None
+                                if env.retries == 0
+                                else (self._hand_points(q_meas[i]),
+                                      self._approach_axis(q_meas[i]), 0.0)
+                            )  # fmt: skip
                     elif env.phase == GUARD:
-                        start, axis, travel = env.guard
-                        travel += cfg.guard_step
-                        env.guard = (start, axis, travel)
-                        if travel > cfg.guard_travel or self._tips_at_table(q_cmd[i]):
+                        if env.guard is None:
+                            self.offsets[i] -= cfg.guard_step
+                            ended = self.offsets[i] < -cfg.guard_margin
+                        else:
+                            start, axis, travel = env.guard
+                            travel += cfg.guard_step
+                            env.guard = (start, axis, travel)
+                            ended = travel > cfg.guard_travel or self._tips_at_table(q_cmd[i])
+                        if ended:
+                            self.offsets[i] = self.base_offsets[i]
                             env.guard_misses += 1
                             if env.retries < cfg.guard_retries:
                                 env.retries += 1
@@ -731,7 +749,7 @@ class GraspEpisodes:
                                 env.phase = REACH
                             else:
                                 self._start_close(i, b, q_cmd, q_meas)
-                        else:
+                        elif env.guard is not None:
                             guarding.append(i)
                 elif env.phase == EXPLORE:
                     exploring.append(i)
