@@ -66,6 +66,7 @@ def test_recorded_arrays_are_what_the_episode_used(run):
     ds, refs = run
     q = Robot().home().numel()
     cfg = EpisodeConfig()
+    with_contacts = 0
     for item in ds:
         out = refs[item["episode_id"]]["outcome"]
         assert item["grasped"] and out["epsilon"] is not None  # both episodes lifted
@@ -88,6 +89,9 @@ def test_recorded_arrays_are_what_the_episode_used(run):
         eps = float(eps) if float(eps) > CLOSURE_TOL else 0.0
         assert eps == pytest.approx(out["epsilon"], rel=1e-4, abs=1e-6)
         assert (item["lift_pressure"][m] > 0).all() and (item["lift_force"][~m] == 0).all()
+        if not m.any():  # lifted after a closing that pressed nothing: no contacts to check
+            continue
+        with_contacts += 1
         # the GP rebuilt from the camera observations, touches and free space predicts at the
         # contacts what the episode's GP did
         post = episode_posterior(item)
@@ -101,3 +105,4 @@ def test_recorded_arrays_are_what_the_episode_used(run):
         # without the touches the same GP predicts differently there: they are in the data
         bare = episode_posterior({**item, "touch_points": item["touch_points"][:0]})
         assert (bare.mean(x)[0, m] - item["lift_f"][m].double()).abs().max() > 1e-3
+    assert with_contacts >= 1

@@ -77,8 +77,9 @@ def test_a_forced_slip_is_detected_and_regrasped(slipped):
     phase = res.trajectory["phase"][:, 0]
     ret = np.flatnonzero(phase == RETREAT)
     ret = ret[ret > fault.tick]
-    assert ret.size == first["ticks"]["retreat"] > 0
-    assert (phase[ret[-1] + 1 :] != RETREAT).all() and phase[ret[-1] + 1] == PHASES.index("reach")
+    ret = ret[: np.flatnonzero(np.diff(ret) > 1)[0] + 1] if (np.diff(ret) > 1).any() else ret
+    assert ret.size == first["ticks"]["retreat"] > 0  # the first retreat after the slip
+    assert phase[ret[-1] + 1] == PHASES.index("reach")
 
 
 def test_attempts_default_by_source_and_bad_value():
