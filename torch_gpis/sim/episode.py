@@ -528,6 +528,7 @@ class GraspEpisodes:
             list(seeds) if seeds is not None else [base + 1000 * b for b in range(len(objects))]
         )
         self.fingers = _finger_joints(self.robot)
+        self.tip_index = self.robot.index(*[f"{f}_tip" for f in FINGERS])
         self.frames: list[tuple[str, Frame]] = []
 
     # -------------------------------------------------------------------------- perception
@@ -681,6 +682,10 @@ class GraspEpisodes:
                                            approach=approach, damping_scale=damping)  # fmt: skip
                 velocity, damping = res.dq, res.damping_scale
                 last_costs, reaching = res.costs, True
+                # the axis-guarded rows' stop at the table, for all of them in one call
+                if any(self.envs[b].phase == GUARD and self.envs[b].guard is not None
+                       for b in alive):  # fmt: skip
+                    at_table = self._tips_at_table(res.q)
             actuate: list[int] = []  # rows whose world steps this tick
             missed: list[int] = []  # rows whose guarded move passed the estimate untouched
             lifting: list[tuple[int, float]] = []  # (row, height): one batched IK below
@@ -739,7 +744,7 @@ class GraspEpisodes:
                             start, axis, travel = env.guard
                             travel += cfg.guard_step
                             env.guard = (start, axis, travel)
-                            ended = travel > cfg.guard_travel or self._tips_at_table(q_cmd[i])
+                            ended = travel > cfg.guard_travel or bool(at_table[i])
                         if ended:
                             self.offsets[i] = self.base_offsets[i]
                             env.guard_misses += 1
@@ -852,7 +857,7 @@ class GraspEpisodes:
                 )  # fmt: skip
             )
             kin = self.robot.forward(q_meas, jacobian=False)
-            tip_pos = kin.pos[:, self.robot.index(*[f"{f}_tip" for f in FINGERS])]
+            tip_pos = kin.pos[:, self.tip_index]
             traj["tip_f"].append(potential.mean(tip_pos).detach().numpy())
             traj["object"].append(np.stack([self._object_pos(b) for b in alive]))
             for k, c in last_costs.items():
@@ -952,8 +957,7 @@ class GraspEpisodes:
 
     def _miss_update(self, potential, rows: list[int], q: torch.Tensor):
         """A guarded move that found nothing: the fingertips' positions are free space."""
-        tips = self.robot.index(*[f"{f}_tip" for f in FINGERS])
-        pos = self.robot.forward(q, jacobian=False).pos[:, tips]  # (B, 3, 3)
+        pos = self.robot.forward(q, jacobian=False).pos[:, self.tip_index]  # (B, 3, 3)
         mask = torch.zeros(pos.shape[:2], dtype=torch.bool)
         mask[rows] = True
         values = (self.slopes * self.config.free_value)[:, None].expand(mask.shape)
@@ -1267,16 +1271,14 @@ class GraspEpisodes:
 
     def _approach_axis(self, q: torch.Tensor) -> torch.Tensor:
         """Unit vector `(3,)` from the palm to the fingertips' centroid at ``q`` `(Q,)`."""
-        idx = self.robot.index("palm", *[f"{f}_tip" for f in FINGERS])
-        pos = self.robot.forward(q[None], jacobian=False).pos[0, idx]
-        axis = pos[1:].mean(0) - pos[0]
+        pos = self.robot.forward(q[None], jacobian=False).pos[0]
+        axis = pos[self.tip_index].mean(0) - pos[self.robot.index("palm")[0]]
         return axis / axis.norm().clamp_min(1e-9)
 
-    def _tips_at_table(self, q: torch.Tensor) -> bool:
-        """A fingertip is within ``guard_table`` of the table at ``q`` `(Q,)`."""
-        idx = self.robot.index(*[f"{f}_tip" for f in FINGERS])
-        z = self.robot.forward(q[None], jacobian=False).pos[0, idx, 2]
-        return bool(z.min() < self.config.scene.table_height + self.config.guard_table)
+    def _tips_at_table(self, q: torch.Tensor) -> torch.Tensor:
+        """`(B,)` bool: a fingertip is within ``guard_table`` of the table at ``q`` `(B, Q)`."""
+        z = self.robot.forward(q, jacobian=False).pos[:, self.tip_index, 2]
+        return z.min(-1).values < self.config.scene.table_height + self.config.guard_table
 
     def _true_friction(self, scene: Scene) -> float:
         """PyBullet's pad-object friction: the product of the two lateral frictions."""
