@@ -239,6 +239,34 @@ def test_update_equals_conditioning_on_all(batch):
     torch.testing.assert_close(none.mean(xq), part.mean(xq), **F64)
 
 
+@pytest.mark.parametrize("coarse", [False, True])
+def test_batched_potential_prior_and_value_only_update_against_dense(coarse):
+    # a prior mean per object (as the camera GP's fitted ellipsoids) and a free-space update
+    # without normals; the overlap covers all data, so the blend must be the dense posterior
+    from torch_gpis.shapes import Sphere
+
+    x, n = circle(30, (2,), seed=11)
+    prior = Sphere(torch.zeros(2, 2, dtype=torch.float64), torch.tensor([1.2, 1.7]).double())
+    k = SquaredExponential(0.5)
+    xq = 4 * torch.rand(2, 15, 2, generator=torch.Generator().manual_seed(13)).double() - 2
+    loc = LocalGPIS(k, prior_mean=prior, cell_size=1.0, overlap=4.5, coarse=coarse)
+    loc = loc.condition(x, n, point_noise=1e-2)
+    den = GPIS(k, prior_mean=prior).condition(x, n, point_noise=1e-2)
+    # with a coarse level the experts see all data too: its observations enter once (their
+    # residuals are taken as zero), so the blend is still the dense posterior
+    assert_matches(loc, den, xq, {"atol": 1e-8, "rtol": 1e-6})
+    p = 2.0 * unit(randn(2, 4, 2, seed=14))  # within every expert's reach
+    v = torch.full((2, 4), 0.4, dtype=torch.float64)
+    assert_matches(
+        loc.update(p, None, values=v, point_noise=0.05),
+        den.update(p, None, values=v, point_noise=0.05),
+        xq,
+        {"atol": 1e-8, "rtol": 1e-6},
+    )
+    with pytest.raises(ShapeError, match="prior_mean"):
+        LocalGPIS(k, prior_mean=prior).condition(x[None].expand(3, 2, 30, 2))
+
+
 def test_prior_far_away_and_for_fully_masked_objects():
     x, n = circle(20, (2,))
     mask = torch.ones(2, 20, dtype=torch.bool)
@@ -299,7 +327,7 @@ def test_bad_input_names_the_argument():
     with pytest.raises(DeviceDtypeError, match="x"):
         post.mean(torch.zeros(4, 2))
     with pytest.raises(ShapeError, match="normals"):
-        post.update(x[:2])
+        LocalGPIS(k).condition(x).update(x[:2], n[:2])
     with pytest.raises(TypeError, match="keyword"):
         post.update(x[:2], n[:2], noise=1.0)
 

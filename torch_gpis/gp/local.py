@@ -73,7 +73,10 @@ QUERY_ELEMENTS = 2**24
 # from the model to its first coarse level (whose far field the experts rely on) and by the
 # first beyond it (so every coarse expert holds about the same number of points).
 COARSE_GROWTH = 2.0
-COARSE_OVERLAP_GROWTH = 4.0
+COARSE_FIRST_CELL_GROWTH = 2.0
+COARSE_FIRST_OVERLAP_GROWTH = 4.0
+COARSE_FIRST_BLEND_GROWTH = 2.0
+ZERO_COARSE_RESIDUALS = True
 
 
 def _hyper_max(v) -> float:
@@ -86,8 +89,8 @@ class LocalGPIS:
     Args:
         kernel: A :class:`~torch_gpis.gp.kernels.StationaryKernel` (hyperparameters may be
             batched over objects).
-        prior_mean: The bias far from any object, a float or `batch_shape` tensor, or an
-            unbatched :class:`~torch_gpis.potential.Potential`.
+        prior_mean: The bias far from any object, a float or `batch_shape` tensor, or a
+            :class:`~torch_gpis.potential.Potential`, unbatched or with a 1-D batch shape.
         cell_size: Side of the grid's cells; default 3 length scales.
         overlap: Data margin of each cell: an expert conditions on every observation within
             this distance of the region it serves; default 0.75 length scales (enough with
@@ -114,18 +117,17 @@ class LocalGPIS:
         cell_size: float | None = None,
         overlap: float | None = None,
         blend: float | None = None,
-        cache_bytes: int | None = 2**32,
+        cache_bytes: int | None = 2**30,
         coarse: bool = True,
         coarse_spacing: float | None = None,
         coarse_dense_max: int = 2000,
     ):
         self.gp = GPIS(kernel, prior_mean)  # validates kernel and prior mean
-        if isinstance(prior_mean, Potential) and math.prod(
-            getattr(prior_mean, "batch_shape", ())
-        ) not in (0, 1):
+        if isinstance(prior_mean, Potential) and len(getattr(prior_mean, "batch_shape", ())) > 1:
             raise ShapeError(
-                "`prior_mean`: LocalGPIS takes an unbatched Potential as prior mean (it is "
-                "evaluated at every cell's observations); fit one per object instead"
+                "`prior_mean`: LocalGPIS takes an unbatched Potential or one with a 1-D batch "
+                f"shape (one per object) as prior mean, got batch shape "
+                f"{tuple(prior_mean.batch_shape)}"
             )
         ls = _hyper_max(kernel.length_scale)
         self.cell_size = 3.0 * ls if cell_size is None else float(cell_size)
@@ -175,6 +177,8 @@ class LocalGPIS:
     def _shapes(self) -> tuple:
         """Batch shapes the model's hyperparameters and prior mean contribute."""
         pm = self.prior_mean
+        if isinstance(pm, Potential):
+            return (self.kernel.batch_shape, torch.Size(pm.batch_shape))
         return (self.kernel.batch_shape,) + ((pm.shape,) if torch.is_tensor(pm) else ())
 
     def condition(
@@ -214,14 +218,28 @@ class LocalGPIS:
             normal_scale,
             shapes=self._shapes(),
         )
+        pm = self.prior_mean
+        if isinstance(pm, Potential) and len(pm.batch_shape) and pm.batch_shape != batch:
+            raise ShapeError(
+                f"`prior_mean`: a batched Potential must have the posterior's batch shape "
+                f"{tuple(batch)}, got {tuple(pm.batch_shape)}"
+            )
         return self._posterior(batch, data)
 
     # ----------------------------------------------------------------------------------------
     def _posterior(self, batch: torch.Size, data: LocalData) -> LocalPosterior:
         """The coarse level (if any), its mean at the observations, then the local experts."""
-        coarse = self._coarse(batch, data) if self.coarse else None
-        if coarse is not None:
-            data.pv, data.pg = _coarse_at(coarse, data)
+        coarse, keep = self._coarse(batch, data) if self.coarse else (None, None)
+        data.pv, data.pg = _prior_at(self.prior_mean, coarse, data, batch)
+        if coarse is not None and ZERO_COARSE_RESIDUALS:
+            # the coarse level holds these observations already: the experts take their
+            # residuals as zero (with their noise), so that a noisy observation is not
+            # counted twice (the residual field given the coarse level vanishes there up to
+            # that noise)
+            data.pv = torch.where(keep, data.y, data.pv)
+            if data.pg is not None:
+                obs = data.scale[:, None, None] * data.n
+                data.pg = torch.where((keep & data.nm).unsqueeze(-1), obs, data.pg)
         return LocalPosterior._build(self, batch, data, None, None, coarse)
 
     def _coarse(self, batch: torch.Size, data: LocalData):
@@ -229,18 +247,19 @@ class LocalGPIS:
 
         Returns:
             A :class:`~torch_gpis.gp.gpis.Posterior` of batch `(B,)`, a :class:`LocalPosterior`
-            of the model's batch shape, or None when every observation is masked.
+            of the model's batch shape, or None when every observation is masked; and the
+            kept observations `(B, N)` bool.
         """
         B = data.x.shape[0]
         keep = thin(data.x, data.m, self.coarse_spacing)
         n = int(keep.sum(-1).max())
         if n == 0:
-            return None
+            return None, keep
         idx = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)[:, :n]
         sub = data.take(idx, keep.gather(1, idx))
         if n <= self.coarse_dense_max:
             gp = self._cell_gp(data, batch, torch.arange(B, device=data.x.device))
-            return gp.condition(
+            post = gp.condition(
                 sub.x,
                 sub.n,
                 point_noise=sub.pn,
@@ -250,20 +269,24 @@ class LocalGPIS:
                 values=sub.y,
                 normal_scale=sub.scale,
             )
+            return post, keep
         g = COARSE_GROWTH
-        go = COARSE_OVERLAP_GROWTH if self._level == 0 else g
+        first = self._level == 0
+        gc = COARSE_FIRST_CELL_GROWTH if first else g
+        go = COARSE_FIRST_OVERLAP_GROWTH if first else g
+        gb = COARSE_FIRST_BLEND_GROWTH if first else g
         model = LocalGPIS(
             self.kernel,
             self.prior_mean,
-            cell_size=g * self.cell_size,
+            cell_size=gc * self.cell_size,
             overlap=go * self.overlap,
-            blend=g * self.blend,
+            blend=gb * self.blend,
             coarse_spacing=g * self.coarse_spacing,
             coarse_dense_max=self.coarse_dense_max,
         )
         model._cache = self._cache  # one byte budget for all levels
         model._level = self._level + 1
-        return model._posterior(batch, sub)
+        return model._posterior(batch, sub), keep
 
     # ----------------------------------------------------------------------------------------
     def _assign(self, data: LocalData, start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -549,7 +572,11 @@ class LocalPosterior(Potential):
             sel = (grp == gi).nonzero().squeeze(-1)
             if sel.numel() == 0:
                 continue
-            post, cells, nmax = group.posterior(), group.cells, group.nmax
+            cells, nmax = group.cells, group.nmax
+            if variance:
+                post = group.posterior()
+            else:
+                kern, *term = group.mean_weights()
             slot = self.cell_slot[cell[sel]]
             srt = torch.argsort(slot, stable=True)
             sel, slot = sel[srt], slot[srt]
@@ -572,7 +599,7 @@ class LocalPosterior(Potential):
                     v = post._explained(post._cross(xq, None)).square().sum(-1)
                     res = [(prior.reshape(prior.shape + (1,)) - v).clamp_min(0.0)]
                 else:  # the expert's data term: its mean minus its (the shared) prior mean
-                    res = post.kernel.mean_terms(xq, *post._term, order)
+                    res = kern.mean_terms(xq, *term, order)
                 for o, r in zip(outs, res, strict=True):
                     o[ps] = r[sl, rk]
         return outs
@@ -661,14 +688,22 @@ class LocalPosterior(Potential):
         check_same_device_dtype("points", points, "the posterior's points", self.data.x)
         if "normal_scale" in kwargs:
             raise ShapeError("`normal_scale` is fixed at condition time; it cannot change")
-        if (normals is None) != (self.data.n is None):
+        if normals is not None and self.data.n is None:
             raise ShapeError(
-                "`normals` must be given in an update iff the posterior was conditioned on them"
+                "`normals` given in an update of a posterior conditioned without normals"
             )
-        _, new = prepare(points, normals, batch=self._batch, **update_kwargs(kwargs))
+        kwargs = update_kwargs(kwargs)
+        if normals is None and self.data.n is not None:
+            # value-only observations (free space) in a posterior with normals: rows whose
+            # normal is masked out
+            normals = torch.zeros_like(points)
+            normals[..., 0] = 1.0
+            kwargs["normal_mask"] = torch.zeros(
+                points.shape[:-1], dtype=torch.bool, device=points.device
+            )
+        _, new = prepare(points, normals, batch=self._batch, **kwargs)
         new.scale = self.data.scale
-        if self.coarse is not None:
-            new.pv, new.pg = _coarse_at(self.coarse, new)
+        new.pv, new.pg = _prior_at(self.model.prior_mean, self.coarse, new, self._batch)
         data = self.data.cat(new)
         return LocalPosterior._build(
             self.model, self._batch, data, self, self.data.x.shape[1], self.coarse
@@ -689,10 +724,24 @@ def _coarse_terms(coarse, x: torch.Tensor, order: int) -> list[torch.Tensor]:
     return [t.reshape((B, M) + (d,) * k) for k, t in enumerate(out)]
 
 
-def _coarse_at(coarse, data: LocalData) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The coarse mean `(B, N)` and, with normals, gradient `(B, N, d)` at the observations."""
+def _prior_at(prior_mean, coarse, data: LocalData, batch: torch.Size):
+    """The experts' prior mean `(B, N)` and, with normals, gradient `(B, N, d)` at the sites.
+
+    The coarse level's, else a Potential prior mean's, else None (a constant prior mean).
+    """
+    if coarse is None and not isinstance(prior_mean, Potential):
+        return None, None
     x = torch.where(data.m.unsqueeze(-1), data.x, 0.0)  # masked sites may hold NaN
-    out = _coarse_terms(coarse, x, 0 if data.n is None else 1)
+    order = 0 if data.n is None else 1
+    if coarse is not None:
+        out = _coarse_terms(coarse, x, order)
+    else:
+        B, N, d = x.shape
+        xb = x.reshape(batch + (N, d))
+        out = [prior_mean.mean(xb)] if order == 0 else list(prior_mean.mean_and_grad(xb))
+        lead = xb.shape[:-1]
+        out = [torch.broadcast_to(t, lead + t.shape[len(lead) :]) for t in out]
+        out = [t.reshape((B, N) + t.shape[len(lead) :]) for t in out]
     return out[0], (out[1] if len(out) > 1 else None)
 
 

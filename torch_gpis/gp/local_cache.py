@@ -1,4 +1,9 @@
-"""Lazily conditioned groups of local experts and the byte budget on their Cholesky factors."""
+"""Lazily conditioned groups of local experts and the byte budget on their Cholesky factors.
+
+The factors (needed by the variance and by updates) are kept under a byte budget; the mean's
+weights, ``O(n)`` per expert, are kept for good, so predicting the mean conditions every expert
+at most once however many calls follow.
+"""
 
 from __future__ import annotations
 
@@ -21,6 +26,9 @@ class ExpertGroup:
         rows = nmax * (1 + (data.x.shape[-1] if data.n is not None else 0))
         self.nbytes = cells.shape[0] * rows * rows * data.x.element_size()
         self.post = None
+        # the mean's weights (kernel, sites, value and gradient weights): kept for good once
+        # conditioned (a few numbers per observation), so the mean never conditions again
+        self.weights = None
 
     def posterior(self):
         """The group's batched dense posterior (conditioned now if not cached)."""
@@ -28,10 +36,17 @@ class ExpertGroup:
             post = self.model._condition_cells(
                 self.data, self.batch, self.obj, self.idx, self.valid
             )
+            self.weights = (post.kernel, *post._term)
             self.model._cache.add(self, post)
             return post
         self.model._cache.touch(self)
         return self.post
+
+    def mean_weights(self):
+        """``(kernel, sites, value weights, gradient weights)`` of the group's posterior mean."""
+        if self.weights is None:
+            self.posterior()
+        return self.weights
 
 
 class FactorCache:
