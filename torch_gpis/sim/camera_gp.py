@@ -50,6 +50,7 @@ import torch
 from torch_gpis.gp.estimator import estimate_shape, mean_slope
 from torch_gpis.gp.gpis import GPIS, Posterior
 from torch_gpis.gp.kernels import SquaredExponential
+from torch_gpis.gp.local import LocalGPIS
 from torch_gpis.gp.prior_mean import fit_ellipsoid
 from torch_gpis.sensing import Observations, fuse
 from torch_gpis.sim.camera import CameraConfig, Frame
@@ -67,6 +68,10 @@ FREE_RANGE = 0.09
 RAY_OFFSETS = ((0.015, 1), (0.04, 2), (0.08, 3))
 #: Depth of the free-space grid under the table (metres).
 TABLE_DEPTH = 0.01
+#: Observation rows (one per point, three more per normal) of a member up to which the camera
+#: GP is one dense posterior; beyond it the rows go through LocalGPIS (local experts,
+#: docs/model.md). 6000 rows are a 0.3 GB float64 factor and ~10 s of one core per member.
+DENSE_ROWS = 6000
 
 
 @dataclass
@@ -338,6 +343,18 @@ def _pad(t: torch.Tensor, n: int, fill) -> torch.Tensor:
     return torch.cat([t, pad])
 
 
+def camera_gp(kernel: SquaredExponential, prior, mask: torch.Tensor, normal_mask: torch.Tensor):
+    """The GP the observations go through: dense up to :data:`DENSE_ROWS` rows, else local.
+
+    ``mask`` and ``normal_mask`` `(B, N)` mark the real points and normals; the largest
+    member's row count decides.
+    """
+    rows = int((mask.sum(-1) + 3 * (normal_mask & mask).sum(-1)).max())
+    if rows <= DENSE_ROWS:
+        return GPIS(kernel, prior_mean=prior)
+    return LocalGPIS(kernel, prior_mean=prior)
+
+
 def batch_estimates(estimates: list[CameraEstimate]) -> Posterior:
     """One posterior `(B,)` from ``B`` estimates: padded observations, per-member hyperparameters.
 
@@ -362,6 +379,7 @@ def batch_estimates(estimates: list[CameraEstimate]) -> Posterior:
         [_pad(torch.ones(e.prior_points.shape[0], dtype=torch.bool), m, False) for e in estimates]
     )
     prior = fit_ellipsoid(pp, pm, 1.0 / c, unit_slope=True)
-    gp = GPIS(SquaredExponential(length_scale=ls, variance=s2), prior_mean=prior)
+    gp = camera_gp(SquaredExponential(length_scale=ls, variance=s2), prior, kw["mask"],
+                   kw["normal_mask"])  # fmt: skip
     points, normals = kw.pop("points"), kw.pop("normals")
     return gp.condition(points, normals, normal_scale=c, **kw)
