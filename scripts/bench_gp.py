@@ -9,6 +9,7 @@
 3. B objects x N points batched versus a Python loop.
 
 Usage: python scripts/bench_gp.py [--sizes 250 1000 2000] [--queries 4096] [--skip-dense-above N]
+    [--device cpu|cuda (part 3)] [--batch-only]
 """
 
 from __future__ import annotations
@@ -138,22 +139,32 @@ def bench_update(N: int):
     return t_update, t_fresh
 
 
-def bench_batch(B: int, N: int, M: int = 256, normals: bool = True):
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def bench_batch(B: int, N: int, M: int = 256, normals: bool = True, device="cpu"):
+    device = torch.device(device)
     x, n = data(N, seed=4, batch=(B,))
+    x, n = x.to(device), n.to(device)
     n = n if normals else None
-    xq = queries(M).expand(B, M, 3)
+    xq = queries(M).to(device).expand(B, M, 3)
     gp = GPIS(KERNEL)
     gp.condition(x[:1], None if n is None else n[:1]).variance(xq[:1])  # warm-up
+    _sync(device)
     t = time.perf_counter()
     post = gp.condition(x, n)
     post.mean_and_grad(xq)
     post.variance(xq)
+    _sync(device)
     t_batch = time.perf_counter() - t
     t = time.perf_counter()
     for b in range(B):
         p = gp.condition(x[b], None if n is None else n[b])
         p.mean_and_grad(xq[b])
         p.variance(xq[b])
+    _sync(device)
     t_loop = time.perf_counter() - t
     return t_batch, t_loop
 
@@ -164,9 +175,15 @@ def main() -> None:
     ap.add_argument("--queries", type=int, default=4096)
     ap.add_argument("--skip-dense-above", type=int, default=2000)
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
+    ap.add_argument("--device", default="cpu", help="device of the batched-vs-loop part (3)")
+    ap.add_argument("--batch-only", action="store_true", help="only part 3 (batched vs loop)")
     args = ap.parse_args()
     M = args.queries
     print(f"torch {torch.__version__}, {args.threads} threads, float64, M = {M} queries, d = 3")
+    if args.batch_only:
+        torch.set_num_threads(args.threads)
+        bench_batches(args.device)
+        return
     print("\n1) condition + predict (mean, grad, variance), points with normals (4N x 4N Gram)")
     print(
         f"{'N':>6} {'ours s':>8} {'dense s':>8} {'floor s':>8} {'dense/ours':>10} "
@@ -190,12 +207,16 @@ def main() -> None:
         f"\n2) update with 4 new points on N = {N}: {tu * 1e3:.1f} ms vs fresh condition "
         f"{tfresh * 1e3:.0f} ms -> {tfresh / tu:.1f}x faster"
     )
+    bench_batches(args.device)
+
+
+def bench_batches(device: str) -> None:
     for normals in (True, False):
-        tb, tl = bench_batch(64, 200, normals=normals)
+        tb, tl = bench_batch(64, 200, normals=normals, device=device)
         what = "points + normals (800 x 800 Gram)" if normals else "points only (200 x 200 Gram)"
         print(
-            f"\n3) B = 64 objects x N = 200, {what}, condition + predict at 256 queries: "
-            f"batched {tb:.2f} s, loop {tl:.2f} s -> {tl / tb:.1f}x faster"
+            f"\n3) device {device}: B = 64 objects x N = 200, {what}, condition + predict at "
+            f"256 queries: batched {tb:.2f} s, loop {tl:.2f} s -> {tl / tb:.1f}x faster"
         )
 
 

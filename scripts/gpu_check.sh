@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# The GPU measurements of docs/experiments.md in one run: the CUDA-marked tests, bench_gp's
+# batched-versus-loop case (B = 64 x N = 200), bench_control (B = 1 .. 16 384 robots) and
+# bench_local's scaling at N = 10 000 and 100 000; every figure is printed with its device.
+# Exits with an error when no CUDA device is visible (the CPU suite is scripts/test.sh).
+# Usage: bash scripts/gpu_check.sh [--skip-tests]   (VENV: the environment, default .venv)
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+py="${VENV:-$root/.venv}/bin/python"
+export PYTHONPATH="$root${PYTHONPATH:+:$PYTHONPATH}"
+if ! "$py" -c "import sys, torch; sys.exit(0 if torch.cuda.is_available() else 1)"; then
+  echo "gpu_check: no CUDA device (torch.cuda.is_available() is False); nothing measured" >&2
+  exit 1
+fi
+device="$("$py" -c "import torch; print(torch.cuda.get_device_name(0))")"
+stage() { echo; echo "== [$device] $1 =="; }
+if [ "${1:-}" != "--skip-tests" ]; then
+  stage "CUDA-marked tests"
+  "$py" -m pytest -q -m cuda -p no:cacheprovider
+fi
+stage "bench_gp: B = 64 x N = 200 batched vs a loop (target >= 8x)"
+"$py" scripts/bench_gp.py --batch-only --device cuda
+stage "bench_control: B = 1 .. 16384"
+"$py" scripts/bench_control.py --device cuda
+stage "bench_local: N = 10 000 and 100 000 (ratio <= 15)"
+"$py" scripts/bench_local.py --device cuda --skip-accuracy --sizes 10000 100000
+stage "done"
