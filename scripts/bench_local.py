@@ -12,9 +12,10 @@
    queries) and N = 100 000 (1 000 000 queries). The ellipsoid grows with sqrt(N) so the surface
    density stays that of case 1 (a larger scene, not a denser scan).
 
-Every case runs in a fresh process, float64, one thread; peak memory is that process's maximum
-resident set (``resource.getrusage``) minus its resident set before the case (on CUDA: the
-peak allocated GPU memory).
+Every case runs in a fresh process, float64, one thread; the scaling rows print the wall time
+and the process's CPU time (on a shared machine the wall time also counts waiting for a core).
+Peak memory is that process's maximum resident set (``resource.getrusage``) minus its resident
+set before the case (on CUDA: the peak allocated GPU memory).
 
 Usage: python scripts/bench_local.py [--device cpu|cuda] [--sizes 10000 100000] [--seeds 1 2]
     [--skip-accuracy] [--skip-scaling]
@@ -97,17 +98,17 @@ def case(kind: str, shape: str, N: int, M: int, device: str, params: dict, want_
     if cuda:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
-    t = time.perf_counter()
+    t, c0 = time.perf_counter(), time.process_time()
     gp = GPIS(KERNEL) if kind == "dense" else LocalGPIS(KERNEL, **params)
     post = gp.condition(x, n, point_noise=1e-4, normal_noise=1e-3)
     f, g = post.mean_and_grad(xq)  # local experts are conditioned here, on first use
     if cuda:
         torch.cuda.synchronize()
-    total = time.perf_counter() - t
+    total, cpu = time.perf_counter() - t, time.process_time() - c0
     peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 2**20  # KiB -> GiB
     if cuda:
         peak = torch.cuda.max_memory_allocated() / 2**30
-    out = {"total": total, "peak": peak}
+    out = {"total": total, "cpu": cpu, "peak": peak}
     if kind == "local":
         counts = post.cell_counts.double()
         levels, c = 1, post.coarse
@@ -176,21 +177,22 @@ def main() -> None:
     print(f"\n2. scaling with the default cells, {args.queries_per_point} queries per point")
     print(
         f"  {'N':>8} {'queries':>9} {'levels':>6} {'cells':>7} {'n/cell':>6} {'time s':>8} "
-        f"{'peak':>12}"
+        f"{'cpu s':>8} {'peak':>12}"
     )
     times = []
     for N in args.sizes:
         M = args.queries_per_point * N
         r = run("local", "ellipsoid", N, M, args.device, {}, False)
-        times.append((N, r["total"]))
+        times.append((N, r["total"], r["cpu"]))
         print(
             f"  {N:>8} {M:>9} {r['levels']:>6} {r['cells']:>7} {r['nmean']:>6.0f} "
-            f"{r['total']:>8.2f} {r['peak']:>5.2f} {unit}",
+            f"{r['total']:>8.2f} {r['cpu']:>8.2f} {r['peak']:>5.2f} {unit}",
             flush=True,
         )
-    for (n0, t0), (n1, t1) in zip(times, times[1:], strict=False):
+    for (n0, t0, c0), (n1, t1, c1) in zip(times, times[1:], strict=False):
         print(
-            f"  time ratio N = {n1} / N = {n0}: {t1 / t0:.1f} (N ratio {n1 / n0:.0f}; target <= 15)"
+            f"  ratio N = {n1} / N = {n0}: time {t1 / t0:.1f}, cpu {c1 / c0:.1f} "
+            f"(N ratio {n1 / n0:.0f}; target <= 15)"
         )
 
 

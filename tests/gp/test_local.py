@@ -145,7 +145,8 @@ def test_local_coarse_levels_batched_with_masks_against_dense(dtype):
         rel = (g[i] - gd).norm(dim=-1) / gd.norm(dim=-1)
         assert float(rel.quantile(0.99)) < 1e-2
         v, vd = loc.variance(xq[i : i + 1].expand(2, -1, -1))[i], den.variance(xq[i])
-        assert float((v - vd).abs().max()) < 1e-3
+        # variances given subsets of the data bound the dense one from above (prior 1)
+        assert float((vd - v).max()) < 1e-6 and float((v - vd).max()) < 2e-3
 
 
 def test_batched_equals_loop_with_masks_and_batched_hyperparameters():

@@ -96,8 +96,9 @@ class LocalGPIS:
             this distance of the region it serves; default 0.75 length scales (enough with
             the coarse level; without it even 2 length scales miss the far tail).
         blend: Half-width of the ramps between neighbouring cells, ``<= cell_size / 2``;
-            default ``cell_size / 6`` (the blend's gradient error is the experts'
-            disagreement times ``~1 / blend``; wider ramps cost larger data regions).
+            default ``cell_size / 4`` (the blend's gradient error is the experts'
+            disagreement times ``~1 / blend``; wider ramps cost larger data regions and more
+            experts per query).
         cache_bytes: Bound on the memory of the experts' Cholesky factors kept between calls
             (shared by all levels). Experts are conditioned on first use; beyond the bound the
             least recently used are dropped and conditioned again when next needed (so memory
@@ -132,7 +133,7 @@ class LocalGPIS:
         ls = _hyper_max(kernel.length_scale)
         self.cell_size = 3.0 * ls if cell_size is None else float(cell_size)
         self.overlap = 0.75 * ls if overlap is None else float(overlap)
-        self.blend = self.cell_size / 6.0 if blend is None else float(blend)
+        self.blend = self.cell_size / 4.0 if blend is None else float(blend)
         self.coarse = bool(coarse)
         self.coarse_spacing = 0.5 * ls if coarse_spacing is None else float(coarse_spacing)
         self.coarse_dense_max = int(coarse_dense_max)
