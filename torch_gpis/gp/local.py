@@ -76,6 +76,8 @@ COARSE_GROWTH = 2.0
 COARSE_FIRST_CELL_GROWTH = 2.0
 COARSE_FIRST_OVERLAP_GROWTH = 4.0
 COARSE_FIRST_BLEND_GROWTH = 2.0
+# At the coarse level's own observations the experts take the residual as zero (True) rather
+# than y - coarse mean (False, the earlier form, kept to compare): see docs/model.md.
 ZERO_COARSE_RESIDUALS = True
 
 
