@@ -70,7 +70,7 @@ RAY_OFFSETS = ((0.015, 1), (0.04, 2), (0.08, 3))
 TABLE_DEPTH = 0.01
 #: Observation rows (one per point, three more per normal) of a member up to which the camera
 #: GP is one dense posterior; beyond it the rows go through LocalGPIS (local experts,
-#: docs/model.md). 6000 rows are a 0.3 GB float64 factor and ~10 s of one core per member.
+#: docs/model.md). 6000 rows are a 0.3 GB float64 factor and ~5 s of one core per member.
 DENSE_ROWS = 6000
 
 
