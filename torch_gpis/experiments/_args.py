@@ -107,3 +107,17 @@ def check_out(parser: argparse.ArgumentParser, option: str, path) -> None:
     """``parser.error`` if an output folder path is an existing file."""
     if path.exists() and not path.is_dir():
         parser.error(f"argument {option}: {str(path)!r} is a file, not a folder")
+
+
+def scorer(text: str) -> str:
+    """A grasp scorer checkpoint that loads; its absolute path (workers may run elsewhere)."""
+    from pathlib import Path
+
+    from torch_gpis.control.grasp_scorer import load_grasp_scorer
+    from torch_gpis.errors import InputDataError
+
+    try:
+        load_grasp_scorer(text)
+    except InputDataError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("`scorer`: ")) from None
+    return str(Path(text).resolve())

@@ -110,6 +110,10 @@ def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         parser.error("argument --ray-address: needs --backend ray")
     if args.device.type != "cpu":
         parser.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
+    from torch_gpis.experiments.grasp import check_scorer
+    from torch_gpis.sim.batch import SOURCE_ALIASES
+
+    check_scorer(parser, args, [SOURCE_ALIASES.get(s, s) for s in args.shape_source])
     _args.check_out(parser, "--out", args.out)
     if (args.out / RESULTS_NAME).exists() and not args.resume:
         parser.error(

@@ -75,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
-    """``--attempts`` and ``--touches`` (shared with ``torch-gpis evaluate``)."""
+    """``--attempts``, ``--touches`` and ``--scorer`` (shared with ``torch-gpis evaluate``)."""
     parser.add_argument(
         "--attempts", type=_args.positive_int, default=None,
         help="grasp attempts: a failed closing or a lost lift opens the hand and regrasps from "
@@ -85,11 +85,24 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         "--touches", type=_args.nonnegative_int, default=None,
         help="exploratory touches before the reach (shape source camera+explore; default 4)",
     )  # fmt: skip
+    parser.add_argument(
+        "--scorer", type=_args.scorer, default=None, metavar="PATH",
+        help="learned grasp scorer checkpoint (scripts/train_grasp_scorer.py) as the pre-lift "
+        "check: a grasp it scores below its threshold is reopened and regrasped while attempts "
+        "are left (GP shape sources only)",
+    )  # fmt: skip
 
 
 def episode_options(args: argparse.Namespace) -> dict:
-    """The given ``--attempts``/``--touches`` as EpisodeConfig keywords."""
-    return {k: getattr(args, k) for k in ("attempts", "touches") if getattr(args, k) is not None}
+    """The given ``--attempts``/``--touches``/``--scorer`` as EpisodeConfig keywords."""
+    keys = ("attempts", "touches", "scorer")
+    return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
+
+
+def check_scorer(parser: argparse.ArgumentParser, args: argparse.Namespace, sources) -> None:
+    """``parser.error`` if ``--scorer`` is given with the parametric source (it has no GP)."""
+    if getattr(args, "scorer", None) is not None and "parametric" in sources:
+        parser.error("argument --scorer: needs GP shape sources (parametric has no GP)")
 
 
 def _objects(text: str) -> list[str]:
@@ -120,6 +133,7 @@ def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             parser.error(f"argument --size: {what} takes {want} number(s), got {len(args.size)}")
     if args.device.type != "cpu":
         parser.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
+    check_scorer(parser, args, [args.shape_source])
     _args.check_out(parser, "--out", args.out)
 
 
@@ -198,6 +212,7 @@ def run(args: argparse.Namespace) -> int:
             "pressure_threshold": args.pressure_threshold,
             "attempts": config.max_attempts,
             "touches": config.touches,
+            "scorer": config.scorer,
             "lift_height": config.lift_height,
             "hold_time": config.hold_time,
             "control_dt": config.control_dt,

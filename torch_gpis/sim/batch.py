@@ -7,8 +7,9 @@
 tick) and returns one JSON-ready outcome per episode. All episodes of a batch share a shape
 source (the runner groups them so); each keeps its own seed, so its outcome does not depend on
 its batch mates. Per-episode options may be given in ``extra``: ``size``, ``mass``, ``friction``;
-episode settings shared by the batch: ``attempts`` (:attr:`EpisodeConfig.attempts`) and
-``touches`` (:attr:`EpisodeConfig.touches`). The outcome's per-attempt records
+episode settings shared by the batch: ``attempts`` (:attr:`EpisodeConfig.attempts`),
+``touches`` (:attr:`EpisodeConfig.touches`) and ``scorer`` (:attr:`EpisodeConfig.scorer`, a
+checkpoint path that every worker loads itself). The outcome's per-attempt records
 (:attr:`Outcome.attempts`) are returned as ``grasp_attempts``: the evaluation runner's own
 ``attempts`` field counts its tries of a batch.
 """
@@ -29,7 +30,9 @@ ARRAYS_KEY = "_arrays"
 
 
 #: ``extra`` keys that set EpisodeConfig fields (the same for every episode of a batch).
-SHARED_SETTINGS = ("attempts", "touches")
+SHARED_SETTINGS = ("attempts", "touches", "scorer")
+#: Their types (JSON gives them back as plain values).
+_SETTING_TYPES = {"attempts": int, "touches": int, "scorer": str}
 
 
 def _shared_settings(episodes: list[dict]) -> dict:
@@ -40,7 +43,7 @@ def _shared_settings(episodes: list[dict]) -> dict:
             raise InputDataError(f"a batch must share one `{key}`, got {sorted(map(str, values))}")
         value = values.pop()
         if value is not None:
-            out[key] = int(value)
+            out[key] = _SETTING_TYPES[key](value)
     return out
 
 

@@ -77,6 +77,7 @@ import pybullet as pb
 import torch
 
 from torch_gpis.control import ControllerConfig, ReachGraspController
+from torch_gpis.control.grasp_scorer import load_grasp_scorer
 from torch_gpis.control.robot import FINGERS, PADS, Robot
 from torch_gpis.errors import InputDataError
 from torch_gpis.geometry.grasp_quality import epsilon_quality
@@ -219,6 +220,11 @@ class EpisodeConfig:
         retreat_distance: A regrasp backs the hand off this far (metres), away from the
             estimate's centre, while the fingers open.
         retreat_time: Duration of that retreat (s; a cosine profile).
+        scorer: Path of a learned grasp scorer's checkpoint
+            (:class:`~torch_gpis.control.grasp_scorer.GraspScorer`; GP sources only): a
+            closing whose grasp scores below the checkpoint's threshold counts as failed and
+            is retried (item *regrasp* of docs/episodes.md), from what the robot knows before
+            lifting (docs/evaluation.md#a-learned-grasp-scorer). None: no such check.
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         record_data: Keep what each episode perceived and did as arrays
             (:attr:`EpisodeResult.data`, the fields of docs/evaluation.md#episode-data).
@@ -277,6 +283,7 @@ class EpisodeConfig:
     slip_ticks: int = 3
     retreat_distance: float = 0.06
     retreat_time: float = 1.0
+    scorer: str | None = None
     record_frames: bool = False
     record_data: bool = False
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -309,6 +316,10 @@ class EpisodeConfig:
             raise InputDataError(
                 "`slip_ticks` must be >= 1, `retreat_time` > 0 and `retreat_distance` >= 0"
             )
+        if self.scorer is not None:
+            if self.shape_source == "parametric":
+                raise InputDataError("`scorer` needs a GP shape source, got 'parametric'")
+            load_grasp_scorer(self.scorer)  # a bad path fails here, not at the first closing
 
     @property
     def max_attempts(self) -> int:
@@ -786,7 +797,7 @@ class GraspEpisodes:
                     timeout = env.ticks["close"] >= cfg.max_close_ticks
                     if bool(settled.all()) or timeout:
                         env.closing_timed_out = not bool(passed.any())
-                        why = self._closing_failed(env, rd, passed)
+                        why = self._closing_failed(env, rd, passed, potential, i)
                         if why is not None and env.attempt < cfg.max_attempts:
                             regrasp.append((i, why))
                             actuate.append(i)
@@ -1125,11 +1136,14 @@ class GraspEpisodes:
                                     mask=mask)[0])  # fmt: skip
         return eps if eps > CLOSURE_TOL else 0.0
 
-    def _closing_failed(self, env: _Env, rd: TactileReading, passed: torch.Tensor) -> str | None:
-        """Record the end of a closing; why it failed (None when the hand may lift).
+    def _closing_failed(
+        self, env: _Env, rd: TactileReading, passed: torch.Tensor, potential=None, i: int = 0
+    ) -> str | None:
+        """Record the end of a closing (row ``i``); why it failed (None when the hand may lift).
 
         Reads the pads only: no finger passed ``pressure_threshold``, or (``closure_check``)
-        the sensed contacts are not in force closure.
+        the sensed contacts are not in force closure, or (``scorer``) the learned scorer rates
+        the grasp below its threshold (from the pads and the estimate ``potential``).
         """
         cfg = self.config
         mask = rd.mask[0]
@@ -1142,11 +1156,46 @@ class GraspEpisodes:
         env.lift_force0 = float(rd.force[0].sum())
         env.lift_fingers0 = int((rd.finger_pressure()[0] >= cfg.slip_pressure).sum())
         env.slip_count = 0
+        why = None
         if not bool(passed.any()):
-            return "no finger pressed"
-        if cfg.closure_check and eps <= 0.0:
-            return "no force closure"
-        return None
+            why = "no finger pressed"
+        elif cfg.closure_check and eps <= 0.0:
+            why = "no force closure"
+        if cfg.scorer is not None:  # every closing is scored (the attempt's record keeps it)
+            scorer = load_grasp_scorer(cfg.scorer)
+            score = float(scorer.score(self._scorer_inputs(rd, eps, potential, i))[0])
+            env.close_record["score"] = score
+            if why is None and score < scorer.threshold:
+                why = f"low grasp score ({score:.2f})"
+        return why
+
+    def _scorer_inputs(self, rd: TactileReading, eps: float, potential, i: int) -> dict:
+        """The inputs of :func:`~torch_gpis.control.grasp_scorer.grasp_features` for row ``i``.
+
+        What the episode knows at the end of a closing, as ``record_data`` stores it at the
+        lift (float32): the features of a recorded lift equal those computed here.
+        """
+        n = len(self._alive)
+        x = torch.zeros(n, *rd.points.shape[1:], dtype=rd.points.dtype)
+        x[i] = rd.points[0]
+        with torch.no_grad():
+            f, g = potential.mean_and_grad(x)
+            var = potential.variance(x)
+        off = ~rd.mask[0]
+        nan = torch.tensor(math.nan, dtype=f.dtype)
+        k = potential.kernel
+        hyper = [k.length_scale.expand(n)[i], k.variance.expand(n)[i], self.slopes[i]]
+        env = self.envs[self._alive[i]]
+        out = {
+            "lift_mask": rd.mask[0], "lift_points": rd.points[0], "lift_normals": rd.normals[0],
+            "lift_force": rd.force[0], "lift_pressure": rd.pressure[0],
+            "lift_f": torch.where(off, nan, f[i]), "lift_var": torch.where(off, nan, var[i]),
+            "lift_grad": torch.where(off[:, None], nan, g[i]), "gp_hyper": torch.stack(hyper),
+            "gp_center": self.centers[i], "gp_radius": self.radii[i],
+            "epsilon": torch.tensor(eps), "touch_observations": torch.tensor(env.touches),
+        }  # fmt: skip
+        return {key: v.detach().float()[None] if key != "lift_mask" else v[None]
+                for key, v in out.items()}  # fmt: skip
 
     def _lost_grasp(self, env: _Env, rd: TactileReading) -> bool:
         """Lift or hold: the pads lost the object (and an attempt is left to retry).
