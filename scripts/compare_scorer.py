@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_grasp_scorer import roc_auc  # noqa: E402
+from train_grasp_scorer import pressed, roc_auc  # noqa: E402
 
 from torch_gpis.control.grasp_scorer import load_grasp_scorer  # noqa: E402
 from torch_gpis.evaluation import GraspDataset, collate_episodes, load_episodes  # noqa: E402
@@ -80,6 +80,11 @@ def main() -> None:
         f"\nROC-AUC on the lifts of the run without the scorer ({len(keep)} episodes, "
         f"{int(y.sum())} lifted): scorer {roc_auc(score, y):.3f}, epsilon {roc_auc(eps, y):.3f}"
     )
+    press = np.array([pressed(ds.records[i]) for i in keep])
+    if press.any() and not press.all():
+        print(f"  of them the {press.sum()} whose closing pressed a finger ({int(y[press].sum())} "
+              f"lifted): scorer {roc_auc(score[press], y[press]):.3f}, "
+              f"epsilon {roc_auc(eps[press], y[press]):.3f}")  # fmt: skip
     print(f"share below the threshold {model.threshold:g}: {(score < model.threshold).mean():.1%}"
           f" (success there {y[score < model.threshold].mean():.1%}, "
           f"above {y[score >= model.threshold].mean():.1%})")  # fmt: skip

@@ -75,6 +75,14 @@ def predict(model: GraspScorer, x: torch.Tensor) -> np.ndarray:
         return torch.sigmoid(model(x)).numpy()
 
 
+def pressed(record: dict) -> bool:
+    """The lifted attempt's closing pressed a finger (else the check already sends it back)."""
+    attempts = record.get("grasp_attempts")
+    if not attempts:  # a record from before regrasps: one closing
+        return not record.get("closing_timed_out", True)
+    return attempts[-1].get("pressed", 0) > 0
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("folders", nargs="+", help="evaluate --record-data output folders")
@@ -92,6 +100,11 @@ def main() -> None:
         "random_urdfs:150-299 to keep them unseen for a later evaluation)",
     )  # fmt: skip
     p.add_argument(
+        "--pressed-only", action="store_true",
+        help="only lifts whose closing pressed a finger: the grasps the pre-lift check judges "
+        "(a closing that pressed nothing regrasps anyway, unless it was the last attempt)",
+    )  # fmt: skip
+    p.add_argument(
         "--threshold", type=float, default=0.5,
         help="the episodes regrasp below this score (0.5 of the class-balanced model: a grasp "
         "worse than the training set's average lift)",
@@ -103,6 +116,8 @@ def main() -> None:
     excluded = set(resolve_objects(args.exclude_objects)) if args.exclude_objects else set()
     reached = [i for i in range(len(ds)) if ds.records[i].get("epsilon") is not None]
     keep = [i for i in reached if ds.objects[i] not in excluded]
+    if args.pressed_only:
+        keep = [i for i in keep if pressed(ds.records[i])]
     batch = collate_episodes([ds[i] for i in keep])
     x, names = grasp_features(batch)
     y = batch["success"]
