@@ -1,39 +1,43 @@
 """fit_shape against Open3D's screened Poisson reconstruction, with the GP's calibration.
 
 Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50 100 200 400]
-           [--repeats 3] [--out bench_poisson] [--calibration RESULTS_JSON] [--no-old]
-       python scripts/bench_poisson.py --tune [--out DIR]     (fit the calibration, GP only)
-       python scripts/bench_poisson.py --recalibrate --calibration TUNED_JSON --out DIR
-       python scripts/bench_poisson.py --time-fit 400 [--threads 2]   (seconds of one fit)
+           [--modes normals points one-sided] [--repeats 3] [--out DIR] [--calibration JSON]
+       python scripts/bench_poisson.py --tune [--out DIR]     (the GP's grid fields only)
+       python scripts/bench_poisson.py --fit-from DIR [DIR ...] --out DIR  (fit the calibration)
+       python scripts/bench_poisson.py --recalibrate [--calibration JSON] --out DIR
+       python scripts/bench_poisson.py --time-fit 400 [--threads 1]   (seconds of one fit)
 Needs the optional benchmark dependency open3d (pip install open3d, or the `bench` extra)
-besides the mesh, sim and viz extras (not for --tune and --time-fit).
+besides the mesh, sim and viz extras (not for --tune, --fit-from and --time-fit).
 
-For each pybullet_data mesh (scaled to --size, default 0.1 m), point count and draw (all draws of
-a count are one batch for the GP), from the same surface points:
+For each pybullet_data mesh (scaled to --size, default 0.1 m), point count, observation mode and
+draw (all draws of a count are one batch for the GP), from the same surface points:
 
-* ``gp``: ``fit_shape(points, normals)`` and ``fit_shape(points)`` (without normals);
+* ``gp``: ``fit_shape(points, normals)`` (modes ``normals`` and ``one-sided``) or
+  ``fit_shape(points)`` (``points``); ``one-sided``: the points and normals of the half of the
+  surface that faces one random viewing direction per draw (:func:`one_sided_sample`);
 * ``old``: ``estimate_shape`` with its defaults (the single squared exponential that
-  ``fit_shape`` used before), similarity only;
+  ``fit_shape`` used before), similarity only (skip with --no-old);
 * ``poisson``: Open3D's screened Poisson from the same points and true face normals, its octree
   depth (4-8) picked per draw with the ground truth: the best similarity of the five, an
-  *oracle* advantage no real user has;
-* ``poisson-est``: the same oracle Poisson from the points only, with Open3D's estimated normals
-  (k nearest neighbours, oriented consistently over the tangent-plane graph, the global sign
+  *oracle* advantage no real user has; for ``points`` from Open3D's estimated normals (k
+  nearest neighbours, oriented consistently over the tangent-plane graph, the global sign
   chosen so that most normals point away from the centroid: no ground truth used).
 
 Similarity is the paper's Fig. 6 measure on a ``--resolution``^3 grid over 1.2 times the size.
 For the GP, P(inside) on the same grid is the posterior's own ``Phi(-mean / std)`` ("raw" columns)
 mapped by a monotone calibration (:class:`~torch_gpis.geometry.calibration.InsideCalibration`,
-default ``FIT_SHAPE_CALIBRATION``, fitted with ``--tune`` on TUNE_MESHES, never on the reported
-MESHES). Printed: medians over the draws of the similarities, the Poisson depth, the expected
-calibration error over the non-saturated cells (0.02 <= P <= 0.98, 10 bins; calibrated, raw, and
-calibrated within 2 grid cells of the true surface, "near"), the fraction of wrongly classified
-cells flagged uncertain (P in [0.02, 0.98]; calibrated, raw) and the GP's wrong cells; times are
-seconds per draw (GP: fit and conditioning, then mean and variance on the grid; Poisson: the chosen
-depth with its normal estimation, and all five depths); then the calibrated reliability pooled over
-meshes and draws per count, with the mistakes the GP is sure of (P > 0.98 outside / P < 0.02
-inside). Writes ``results.json``, the grid fields ``fields.pt`` (for --recalibrate) and
-``bench_poisson.png`` (similarity, calibration and pooled reliability diagrams) into --out.
+default ``FIT_SHAPE_CALIBRATION``, fitted with ``--tune`` runs on TUNE_MESHES and ``--fit-from``,
+never on the reported MESHES). Printed: medians over the draws of the similarities, the Poisson
+depth, the expected calibration error over the non-saturated cells (0.02 <= P <= 0.98, 10 bins;
+calibrated per draw, calibrated with the draws' cells pooled, raw, and calibrated within 2 grid
+cells of the true surface, "near"), the fraction of wrongly classified cells flagged uncertain
+(P in [0.02, 0.98]; calibrated, raw) and the GP's wrong cells; times are seconds per draw (GP: fit
+and conditioning, then mean and variance on the grid; Poisson: the chosen depth with its normal
+estimation, and all five depths); then the calibrated reliability pooled over meshes and draws
+per mode and count, with the mistakes the GP is sure of (P > 0.98 outside / P < 0.02 inside) and
+the ECE of those pooled cells. Writes ``results.json``, the grid fields ``fields.pt`` (for
+--recalibrate and --fit-from) and ``bench_poisson.png`` (similarity, calibration and pooled
+reliability diagrams) into --out.
 """
 
 from __future__ import annotations
@@ -53,10 +57,11 @@ import torch
 from torch_gpis._optional import pyplot
 from torch_gpis.geometry import grid_points, inside, similarity_from_inside
 from torch_gpis.geometry.calibration import (
+    FIT_SHAPE_CALIBRATION,
     InsideCalibration,
+    calibration_key,
     expected_calibration_error,
     fit_inside_calibration,
-    fit_shape_calibration,
     flagged_wrong_fraction,
     inside_probability,
     reliability,
@@ -64,10 +69,22 @@ from torch_gpis.geometry.calibration import (
 from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
 from torch_gpis.gp.estimator import estimate_shape, fit_shape
 
-MESHES = ["bunny", "duck", "random_urdfs/003/003.obj", "random_urdfs/004/004.obj"]
-# the calibration is tuned on these (--tune) and reported on MESHES
-TUNE_MESHES = ["random_urdfs/006/006.obj", "random_urdfs/008/008.obj", "random_urdfs/010/010.obj"]
+
+def _rnd(*ids: int) -> list[str]:
+    return [f"random_urdfs/{i:03d}/{i:03d}.obj" for i in ids]
+
+
+MESHES = ["bunny", "duck", *_rnd(3, 4, 13, 21)]
+# the calibration is fitted on these (--tune, then --fit-from) and reported on MESHES
+TUNE_MESHES = _rnd(0, 2, 6, 8, 10)
 DEPTHS = (4, 5, 6, 7, 8)
+#: observation modes: name -> (normals given to the GP, points from one viewing hemisphere only)
+MODES = {
+    "normals": (True, False),
+    "points": (False, False),
+    "one-sided": (True, True),
+    "one-sided-points": (False, True),
+}
 
 
 def _open3d():
@@ -128,6 +145,27 @@ def gp_mean_variance(post, grid: torch.Tensor, low: float = 0.02, high: float = 
     return mean, var
 
 
+def one_sided_sample(mesh, repeats: int, n: int, generator: torch.Generator):
+    """``n`` surface points per draw whose outward normal faces a random viewing direction.
+
+    One direction ``v`` per draw (uniform on the sphere); area-uniform surface points with
+    ``normal . v > 0`` are kept: the half of the object a camera at ``v`` sees (self-occlusion
+    not modelled). Returns points and normals `(repeats, n, 3)`.
+    """
+    v = torch.randn(repeats, 3, generator=generator)
+    v = v / v.norm(dim=-1, keepdim=True)
+    k = 4
+    while True:
+        pts, nrm = sample_mesh_surface([mesh] * repeats, k * n, generator=generator)
+        seen = (nrm * v.unsqueeze(-2)).sum(-1) > 0
+        if bool((seen.sum(-1) >= n).all()):
+            break
+        k *= 2
+    idx = torch.sort((~seen).to(torch.int8), dim=-1, stable=True).indices[:, :n]
+    take = idx.unsqueeze(-1).expand(-1, -1, 3)
+    return torch.gather(pts, 1, take), torch.gather(nrm, 1, take)
+
+
 def poisson_oracle(o3d, pts: np.ndarray, nrm: np.ndarray | None, grid32, truth: torch.Tensor):
     """Best similarity over the octree depths (oracle), its depth and time, all depths' time."""
     t0 = time.perf_counter()
@@ -169,26 +207,82 @@ def _short(name: str) -> str:
     return f"rnd{short}" if "random_urdfs" in name else short
 
 
-# the calibration buckets: fewest points of each (as FIT_SHAPE_CALIBRATION's keys)
-BUCKETS = (0, 150)
-
-
-def _bucket(n: int) -> int:
-    return max(b for b in BUCKETS if b <= n)
+def _key(mode: str, n: int) -> tuple[str, int]:
+    normals, one_sided = MODES[mode]
+    return calibration_key(normals, n, one_sided)
 
 
 def _load_calibration(path: str | None):
-    """``(normals, n) -> InsideCalibration``: FIT_SHAPE_CALIBRATION's or a --tune run's."""
+    """``(mode, n) -> InsideCalibration``: FIT_SHAPE_CALIBRATION's or those of a --fit-from run."""
     if path is None:
-        return fit_shape_calibration
+        # the identity where no map is fitted yet (a --tune run before the first --fit-from)
+        return lambda mode, n: FIT_SHAPE_CALIBRATION.get(_key(mode, n), InsideCalibration())
     with open(path) as fh:
         saved = json.load(fh)["calibration"]
     cals = {}
     for key, v in saved.items():
-        normals, bucket = key.split("/")
+        view, bucket = key.split("/")
         v = {**v, "knots": tuple(v["knots"]), "values": tuple(v["values"])}
-        cals[(normals == "True", int(bucket))] = InsideCalibration(**v)
-    return lambda normals, n: cals[(bool(normals), _bucket(n))]
+        cals[(view, int(bucket))] = InsideCalibration(**v)
+    return lambda mode, n: cals[_key(mode, n)]
+
+
+def _cells(dirs):
+    """``{(mesh, n, mode): (P, truth)}``: the posteriors' own P(inside) `(R, G)` of --out runs."""
+    cells = {}
+    for d in dirs:
+        for key, f in torch.load(os.path.join(d, "fields.pt")).items():
+            mesh, n, mode = key.split("/")
+            cells[(mesh, int(n), mode)] = (inside_probability(f["mean"], f["var"]), f["truth"])
+    return cells
+
+
+def _fit_maps(cells) -> dict:
+    """One :func:`fit_inside_calibration` per calibration key, on all its cells pooled."""
+    groups = {}
+    for (_, n, mode), (p, t) in cells.items():
+        groups.setdefault(_key(mode, n), []).append((p.reshape(-1), t.expand(p.shape).reshape(-1)))
+    return {
+        k: fit_inside_calibration(torch.cat([p for p, _ in v]), torch.cat([t for _, t in v]))
+        for k, v in sorted(groups.items())
+    }
+
+
+def fit_from(args) -> None:
+    """Fit the calibration maps on the grid fields of --fit-from runs; leave-one-mesh-out check.
+
+    Writes ``calibration.json`` (for --calibration) into --out and prints the maps as Python
+    (the literal of ``FIT_SHAPE_CALIBRATION``) and, per calibration key, the ECE of each mesh's
+    cells under the maps fitted on the other meshes (median over the draws).
+    """
+    torch.set_default_dtype(torch.float64)
+    cells = _cells(args.fit_from)
+    meshes = sorted({k[0] for k in cells})
+    print(f"fitting on {len(meshes)} meshes: {' '.join(meshes)}")
+    lomo = {}
+    for m in meshes:
+        maps = _fit_maps({k: v for k, v in cells.items() if k[0] != m})
+        for (mesh, n, mode), (p, t) in cells.items():
+            if mesh == m and _key(mode, n) in maps:
+                q = maps[_key(mode, n)].map(p)
+                ece = float(expected_calibration_error(q, t).median())
+                lomo.setdefault((mode, n), []).append(ece)
+    print("leave-one-mesh-out ECE (median over draws) per mode and count: max, mean, cells <= 0.05")
+    for (mode, n), e in sorted(lomo.items()):
+        ok = sum(x <= 0.05 for x in e)
+        print(f"  {mode:10} {n:4d}: {max(e):.3f} {np.mean(e):.3f} {ok}/{len(e)}")
+    maps = _fit_maps(cells)
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "calibration.json"), "w") as fh:
+        calib = {f"{v}/{b}": asdict(c) for (v, b), c in maps.items()}
+        json.dump({"meshes": meshes, "calibration": calib}, fh, indent=1)
+    print("FIT_SHAPE_CALIBRATION = {")
+    for (view, bucket), c in maps.items():
+        knots = ", ".join(f"{x:.4f}" for x in c.knots)
+        values = ", ".join(f"{x:.4f}" for x in c.values)
+        print(f'    ("{view}", {bucket}): InsideCalibration(')
+        print(f"        knots=({knots},),\n        values=({values},),\n    ),")
+    print("}")
 
 
 def calibrated_measures(mean, var, truth, near, cal: InsideCalibration) -> dict:
@@ -197,6 +291,10 @@ def calibrated_measures(mean, var, truth, near, cal: InsideCalibration) -> dict:
     rel = reliability(prob, truth)
     return {
         "ece": expected_calibration_error(prob, truth).tolist(),
+        # the draws' cells together: the calibration over the draws, not of each draw alone
+        "ece_pooled": expected_calibration_error(
+            prob.reshape(1, -1), truth.expand(prob.shape).reshape(1, -1)
+        ).tolist(),
         "ece_near": expected_calibration_error(prob, truth, near).tolist(),
         "flagged_wrong": flagged_wrong_fraction(prob, truth).tolist(),
         # mistakes the GP is sure of: claimed inside (P > .98) or outside (< .02)
@@ -216,7 +314,7 @@ def recalibrate(args, cals) -> None:
     rows = saved["rows"]
     for row in rows:
         f = fields[f"{row['mesh']}/{row['n']}/{row['normals']}"]
-        cal = cals(row["normals"], row["n"])
+        cal = cals(row["mode"], row["n"])
         row.update(calibrated_measures(f["mean"], f["var"], f["truth"], f["near"], cal))
     args.counts = sorted({r["n"] for r in rows})
     print_rows(rows)
@@ -228,8 +326,8 @@ def recalibrate(args, cals) -> None:
 
 
 HEAD = (
-    f"{'mesh':8} {'N':>4} {'normals':7} {'sim GP':>6} {'old':>6} {'sim P':>6} {'depth':>5} "
-    f"{'ECE':>5} {'raw':>5} {'near':>5} {'flag':>5} {'raw':>5} {'wrong':>6}  "
+    f"{'mesh':8} {'N':>4} {'mode':9} {'sim GP':>6} {'old':>6} {'sim P':>6} {'depth':>5} "
+    f"{'ECE':>5} {'pool':>5} {'raw':>5} {'near':>5} {'flag':>5} {'raw':>5} {'wrong':>6}  "
     f"{'t fit':>6} {'t grid':>6} {'t P':>5} {'t P all':>7}"
 )
 
@@ -242,9 +340,10 @@ def print_row(r) -> None:
         return math.nan if v is None or len(v) == 0 else float(np.median(v))
 
     print(
-        f"{r['mesh']:8} {r['n']:4d} {'yes' if r['normals'] else 'est/no':7} "
+        f"{r['mesh']:8} {r['n']:4d} {r['mode']:9} "
         f"{med('sim_gp'):6.3f} {med('sim_old'):6.3f} {med('sim_poisson'):6.3f} "
-        f"{med('depth'):5.0f} {med('ece'):5.3f} {med('ece_raw'):5.3f} {med('ece_near'):5.3f} "
+        f"{med('depth'):5.0f} {med('ece'):5.3f} {med('ece_pooled'):5.3f} "
+        f"{med('ece_raw'):5.3f} {med('ece_near'):5.3f} "
         f"{med('flagged_wrong'):5.2f} {med('flagged_wrong_raw'):5.2f} "
         f"{int(med('wrong_cells')):6d}  {r['t_fit']:6.2f} {r['t_grid']:6.2f} "
         f"{r['t_poisson']:5.2f} {r['t_poisson_all']:7.2f}",
@@ -260,7 +359,12 @@ def print_rows(rows) -> None:
 
 
 def time_fit(n: int, size: float, threads: int, repeats: int = 5) -> None:
-    """Seconds of one ``fit_shape`` (and the old default) of ``n`` points with normals."""
+    """Seconds of one ``fit_shape`` (and the old default) of ``n`` points with normals.
+
+    Prints the wall-clock time and the process's CPU time (what the fit would take on idle
+    cores: on shared cores the wall clock also counts the waits for them) with the load average
+    of the run. With more than one thread the CPU time adds the threads up.
+    """
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(threads)
     mesh = load_pybullet_mesh("bunny", size=size)
@@ -269,15 +373,18 @@ def time_fit(n: int, size: float, threads: int, repeats: int = 5) -> None:
     times = {}
     for name, fn in (("fit_shape", fit_shape), ("old default", estimate_shape)):
         fn(pts, nrm)  # warm-up
-        ts = []
+        wall, cpu = [], []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn(pts, nrm)
-            ts.append(time.perf_counter() - t0)
-        times[name] = statistics.median(ts)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        times[name] = statistics.median(wall)
         print(
-            f"{name:12} {n} points with normals, {threads} thread(s): {times[name]:.2f} s "
-            f"(median of {repeats})"
+            f"{name:12} {n} points with normals, {threads} thread(s): {times[name]:.2f} s wall, "
+            f"{statistics.median(cpu):.2f} s CPU (medians of {repeats}; load average "
+            f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)",
+            flush=True,
         )
     print(f"ratio fit_shape / old default: {times['fit_shape'] / times['old default']:.2f}")
 
@@ -287,6 +394,9 @@ def main() -> None:
     ap.add_argument("--meshes", nargs="+", default=None, help="default: MESHES (TUNE_MESHES)")
     ap.add_argument("--counts", nargs="+", type=int, default=[25, 50, 100, 200, 400])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--modes", nargs="+", default=["normals", "points", "one-sided"], choices=list(MODES)
+    )
     ap.add_argument("--size", type=float, default=0.1)
     ap.add_argument("--resolution", type=int, default=36)
     ap.add_argument("--seed", type=int, default=0)
@@ -302,6 +412,13 @@ def main() -> None:
         default=None,
         metavar="RESULTS_JSON",
         help="the calibration a --tune run wrote (default FIT_SHAPE_CALIBRATION)",
+    )
+    ap.add_argument(
+        "--fit-from",
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="fit the calibration maps on the fields.pt of these --tune runs (writes --out)",
     )
     ap.add_argument("--no-old", action="store_true", help="skip estimate_shape's defaults")
     ap.add_argument(
@@ -321,6 +438,9 @@ def main() -> None:
     if args.time_fit:
         time_fit(args.time_fit, args.size, args.threads)
         return
+    if args.fit_from:
+        fit_from(args)
+        return
     if args.recalibrate:
         recalibrate(args, _load_calibration(args.calibration))
         return
@@ -338,7 +458,7 @@ def main() -> None:
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
 
-    rows, tune, fields = [], {}, {}
+    rows, fields = [], {}
     print(HEAD, flush=True)
     for name in meshes:
         mesh = load_pybullet_mesh(name, size=args.size)
@@ -350,8 +470,14 @@ def main() -> None:
         grid32 = None if o3d is None else o3d.core.Tensor(grid.numpy().astype(np.float32))
         for n in args.counts:
             gen = torch.Generator().manual_seed(args.seed + n)
-            pts, nrm = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
-            for with_normals in (True, False):
+            both = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
+            side = None
+            for mode in args.modes:
+                with_normals, one_sided = MODES[mode]
+                if one_sided and side is None:
+                    gen_side = torch.Generator().manual_seed(args.seed + n + 7919)
+                    side = one_sided_sample(mesh, args.repeats, n, gen_side)
+                pts, nrm = side if one_sided else both
                 nr = nrm if with_normals else None
                 t0 = time.perf_counter()
                 post = fit_shape(pts, nr)
@@ -359,10 +485,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 mean, var = gp_mean_variance(post, grid)
                 t_grid = (time.perf_counter() - t0) / args.repeats
-                if args.tune:
-                    case = (mean, var, truth.expand(mean.shape))
-                    tune.setdefault((with_normals, _bucket(n)), []).append(case)
-                key = f"{short}/{n}/{with_normals}"
+                key = f"{short}/{n}/{mode}"
                 fields[key] = {"mean": mean, "var": var, "truth": truth, "near": near}
                 raw = inside_probability(mean, var)
                 sim_gp = similarity_from_inside(mean < 0, truth)
@@ -386,6 +509,7 @@ def main() -> None:
                 row = {
                     "mesh": short,
                     "n": n,
+                    "mode": mode,
                     "normals": with_normals,
                     "sim_gp": sim_gp.tolist(),
                     "sim_old": None if sim_old is None else sim_old.tolist(),
@@ -399,24 +523,16 @@ def main() -> None:
                     "t_poisson": float(np.median([p[2] for p in pois])) if pois else math.nan,
                     "t_poisson_all": float(np.median([p[3] for p in pois])) if pois else math.nan,
                 }
-                cal = cals(with_normals, n)
+                cal = cals(mode, n)
                 row.update(calibrated_measures(mean, var, truth, near, cal))
                 rows.append(row)
                 print_row(row)
+        # after every mesh, so that an interrupted run keeps what it has
+        torch.save(fields, os.path.join(args.out, "fields.pt"))
+        with open(os.path.join(args.out, "results.json"), "w") as fh:
+            json.dump({"args": vars(args), "rows": rows}, fh, indent=1)
     print_reliability(rows, args.counts)
     fitted = {}
-    for (with_normals, bucket), cases in tune.items():
-        m, v, t = (torch.stack([c[k] for c in cases]) for k in range(3))
-        raw = inside_probability(m, v)
-        cal = fitted[f"{with_normals}/{bucket}"] = fit_inside_calibration(raw, t)
-        tag = f"{'with' if with_normals else 'without'} normals, >= {bucket} points"
-        for label, p in (("raw", raw), ("calibrated (in-sample)", cal.map(raw))):
-            ece = expected_calibration_error(p, t).median(-1).values
-            print(
-                f"{tag}, {label}: ECE over the cases max {float(ece.max()):.3f} "
-                f"median {float(ece.median()):.3f}"
-            )
-        print(f"  {cal}")
     torch.save(fields, os.path.join(args.out, "fields.pt"))
     with open(os.path.join(args.out, "results.json"), "w") as fh:
         out = {"args": vars(args), "rows": rows}
@@ -426,11 +542,20 @@ def main() -> None:
 
 
 def print_reliability(rows, counts) -> None:
-    """Reliability pooled over meshes and draws: per count, 'confidence>frequency' per bin."""
-    print("\nreliability over all meshes and draws, per bin of P: mean P > fraction inside (cells)")
-    for normals in (True, False):
+    """Reliability pooled over meshes and draws: per count, 'confidence>frequency' per bin.
+
+    Ends each line with the ECE of all meshes' and draws' cells together (the calibration
+    over the shapes, where the tables' ECE is each shape's own).
+    """
+    print(
+        "\nreliability over all meshes and draws, per bin of P: mean P > fraction inside (cells);"
+        " ECE of the cells pooled"
+    )
+    for mode in dict.fromkeys(r["mode"] for r in rows):
         for n in counts:
-            sel = [r for r in rows if r["n"] == n and r["normals"] == normals]
+            sel = [r for r in rows if r["n"] == n and r["mode"] == mode]
+            if not sel:
+                continue
             cnt = np.sum([r["rel_count"] for r in sel], 0)
             conf = np.sum([r["rel_conf_sum"] for r in sel], 0)
             freq = np.sum([r["rel_freq_sum"] for r in sel], 0)
@@ -443,8 +568,8 @@ def print_reliability(rows, counts) -> None:
                 fi = int(np.sum([r["sure_false_inside"] for r in sel]))
                 fo = int(np.sum([r["sure_false_outside"] for r in sel]))
                 sure = f"  sure-wrong in/out {fi}/{fo}"
-            tag = "normals" if normals else "points "
-            print(f"{tag} {n:4d}  " + " ".join(cells) + sure)
+            ece = float(np.abs(conf - freq).sum() / max(cnt.sum(), 1))
+            print(f"{mode:9} {n:4d}  " + " ".join(cells) + sure + f"  ECE {ece:.3f}")
 
 
 def _count_axis(ax, counts) -> None:
@@ -454,30 +579,32 @@ def _count_axis(ax, counts) -> None:
     ax.set_xlabel("points")
 
 
+STYLES = {"normals": "-", "points": "--", "one-sided": ":", "one-sided-points": "-."}
+
+
 def plot(rows, args, path: str) -> None:
     """Similarity per mesh, ECE and flagged-wrong per count, reliability pooled over meshes."""
     plt = pyplot()
     meshes = list(dict.fromkeys(r["mesh"] for r in rows))
-    ncol = max(len(meshes), 4)
+    modes = list(dict.fromkeys(r["mode"] for r in rows))
+    ncol = max(len(meshes), 2 + len(modes))
     fig, axes = plt.subplots(2, ncol, figsize=(3.6 * ncol, 7), squeeze=False)
     for j, m in enumerate(meshes):
         ax = axes[0, j]
-        for normals, style in ((True, "-"), (False, "--")):
-            sel = [r for r in rows if r["mesh"] == m and r["normals"] == normals]
+        for mode in modes:
+            sel = [r for r in rows if r["mesh"] == m and r["mode"] == mode]
             ns = [r["n"] for r in sel]
-            tag = "normals" if normals else "points"
             gp = [np.median(r["sim_gp"]) for r in sel]
-            ax.plot(ns, gp, "C0" + style, marker="o", label=f"fit_shape, {tag}")
-            ptag = "true normals" if normals else "est. normals"
+            ax.plot(ns, gp, "C0" + STYLES[mode], marker="o", label=f"fit_shape, {mode}")
             po = [np.median(r["sim_poisson"]) for r in sel]
-            ax.plot(ns, po, "C3" + style, marker="s", label=f"oracle Poisson, {ptag}")
+            ax.plot(ns, po, "C3" + STYLES[mode], marker="s", label=f"oracle Poisson, {mode}")
         _count_axis(ax, args.counts)
         ax.set_title(m)
         lows = [np.nanmin([np.median(r["sim_gp"]), np.median(r["sim_poisson"])]) for r in rows]
         ax.set_ylim(max(-1.0, min(0.0, min(lows) - 0.05)), 1)  # below -1: off the plot
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("similarity (median)")
-    axes[0, 0].legend(fontsize=7)
+    axes[0, 0].legend(fontsize=6)
     for j in range(len(meshes), ncol):
         axes[0, j].axis("off")
     for k, (key, label) in enumerate(
@@ -485,28 +612,30 @@ def plot(rows, args, path: str) -> None:
     ):
         ax = axes[1, k]
         for i, m in enumerate(meshes):
-            for normals, style in ((True, "-"), (False, "--")):
-                sel = [r for r in rows if r["mesh"] == m and r["normals"] == normals]
+            for mode in modes:
+                sel = [r for r in rows if r["mesh"] == m and r["mode"] == mode]
                 ys = [np.median(r[key]) for r in sel]
-                lab = f"{m}{'' if normals else ', points'}"
-                ax.plot([r["n"] for r in sel], ys, f"C{i}" + style, marker="o", label=lab)
+                ns = [r["n"] for r in sel]
+                ax.plot(ns, ys, f"C{i}" + STYLES[mode], marker="o", label=f"{m}, {mode}")
         _count_axis(ax, args.counts)
         ax.set_title(label)
         ax.grid(alpha=0.3)
     axes[1, 0].axhline(0.05, color="k", lw=0.8)
     axes[1, 1].axhline(0.9, color="k", lw=0.8)
-    axes[1, 0].legend(fontsize=6)
-    for k, normals in ((2, True), (3, False)):
+    axes[1, 0].legend(fontsize=5)
+    for k, mode in enumerate(modes, start=2):
         ax = axes[1, k]
         ax.plot([0, 1], [0, 1], "k", lw=0.8)
         for i, n in enumerate(args.counts):
-            sel = [r for r in rows if r["n"] == n and r["normals"] == normals]
+            sel = [r for r in rows if r["n"] == n and r["mode"] == mode]
+            if not sel:
+                continue
             cnt = np.sum([r["rel_count"] for r in sel], 0)
             conf = np.sum([r["rel_conf_sum"] for r in sel], 0)
             freq = np.sum([r["rel_freq_sum"] for r in sel], 0)
             ok = cnt > 0
             ax.plot(conf[ok] / cnt[ok], freq[ok] / cnt[ok], f"C{i}", marker="o", label=f"{n}")
-        ax.set_title(f"reliability, {'with normals' if normals else 'points only'} (all meshes)")
+        ax.set_title(f"reliability, {mode} (all meshes)")
         ax.set_xlabel("P(inside)")
         ax.set_ylabel("fraction inside")
         ax.legend(fontsize=7, title="points")

@@ -10,8 +10,11 @@ import torch
 from torch_gpis import GPIS, SquaredExponential
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.geometry.calibration import (
+    BUCKETS,
     FIT_SHAPE_CALIBRATION,
+    VIEWS,
     InsideCalibration,
+    calibration_key,
     expected_calibration_error,
     fit_inside_calibration,
     fit_shape_calibration,
@@ -276,16 +279,24 @@ def test_fit_inside_calibration_is_monotone_and_calibrates_held_out_cells():
     assert bool(((q >= 0.02) & (q <= 0.98))[~sat].all())
 
 
-def test_fit_shape_calibration_buckets():
-    """Each stored map is a valid monotone calibration; the lookup takes the densest bucket
-    whose fewest points the count reaches."""
-    for (normals, fewest), cal in FIT_SHAPE_CALIBRATION.items():
-        assert fit_shape_calibration(normals, fewest) is cal
-        assert fit_shape_calibration(normals, fewest + 10) in FIT_SHAPE_CALIBRATION.values()
-        p = torch.linspace(0, 1, 101, dtype=torch.float64)
+def test_fit_shape_calibration_keys_and_maps():
+    """Every view and bucket has a valid monotone map fixed at low and high; the lookup takes
+    the densest bucket whose fewest points the count reaches; one-sided fits without normals
+    get the points-only maps."""
+    assert set(FIT_SHAPE_CALIBRATION) == {(v, b) for v in VIEWS for b in BUCKETS}
+    p = torch.linspace(0, 1, 101, dtype=torch.float64)
+    for (view, fewest), cal in FIT_SHAPE_CALIBRATION.items():
+        normals, one_sided = view != "points", view == "one-sided"
+        assert fit_shape_calibration(normals, fewest, one_sided) is cal
         q = cal.map(p)
         assert bool((q[1:] >= q[:-1]).all())
-    assert fit_shape_calibration(True, 400) is FIT_SHAPE_CALIBRATION[(True, 150)]
-    assert fit_shape_calibration(False, 25) is FIT_SHAPE_CALIBRATION[(False, 0)]
-    with pytest.raises(InputDataError, match="points"):
-        fit_shape_calibration(True, -1)
+        sat = (p < cal.low) | (p > cal.high)
+        torch.testing.assert_close(q[sat], p[sat])
+    assert calibration_key(True, 400) == ("normals", 283)
+    assert calibration_key(True, 282, one_sided=True) == ("one-sided", 141)
+    assert calibration_key(False, 25) == ("points", 0)
+    assert calibration_key(False, 50, one_sided=True) == ("points", 35)
+    assert calibration_key(True, 70) == ("normals", 35)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(InputDataError, match="points"):
+            fit_shape_calibration(True, bad)
