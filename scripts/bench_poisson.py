@@ -76,7 +76,7 @@ def _rnd(*ids: int) -> list[str]:
 
 MESHES = ["bunny", "duck", *_rnd(3, 4, 13, 21)]
 # the calibration is fitted on these (--tune, then --fit-from) and reported on MESHES
-TUNE_MESHES = _rnd(0, 2, 6, 8, 10)
+TUNE_MESHES = _rnd(0, 6, 8, 10)
 DEPTHS = (4, 5, 6, 7, 8)
 #: observation modes: name -> (normals given to the GP, points from one viewing hemisphere only)
 MODES = {
@@ -313,7 +313,7 @@ def recalibrate(args, cals) -> None:
     fields = torch.load(os.path.join(args.out, "fields.pt"))
     rows = saved["rows"]
     for row in rows:
-        f = fields[f"{row['mesh']}/{row['n']}/{row['normals']}"]
+        f = fields[f"{row['mesh']}/{row['n']}/{row['mode']}"]
         cal = cals(row["mode"], row["n"])
         row.update(calibrated_measures(f["mean"], f["var"], f["truth"], f["near"], cal))
     args.counts = sorted({r["n"] for r in rows})
