@@ -58,12 +58,14 @@ from torch_gpis._optional import pyplot
 from torch_gpis.geometry import grid_points, inside, similarity_from_inside
 from torch_gpis.geometry.calibration import (
     FIT_SHAPE_CALIBRATION,
+    MAPS_FILE,
     InsideCalibration,
     calibration_key,
     expected_calibration_error,
     fit_inside_calibration,
     flagged_wrong_fraction,
     inside_probability,
+    load_calibration_maps,
     reliability,
 )
 from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
@@ -218,12 +220,7 @@ def _load_calibration(path: str | None):
         # the identity where no map is fitted yet (a --tune run before the first --fit-from)
         return lambda mode, n: FIT_SHAPE_CALIBRATION.get(_key(mode, n), InsideCalibration())
     with open(path) as fh:
-        saved = json.load(fh)["calibration"]
-    cals = {}
-    for key, v in saved.items():
-        view, bucket = key.split("/")
-        v = {**v, "knots": tuple(v["knots"]), "values": tuple(v["values"])}
-        cals[(view, int(bucket))] = InsideCalibration(**v)
+        cals = load_calibration_maps(fh.read())
     return lambda mode, n: cals[_key(mode, n)]
 
 
@@ -251,9 +248,9 @@ def _fit_maps(cells) -> dict:
 def fit_from(args) -> None:
     """Fit the calibration maps on the grid fields of --fit-from runs; leave-one-mesh-out check.
 
-    Writes ``calibration.json`` (for --calibration) into --out and prints the maps as Python
-    (the literal of ``FIT_SHAPE_CALIBRATION``) and, per calibration key, the ECE of each mesh's
-    cells under the maps fitted on the other meshes (median over the draws).
+    Writes ``calibration.json`` (for --calibration; copied to the package it becomes
+    ``FIT_SHAPE_CALIBRATION``) into --out and prints, per calibration key, the ECE of each
+    mesh's cells under the maps fitted on the other meshes (median over the draws).
     """
     torch.set_default_dtype(torch.float64)
     cells = _cells(args.fit_from)
@@ -276,13 +273,8 @@ def fit_from(args) -> None:
     with open(os.path.join(args.out, "calibration.json"), "w") as fh:
         calib = {f"{v}/{b}": asdict(c) for (v, b), c in maps.items()}
         json.dump({"meshes": meshes, "calibration": calib}, fh, indent=1)
-    print("FIT_SHAPE_CALIBRATION = {")
-    for (view, bucket), c in maps.items():
-        knots = ", ".join(f"{x:.4f}" for x in c.knots)
-        values = ", ".join(f"{x:.4f}" for x in c.values)
-        print(f'    ("{view}", {bucket}): InsideCalibration(')
-        print(f"        knots=({knots},),\n        values=({values},),\n    ),")
-    print("}")
+    print(f"wrote {os.path.join(args.out, 'calibration.json')}: the package's maps are this file,")
+    print(f"  copied to torch_gpis/geometry/{MAPS_FILE}")
 
 
 def calibrated_measures(mean, var, truth, near, cal: InsideCalibration) -> dict:
