@@ -73,3 +73,32 @@ def run_batch(episodes: list[dict], record_data: bool = False) -> list[dict]:
         if record_data:
             out[-1]["_arrays"] = arrays(ep)
     return out
+
+
+def run_queue(
+    episodes: list[dict], record_data: bool = False, slots: int | None = None, on_result=None
+) -> list[dict]:
+    """The same episodes as a queue (the runner's queue mode).
+
+    Each result goes to ``on_result`` as its episode ends, after ``extra["seconds"]`` of its
+    own; with ``hang_marker`` the first attempt hangs halfway through its queue.
+    """
+    extra = episodes[0].get("extra", {}) if episodes else {}
+    if extra.get("raise"):
+        raise RuntimeError("synthetic failure")
+    seconds = float(os.environ.get("TORCH_GPIS_SYNTHETIC_SECONDS", extra.get("seconds", 0.0)))
+    out = []
+    for k, ep in enumerate(episodes):
+        marker = ep.get("extra", {}).get("hang_marker")
+        if marker and k == len(episodes) // 2 and not Path(marker).exists():
+            Path(marker).write_text(str(os.getpid()))  # halfway through its first attempt
+            time.sleep(float(ep["extra"].get("hang", 60.0)))
+        time.sleep(seconds)
+        ok = outcome(ep)
+        res = {"success": ok, "failure_reason": None if ok else "synthetic miss"}
+        if record_data:
+            res["_arrays"] = arrays(ep)
+        if on_result is not None:
+            on_result(k, res)
+        out.append(res)
+    return out

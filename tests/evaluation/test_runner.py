@@ -161,3 +161,58 @@ def test_ray_backend_matches_local(tmp_path):
     for r in ray_:
         got, want = load_episode_data(tmp_path / "ray", r), arrays(r)
         assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
+
+
+QUEUE_FN = "tests.evaluation.synthetic:run_queue"
+
+
+def test_queue_mode_streams_every_record_once(tmp_path):
+    sp = specs()
+    recs = run_evaluation(sp, QUEUE_FN, tmp_path, batch_size=3, workers=2, progress=False,
+                          record_data=True)  # fmt: skip
+    assert outcomes(recs) == {s.episode_id: outcome(s.to_dict()) for s in sp}
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 24 and len({json.loads(x)["episode_id"] for x in lines}) == 24
+    # one queue per worker and shape source, three slots each, records written one by one
+    assert {r["batch_size"] for r in recs} == {3} and len({r["worker"] for r in recs}) <= 2
+    for r in recs:
+        np.testing.assert_equal(load_episode_data(tmp_path, r), arrays(r))
+
+
+def test_queue_killed_halfway_retries_only_its_unfinished_episodes(tmp_path):
+    marker = tmp_path / "marker"
+    sp = specs(2, extra={"hang_marker": str(marker), "hang": 60})  # 6 per shape source
+
+    def killer():
+        for _ in range(600):
+            if marker.exists() and marker.read_text():
+                os.kill(int(marker.read_text()), signal.SIGKILL)
+                return
+            time.sleep(0.05)
+
+    import threading
+
+    th = threading.Thread(target=killer)
+    th.start()
+    recs = run_evaluation(sp, QUEUE_FN, tmp_path / "out", batch_size=2, workers=1, timeout=120,
+                          progress=False)  # fmt: skip
+    th.join()
+    assert outcomes(recs) == {s.episode_id: outcome(s.to_dict()) for s in sp}
+    # the first queue (6 episodes) was killed after 3 records: only the other 3 ran again
+    assert sorted(r["attempts"] for r in recs) == [1] * 9 + [2] * 3
+    assert len((tmp_path / "out" / "episodes.jsonl").read_text().splitlines()) == 12
+
+
+def test_queue_mode_resume_after_sigkill_equals_uninterrupted(tmp_path):
+    ref_out, out = tmp_path / "ref", tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    queue_cli = [a if a != FN else QUEUE_FN for a in cli(out, "--workers", "1")]
+    subprocess.run([a if a != str(out) else str(ref_out) for a in queue_cli], check=True,
+                   env=env, capture_output=True)  # fmt: skip
+    results = kill_after_records(queue_cli, env, out, records=3)
+    partial = len(results.read_text().splitlines())
+    assert 3 <= partial < 24
+    subprocess.run(queue_cli + ["--resume"], check=True, env=env, capture_output=True)
+    lines = results.read_text().splitlines()
+    assert len(lines) == 24 == len({json.loads(x)["episode_id"] for x in lines})
+    assert outcomes(load_episodes(out)) == outcomes(load_episodes(ref_out))

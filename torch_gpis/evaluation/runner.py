@@ -1,18 +1,27 @@
-"""Run many episodes in batches on worker processes (local) or Ray, resumably.
+"""Run many episodes on worker processes (local) or Ray, resumably.
 
-Work is split into batches of ``batch_size`` episodes; one worker runs one batch with a single
-call of the *batch function* (for grasping: one PyBullet client per episode stepped by one
-batched controller call per tick). The batch function is named by ``"module:function"`` so
-that spawned processes and Ray workers import it themselves; it takes a list of episode dicts
-(:meth:`EpisodeSpec.to_dict`) and returns one result dict per episode, in order, each with at
-least ``"success"`` (bool), and, with ``record_data``, the episode's arrays under
-``"_arrays"``, which the runner writes to a per-batch sidecar
+A *batch function* is named by ``"module:function"`` so that spawned processes and Ray workers
+import it themselves; it takes a list of episode dicts (:meth:`EpisodeSpec.to_dict`) and returns
+one result dict per episode, in order, each with at least ``"success"`` (bool), and, with
+``record_data``, the episode's arrays under ``"_arrays"``, which the runner writes to a sidecar
 (:mod:`torch_gpis.evaluation.episode_data`). Per-episode failures (a simulator that dies, an
-object thrown off the table) are the batch function's to record; a batch that crashes its
-worker, raises or runs past ``timeout`` is retried ``retries`` times and then recorded as
-failed, episode by episode, with the reason.
+object thrown off the table) are the batch function's to record.
 
-Batches are formed in spec order from the episodes still missing, so a resumed run may batch
+Two ways to feed it:
+
+- **Queues** (a batch function with the keywords ``slots`` and ``on_result``, as the grasp
+  episodes' :func:`torch_gpis.sim.batch.run_episode_records`): every worker gets its whole
+  queue (its share of the episodes of one ``group_key`` value) and steps ``batch_size`` of them
+  at a time, continuously batched (docs/episodes.md#continuous-batching); each record comes back
+  and is written as soon as its episode ends. A queue that crashes its worker, raises or runs
+  past ``timeout`` per ``batch_size`` episodes loses only its unfinished episodes: they are
+  retried (as a new queue) ``retries`` times and then recorded as failed with the reason. On
+  Ray, queues hold at most ``4 * batch_size`` episodes and their records come back when the
+  queue ends.
+- **Batches** (any other batch function): chunks of ``batch_size`` episodes, one call each,
+  retried and recorded as failed as a whole.
+
+Work is formed in spec order from the episodes still missing, so a resumed run may group
 differently: the batch function must make each episode's outcome independent of its batch
 mates (true for independent simulators and a row-wise batched controller).
 """
@@ -20,6 +29,8 @@ mates (true for independent simulators and a row-wise batched controller).
 from __future__ import annotations
 
 import importlib
+import inspect
+import math
 import os
 import socket
 import time
@@ -73,6 +84,137 @@ def run_batch(batch_fn: str, episodes: list[dict], options: dict | None = None) 
             {**ep, **res, "batch_wall_s": wall, "batch_size": len(episodes), "worker": worker}
         )
     return out
+
+
+def takes_queues(fn: Callable) -> bool:
+    """Whether a batch function runs queues (has the keywords ``slots`` and ``on_result``)."""
+    params = inspect.signature(fn).parameters
+    return "slots" in params and "on_result" in params
+
+
+def run_queue(
+    batch_fn: str,
+    episodes: list[dict],
+    options: dict | None,
+    slots: int,
+    sink=None,
+    key: int = 0,
+) -> list[dict]:
+    """Worker entry point of a queue: ``slots`` episodes at a time, continuously batched.
+
+    With a ``sink`` (a queue shared with the runner) every record is put there as
+    ``(key, record)`` the moment its episode ends and nothing is returned; without one the
+    records are returned at the end. A record's ``batch_wall_s`` is the queue's wall time up to
+    its episode's end, ``batch_size`` the number of slots. Torch runs single-threaded (see
+    :func:`run_batch`).
+    """
+    import torch
+
+    torch.set_num_threads(1)
+    t = time.perf_counter()
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+
+    def record(k: int, res: dict) -> dict:
+        if "success" not in res:
+            raise RuntimeError("batch function result lacks 'success'")
+        wall = time.perf_counter() - t
+        return {**episodes[k], **res, "batch_wall_s": wall, "batch_size": slots, "worker": worker}
+
+    fn = load_function(batch_fn)
+    if sink is None:
+        results = fn(episodes, slots=slots, on_result=None, **(options or {}))
+        if len(results) != len(episodes):
+            raise RuntimeError(
+                f"batch function returned {len(results)} results for {len(episodes)}"
+            )
+        return [record(k, r) for k, r in enumerate(results)]
+    fn(episodes, slots=slots, on_result=lambda k, r: sink.put((key, record(k, r))),
+       **(options or {}))  # fmt: skip
+    return []
+
+
+def _queues(todo: list[dict], parts: int, most: int | None, group_key: str | None):
+    """Each group's episodes (spec order) in ``parts`` contiguous queues of at most ``most``."""
+    groups: dict = {}
+    for ep in todo:
+        groups.setdefault(ep.get(group_key) if group_key else None, []).append(ep)
+    out = []
+    for g in groups.values():
+        size = math.ceil(len(g) / parts)
+        if most is not None:
+            size = min(size, most)
+        out.extend(g[i : i + size] for i in range(0, len(g), size))
+    return out
+
+
+def _local_queues(
+    batch_fn: str,
+    queues: list[list[dict]],
+    workers: int,
+    slots: int,
+    timeout: float,
+    retries: int,
+    options: dict,
+) -> Iterator[list[dict]]:
+    """Queues on a pebble process pool; records stream back through a managed queue."""
+    import multiprocessing
+    import queue as queue_mod
+
+    pebble = require("pebble", extra="eval")
+    ProcessExpired, ProcessPool = pebble.ProcessExpired, pebble.ProcessPool
+
+    ctx = multiprocessing.get_context("spawn")
+    pending = [(q, 1) for q in queues]
+    with ctx.Manager() as manager, ProcessPool(max_workers=workers, context=ctx) as pool:
+        sink = manager.Queue()
+        running: dict = {}  # job -> key
+        jobs: dict[int, tuple[list[dict], int, set]] = {}  # key -> (queue, attempt, ids done)
+
+        def drain(wait: float) -> Iterator[list[dict]]:
+            while True:
+                try:
+                    key, rec = sink.get(timeout=wait) if wait else sink.get_nowait()
+                except queue_mod.Empty:
+                    return
+                wait = 0.0
+                jobs[key][2].add(rec["episode_id"])
+                yield [{**rec, "attempts": jobs[key][1]}]
+
+        while pending or running:
+            while pending and len(running) < workers:
+                q, attempt = pending.pop(0)
+                key = len(jobs)
+                jobs[key] = (q, attempt, set())
+                limit = job_limit(q, slots, timeout)
+                job = pool.schedule(run_queue, args=(batch_fn, q, options, slots, sink, key),
+                                    timeout=limit)  # fmt: skip
+                running[job] = key
+            yield from drain(0.2)
+            for job in [j for j in running if j.done()]:
+                key = running.pop(job)
+                yield from drain(0.0)  # a worker's puts reach the manager before it returns
+                q, attempt, got = jobs[key]
+                try:
+                    job.result()
+                    reason = "batch function skipped the episode"
+                except FutureTimeout:
+                    reason = f"queue timed out after {job_limit(q, slots, timeout):g} s"
+                except ProcessExpired as exc:
+                    reason = f"worker died ({exc})"
+                except Exception as exc:  # the batch function raised: recorded, never fatal
+                    reason = f"batch raised {type(exc).__name__}: {exc}"
+                left = [ep for ep in q if ep["episode_id"] not in got]
+                if not left:
+                    continue
+                if attempt <= retries:
+                    pending.append((left, attempt + 1))
+                else:
+                    yield _failed(left, reason, attempt)
+
+
+def job_limit(q: list[dict], slots: int, timeout: float) -> float:
+    """The time a queue may take: ``timeout`` per ``slots`` episodes."""
+    return timeout * math.ceil(len(q) / slots)
 
 
 def _failed(batch: list[dict], reason: str, attempts: int) -> list[dict]:
@@ -151,8 +293,9 @@ def _ray(
     retries: int,
     address: str | None,
     options: dict,
+    slots: int | None = None,
 ) -> Iterator[list[dict]]:
-    """The same batches as Ray tasks (a local instance with ``workers`` CPUs, or a cluster)."""
+    """The batches (or with ``slots``, queues) as Ray tasks (a local instance or a cluster)."""
     try:
         ray = require("ray", extra="ray")
     except ImportError as exc:
@@ -163,14 +306,19 @@ def _ray(
     if started_here:
         kw = {"address": address} if address else {"num_cpus": workers}
         ray.init(include_dashboard=False, log_to_driver=False, **kw)
-    task = ray.remote(max_retries=0, num_cpus=1)(run_batch)
+    task = ray.remote(max_retries=0, num_cpus=1)(run_batch if slots is None else run_queue)
+    extra = () if slots is None else (slots,)
+
+    def limit(b: list[dict]) -> float:
+        return timeout if slots is None else job_limit(b, slots, timeout)
+
     queue = [(b, 1) for b in batches]
     running: dict = {}
     try:
         while queue or running:
             while queue and len(running) < workers:
                 b, attempt = queue.pop(0)
-                running[task.remote(batch_fn, b, options)] = (b, attempt, time.monotonic())
+                running[task.remote(batch_fn, b, options, *extra)] = (b, attempt, time.monotonic())
             ready, _ = ray.wait(list(running), num_returns=1, timeout=1.0)
             reason = None
             if ready:
@@ -184,13 +332,13 @@ def _ray(
                         f"batch failed on Ray: {type(exc).__name__}: {str(exc).splitlines()[0]}"
                     )
             else:
-                late = [r for r, (_, _, t0) in running.items() if time.monotonic() - t0 > timeout]
+                late = [r for r, (b, _, t0) in running.items() if time.monotonic() - t0 > limit(b)]
                 if not late:
                     continue
                 ref = late[0]
                 b, attempt, _ = running.pop(ref)
                 ray.cancel(ref, force=True)
-                reason = f"batch timed out after {timeout:g} s"
+                reason = f"batch timed out after {limit(b):g} s"
             if attempt <= retries:
                 queue.append((b, attempt + 1))
             else:
@@ -222,12 +370,14 @@ def run_evaluation(
         specs: The episodes (duplicates by id are run once).
         batch_fn: ``"module:function"`` running a list of episode dicts.
         out: Output folder.
-        batch_size: Episodes per batch (environments per worker call).
+        batch_size: Environments a worker steps together (episodes per batch, or the slots
+            of a continuously batched queue).
         workers: Parallel batches (processes, or Ray CPUs).
         backend: ``"local"`` or ``"ray"``.
         ray_address: Cluster address for the Ray backend (default: start a local instance).
         resume: Continue an existing results file; without it an existing file is an error.
-        timeout: Seconds one batch may take before it is killed and retried.
+        timeout: Seconds one batch (a queue: per ``batch_size`` of its episodes) may take
+            before it is killed and its unfinished episodes retried.
         retries: Retries of a failed batch before its episodes are recorded as failed.
         progress: Show a tqdm progress bar (episodes/s, success rate).
         group_key: Episode field a batch must not mix (one shape source per batched
@@ -263,11 +413,20 @@ def run_evaluation(
     options = {**(batch_options or {}), **({"record_data": True} if record_data else {})}
     unique = {s.episode_id: s for s in specs}
     todo = [s.to_dict() for i, s in unique.items() if i not in done]
-    batches = _batches(todo, batch_size, group_key)
-    if backend == "local":
-        stream = _local(batch_fn, batches, workers, timeout, retries, options)
+    queued = takes_queues(load_function(batch_fn))
+    if queued and backend == "local":
+        queues = _queues(todo, workers, None, group_key)
+        stream = _local_queues(batch_fn, queues, workers, batch_size, timeout, retries, options)
+    elif queued:
+        queues = _queues(todo, workers, 4 * batch_size, group_key)
+        stream = _ray(batch_fn, queues, workers, timeout, retries, ray_address, options,
+                      slots=batch_size)  # fmt: skip
+    elif backend == "local":
+        stream = _local(batch_fn, _batches(todo, batch_size, group_key), workers, timeout,
+                        retries, options)  # fmt: skip
     else:
-        stream = _ray(batch_fn, batches, workers, timeout, retries, ray_address, options)
+        stream = _ray(batch_fn, _batches(todo, batch_size, group_key), workers, timeout,
+                      retries, ray_address, options)  # fmt: skip
     tqdm = require("tqdm", extra="eval").tqdm
 
     bar = tqdm(total=len(unique), initial=len(unique) - len(todo), disable=not progress, unit="ep")

@@ -1,21 +1,24 @@
-"""Evaluation batch function: grasp episodes given as plain dicts (one batch, one call).
+"""Evaluation batch function: grasp episodes given as plain dicts (one queue, one call).
 
 :func:`run_episode_records` is what ``torch-gpis evaluate`` runs on its workers (named
-``"torch_gpis.sim.batch:run_episode_records"``): it turns episode dicts
-(:meth:`torch_gpis.evaluation.EpisodeSpec.to_dict`) into one batched
-:class:`~torch_gpis.sim.episode.GraspEpisodes` (B PyBullet clients, one controller call per
-tick) and returns one JSON-ready outcome per episode. All episodes of a batch share a shape
-source (the runner groups them so); each keeps its own seed, so its outcome does not depend on
-its batch mates. Per-episode options may be given in ``extra``: ``size``, ``mass``, ``friction``;
-episode settings shared by the batch: ``attempts`` (:attr:`EpisodeConfig.attempts`) and
-``touches`` (:attr:`EpisodeConfig.touches`). The outcome's per-attempt records
-(:attr:`Outcome.attempts`) are returned as ``grasp_attempts``: the evaluation runner's own
-``attempts`` field counts its tries of a batch.
+``"torch_gpis.sim.batch:run_episode_records"``): it runs a queue of episode dicts
+(:meth:`torch_gpis.evaluation.EpisodeSpec.to_dict`) through one continuously batched
+:class:`~torch_gpis.sim.episode.GraspEpisodes` (``slots`` PyBullet clients, one controller call
+per tick; a slot whose episode ends takes the next one of the queue) and returns one JSON-ready
+outcome per episode, in queue order; ``on_result`` hands each one over as soon as its episode
+ends (the runner writes it at once). All episodes of a call share a shape source (the runner
+groups them so); each keeps its own seed, and its outcome does not depend on its batch mates or
+on ``slots`` (docs/episodes.md#continuous-batching). Per-episode options may be given in
+``extra``: ``size``, ``mass``, ``friction``; episode settings shared by the call: ``attempts``
+(:attr:`EpisodeConfig.attempts`) and ``touches`` (:attr:`EpisodeConfig.touches`). The outcome's
+per-attempt records (:attr:`Outcome.attempts`) are returned as ``grasp_attempts``: the
+evaluation runner's own ``attempts`` field counts its tries of a queue.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 from torch_gpis.errors import InputDataError
 from torch_gpis.sim.episode import EpisodeConfig, GraspEpisodes
@@ -44,10 +47,27 @@ def _shared_settings(episodes: list[dict]) -> dict:
     return out
 
 
+def _record(outcome, arrays) -> dict:
+    """An outcome as the JSON-ready result dict of the evaluation."""
+    d = dataclasses.asdict(outcome)
+    d["failure_reason"] = d.pop("reason")
+    d["grasp_attempts"] = d.pop("attempts")
+    # the spec's own fields (object, position, ...) stay authoritative in the record
+    for key in ("object", "position", "yaw", "shape_source", "seed"):
+        d.pop(key, None)
+    if arrays is not None:
+        d[ARRAYS_KEY] = arrays
+    return d
+
+
 def run_episode_records(
-    episodes: list[dict], record_data: bool = False, config: dict | None = None
+    episodes: list[dict],
+    record_data: bool = False,
+    config: dict | None = None,
+    slots: int | None = None,
+    on_result: Callable[[int, dict], None] | None = None,
 ) -> list[dict]:
-    """Run one batch of grasp episodes; returns one outcome dict per episode, in order.
+    """Run a queue of grasp episodes; returns one outcome dict per episode, in order.
 
     Args:
         episodes: Episode dicts (:meth:`~torch_gpis.evaluation.EpisodeSpec.to_dict`).
@@ -55,6 +75,8 @@ def run_episode_records(
             (:attr:`~torch_gpis.sim.episode.EpisodeResult.data`) under :data:`ARRAYS_KEY`.
         config: :class:`~torch_gpis.sim.episode.EpisodeConfig` fields to override (plain
             values, e.g. ``{"hold_time": 0.5}``).
+        slots: Environments stepped together (default: every episode at once).
+        on_result: Optional ``on_result(k, result)``, called when episode ``k`` ends.
     """
     if not episodes:
         return []
@@ -77,6 +99,8 @@ def run_episode_records(
     try:
         config = EpisodeConfig(
             **{
+                # the evaluation keeps outcomes, not the per-tick trajectory
+                "record_trajectory": False,
                 **(config or {}),
                 **_shared_settings(episodes),
                 "shape_source": sources.pop(),
@@ -85,16 +109,8 @@ def run_episode_records(
         )
     except TypeError as exc:
         raise InputDataError(f"`config`: {exc}") from exc
-    result = GraspEpisodes(objects, config, seeds=[int(e["seed"]) for e in episodes]).run()
-    out = []
-    for k, o in enumerate(result.outcomes):
-        d = dataclasses.asdict(o)
-        d["failure_reason"] = d.pop("reason")
-        d["grasp_attempts"] = d.pop("attempts")
-        # the spec's own fields (object, position, ...) stay authoritative in the record
-        for key in ("object", "position", "yaw", "shape_source", "seed"):
-            d.pop(key, None)
-        if result.data is not None:
-            d[ARRAYS_KEY] = result.data[k]
-        out.append(d)
-    return out
+    report = None if on_result is None else (lambda k, o, arrays: on_result(k, _record(o, arrays)))
+    seeds = [int(e["seed"]) for e in episodes]
+    result = GraspEpisodes(objects, config, seeds=seeds, slots=slots).run(on_outcome=report)
+    data = result.data or [None] * len(result.outcomes)
+    return [_record(o, arrays) for o, arrays in zip(result.outcomes, data, strict=True)]

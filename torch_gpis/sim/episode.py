@@ -71,6 +71,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
 
 import numpy as np
 import pybullet as pb
@@ -81,10 +82,11 @@ from torch_gpis.control.robot import FINGERS, PADS, Robot
 from torch_gpis.errors import InputDataError
 from torch_gpis.geometry.grasp_quality import epsilon_quality
 from torch_gpis.shapes import Sphere
-from torch_gpis.shapes.combinators import concat_shapes, inflate
+from torch_gpis.shapes.combinators import inflate
 from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
 from torch_gpis.sim.camera_gp import batch_estimates, camera_estimate, free_space
 from torch_gpis.sim.perception import SHAPE_SOURCES, TOUCH_SOURCES, fit_parametric
+from torch_gpis.sim.row_potential import RowPotential
 from torch_gpis.sim.scene import TABLE_X, TABLE_Y, ObjectSpec, Scene, SceneConfig
 from torch_gpis.sim.standoff import StandoffPotential
 from torch_gpis.sim.tactile import (
@@ -279,6 +281,7 @@ class EpisodeConfig:
     retreat_time: float = 1.0
     record_frames: bool = False
     record_data: bool = False
+    record_trajectory: bool = True
     scene: SceneConfig = field(default_factory=SceneConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     controller: ControllerConfig | None = None
@@ -457,6 +460,10 @@ class _Env:
         self.touches_left = 0
         self.explore_frame: tuple | None = None  # hand points, tip, pad normal at the start
         self.data: dict[str, list] = {}  # record_data: what the episode perceived and did
+        self.tick = 0  # control ticks this episode has run
+        self.traj: dict | None = None  # record_trajectory: per-tick lists
+        self.outcome: Outcome | None = None  # set when the episode ends
+        self.arrays: dict | None = None  # record_data: the episode's arrays, when it ends
 
     def fail(self, reason: str) -> None:
         self.phase, self.reason = DONE, reason
@@ -483,16 +490,53 @@ def _object_in_palm(scene: Scene) -> np.ndarray:
     return (scene.object_pose()[0] - p) @ rot
 
 
+def _scene_copy(spec: ObjectSpec) -> ObjectSpec:
+    """The simulator's own copy of a spec (its scene is built when the episode starts)."""
+    return ObjectSpec(kind=spec.kind, position=tuple(spec.position), yaw=spec.yaw,
+                      size=spec.size, mass=spec.mass, friction=spec.friction)  # fmt: skip
+
+
+class _Tick:
+    """What one control tick gathers.
+
+    The measured state, the controller's answer per row and the rows each batched move of the
+    tick collects (filled by :meth:`GraspEpisodes._row_tick`).
+    """
+
+    def __init__(self, q_meas: torch.Tensor, readings: list, pos_now: np.ndarray) -> None:
+        self.q_meas, self.readings, self.pos_now = q_meas, readings, pos_now
+        self.res = None  # per row: q, tip_distance, dq (the reaching rows' from the controller)
+        self.at_table = None  # per row: an axis-guarded row's tips are at the table
+        self.costs: dict[str, torch.Tensor] = {}  # per row, NaN where it did not reach
+        self.reached: list[int] = []  # the rows the controller stepped
+        self.actuate: list[int] = []  # rows whose world steps this tick
+        self.missed: list[int] = []  # rows whose guarded move passed the estimate untouched
+        self.lifting: list[tuple[int, float]] = []  # (row, height): one batched IK
+        self.guarding: list[int] = []  # rows of a guarded move: one batched IK
+        self.regrasp: list[tuple[int, str]] = []  # (row, why): attempts given up this tick
+        self.retreating: list[tuple[int, float]] = []  # (row, share of the retreat done)
+        self.restarted: list[int] = []  # rows whose retreat ends: reach again
+        self.exploring: list[int] = []  # rows touching the estimate: one batched IK
+
+
 class GraspEpisodes:
-    """A batch of grasp-and-lift episodes, one PyBullet client per environment.
+    """Grasp-and-lift episodes on ``slots`` PyBullet clients, continuously batched.
+
+    Every slot runs one episode at a time; all slots tick together (one batched controller
+    call for the rows that reach), and a slot whose episode ends takes the next episode of the
+    queue at once (a new scene, its perception, its row of the estimate and controller state
+    replaced), so the batch never waits for its slowest member (docs/episodes.md#continuous-
+    batching). An episode's outcome does not depend on its slot, its batch mates or ``slots``.
 
     Args:
-        objects: One :class:`ObjectSpec` per environment (``B`` of them).
+        objects: One :class:`ObjectSpec` per episode, in queue order.
         config: Episode settings.
         robot: Kinematics (default a new :class:`~torch_gpis.control.robot.Robot`).
-        gui: Show environment 0 in a PyBullet GUI (only one GUI client can exist).
-        fault: Optional ``fault(tick, scenes)`` hook called before every tick, used by tests
-            to inject simulator failures.
+        gui: Show episode 0 in a PyBullet GUI (only one GUI client can exist).
+        fault: Optional ``fault(tick, scenes)`` hook called before every tick with the slots'
+            scenes (slot order), used by tests to inject simulator failures.
+        seeds: The camera noise seed of every episode (default ``seed + 1000 b``).
+        slots: Environments stepped together (default: every episode at once).
     """
 
     def __init__(
@@ -503,72 +547,76 @@ class GraspEpisodes:
         gui: bool = False,
         fault=None,
         seeds: list[int] | None = None,
+        slots: int | None = None,
     ) -> None:
         if not objects:
             raise InputDataError("`objects` must hold at least one ObjectSpec")
         if seeds is not None and len(seeds) != len(objects):
             raise InputDataError(f"`seeds` must give one seed per object, got {len(seeds)}")
+        if slots is not None and not (isinstance(slots, int) and slots >= 1):
+            raise InputDataError(f"`slots` must be an int >= 1 or None, got {slots!r}")
         self.config = config if config is not None else EpisodeConfig()
         self.robot = robot if robot is not None else Robot()
         cc = self.config.controller or ControllerConfig()
         cc.table_height = self.config.scene.table_height
         self.controller = ReachGraspController(self.robot, cc)
-        self.envs = []
-        for b, spec in enumerate(objects):
-            try:
-                scene = Scene(spec, self.config.scene, robot=self.robot, gui=gui and b == 0)
-                self.envs.append(_Env(scene, spec))
-            except pb.error as exc:
-                env = _Env(None, spec)
-                env.fail(f"simulator failed to build the scene: {exc}")
-                self.envs.append(env)
+        # The labels and the simulator's copy of every spec are read now; after that only the
+        # parametric baseline reads a spec (its class).
+        self._scene_specs = [_scene_copy(s) for s in objects]
+        self.envs = [_Env(None, spec) for spec in objects]
+        self.gui = gui
         self.fault = fault
         base = self.config.seed
         self.seeds = (
             list(seeds) if seeds is not None else [base + 1000 * b for b in range(len(objects))]
         )
+        self.slots = min(slots or len(objects), len(objects))
         self.fingers = _finger_joints(self.robot)
         self.tip_index = self.robot.index(*[f"{f}_tip" for f in FINGERS])
         self.frames: list[tuple[str, Frame]] = []
 
     # -------------------------------------------------------------------------- perception
-    def _perceive(self):
-        """Render every scene; the shape estimates and the approach points `(B, 3)`.
+    def _perceive(self, b: int):
+        """Build episode ``b``'s scene, render it and estimate the shape (None if that fails).
 
         ``parametric`` (the paper's baseline) fits the object's *true* class (a mesh object
         as a box). The GP sources see only the depth and segmentation images, the camera's
-        pose and the table plane (:func:`~torch_gpis.sim.camera_gp.camera_estimate`).
+        pose and the table plane (:func:`~torch_gpis.sim.camera_gp.camera_estimate`). A
+        failure ends the episode with its reason.
         """
-        cfg, robot = self.config, self.robot
+        cfg, robot, env = self.config, self.robot, self.envs[b]
+        try:
+            env.scene = Scene(self._scene_specs[b], cfg.scene, robot=robot,
+                              gui=self.gui and b == 0)  # fmt: skip
+        except pb.error as exc:
+            env.fail(f"simulator failed to build the scene: {exc}")
+            return None
         home = robot.home()
         park = home.clone()
         park[:7] = 0.0  # arm upright, out of the camera's view
         gp = cfg.shape_source != "parametric"
         camera = replace(cfg.camera, max_points=0) if gp else cfg.camera
-        found, alive = [], []
-        for b, env in enumerate(self.envs):
-            if env.phase == DONE:
-                continue
-            try:
-                env.scene.reset_robot(park)
-                gen = torch.Generator().manual_seed(self.seeds[b])
-                o, frame = observe(env.scene, camera, gen)
-                if b == 0 and cfg.record_frames:
-                    self.frames.append(("camera", frame))
-                env.scene.reset_robot(home)
-                env.scene.command(home)
-                if gp:
-                    found.append(camera_estimate(o, frame, env.scene.object_id, camera,
-                                                 cfg.scene.table_height,
-                                                 max_points=cfg.gp_max_points))  # fmt: skip
-                else:
-                    th = cfg.scene.table_height
-                    kind = env.spec.kind if env.spec.is_primitive else "box"
-                    found.append(fit_parametric(kind, o.points, o.normals, th))
-                alive.append(b)
-            except (pb.error, InputDataError) as exc:
-                env.fail(f"perception failed: {exc}")
-        return found, alive
+        try:
+            env.scene.reset_robot(park)
+            gen = torch.Generator().manual_seed(self.seeds[b])
+            o, frame = observe(env.scene, camera, gen)
+            if b == 0 and cfg.record_frames:
+                self.frames.append(("camera", frame))
+            env.scene.reset_robot(home)
+            env.scene.command(home)
+            if gp:
+                found = camera_estimate(o, frame, env.scene.object_id, camera,
+                                        cfg.scene.table_height,
+                                        max_points=cfg.gp_max_points)  # fmt: skip
+            else:
+                th = cfg.scene.table_height
+                kind = env.spec.kind if env.spec.is_primitive else "box"
+                found = fit_parametric(kind, o.points, o.normals, th)
+        except (pb.error, InputDataError) as exc:
+            env.fail(f"perception failed: {exc}")
+            return None
+        self._record_camera(b, found)
+        return found
 
     def _standoff(self, shape) -> float:
         # A ball rolls away at the lightest touch of a phalanx's edge, so the hand keeps
@@ -576,302 +624,399 @@ class GraspEpisodes:
         cfg = self.config
         return cfg.round_standoff if isinstance(shape, Sphere) else cfg.standoff
 
-    def _potential(self, found):
-        """The estimate `(B,)`, the approach points `(B, 3)` and the GP slopes `(B,)`."""
+    def _potential(self, i: int, found):
+        """Row ``i``'s estimate (batch `(1,)`); sets its approach point, standoff and slope."""
         if self.config.shape_source == "parametric":
-            self.offsets = torch.tensor([self._standoff(s) for s in found], dtype=torch.float64)
-            self.slopes = torch.ones(len(found), dtype=torch.float64)
-            pot = concat_shapes([inflate(s, self._standoff(s)) for s in found])
-            return pot, torch.stack([s.center[0] for s in found])
-        self.offsets = torch.full((len(found),), self.config.gp_standoff, dtype=torch.float64)
-        self.slopes = torch.tensor([e.normal_scale for e in found], dtype=torch.float64)
-        self.centers = torch.stack([e.center for e in found])
-        self.radii = torch.tensor([e.radius for e in found], dtype=torch.float64)
-        return batch_estimates(found), self.centers.clone()
+            self.offsets[i] = self._standoff(found)
+            self.slopes[i] = 1.0
+            self.approach[i] = found.center[0]
+            member = inflate(found, self._standoff(found))
+        else:
+            self.offsets[i] = self.config.gp_standoff
+            self.slopes[i] = found.normal_scale
+            self.centers[i] = found.center
+            self.radii[i] = found.radius
+            self.approach[i] = found.center
+            member = batch_estimates([found])
+        self.base_offsets[i] = self.offsets[i]
+        return member
 
-    def _drive(self, potential):
-        """What the controller sees: GPs moved out so that the tips stop the standoff short."""
+    def _drive(self, potential, rows: list[int]):
+        """What the controller sees for ``rows``: GPs moved out (the tips stop short)."""
         if self.config.shape_source == "parametric":
-            return potential
-        return StandoffPotential(potential, self.slopes, self.offsets, self.centers, self.radii)
+            return potential.take(rows)
+        return StandoffPotential(potential.take(rows), self.slopes[rows], self.offsets[rows],
+                                 self.centers[rows], self.radii[rows])  # fmt: skip
 
     # -------------------------------------------------------------------------------- run
-    def run(self) -> EpisodeResult:
-        """Run all episodes to the end; never raises for a simulator failure."""
-        cfg, robot = self.config, self.robot
-        found, alive = self._perceive()
-        self._record_camera(found, alive)
-        if not alive:
-            return self._result({}, [])
-        # Environments that failed in perception are dropped from the controller's batch.
-        potential, approach = self._potential(found)
-        self.base_offsets = self.offsets.clone()
-        n = len(alive)
-        substeps = max(1, round(cfg.control_dt / cfg.scene.time_step))
-        q_cmd = robot.home(n)
-        velocity = torch.zeros_like(q_cmd)
-        damping = None
-        for b in alive:
+    def run(self, on_outcome=None) -> EpisodeResult:
+        """Run every episode to its end; never raises for a simulator failure.
+
+        Args:
+            on_outcome: Optional ``on_outcome(b, outcome, data)``, called as soon as episode
+                ``b`` ends (``data`` its arrays with ``record_data``, else None).
+        """
+        self._on_outcome = on_outcome
+        self._open()
+        while any(self.envs[b].phase != DONE for b in self.alive):
+            self._tick()
+            self._refill()
+        return self._result()
+
+    def _open(self) -> None:
+        """Row state for the slots; every slot takes its first episode."""
+        cfg, robot, n = self.config, self.robot, self.slots
+        f64 = torch.float64
+        self.queue = list(range(len(self.envs)))[::-1]  # pop() takes the next episode
+        self.alive: list[int] = []  # the episode each row (slot) runs
+        self._alive = self.alive
+        self.q_cmd = robot.home(n)
+        self.velocity = torch.zeros_like(self.q_cmd)
+        self.damping = torch.ones(n, dtype=f64)
+        self.approach = torch.zeros(n, 3, dtype=f64)
+        self.offsets = torch.zeros(n, dtype=f64)
+        self.base_offsets = torch.zeros(n, dtype=f64)
+        self.slopes = torch.ones(n, dtype=f64)
+        self.centers = torch.zeros(n, 3, dtype=f64)
+        self.radii = torch.ones(n, dtype=f64)
+        self.tick_count = 0
+        self.tick_wall: list[float] = []
+        self._lo, self._hi = robot.limits()
+        self._substeps = max(1, round(cfg.control_dt / cfg.scene.time_step))
+        self._lift_ticks = max(1, round(cfg.lift_time / cfg.control_dt))
+        self._retreat_ticks = max(1, round(cfg.retreat_time / cfg.control_dt))
+        self._hold_ticks = round(cfg.hold_time / cfg.control_dt)
+        members = []
+        for i in range(n):
+            member = self._fill(i)
+            if member is None:
+                break
+            members.append(member)
+        n = len(members)  # fewer when episodes failed before the controller
+        for name in ("q_cmd", "velocity", "damping", "approach", "offsets", "base_offsets",
+                     "slopes", "centers", "radii"):  # fmt: skip
+            setattr(self, name, getattr(self, name)[:n])
+        self.potential = RowPotential(members) if members else None
+
+    def _fill(self, i: int):
+        """Row ``i`` takes the next episode of the queue that passes perception.
+
+        Returns its estimate (batch `(1,)`), or None when the queue has none left.
+        """
+        while self.queue:
+            b = self.queue.pop()
+            found = self._perceive(b)
+            if found is None:
+                self._close(b)
+                continue
+            if i < len(self.alive):
+                self.alive[i] = b
+            else:
+                self.alive.append(b)
+            member = self._potential(i, found)
             env = self.envs[b]
             env.object_z0 = float(env.scene.object_start[0][2])
-        traj: dict[str, list] = {"q": [], "phase": [], "pressure": [], "tip_f": [], "object": []}
-        costs: dict[str, list] = {}
-        tick_wall: list[float] = []
-        lo, hi = robot.limits()
-        lift_ticks = max(1, round(cfg.lift_time / cfg.control_dt))
-        retreat_ticks = max(1, round(cfg.retreat_time / cfg.control_dt))
-        self.approach = approach
-        if cfg.shape_source == "camera+explore" and cfg.touches > 0:
-            self._start_explore(alive, q_cmd)
-        hold_ticks = round(cfg.hold_time / cfg.control_dt)
-        tick = 0
-        last_costs: dict[str, torch.Tensor] = {}
-        while any(self.envs[b].phase != DONE for b in alive):
-            t0 = time.perf_counter()
-            reaching = False
-            running = [b for b in alive if self.envs[b].phase != DONE]
-            if self.fault is not None:
-                self.fault(tick, [self.envs[b].scene for b in alive])
-            q_meas = q_cmd.clone()
-            readings = [None] * n
-            pos_now = np.zeros((n, 3))
-            for i, b in enumerate(alive):
-                env = self.envs[b]
-                if env.phase == DONE:
-                    continue
-                try:
-                    q_i = env.scene.joint_positions()
-                    readings[i] = read_tactile(env.scene)
-                    pos, _ = env.scene.object_pose()
-                    pos_now[i] = pos
-                    if not (torch.isfinite(q_i).all() and np.isfinite(pos).all()):
-                        # q_meas keeps the last command, so the batched step stays finite.
-                        env.fail("NaN in the simulated state")
-                    elif (
-                        not (
-                            TABLE_X[0] <= pos[0] <= TABLE_X[1]
-                            and TABLE_Y[0] <= pos[1] <= TABLE_Y[1]
-                        )
-                        or pos[2] < cfg.scene.table_height - 0.02
-                    ):
-                        lifted = env.phase in (LIFT, HOLD)
-                        env.fail(
-                            "object dropped and fell off the table"
-                            if lifted
-                            else "object thrown off the table"
-                        )
-                    else:
-                        q_meas[i] = q_i
-                except pb.error as exc:
-                    env.fail(f"lost connection to the simulator: {exc}")
-                except Exception as exc:  # noqa: BLE001 - one bad world must not end the batch
-                    env.fail(f"simulator error: {type(exc).__name__}: {exc}")
-                if env.phase == DONE:
-                    readings[i] = None
-            # Touch updates of the GP (one batched update for all environments).
-            if cfg.shape_source in TOUCH_SOURCES:
-                potential = self._touch_update(potential, readings, alive)
-            elif cfg.shape_source == "camera" and cfg.max_attempts > 1:
-                # A camera-only estimate takes the contacts only at a regrasp.
-                for i, rows in enumerate(self._collect_touches(readings, alive)):
-                    self.envs[alive[i]].pending.extend(rows)
-            # One batched controller call per tick while any environment still reaches (the
-            # closing, lift and hold phases do not use it).
-            if any(self.envs[b].phase in (REACH, GUARD) for b in alive):
-                res = self.controller.step(self._drive(potential), q_meas, velocity,
-                                           approach=approach, damping_scale=damping)  # fmt: skip
-                velocity, damping = res.dq, res.damping_scale
-                last_costs, reaching = res.costs, True
-                # the axis-guarded rows' stop at the table, for all of them in one call
-                if any(self.envs[b].phase == GUARD and self.envs[b].guard is not None
-                       for b in alive):  # fmt: skip
-                    at_table = self._tips_at_table(res.q)
-            actuate: list[int] = []  # rows whose world steps this tick
-            missed: list[int] = []  # rows whose guarded move passed the estimate untouched
-            lifting: list[tuple[int, float]] = []  # (row, height): one batched IK below
-            guarding: list[int] = []  # rows of a guarded move: one batched IK below
-            regrasp: list[tuple[int, str]] = []  # (row, why): attempts given up this tick
-            retreating: list[tuple[int, float]] = []  # (row, share of the retreat done)
-            restarted: list[int] = []  # rows whose retreat ends: reach again
-            exploring: list[int] = []  # rows touching the estimate: one batched IK below
-            for i, b in enumerate(alive):
-                env = self.envs[b]
-                if env.phase == DONE:
-                    continue
-                rd = readings[i]
-                if env.first_contact is None and int(rd.contacts[0]) > 0:
-                    env.first_contact = tick * cfg.control_dt
-                fp = rd.finger_pressure()[0]
-                passed = fp >= cfg.pressure_threshold
-                env.ticks[PHASES[env.phase]] += 1
-                if env.phase in (REACH, GUARD):
-                    q_cmd[i] = res.q[i]
-                    arrived = bool(res.tip_distance[i].abs().max() < cfg.converge_tip) and bool(
-                        res.dq[i].abs().max() < cfg.converge_rest
+            env.traj = {"q": [], "phase": [], "pressure": [], "tip_f": [], "object": [],
+                        "costs": []} if self.config.record_trajectory else None  # fmt: skip
+            self.q_cmd[i] = self.robot.home()
+            self.velocity[i] = 0.0
+            self.damping[i] = 1.0
+            if self.config.shape_source == "camera+explore" and self.config.touches > 0:
+                self._start_explore([i], self.q_cmd)
+            return member
+        return None
+
+    def _refill(self) -> None:
+        """Every row whose episode ended takes the next one of the queue."""
+        for i, b in enumerate(self.alive):
+            if self.envs[b].phase == DONE and self.queue:
+                member = self._fill(i)
+                if member is not None:
+                    self.potential = self.potential.replaced(i, member)
+
+    def _tick(self) -> None:
+        """One control tick of every running row."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        running = [i for i, b in enumerate(self.alive) if self.envs[b].phase != DONE]
+        if self.fault is not None:
+            self.fault(self.tick_count, [self.envs[b].scene for b in self.alive])
+        t = _Tick(*self._read_states())
+        potential = self.potential
+        # Touch updates of the GP (one call; each row takes only its own contacts).
+        if cfg.shape_source in TOUCH_SOURCES:
+            potential = self._touch_update(potential, t.readings, self.alive)
+        elif cfg.shape_source == "camera" and cfg.max_attempts > 1:
+            # A camera-only estimate takes the contacts only at a regrasp.
+            for i, rows in enumerate(self._collect_touches(t.readings, self.alive)):
+                self.envs[self.alive[i]].pending.extend(rows)
+        self._control(t, potential)
+        for i in running:
+            self._row_tick(t, i, potential)
+        potential = self._moves(t, potential)
+        self._actuate(t.actuate)
+        self.potential = potential
+        self._record_tick(t, running)
+        dt = time.perf_counter() - t0
+        self.tick_wall.append(dt)
+        self.tick_count += 1
+        for i in running:
+            env = self.envs[self.alive[i]]
+            env.wall += dt
+            env.tick += 1
+            if env.phase == DONE:
+                self._close(self.alive[i])
+
+    def _read_states(self):
+        """Joints `(B, Q)`, pad readings and object positions `(B, 3)` of the running rows.
+
+        A row whose simulator fails, or whose state is NaN or off the table, ends here (its
+        reading is None; its joints stay the last command, so batched calls stay finite).
+        """
+        cfg = self.config
+        n = len(self.alive)
+        q_meas = self.q_cmd.clone()
+        readings = [None] * n
+        pos_now = np.zeros((n, 3))
+        for i, b in enumerate(self.alive):
+            env = self.envs[b]
+            if env.phase == DONE:
+                continue
+            try:
+                q_i = env.scene.joint_positions()
+                readings[i] = read_tactile(env.scene)
+                pos, _ = env.scene.object_pose()
+                pos_now[i] = pos
+                if not (torch.isfinite(q_i).all() and np.isfinite(pos).all()):
+                    env.fail("NaN in the simulated state")
+                elif (
+                    not (TABLE_X[0] <= pos[0] <= TABLE_X[1] and TABLE_Y[0] <= pos[1] <= TABLE_Y[1])
+                    or pos[2] < cfg.scene.table_height - 0.02
+                ):
+                    lifted = env.phase in (LIFT, HOLD)
+                    env.fail(
+                        "object dropped and fell off the table"
+                        if lifted
+                        else "object thrown off the table"
                     )
-                    touched = float(rd.force[0].max()) >= cfg.contact_force
-                    if cfg.shape_source == "parametric":
-                        # The baseline may read the simulator: any link's force, object motion.
-                        moved = (
-                            np.linalg.norm(pos_now[i] - env.scene.object_start[0]) > cfg.moved_limit
-                        )
-                        touched = touched or float(rd.hand_force[0]) >= cfg.contact_force or moved
-                    timeout = env.ticks["reach"] >= cfg.max_reach_ticks
-                    if touched:
-                        self._start_close(i, b, q_cmd, q_meas)
-                    elif env.phase == REACH and (arrived or timeout):
-                        if cfg.shape_source == "parametric":
-                            self._start_close(i, b, q_cmd, q_meas)
-                        else:
-                            # In the air (converged on the estimate, or out of reach time):
-                            # keep going, guarded.
-                            env.phase = GUARD
-                            # The first guarded move closes the standoff (each tip towards
-                            # the estimate: right when the tips surround the object); a
-                            # retry moves the hand along its approach axis (right where the
-                            # estimate is flat above a face and the first one stalled).
-                            env.guard = (
-                                None
-                                if env.retries == 0
-                                else (self._hand_points(q_meas[i]),
-                                      self._approach_axis(q_meas[i]), 0.0)
-                            )  # fmt: skip
-                    elif env.phase == GUARD:
-                        if env.guard is None:
-                            self.offsets[i] -= cfg.guard_step
-                            ended = self.offsets[i] < -cfg.guard_margin
-                        else:
-                            start, axis, travel = env.guard
-                            travel += cfg.guard_step
-                            env.guard = (start, axis, travel)
-                            ended = travel > cfg.guard_travel or bool(at_table[i])
-                        if ended:
-                            self.offsets[i] = self.base_offsets[i]
-                            env.guard_misses += 1
-                            if env.retries < cfg.guard_retries:
-                                env.retries += 1
-                                missed.append(i)
-                                env.phase = REACH
-                            else:
-                                self._start_close(i, b, q_cmd, q_meas)
-                        elif env.guard is not None:
-                            guarding.append(i)
-                elif env.phase == EXPLORE:
-                    exploring.append(i)
-                elif env.phase == CLOSE:
-                    for k, joints in enumerate(self.fingers):
-                        if bool(passed[k]) and k not in env.gripped:
-                            # Keep squeezing: a position motor pushes only while its target
-                            # leads, so the target stays grip_lead beyond the contact posture
-                            # (the 5 N m force limit then sets the grip force).
-                            env.gripped.add(k)
-                            q_cmd[i, joints[0]] = q_meas[i, joints[0]] + cfg.grip_lead
-                        if not bool(passed[k]) and k not in env.gripped:
-                            for j, rate in zip(joints, (1.0, cfg.distal_ratio), strict=True):
-                                q_cmd[i, j] = torch.clamp(
-                                    q_cmd[i, j] + rate * cfg.close_rate,
-                                    q_meas[i, j] - cfg.max_lead,
-                                    q_meas[i, j] + cfg.max_lead,
-                                )
-                    q_cmd[i] = torch.minimum(torch.maximum(q_cmd[i], lo), hi)
-                    # A finger that is stopped (its target leads by the full max_lead, or it
-                    # is at its limit) without pad pressure is blocked by a link contact.
-                    prox = [j[0] for j in self.fingers]
-                    lead = q_cmd[i, prox] - q_meas[i, prox]
-                    blocked = (lead >= cfg.blocked_lead * cfg.max_lead) | (
-                        q_cmd[i, prox] >= hi[prox] - 1e-6
-                    )
-                    gripped = torch.tensor([k in env.gripped for k in range(3)])
-                    settled = passed | blocked | gripped
-                    timeout = env.ticks["close"] >= cfg.max_close_ticks
-                    if bool(settled.all()) or timeout:
-                        env.closing_timed_out = not bool(passed.any())
-                        why = self._closing_failed(env, rd, passed)
-                        if why is not None and env.attempt < cfg.max_attempts:
-                            regrasp.append((i, why))
-                            actuate.append(i)
-                            continue
-                        env.phase = LIFT
-                        env.lift_start = (self._hand_points(q_cmd[i]), _object_in_palm(env.scene))
-                        env.grasp = rd
-                        self._record_grasp(env, i, potential, rd)
-                        env.true_friction = self._true_friction(env.scene)
-                        self._frame(b, "grasp")
-                elif env.phase in (LIFT, HOLD) and self._lost_grasp(env, rd):
-                    regrasp.append((i, f"lost the object during the {PHASES[env.phase]}"))
-                elif env.phase == RETREAT:
-                    s = min(1.0, env.ticks["retreat"] / retreat_ticks)
-                    retreating.append((i, 0.5 * (1 - math.cos(math.pi * s))))
-                    if env.ticks["retreat"] >= retreat_ticks:
-                        restarted.append(i)
-                elif env.phase == LIFT:
-                    s = min(1.0, env.ticks["lift"] / lift_ticks)
-                    lifting.append((i, cfg.lift_height * 0.5 * (1 - math.cos(math.pi * s))))
-                    if env.ticks["lift"] >= lift_ticks:
-                        env.phase = HOLD
-                elif env.phase == HOLD and env.ticks["hold"] >= hold_ticks:
-                    self._finish(env)
-                    self._frame(b, "hold")
-                    continue
-                actuate.append(i)
-            if missed:
-                potential = self._miss_update(potential, missed, q_meas)
-            if guarding:
-                envs = [self.envs[alive[i]] for i in guarding]
-                start = torch.stack([e.guard[0] for e in envs])
-                shift = torch.stack([e.guard[1] * e.guard[2] for e in envs])
-                q_cmd[guarding] = self._shift_ik(start, q_meas[guarding], shift)
-            if exploring:
-                potential, ended = self._explore_tick(potential, exploring, alive, q_cmd,
-                                                      q_meas, readings)  # fmt: skip
-                velocity[ended] = 0.0  # the reach starts from rest
-            if regrasp:
-                potential = self._begin_regrasp(potential, regrasp, alive, q_cmd, q_meas)
-            if retreating:
-                q_cmd = self._retreat_ik(retreating, alive, q_cmd)
-            for i in restarted:
-                self._restart(alive[i], i)
-                velocity[i] = 0.0
-            if lifting:
-                rows = [i for i, _ in lifting]
-                start = torch.stack([self.envs[alive[i]].lift_start[0] for i in rows])
-                dz = torch.tensor([h for _, h in lifting], dtype=q_cmd.dtype)
-                q_cmd[rows] = self._lift_ik(start, q_cmd[rows], dz)
-            for i in actuate:
-                env = self.envs[alive[i]]
-                try:
-                    env.scene.command(q_cmd[i])
-                    env.scene.step(substeps)
-                except pb.error as exc:
-                    env.fail(f"lost connection to the simulator: {exc}")
-                except Exception as exc:  # noqa: BLE001 - one bad world must not end the batch
-                    env.fail(f"simulator error: {type(exc).__name__}: {exc}")
-            traj["q"].append(q_meas.numpy().copy())
-            traj["phase"].append(np.array([self.envs[b].phase for b in alive]))
-            traj["pressure"].append(
-                np.stack(
-                    [
-                        r.pressure[0].numpy() if r is not None else np.full(6, np.nan)
-                        for r in readings
-                    ]
-                )  # fmt: skip
+                else:
+                    q_meas[i] = q_i
+            except pb.error as exc:
+                env.fail(f"lost connection to the simulator: {exc}")
+            except Exception as exc:  # noqa: BLE001 - one bad world must not end the batch
+                env.fail(f"simulator error: {type(exc).__name__}: {exc}")
+            if env.phase == DONE:
+                readings[i] = None
+        return q_meas, readings, pos_now
+
+    def _control(self, t: _Tick, potential) -> None:
+        """One batched controller call for the rows that reach.
+
+        The closing, lift and hold phases do not use it; a row's velocity and damping carry
+        over to its own next step (so no row's state depends on its batch mates).
+        """
+        rows = [i for i, b in enumerate(self.alive) if self.envs[b].phase in (REACH, GUARD)]
+        if not rows:
+            return
+        res = self.controller.step(self._drive(potential, rows), t.q_meas[rows],
+                                   self.velocity[rows], approach=self.approach[rows],
+                                   damping_scale=self.damping[rows])  # fmt: skip
+        self.velocity[rows] = res.dq
+        self.damping[rows] = res.damping_scale
+        n = len(self.alive)
+        q, dq = self.q_cmd.clone(), torch.zeros_like(self.q_cmd)
+        q[rows], dq[rows] = res.q, res.dq
+        tip = res.tip_distance.new_zeros((n, *res.tip_distance.shape[1:]))
+        tip[rows] = res.tip_distance
+        t.res, t.reached = SimpleNamespace(q=q, dq=dq, tip_distance=tip), rows
+        for k, c in res.costs.items():
+            t.costs[k] = torch.full((n,), math.nan, dtype=c.dtype)
+            t.costs[k][rows] = c
+        # the axis-guarded rows' stop at the table, for all of them in one call
+        guarded = [i for i in rows if self.envs[self.alive[i]].phase == GUARD
+                   and self.envs[self.alive[i]].guard is not None]  # fmt: skip
+        if guarded:
+            t.at_table = torch.zeros(n, dtype=torch.bool)
+            t.at_table[guarded] = self._tips_at_table(q[guarded])
+
+    def _row_tick(self, t: _Tick, i: int, potential) -> None:
+        """Row ``i``'s phase logic for this tick (it adds the row to the tick's batched moves)."""
+        cfg, q_cmd, lo, hi = self.config, self.q_cmd, self._lo, self._hi
+        b = self.alive[i]
+        env = self.envs[b]
+        if env.phase == DONE:
+            return
+        rd = t.readings[i]
+        if env.first_contact is None and int(rd.contacts[0]) > 0:
+            env.first_contact = env.tick * cfg.control_dt
+        fp = rd.finger_pressure()[0]
+        passed = fp >= cfg.pressure_threshold
+        env.ticks[PHASES[env.phase]] += 1
+        if env.phase in (REACH, GUARD):
+            q_cmd[i] = t.res.q[i]
+            arrived = bool(t.res.tip_distance[i].abs().max() < cfg.converge_tip) and bool(
+                t.res.dq[i].abs().max() < cfg.converge_rest
             )
-            kin = self.robot.forward(q_meas, jacobian=False)
-            tip_pos = kin.pos[:, self.tip_index]
-            traj["tip_f"].append(potential.mean(tip_pos).detach().numpy())
-            traj["object"].append(np.stack([self._object_pos(b) for b in alive]))
-            for k, c in last_costs.items():
-                costs.setdefault(k, []).append(c.numpy().copy() if reaching else np.full(n, np.nan))
-            dt = time.perf_counter() - t0
-            tick_wall.append(dt)
-            for b in running:
-                self.envs[b].wall += dt
-            tick += 1
-        trajectory = {k: np.stack(v) for k, v in traj.items()}
-        trajectory["time"] = np.arange(tick) * cfg.control_dt
-        for k, v in costs.items():
-            trajectory[f"cost_{k}"] = np.stack(v)
-        return self._result(trajectory, tick_wall)
+            touched = float(rd.force[0].max()) >= cfg.contact_force
+            if cfg.shape_source == "parametric":
+                # The baseline may read the simulator: any link's force, object motion.
+                moved = np.linalg.norm(t.pos_now[i] - env.scene.object_start[0]) > cfg.moved_limit
+                touched = touched or float(rd.hand_force[0]) >= cfg.contact_force or moved
+            timeout = env.ticks["reach"] >= cfg.max_reach_ticks
+            if touched:
+                self._start_close(i, b, q_cmd, t.q_meas)
+            elif env.phase == REACH and (arrived or timeout):
+                if cfg.shape_source == "parametric":
+                    self._start_close(i, b, q_cmd, t.q_meas)
+                else:
+                    # In the air (converged on the estimate, or out of reach time):
+                    # keep going, guarded.
+                    env.phase = GUARD
+                    # The first guarded move closes the standoff (each tip towards
+                    # the estimate: right when the tips surround the object); a
+                    # retry moves the hand along its approach axis (right where the
+                    # estimate is flat above a face and the first one stalled).
+                    env.guard = (
+                        None
+                        if env.retries == 0
+                        else (self._hand_points(t.q_meas[i]),
+                              self._approach_axis(t.q_meas[i]), 0.0)
+                    )  # fmt: skip
+            elif env.phase == GUARD:
+                if env.guard is None:
+                    self.offsets[i] -= cfg.guard_step
+                    ended = self.offsets[i] < -cfg.guard_margin
+                else:
+                    start, axis, travel = env.guard
+                    travel += cfg.guard_step
+                    env.guard = (start, axis, travel)
+                    ended = travel > cfg.guard_travel or bool(t.at_table[i])
+                if ended:
+                    self.offsets[i] = self.base_offsets[i]
+                    env.guard_misses += 1
+                    if env.retries < cfg.guard_retries:
+                        env.retries += 1
+                        t.missed.append(i)
+                        env.phase = REACH
+                    else:
+                        self._start_close(i, b, q_cmd, t.q_meas)
+                elif env.guard is not None:
+                    t.guarding.append(i)
+        elif env.phase == EXPLORE:
+            t.exploring.append(i)
+        elif env.phase == CLOSE:
+            for k, joints in enumerate(self.fingers):
+                if bool(passed[k]) and k not in env.gripped:
+                    # Keep squeezing: a position motor pushes only while its target
+                    # leads, so the target stays grip_lead beyond the contact posture
+                    # (the 5 N m force limit then sets the grip force).
+                    env.gripped.add(k)
+                    q_cmd[i, joints[0]] = t.q_meas[i, joints[0]] + cfg.grip_lead
+                if not bool(passed[k]) and k not in env.gripped:
+                    for j, rate in zip(joints, (1.0, cfg.distal_ratio), strict=True):
+                        q_cmd[i, j] = torch.clamp(
+                            q_cmd[i, j] + rate * cfg.close_rate,
+                            t.q_meas[i, j] - cfg.max_lead,
+                            t.q_meas[i, j] + cfg.max_lead,
+                        )
+            q_cmd[i] = torch.minimum(torch.maximum(q_cmd[i], lo), hi)
+            # A finger that is stopped (its target leads by the full max_lead, or it
+            # is at its limit) without pad pressure is blocked by a link contact.
+            prox = [j[0] for j in self.fingers]
+            lead = q_cmd[i, prox] - t.q_meas[i, prox]
+            blocked = (lead >= cfg.blocked_lead * cfg.max_lead) | (
+                q_cmd[i, prox] >= hi[prox] - 1e-6
+            )
+            gripped = torch.tensor([k in env.gripped for k in range(3)])
+            settled = passed | blocked | gripped
+            timeout = env.ticks["close"] >= cfg.max_close_ticks
+            if bool(settled.all()) or timeout:
+                env.closing_timed_out = not bool(passed.any())
+                why = self._closing_failed(env, rd, passed)
+                if why is not None and env.attempt < cfg.max_attempts:
+                    t.regrasp.append((i, why))
+                    t.actuate.append(i)
+                    return
+                env.phase = LIFT
+                env.lift_start = (self._hand_points(q_cmd[i]), _object_in_palm(env.scene))
+                env.grasp = rd
+                self._record_grasp(env, i, potential, rd)
+                env.true_friction = self._true_friction(env.scene)
+                self._frame(b, "grasp")
+        elif env.phase in (LIFT, HOLD) and self._lost_grasp(env, rd):
+            t.regrasp.append((i, f"lost the object during the {PHASES[env.phase]}"))
+        elif env.phase == RETREAT:
+            s = min(1.0, env.ticks["retreat"] / self._retreat_ticks)
+            t.retreating.append((i, 0.5 * (1 - math.cos(math.pi * s))))
+            if env.ticks["retreat"] >= self._retreat_ticks:
+                t.restarted.append(i)
+        elif env.phase == LIFT:
+            s = min(1.0, env.ticks["lift"] / self._lift_ticks)
+            t.lifting.append((i, cfg.lift_height * 0.5 * (1 - math.cos(math.pi * s))))
+            if env.ticks["lift"] >= self._lift_ticks:
+                env.phase = HOLD
+        elif env.phase == HOLD and env.ticks["hold"] >= self._hold_ticks:
+            self._finish(env)
+            self._frame(b, "hold")
+            return
+        t.actuate.append(i)
+
+    def _moves(self, t: _Tick, potential):
+        """The tick's batched moves: guarded moves, touches, regrasps, retreats, lifts."""
+        alive, q_cmd, q_meas = self.alive, self.q_cmd, t.q_meas
+        if t.missed:
+            potential = self._miss_update(potential, t.missed, q_meas)
+        if t.guarding:
+            envs = [self.envs[alive[i]] for i in t.guarding]
+            start = torch.stack([e.guard[0] for e in envs])
+            shift = torch.stack([e.guard[1] * e.guard[2] for e in envs])
+            q_cmd[t.guarding] = self._shift_ik(start, q_meas[t.guarding], shift)
+        if t.exploring:
+            potential, ended = self._explore_tick(potential, t.exploring, alive, q_cmd,
+                                                  q_meas, t.readings)  # fmt: skip
+            self.velocity[ended] = 0.0  # the reach starts from rest
+        if t.regrasp:
+            potential = self._begin_regrasp(potential, t.regrasp, alive, q_cmd, q_meas)
+        if t.retreating:
+            self._retreat_ik(t.retreating, alive, q_cmd)
+        for i in t.restarted:
+            self._restart(alive[i], i)
+            self.velocity[i] = 0.0
+        if t.lifting:
+            rows = [i for i, _ in t.lifting]
+            start = torch.stack([self.envs[alive[i]].lift_start[0] for i in rows])
+            dz = torch.tensor([h for _, h in t.lifting], dtype=q_cmd.dtype)
+            q_cmd[rows] = self._lift_ik(start, q_cmd[rows], dz)
+        return potential
+
+    def _actuate(self, rows: list[int]) -> None:
+        """Send the rows' joint targets and advance their worlds by ``control_dt``."""
+        for i in rows:
+            env = self.envs[self.alive[i]]
+            try:
+                env.scene.command(self.q_cmd[i])
+                env.scene.step(self._substeps)
+            except pb.error as exc:
+                env.fail(f"lost connection to the simulator: {exc}")
+            except Exception as exc:  # noqa: BLE001 - one bad world must not end the batch
+                env.fail(f"simulator error: {type(exc).__name__}: {exc}")
+
+    def _record_tick(self, t: _Tick, rows: list[int]) -> None:
+        """The trajectory of the rows that ran this tick (``record_trajectory``)."""
+        if not self.config.record_trajectory or not rows:
+            return
+        q = t.q_meas[rows]
+        tips = self.robot.forward(q, jacobian=False).pos[:, self.tip_index]
+        tip_f = self.potential.take(rows).mean(tips).detach().numpy()
+        for k, i in enumerate(rows):
+            b = self.alive[i]
+            tr, rd = self.envs[b].traj, t.readings[i]
+            tr["q"].append(q[k].numpy().copy())
+            tr["phase"].append(self.envs[b].phase)
+            tr["pressure"].append(rd.pressure[0].numpy() if rd is not None else np.full(6, np.nan))
+            tr["tip_f"].append(tip_f[k])
+            tr["object"].append(self._object_pos(b))
+            tr["costs"].append({key: float(c[i]) for key, c in t.costs.items()})
 
     # ---------------------------------------------------------------------------- helpers
     def _object_pos(self, b: int) -> np.ndarray:
@@ -969,12 +1114,12 @@ class GraspEpisodes:
         return potential.update(p, None, **kw)
 
     # ----------------------------------------------------------------------------- explore
-    def _start_explore(self, alive: list[int], q_cmd: torch.Tensor) -> None:
-        """Every environment explores first, its hand in ``explore_hand``."""
+    def _start_explore(self, rows: list[int], q_cmd: torch.Tensor) -> None:
+        """The episodes of ``rows`` explore first, the hand in ``explore_hand``."""
         cfg = self.config
-        q_cmd[:, 7:] = torch.tensor(cfg.explore_hand, dtype=q_cmd.dtype)
-        for b in alive:
-            env = self.envs[b]
+        q_cmd[rows, 7:] = torch.tensor(cfg.explore_hand, dtype=q_cmd.dtype)
+        for i in rows:
+            env = self.envs[self.alive[i]]
             env.phase, env.touches_left = EXPLORE, cfg.touches
             env.explore = {"targets": [], "normals": [], "scores": [], "contacts": [],
                            "touches": 0}  # fmt: skip
@@ -1285,10 +1430,10 @@ class GraspEpisodes:
         obj = pb.getDynamicsInfo(scene.object_id, -1, physicsClientId=scene.client)[1]
         return float(obj) * self.config.scene.pad_friction
 
-    def _grasp_quality(self) -> dict[int, tuple[float, float]]:
-        """``(epsilon, epsilon_true)`` per environment that lifted, from its grasp reading."""
+    def _grasp_quality(self, episodes: list[int]) -> dict[int, tuple[float, float]]:
+        """``(epsilon, epsilon_true)`` per episode that lifted, from its grasp reading."""
         cfg = self.config
-        lifted = [b for b, env in enumerate(self.envs) if env.grasp is not None]
+        lifted = [b for b in episodes if self.envs[b].grasp is not None]
         if not lifted:
             return {}
         reading = TactileReading.stack([self.envs[b].grasp for b in lifted])
@@ -1329,65 +1474,97 @@ class GraspEpisodes:
             return
         env.phase = DONE
 
-    def _result(self, trajectory, tick_wall) -> EpisodeResult:
-        cfg = self.config
-        outcomes = []
-        quality = self._grasp_quality()
-        for b, env in enumerate(self.envs):
-            final = env.final
-            eps, eps_true = quality.get(b, (None, None))
-            outcomes.append(
-                Outcome(
-                    success=env.success and env.reason is None,
-                    reason=env.reason,
-                    object=env.label[0],
-                    position=env.label[1],
-                    yaw=env.label[2],
-                    shape_source=cfg.shape_source,
-                    seed=self.seeds[b],
-                    final_pressure=final.pressure[0].tolist() if final is not None else [0.0] * 6,
-                    finger_pressure=(
-                        final.finger_pressure()[0].tolist() if final is not None else [0.0] * 3
-                    ),
-                    contact_count=int(final.contacts[0]) if final is not None else 0,
-                    slip=env.slip,
-                    lift=env.lifted,
-                    time_to_contact=env.first_contact,
-                    ticks={k: env.ticks_done[k] + v for k, v in env.ticks.items()},
-                    closing_timed_out=env.closing_timed_out,
-                    touch_observations=env.touches,
-                    wall_time=env.wall,
-                    epsilon=eps,
-                    epsilon_true=eps_true,
-                    force_closure=None if eps is None else eps > 0.0,
-                    attempts=[*env.log, self._attempt_record(env, env.reason)],
-                    explore=env.explore,
-                )
-            )
-            if env.scene is not None:
-                env.scene.close()
-        data = [self._episode_data(env) for env in self.envs] if cfg.record_data else None
-        return EpisodeResult(outcomes, trajectory, self.frames, tick_wall, data)
+    def _close(self, b: int) -> None:
+        """Episode ``b`` ended: its outcome (and arrays), its simulator closed, the callback."""
+        cfg, env = self.config, self.envs[b]
+        final = env.final
+        eps, eps_true = self._grasp_quality([b]).get(b, (None, None))
+        env.outcome = Outcome(
+            success=env.success and env.reason is None,
+            reason=env.reason,
+            object=env.label[0],
+            position=env.label[1],
+            yaw=env.label[2],
+            shape_source=cfg.shape_source,
+            seed=self.seeds[b],
+            final_pressure=final.pressure[0].tolist() if final is not None else [0.0] * 6,
+            finger_pressure=(
+                final.finger_pressure()[0].tolist() if final is not None else [0.0] * 3
+            ),
+            contact_count=int(final.contacts[0]) if final is not None else 0,
+            slip=env.slip,
+            lift=env.lifted,
+            time_to_contact=env.first_contact,
+            ticks={k: env.ticks_done[k] + v for k, v in env.ticks.items()},
+            closing_timed_out=env.closing_timed_out,
+            touch_observations=env.touches,
+            wall_time=env.wall,
+            epsilon=eps,
+            epsilon_true=eps_true,
+            force_closure=None if eps is None else eps > 0.0,
+            attempts=[*env.log, self._attempt_record(env, env.reason)],
+            explore=env.explore,
+        )
+        if cfg.record_data:
+            env.arrays = self._episode_data(env)
+        if env.scene is not None:
+            env.scene.close()
+        if self._on_outcome is not None:
+            self._on_outcome(b, env.outcome, env.arrays)
+
+    def _trajectory(self) -> dict[str, np.ndarray]:
+        """The episodes' trajectories (those that passed perception), aligned at their start.
+
+        An episode's arrays end with its last tick; after it, ``phase`` is DONE, ``q`` its last
+        value and the other arrays NaN.
+        """
+        trajs = [env.traj for env in self.envs if env.traj is not None]
+        if not trajs:
+            return {}
+        n_t = max(len(tr["q"]) for tr in trajs)
+        keys = sorted({k for tr in trajs for c in tr["costs"] for k in c})
+        out: dict[str, list] = {k: [] for k in ("q", "phase", "pressure", "tip_f", "object")}
+        out.update({f"cost_{k}": [] for k in keys})
+        for tr in trajs:
+            pad = n_t - len(tr["q"])
+            q = np.stack(tr["q"]) if tr["q"] else np.zeros((0, self.robot.home().numel()))
+            out["q"].append(np.concatenate([q, np.repeat(q[-1:], pad, 0)]) if pad and len(q)
+                            else q)  # fmt: skip
+            out["phase"].append(np.array(tr["phase"] + [DONE] * pad))
+            for key, width in (("pressure", 6), ("tip_f", 3), ("object", 3)):
+                rows = [np.asarray(v, dtype=np.float64) for v in tr[key]]
+                rows += [np.full(width, np.nan)] * pad
+                out[key].append(np.stack(rows))
+            for k in keys:
+                v = [c.get(k, math.nan) for c in tr["costs"]] + [math.nan] * pad
+                out[f"cost_{k}"].append(np.array(v))
+        trajectory = {k: np.stack(v, axis=1) for k, v in out.items()}
+        trajectory["time"] = np.arange(n_t) * self.config.control_dt
+        return trajectory
+
+    def _result(self) -> EpisodeResult:
+        """Every episode's outcome (episode order), the trajectories, frames and tick times."""
+        outcomes = [env.outcome for env in self.envs]
+        data = [env.arrays for env in self.envs] if self.config.record_data else None
+        return EpisodeResult(outcomes, self._trajectory(), self.frames, self.tick_wall, data)
 
     # --------------------------------------------------- episode data (``record_data``)
     # Filled at a few places of the loop, each a single call; all no-ops unless
     # ``record_data``. Field names and shapes: docs/evaluation.md#episode-data.
-    def _record_camera(self, found, alive: list[int]) -> None:
-        """The camera observations each GP was conditioned on, its prior and hyperparameters."""
-        self._alive = alive  # environments by controller row (fixed after perception)
+    def _record_camera(self, b: int, e) -> None:
+        """Episode ``b``'s camera observations, its GP's prior points and hyperparameters."""
         if not self.config.record_data or self.config.shape_source == "parametric":
             return
-        for b, e in zip(alive, found, strict=True):
-            kw, d = e.kwargs, self.envs[b].data
-            n = kw["points"].shape[0]
-            rows = kw["mask"] if kw.get("mask") is not None else torch.ones(n, dtype=torch.bool)
-            for key in ("points", "normals", "point_noise", "normal_noise", "values"):
-                d[f"cam_{key}"] = kw[key][rows].numpy()
-            d["cam_normal_mask"] = kw["normal_mask"][rows].numpy()
-            d["gp_prior_points"] = e.prior_points.numpy()
-            d["gp_hyper"] = np.array([e.length_scale, e.variance, e.normal_scale])
-            d["gp_center"] = e.center.numpy()
-            d["gp_radius"] = np.array(e.radius)
+        kw, d = e.kwargs, self.envs[b].data
+        n = kw["points"].shape[0]
+        rows = kw["mask"] if kw.get("mask") is not None else torch.ones(n, dtype=torch.bool)
+        for key in ("points", "normals", "point_noise", "normal_noise", "values"):
+            d[f"cam_{key}"] = kw[key][rows].numpy()
+        d["cam_normal_mask"] = kw["normal_mask"][rows].numpy()
+        d["gp_prior_points"] = e.prior_points.numpy()
+        d["gp_hyper"] = np.array([e.length_scale, e.variance, e.normal_scale])
+        d["gp_center"] = e.center.numpy()
+        d["gp_radius"] = np.array(e.radius)
 
     def _record(self, env: _Env, key: str, value) -> None:
         if self.config.record_data:
