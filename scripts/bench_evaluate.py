@@ -1,22 +1,29 @@
-"""Throughput of batched grasp evaluation; prints numbers measured in one run.
+"""Throughput of continuously batched grasp evaluation; prints numbers measured in one run.
 
-- episodes/s with B = 1, 4, 8 environments per worker on 1 worker, and B = 8 on 2 workers;
-- the ratio of batched (B = 8) to unbatched (B = 1) throughput per core;
-- how the same episodes split their time between PyBullet (stepping and state reads), the
-  controller (kinematics, potential, task variables, solve) and the rest, in-process at B = 1
-  and B = 8 (profiled, one thread), and the ceiling that PyBullet alone puts on the ratio.
+- ``torch-gpis evaluate``'s runner end to end (1 worker, its start-up included): episodes/s with
+  B = 1, 4, 8, 16 slots (continuous batching: a slot whose episode ends takes the next one), the
+  ratio B = 8 / B = 1, and whether every episode's success is the same at every B;
+- in-process, the same queue at B = 1 and B = 8 (one thread): the wall time split into PyBullet
+  stepping, the other PyBullet calls (scene building, rendering, state and contact reads), the
+  controller and the rest (perception, IK, pads, bookkeeping), timed by wrapping those calls
+  (no profiler: its per-call cost would inflate the Python parts); and the ceiling PyBullet
+  stepping puts on the ratio (B = 1 wall time / stepping time: the stepping of an episode costs
+  the same at any B, only the rest can be batched away).
 
-Usage: python scripts/bench_evaluate.py [--episodes 16] [--shape-source parametric]
+Usage: python scripts/bench_evaluate.py [--episodes 24] [--shape-source parametric]
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
-import pstats
 import tempfile
 import time
+import types
+from collections import defaultdict
 
+import pybullet
+
+from torch_gpis.control.controller import ReachGraspController
 from torch_gpis.evaluation import make_specs, run_evaluation
 from torch_gpis.sim.batch import run_episode_records
 from torch_gpis.sim.scene import REACHABLE_X, REACHABLE_Y
@@ -30,69 +37,93 @@ def specs(n: int, source: str):
     return sp[:n]
 
 
-def throughput(sp, batch: int, workers: int) -> tuple[float, float]:
+def throughput(sp, batch: int) -> tuple[float, dict[str, bool]]:
+    """Episodes/s of the runner (1 worker, a fresh worker process) and each one's success."""
     with tempfile.TemporaryDirectory() as out:
         t = time.perf_counter()
-        recs = run_evaluation(sp, FN, out, batch_size=batch, workers=workers, progress=False)
+        recs = run_evaluation(sp, FN, out, batch_size=batch, workers=1, progress=False)
         dt = time.perf_counter() - t
-    return len(recs) / dt, sum(r["success"] for r in recs) / len(recs)
+    return len(recs) / dt, {r["episode_id"]: bool(r["success"]) for r in recs}
+
+
+class Timers:
+    """Wall time spent inside PyBullet's and the controller's calls (wrapped while active)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+        self._saved: list = []
+
+    def _wrap(self, owner, name: str, key: str) -> None:
+        fn = getattr(owner, name)
+        seconds = self.seconds
+
+        def timed(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                seconds[key] += time.perf_counter() - t
+
+        self._saved.append((owner, name, fn))
+        setattr(owner, name, timed)
+
+    def __enter__(self) -> Timers:
+        for name in dir(pybullet):
+            if isinstance(getattr(pybullet, name), types.BuiltinFunctionType):
+                key = "stepping" if name == "stepSimulation" else "other PyBullet"
+                self._wrap(pybullet, name, key)
+        self._wrap(ReachGraspController, "step", "controller")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for owner, name, fn in reversed(self._saved):
+            setattr(owner, name, fn)
 
 
 def split(sp, batch: int) -> dict[str, float]:
-    """Profile the episodes in-process in batches of ``batch``: seconds per part."""
+    """The episodes in-process on ``batch`` slots: seconds per part."""
     import torch
 
     torch.set_num_threads(1)  # as on the workers
-    prof = cProfile.Profile()
     eps = [s.to_dict() for s in sp]
-    t = time.perf_counter()
-    prof.enable()
-    for i in range(0, len(eps), batch):
-        run_episode_records(eps[i : i + batch])
-    prof.disable()
-    total = time.perf_counter() - t
-    stats = pstats.Stats(prof).stats
-    pyb = sum(
-        v[2]
-        for (file, _, name), v in stats.items()
-        if "pybullet" in file or name.startswith("<built-in method pybullet")
-    )
-    ctrl = sum(
-        v[3]
-        for (file, _, name), v in stats.items()
-        if file.endswith("controller.py") and name == "step"
-    )
-    return {"total": total, "pybullet": pyb, "controller": ctrl}
+    with Timers() as tm:
+        t = time.perf_counter()
+        run_episode_records(eps, slots=batch)
+        total = time.perf_counter() - t
+    parts = dict(tm.seconds)
+    parts["rest"] = total - sum(parts.values())
+    parts["total"] = total
+    return parts
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--episodes", type=int, default=24)
     ap.add_argument("--shape-source", default="parametric")
     args = ap.parse_args()
     sp = specs(args.episodes, args.shape_source)
-    print(f"{len(sp)} episodes ({args.shape_source}) through the runner, episodes/s (success):")
-    rates = {}
-    for b in (1, 4, 8):
-        rates[b], ok = throughput(sp, b, 1)
-        print(f"  1 worker,  B = {b}: {rates[b]:.3f} ep/s ({ok:.2f})")
-    two, ok = throughput(specs(2 * args.episodes, args.shape_source), 8, 2)
-    print(f"  2 workers, B = 8: {two:.3f} ep/s ({ok:.2f}, {2 * args.episodes} episodes)")
-    print(f"batched (B = 8) / unbatched (B = 1) per core: {rates[8] / rates[1]:.2f}x")
-    print(f"2 workers / 1 worker at B = 8: {two / rates[8]:.2f}x")
-    n = min(8, len(sp))
-    parts = {b: split(sp[:n], b) for b in (1, 8)}
-    print(f"the first {n} episodes in-process, seconds per episode:")
-    for b, s in parts.items():
-        other = s["total"] - s["pybullet"] - s["controller"]
-        print(
-            f"  B = {b}: total {s['total'] / n:.3f}, PyBullet {s['pybullet'] / n:.3f} "
-            f"({100 * s['pybullet'] / s['total']:.0f} %), controller {s['controller'] / n:.3f} "
-            f"({100 * s['controller'] / s['total']:.0f} %), other {other / n:.3f}"
+    print(f"{len(sp)} episodes ({args.shape_source}), the runner end to end on 1 worker:")
+    rates, wins = {}, {}
+    for b in (1, 4, 8, 16):
+        rates[b], wins[b] = throughput(sp, b)
+        ok = sum(wins[b].values())
+        same = "same successes as B = 1" if wins[b] == wins[1] else "SUCCESSES DIFFER from B = 1"
+        print(f"  B = {b:2d}: {rates[b]:.3f} ep/s, {ok}/{len(sp)} lifted ({same})")
+    print(f"end to end B = 8 / B = 1: {rates[8] / rates[1]:.2f}x")
+    parts = {b: split(sp, b) for b in (1, 8)}
+    print(f"in-process, seconds per episode ({len(sp)} episodes, one thread):")
+    names = ("stepping", "other PyBullet", "controller", "rest")
+    for b, p in parts.items():
+        cols = ", ".join(
+            f"{k} {p.get(k, 0.0) / len(sp):.3f} ({100 * p.get(k, 0.0) / p['total']:.0f} %)"
+            for k in names
         )
-    t1, t8, p8 = parts[1]["total"], parts[8]["total"], parts[8]["pybullet"]
+        print(f"  B = {b}: total {p['total'] / len(sp):.3f}: {cols}")
+    t1, t8, s8 = parts[1]["total"], parts[8]["total"], parts[8]["stepping"]
+    print(f"non-stepping share at B = 8: {100 * (1 - s8 / t8):.0f} %")
     print(
-        f"in-process B = 8 / B = 1: {t1 / t8:.2f}x; ceiling with only PyBullet left: {t1 / p8:.2f}x"
+        f"in-process B = 8 / B = 1: {t1 / t8:.2f}x; ceiling with only the stepping left "
+        f"(B = 1 wall / B = 8 stepping): {t1 / s8:.2f}x"
     )
 
 

@@ -24,3 +24,36 @@ def test_batch_must_share_a_shape_source():
     b = EpisodeSpec("ball", (0.55, 0.0), 0.0, "camera", 0).to_dict()
     with pytest.raises(InputDataError, match="shape source"):
         run_episode_records([a, b])
+
+
+def _record_without_wall(r: dict) -> dict:
+    return {k: v for k, v in r.items() if k != "wall_time"}
+
+
+@pytest.mark.parametrize(
+    ("source", "config"),
+    [
+        ("parametric", {"hold_time": 0.3, "lift_time": 0.5, "lift_height": 0.03}),
+        ("camera+touch", {"hold_time": 0.2, "lift_time": 0.5, "lift_height": 0.02,
+                          "max_reach_ticks": 40, "gp_max_points": 40}),
+    ],
+)  # fmt: skip
+def test_continuous_batching_gives_every_episode_the_outcome_it_has_alone(source, config):
+    # Four episodes on one slot (one after the other) and on three slots (the fourth takes
+    # the slot of whichever ends first, next to batch mates in other phases): the records
+    # are identical to the last bit, in queue order, and each arrives through on_result.
+    eps = [
+        EpisodeSpec("ball", (0.55, 0.05), 0.0, source, 3).to_dict(),
+        EpisodeSpec("box", (0.5, -0.1), 0.4, source, 4).to_dict(),
+        EpisodeSpec("cylinder", (0.6, 0.1), 0.2, source, 5).to_dict(),
+        EpisodeSpec("box", (0.55, 0.0), 1.0, source, 6).to_dict(),
+    ]
+    one = run_episode_records(eps, config=config, slots=1)
+    streamed = {}
+    three = run_episode_records(eps, config=config, slots=3,
+                                on_result=lambda k, r: streamed.setdefault(k, r))  # fmt: skip
+    assert [_record_without_wall(r) for r in three] == [_record_without_wall(r) for r in one]
+    assert sorted(streamed) == [0, 1, 2, 3]
+    assert all(streamed[k] is not None and streamed[k]["success"] == three[k]["success"]
+               for k in streamed)  # fmt: skip
+    assert len({sum(r["ticks"].values()) for r in one}) > 1  # they end at different ticks
