@@ -216,3 +216,14 @@ def test_queue_mode_resume_after_sigkill_equals_uninterrupted(tmp_path):
     lines = results.read_text().splitlines()
     assert len(lines) == 24 == len({json.loads(x)["episode_id"] for x in lines})
     assert outcomes(load_episodes(out)) == outcomes(load_episodes(ref_out))
+
+
+def test_ray_queues_match_local_queues(tmp_path):
+    pytest.importorskip("ray")
+    sp = specs(2)
+    local = run_evaluation(sp, QUEUE_FN, tmp_path / "local", batch_size=2, workers=2,
+                           progress=False)  # fmt: skip
+    ray_ = run_evaluation(sp, QUEUE_FN, tmp_path / "ray", batch_size=2, workers=2, backend="ray",
+                          progress=False)  # fmt: skip
+    assert outcomes(ray_) == outcomes(local)
+    assert {r["batch_size"] for r in ray_} == {2}

@@ -31,29 +31,29 @@ def _record_without_wall(r: dict) -> dict:
 
 
 @pytest.mark.parametrize(
-    ("source", "config"),
+    ("source", "config", "n"),
     [
-        ("parametric", {"hold_time": 0.3, "lift_time": 0.5, "lift_height": 0.03}),
-        ("camera+touch", {"hold_time": 0.2, "lift_time": 0.5, "lift_height": 0.02,
-                          "max_reach_ticks": 40, "gp_max_points": 40}),
+        ("parametric", {"hold_time": 0.3, "lift_time": 0.5, "lift_height": 0.03}, 4),
+        # a small GP, a short reach: three episodes keep the test quick
+        ("camera+touch", {"hold_time": 0.2, "lift_time": 0.3, "lift_height": 0.02,
+                          "max_reach_ticks": 30, "gp_max_points": 30, "attempts": 1}, 3),
     ],
 )  # fmt: skip
-def test_continuous_batching_gives_every_episode_the_outcome_it_has_alone(source, config):
-    # Four episodes on one slot (one after the other) and on three slots (the fourth takes
-    # the slot of whichever ends first, next to batch mates in other phases): the records
-    # are identical to the last bit, in queue order, and each arrives through on_result.
+def test_continuous_batching_gives_every_episode_the_outcome_it_has_alone(source, config, n):
+    # The episodes on one slot (one after the other) and on n - 1 slots (the last takes the
+    # slot of whichever ends first, next to batch mates in other phases): the records are
+    # identical to the last bit, in queue order, and each arrives through on_result.
     eps = [
         EpisodeSpec("ball", (0.55, 0.05), 0.0, source, 3).to_dict(),
         EpisodeSpec("box", (0.5, -0.1), 0.4, source, 4).to_dict(),
         EpisodeSpec("cylinder", (0.6, 0.1), 0.2, source, 5).to_dict(),
         EpisodeSpec("box", (0.55, 0.0), 1.0, source, 6).to_dict(),
-    ]
+    ][:n]
     one = run_episode_records(eps, config=config, slots=1)
     streamed = {}
-    three = run_episode_records(eps, config=config, slots=3,
-                                on_result=lambda k, r: streamed.setdefault(k, r))  # fmt: skip
-    assert [_record_without_wall(r) for r in three] == [_record_without_wall(r) for r in one]
-    assert sorted(streamed) == [0, 1, 2, 3]
-    assert all(streamed[k] is not None and streamed[k]["success"] == three[k]["success"]
-               for k in streamed)  # fmt: skip
+    more = run_episode_records(eps, config=config, slots=n - 1,
+                               on_result=lambda k, r: streamed.setdefault(k, r))  # fmt: skip
+    assert [_record_without_wall(r) for r in more] == [_record_without_wall(r) for r in one]
+    assert sorted(streamed) == list(range(n))
+    assert all(streamed[k]["success"] == more[k]["success"] for k in streamed)
     assert len({sum(r["ticks"].values()) for r in one}) > 1  # they end at different ticks

@@ -1,9 +1,11 @@
 """Closed-loop grasp-and-lift episodes: perception -> shape estimate -> controller -> PyBullet.
 
-``B`` environments (one :class:`~torch_gpis.sim.scene.Scene`, i.e. one DIRECT client, each) run
-in lock step: every control tick reads all joint states and pads, makes **one** batched
-:meth:`ReachGraspController.step` call for all environments, sends the new joints as position
-targets and advances every world by ``control_dt``. Phases per environment:
+A queue of episodes runs on ``slots`` environments (one :class:`~torch_gpis.sim.scene.Scene`,
+i.e. one DIRECT client, each): every control tick reads all joint states and pads, makes **one**
+batched :meth:`ReachGraspController.step` call for the environments that reach, sends the new
+joints as position targets and advances every world by ``control_dt``; a slot whose episode
+ends takes the next episode of the queue at once (continuous batching, docs/episodes.md).
+Phases per environment:
 
 1. *perceive*: the stereo camera renders the scene (the arm parked upright, out of the view,
    as a robot looks before it reaches; the arm is then placed at its start posture) and the
@@ -60,10 +62,12 @@ exact contacts and friction as a diagnostic.
 
 A simulator failure of one environment (lost connection, NaN state, object thrown off the
 table) ends that environment's episode with a recorded reason; the others go on. Episodes are
-deterministic for a seed: the camera noise of environment ``b`` is drawn from a generator
-seeded with its own ``seeds[b]`` when given (so an episode's outcome does not depend on its
-batch mates), else with ``seed + 1000 b``, and the physics is deterministic
-(``deterministicOverlappingPairs``).
+deterministic for a seed: the camera noise of episode ``b`` is drawn from a generator seeded
+with its own ``seeds[b]`` when given, else with ``seed + 1000 b``, and the physics is
+deterministic (``deterministicOverlappingPairs``). An episode's outcome does not depend on its
+batch mates or on ``slots``: each row of the estimate is its own batch-`(1,)` potential
+(:class:`~torch_gpis.sim.row_potential.RowPotential`) and the controller steps only the rows
+that reach.
 """
 
 from __future__ import annotations
@@ -224,6 +228,8 @@ class EpisodeConfig:
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         record_data: Keep what each episode perceived and did as arrays
             (:attr:`EpisodeResult.data`, the fields of docs/evaluation.md#episode-data).
+        record_trajectory: Keep the per-tick trajectory (:attr:`EpisodeResult.trajectory`;
+            the evaluation, which keeps only outcomes, turns it off).
         scene: Physics settings.
         camera: Camera settings.
         controller: Controller settings (its ``table_height`` is set from the scene).
@@ -393,13 +399,15 @@ class EpisodeResult:
 
     Attributes:
         outcomes: One :class:`Outcome` per environment.
-        trajectory: Arrays over ticks ``T`` for the environments that passed perception (all
-            of them unless one failed there), in order: ``q`` `(T, B, Q)`, ``phase`` `(T, B)`,
-            ``pressure`` `(T, B, 6)` (NaN once an environment is done), ``tip_f`` `(T, B, 3)`
-            (the estimate's potential at the fingertips), ``object`` `(T, B, 3)`, ``time``
-            `(T,)`, and ``cost_<task>`` `(T, B)`.
+        trajectory: Arrays over each episode's own ticks ``T`` (the longest episode's; an
+            episode's rows after its end are padded: ``phase`` DONE, ``q`` its last, the rest
+            NaN) for the episodes that passed perception, in order: ``q`` `(T, B, Q)`,
+            ``phase`` `(T, B)`, ``pressure`` `(T, B, 6)`, ``tip_f`` `(T, B, 3)` (the estimate's
+            potential at the fingertips), ``object`` `(T, B, 3)`, ``time`` `(T,)`, and
+            ``cost_<task>`` `(T, B)` (NaN where it did not reach); empty without
+            ``record_trajectory``.
         frames: ``(label, Frame)`` pairs rendered for environment 0 when requested.
-        tick_wall: Wall time of every tick (s).
+        tick_wall: Wall time of every tick of the batch (s).
         data: With ``record_data``, one dict of arrays per environment (camera observations,
             touches, joints, lift-off contacts; docs/evaluation.md#episode-data), else None.
     """
