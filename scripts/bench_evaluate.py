@@ -125,6 +125,13 @@ def main() -> None:
         f"in-process B = 8 / B = 1: {t1 / t8:.2f}x; ceiling with only the stepping left "
         f"(B = 1 wall / B = 8 stepping): {t1 / s8:.2f}x"
     )
+    # end to end, the worker's start-up (process, imports) is paid once at every B
+    e2e1 = len(sp) / rates[1]
+    startup = max(e2e1 - t1, 0.0)
+    print(
+        f"end to end: start-up about {startup:.1f} s (B = 1 end to end minus in-process); "
+        f"ceiling with only the stepping and the start-up left: {e2e1 / (s8 + startup):.2f}x"
+    )
 
 
 if __name__ == "__main__":

@@ -184,7 +184,7 @@ def test_queue_killed_halfway_retries_only_its_unfinished_episodes(tmp_path):
     sp = specs(2, extra={"hang_marker": str(marker), "hang": 60})  # 6 per shape source
 
     def killer():
-        for _ in range(600):
+        for _ in range(6000):  # a loaded machine may take long to start the worker
             if marker.exists() and marker.read_text():
                 os.kill(int(marker.read_text()), signal.SIGKILL)
                 return
