@@ -25,9 +25,9 @@ PLACEMENTS = [
 ]
 # Known failures (strict: a fix makes them pass and the marker must then go). Outcomes are
 # deterministic for a thread count but sensitive to round-off; with the two guarded moves
-# (standoff first, then along the approach) and the regrasp, the cans and the blob lift, and:
+# (standoff first, then along the approach), the regrasp and every row's GP its own (no padding
+# from batch mates), the cans, the blob and the first box lift, and:
 KNOWN = {
-    0: "the box: held, but it sags to 7.9 cm of the 8 cm the lift must keep by the end",
     1: "the box: the pads keep pressure through the lift while the box stays on the table "
     "(rose 0.0 cm), so no regrasp starts",
 }
