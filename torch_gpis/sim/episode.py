@@ -226,6 +226,8 @@ class EpisodeConfig:
         retreat_distance: A regrasp backs the hand off this far (metres), away from the
             estimate's centre, while the fingers open.
         retreat_time: Duration of that retreat (s; a cosine profile).
+        relook: GP sources: after a lift that lost the object, the camera looks again and
+            the next attempt reaches on that fresh estimate (the object may have moved).
         scorer: Path of a learned grasp scorer's checkpoint
             (:class:`~torch_gpis.control.grasp_scorer.GraspScorer`; GP sources only): a
             closing whose grasp scores below the checkpoint's threshold counts as failed and
@@ -291,6 +293,7 @@ class EpisodeConfig:
     slip_ticks: int = 3
     retreat_distance: float = 0.06
     retreat_time: float = 1.0
+    relook: bool = True
     scorer: str | None = None
     record_frames: bool = False
     record_data: bool = False
@@ -999,7 +1002,7 @@ class GraspEpisodes:
         if t.retreating:
             self._retreat_ik(t.retreating, alive, q_cmd)
         for i in t.restarted:
-            self._restart(alive[i], i)
+            potential = self._restart(alive[i], i, potential)
             self.velocity[i] = 0.0
         if t.lifting:
             rows = [i for i, _ in t.lifting]
@@ -1414,9 +1417,19 @@ class GraspEpisodes:
         q_cmd[idx] = self._shift_ik(start, q_cmd[idx], self.config.retreat_distance * shift)
         return q_cmd
 
-    def _restart(self, b: int, i: int) -> None:
-        """The next attempt of environment ``b`` (row ``i``) reaches from where the hand is."""
+    def _restart(self, b: int, i: int, potential):
+        """The next attempt of environment ``b`` (row ``i``) reaches from where the hand is.
+
+        After a lift that lost the object (it may have dropped, slid or tipped over, so the
+        contacts describe a pose it left), a GP source looks again (:meth:`_look_again`) and
+        the row's estimate is the fresh camera estimate. Returns the potential.
+        """
         env = self.envs[b]
+        if (self.config.shape_source != "parametric" and self.config.relook
+                and str(env.given_up).startswith("lost the object")):  # fmt: skip
+            found = self._look_again(b, i)
+            if found is not None:
+                potential = potential.replaced(i, self._potential(i, found))
         env.log.append(self._attempt_record(env, env.given_up))
         for k, v in env.ticks.items():
             env.ticks_done[k] += v
@@ -1432,6 +1445,34 @@ class GraspEpisodes:
         env.close_record = {}
         env.slip_count = 0
         self.offsets[i] = self.base_offsets[i]
+        return potential
+
+    def _look_again(self, b: int, i: int):
+        """A fresh camera estimate of episode ``b`` (row ``i``), or None if perception fails.
+
+        The arm moves out of the camera's view and back (the simulator sets its joints, as the
+        first look does; no simulated time passes), the camera renders with a seed of its own
+        per attempt, and the estimate is built as at the start (record_data keeps the first).
+        """
+        cfg, env, q = self.config, self.envs[b], self.q_cmd[i].clone()
+        park = self.robot.home()
+        park[:7] = 0.0  # arm upright, out of the camera's view
+        camera = replace(cfg.camera, max_points=0)
+        try:
+            env.scene.reset_robot(park)
+            gen = torch.Generator().manual_seed(self.seeds[b] + 7919 * env.attempt)
+            o, frame = observe(env.scene, camera, gen)
+            found = camera_estimate(o, frame, env.scene.object_id, camera,
+                                    cfg.scene.table_height,
+                                    max_points=cfg.gp_max_points)  # fmt: skip
+        except (pb.error, InputDataError):
+            found = None  # keep the refined estimate
+        try:
+            env.scene.reset_robot(q)
+            env.scene.command(q)
+        except pb.error as exc:
+            env.fail(f"lost connection to the simulator: {exc}")
+        return found
 
     _LIFT_POINTS = ("palm", "palm_corner_0", "palm_corner_1")
 
