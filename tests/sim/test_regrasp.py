@@ -122,3 +122,35 @@ def test_evaluate_passes_attempts_and_touches_to_the_episodes():
     eps[1]["extra"] = {"attempts": 1}
     with pytest.raises(InputDataError, match="attempts"):
         _shared_settings(eps)
+
+
+class _Looks(GraspEpisodes):
+    """Records every second look: the estimate's centre and where the object really is."""
+
+    looks: list
+
+    def _look_again(self, b, i):
+        found = super()._look_again(b, i)
+        pos, _ = self.envs[b].scene.object_pose()
+        self.looks.append((found, np.asarray(pos)))
+        return found
+
+
+def test_a_lost_lift_looks_again_and_reaches_on_the_fresh_estimate():
+    fault = ForcedSlip(ticks=15)
+    cfg = EpisodeConfig(shape_source="camera+touch", attempts=2, **SHORT)
+    ep = _Looks([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(), fault=fault)
+    ep.looks = []
+    o = ep.run().outcomes[0]
+    assert o.attempts[0]["reason"] == "lost the object during the lift"
+    assert len(ep.looks) == 1  # one lost lift, one second look
+    found, pos = ep.looks[0]
+    assert found is not None
+    # the fresh estimate is centred on the box where it lies now, and it is the
+    # estimate the second attempt reached on
+    assert np.linalg.norm(found.center.numpy()[:2] - pos[:2]) < 0.02
+    assert np.allclose(ep.centers[0].numpy(), found.center.numpy())
+    # with record_data (its arrays describe the first look's GP) or relook=False: no second look
+    assert not EpisodeConfig(shape_source="camera+touch", record_data=True).relooks
+    assert not EpisodeConfig(shape_source="camera+touch", relook=False).relooks
+    assert EpisodeConfig(shape_source="camera+touch").relooks

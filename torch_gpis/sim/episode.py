@@ -227,7 +227,9 @@ class EpisodeConfig:
             estimate's centre, while the fingers open.
         retreat_time: Duration of that retreat (s; a cosine profile).
         relook: GP sources: after a lift that lost the object, the camera looks again and
-            the next attempt reaches on that fresh estimate (the object may have moved).
+            the next attempt reaches on that fresh estimate (the object may have moved). None:
+            on, except with ``record_data`` (its arrays describe the one GP an episode built
+            from its first look and its touches; a second look is not recorded yet).
         scorer: Path of a learned grasp scorer's checkpoint
             (:class:`~torch_gpis.control.grasp_scorer.GraspScorer`; GP sources only): a
             closing whose grasp scores below the checkpoint's threshold counts as failed and
@@ -293,7 +295,7 @@ class EpisodeConfig:
     slip_ticks: int = 3
     retreat_distance: float = 0.06
     retreat_time: float = 1.0
-    relook: bool = True
+    relook: bool | None = None
     scorer: str | None = None
     record_frames: bool = False
     record_data: bool = False
@@ -332,6 +334,11 @@ class EpisodeConfig:
             if self.shape_source == "parametric":
                 raise InputDataError("`scorer` needs a GP shape source, got 'parametric'")
             load_grasp_scorer(self.scorer)  # a bad path fails here, not at the first closing
+
+    @property
+    def relooks(self) -> bool:
+        """``relook`` resolved: on unless ``record_data`` when None."""
+        return (not self.record_data) if self.relook is None else bool(self.relook)
 
     @property
     def max_attempts(self) -> int:
@@ -1425,7 +1432,7 @@ class GraspEpisodes:
         the row's estimate is the fresh camera estimate. Returns the potential.
         """
         env = self.envs[b]
-        if (self.config.shape_source != "parametric" and self.config.relook
+        if (self.config.shape_source != "parametric" and self.config.relooks
                 and str(env.given_up).startswith("lost the object")):  # fmt: skip
             found = self._look_again(b, i)
             if found is not None:
@@ -1452,7 +1459,7 @@ class GraspEpisodes:
 
         The arm moves out of the camera's view and back (the simulator sets its joints, as the
         first look does; no simulated time passes), the camera renders with a seed of its own
-        per attempt, and the estimate is built as at the start (record_data keeps the first).
+        per attempt, and the estimate is built as at the start.
         """
         cfg, env, q = self.config, self.envs[b], self.q_cmd[i].clone()
         park = self.robot.home()
