@@ -621,22 +621,15 @@ class GraspEpisodes:
             env.fail(f"simulator failed to build the scene: {exc}")
             return None
         home = robot.home()
-        park = home.clone()
-        park[:7] = 0.0  # arm upright, out of the camera's view
         gp = cfg.shape_source != "parametric"
-        camera = replace(cfg.camera, max_points=0) if gp else cfg.camera
         try:
-            env.scene.reset_robot(park)
-            gen = torch.Generator().manual_seed(self.seeds[b])
-            o, frame = observe(env.scene, camera, gen)
+            o, frame = self._observe_parked(b, self.seeds[b])
             if b == 0 and cfg.record_frames:
                 self.frames.append(("camera", frame))
             env.scene.reset_robot(home)
             env.scene.command(home)
             if gp:
-                found = camera_estimate(o, frame, env.scene.object_id, camera,
-                                        cfg.scene.table_height,
-                                        max_points=cfg.gp_max_points)  # fmt: skip
+                found = self._camera_estimate(b, o, frame)
             else:
                 th = cfg.scene.table_height
                 kind = env.spec.kind if env.spec.is_primitive else "box"
@@ -646,6 +639,28 @@ class GraspEpisodes:
             return None
         self._record_camera(b, found)
         return found
+
+    def _camera(self) -> CameraConfig:
+        """The camera settings: a GP source keeps every pixel (its estimator picks points)."""
+        cfg = self.config
+        return cfg.camera if cfg.shape_source == "parametric" else replace(cfg.camera, max_points=0)
+
+    def _observe_parked(self, b: int, seed: int):
+        """Episode ``b``'s camera observation and frame, the arm moved out of the view first.
+
+        The arm is left parked (upright); the caller puts it back.
+        """
+        park = self.robot.home()
+        park[:7] = 0.0  # arm upright, out of the camera's view
+        scene = self.envs[b].scene
+        scene.reset_robot(park)
+        return observe(scene, self._camera(), torch.Generator().manual_seed(seed))
+
+    def _camera_estimate(self, b: int, o, frame):
+        """The class-free camera GP estimate of episode ``b`` from its observation."""
+        cfg = self.config
+        return camera_estimate(o, frame, self.envs[b].scene.object_id, self._camera(),
+                               cfg.scene.table_height, max_points=cfg.gp_max_points)  # fmt: skip
 
     def _standoff(self, shape) -> float:
         # A ball rolls away at the lightest touch of a phalanx's edge, so the hand keeps
@@ -1461,17 +1476,10 @@ class GraspEpisodes:
         first look does; no simulated time passes), the camera renders with a seed of its own
         per attempt, and the estimate is built as at the start.
         """
-        cfg, env, q = self.config, self.envs[b], self.q_cmd[i].clone()
-        park = self.robot.home()
-        park[:7] = 0.0  # arm upright, out of the camera's view
-        camera = replace(cfg.camera, max_points=0)
+        env, q = self.envs[b], self.q_cmd[i].clone()
         try:
-            env.scene.reset_robot(park)
-            gen = torch.Generator().manual_seed(self.seeds[b] + 7919 * env.attempt)
-            o, frame = observe(env.scene, camera, gen)
-            found = camera_estimate(o, frame, env.scene.object_id, camera,
-                                    cfg.scene.table_height,
-                                    max_points=cfg.gp_max_points)  # fmt: skip
+            o, frame = self._observe_parked(b, self.seeds[b] + 7919 * env.attempt)
+            found = self._camera_estimate(b, o, frame)
         except (pb.error, InputDataError):
             found = None  # keep the refined estimate
         try:
