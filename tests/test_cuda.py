@@ -176,6 +176,42 @@ def test_robot_kinematics_and_controller_step(robot, target):
 
 
 @pytest.mark.parametrize("target", TARGETS)
+def test_robot_constant_buffers_stay_on_the_target(robot, target, monkeypatch):
+    lo, hi = robot.limits()
+    u = torch.rand(4, robot.n_joints, generator=gen(11), dtype=D)
+    q = lo + 0.02 + u * (hi - lo - 0.04)
+
+    def run(t):
+        k = robot.forward(t(q))
+        ka = robot.forward(t(q).clone().requires_grad_(True), autograd=True)
+        return [k.pos, k.jac_pos, k.jac_z, ka.pos.detach(), *robot.limits(t(q)),
+                robot.radii(t(q)), robot.home(2, like=t(q)), robot.skeleton(t(q))]  # fmt: skip
+
+    ref = run(lambda a: a)
+    first = run(lambda a: like(a, target))  # builds the target's buffers
+    b = robot.buffers(like(q, target))
+    for t in (b.lower, b.coupling, b.point_frame, b.jac_points, b.jac_cd, b.segments):
+        assert t.device.type == target[0]
+    base = {id(t) for t in (robot._lower, robot._upper, robot._coupling, robot._offset,
+                            robot.radius, robot._home, robot._point_frame, robot._point_offset,
+                            robot._jac_points, robot._jac_cd, robot._segments)}  # fmt: skip
+    copies = []
+    to = torch.Tensor.to
+
+    def spy(self, *args, **kwargs):
+        copies.extend([self.shape] if id(self) in base else [])
+        return to(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.Tensor, "to", spy)
+    second = run(lambda a: like(a, target))
+    assert copies == [] and robot.buffers(like(q, target)) is b
+    for x, y in zip(first, second, strict=True):
+        assert torch.equal(x, y)
+    tol = {"atol": 1e-3, "rtol": 1e-3} if target[1] == torch.float32 else None
+    check(second, ref, target, tol)
+
+
+@pytest.mark.parametrize("target", TARGETS)
 def test_metrics(target):
     from torch_gpis.geometry.metrics import chamfer_distance, iou, similarity
 

@@ -146,6 +146,78 @@ def test_float32_and_batch_equals_loop(robot):
     torch.testing.assert_close(torch.cat([s.jac_pos for s in singles]), k64.jac_pos)
 
 
+def _base_buffers(robot: Robot) -> list[torch.Tensor]:
+    """The float64/int64 CPU constants that :meth:`Robot.buffers` converts."""
+    return [robot._lower, robot._upper, robot._coupling, robot._offset, robot.radius,
+            robot._home, robot._point_frame, robot._point_offset, robot._jac_points,
+            robot._jac_cd, robot._segments]  # fmt: skip
+
+
+def _all_outputs(robot: Robot, q: torch.Tensor) -> list[torch.Tensor]:
+    k = robot.forward(q)
+    ka = robot.forward(q.clone().requires_grad_(True), autograd=True)
+    return [k.pos, k.z, k.jac_pos, k.jac_z, ka.pos.detach(), ka.z.detach(), ka.jac_pos,
+            *robot.limits(q), *robot.coupling(q), robot.radii(q), robot.home(3, like=q),
+            robot.skeleton(q), robot.to_urdf(q)]  # fmt: skip
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_constant_buffers_are_converted_once(dtype, monkeypatch):
+    robot = Robot()  # a fresh cache
+    q = random_q(robot, 4, seed=7, dtype=dtype)
+    base = _base_buffers(robot)
+    ids = {id(t) for t in base}
+    conversions = []
+    to = torch.Tensor.to
+
+    def spy(self, *args, **kwargs):
+        if id(self) in ids:
+            conversions.append(self.shape)
+        return to(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.Tensor, "to", spy)
+    first = _all_outputs(robot, q)
+    assert len(conversions) == len(base)  # each constant converted exactly once
+    b = robot.buffers(q)
+    conversions.clear()
+    second = _all_outputs(robot, q)
+    assert conversions == []  # the second pass converts none
+    assert robot.buffers(q) is b and list(robot._buffers) == [(dtype, q.device)]
+    lo, hi = robot.limits(q)
+    c, c0 = robot.coupling(q)
+    assert lo is b.lower and hi is b.upper and c is b.coupling and c0 is b.offset
+    assert robot.radii(q) is b.radius
+    # The cached values are exactly the per-call conversions they replace, on q's dtype ...
+    cached = (b.lower, b.upper, b.coupling, b.offset, b.radius, b.home, b.point_offset)
+    for t, ref in zip(cached, base[:6] + [robot._point_offset], strict=True):
+        assert t.dtype == dtype and torch.equal(t, to(ref, q))
+    assert torch.equal(b.jac_cd, to(robot._jac_cd, q).permute(1, 2, 0))
+    for t in (b.point_frame, b.jac_points, b.segments):
+        assert t.dtype == torch.long
+    # ... so every output is bit-identical from call to call (and typed like q).
+    for x, y in zip(first, second, strict=True):
+        assert x.dtype == dtype
+        assert torch.equal(x, y)
+    # The Jacobians still agree with finite differences of the positions.
+    if dtype == torch.float64:
+        jp, jz = fd_jacobians(robot, q)
+        torch.testing.assert_close(first[2], jp, atol=1e-8, rtol=1e-6)
+
+
+def test_home_is_fresh_and_limits_without_like_are_copies(robot):
+    q = robot.home(like=torch.zeros((), dtype=torch.float32))
+    ref = q.clone()
+    q += 1.0  # must not leak into the cached posture
+    torch.testing.assert_close(robot.home(like=q), ref, atol=0, rtol=0)
+    k = robot.joint_index("arm_4_joint")
+    assert float(robot.home()[k]) == 1.2 and robot.home().dtype == torch.float64
+    lo, _ = robot.limits()
+    lo -= 10.0
+    assert float(robot.limits()[0].min()) > -10.0
+    with pytest.raises(TypeError, match="like"):
+        robot.limits(torch.zeros(1, dtype=torch.long))
+
+
 def test_errors(robot, tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.urdf"):
         Robot(tmp_path / "nope.urdf")

@@ -22,9 +22,12 @@ A *tracked point* is a link frame plus a fixed offset in that frame; its "z axis
 z axis (the contact normal for ``*_tip`` and ``*_pad`` frames, the palm normal for ``palm``).
 
 dtype and device: the chain is parsed once and converted once per (dtype, device) pair that a
-call uses (memoised), so kinematics follow the dtype and device of ``q``. pytorch-kinematics parses
-URDF numbers in float32, so link offsets carry float32 rounding (~1e-8 m) even in float64; the
-kinematics are still exactly consistent in float64 (derivatives check to 1e-9).
+call uses (memoised), and so are the tree and the constant buffers (limits, coupling, radii, the
+home posture, the tracked points' frames and offsets: :class:`RobotBuffers`), so kinematics
+follow the dtype and device of ``q`` and a call on a dtype and device seen before copies no
+constant. pytorch-kinematics parses URDF numbers in float32, so link offsets carry float32
+rounding (~1e-8 m) even in float64; the kinematics are still exactly consistent in float64
+(derivatives check to 1e-9).
 """
 
 from __future__ import annotations
@@ -123,6 +126,39 @@ class Kinematics:
     jac_z: torch.Tensor | None = None
     frames: torch.Tensor | None = None
     twist: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
+class RobotBuffers:
+    """The robot's constant tensors on one dtype and device (see :meth:`Robot.buffers`).
+
+    Shared by every call on that dtype and device: read them, never modify them in place.
+
+    Attributes:
+        lower: Lower joint limits `(Q,)`.
+        upper: Upper joint limits `(Q,)`.
+        coupling: Coupling matrix `(15, Q)`.
+        offset: Coupling offset `(15,)`.
+        radius: Collision radii of the tracked points `(K,)`.
+        home: The start posture `(Q,)` (:meth:`Robot.home`).
+        point_frame: Chain frame index of every tracked point `(K,)` (int64).
+        point_offset: Offset of every tracked point in its frame `(K, 3)`.
+        jac_points: Tracked point of every Jacobian row `(6K,)` (int64).
+        jac_cd: Weights ``c`` and ``d`` of every Jacobian row, `(2, 3, 6K)`.
+        segments: Frame index pairs of :meth:`Robot.skeleton`'s segments `(S, 2)` (int64).
+    """
+
+    lower: torch.Tensor
+    upper: torch.Tensor
+    coupling: torch.Tensor
+    offset: torch.Tensor
+    radius: torch.Tensor
+    home: torch.Tensor
+    point_frame: torch.Tensor
+    point_offset: torch.Tensor
+    jac_points: torch.Tensor
+    jac_cd: torch.Tensor
+    segments: torch.Tensor
 
 
 def cross(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
@@ -311,7 +347,8 @@ class Robot:
         joint_names: The ``Q`` independent joint names (URDF order, mimic joints left out).
         urdf_joint_names: All movable URDF joint names in pytorch-kinematics' order.
         point_names: Names of the ``K`` tracked points, in output order.
-        radius: Collision radius of every tracked point, `(K,)` (float64, CPU; see :meth:`radii`).
+        radius: Collision radius of every tracked point, `(K,)` (float64, CPU; see :meth:`radii`;
+            read-only: the per-device copies are memoised on first use).
     """
 
     def __init__(
@@ -378,6 +415,10 @@ class Robot:
         self._jac_cd = torch.stack(
             [torch.cat([eye, torch.zeros_like(eye)]), torch.cat([torch.zeros_like(eye), eye])], 1
         ).repeat(n, 1, 1)  # (6K, 2, 3): c and d of each row
+        self._home = self._home_posture()
+        pairs = [(int(p[-2]), int(p[-1])) for p in chain.parents_indices if len(p) > 1]
+        self._segments = torch.tensor(pairs, dtype=torch.long).reshape(-1, 2)
+        self._buffers: dict[tuple[torch.dtype, torch.device], RobotBuffers] = {}
 
     # ----------------------------------------------------------------------------- helpers
     @property
@@ -396,28 +437,72 @@ class Robot:
         """Index of an independent joint by name."""
         return self.joint_names.index(name)
 
+    def buffers(self, like: torch.Tensor) -> RobotBuffers:
+        """The constant tensors on ``like``'s dtype/device, converted once and memoised.
+
+        Args:
+            like: A floating tensor whose dtype and device the buffers take.
+
+        Returns:
+            The :class:`RobotBuffers` of that dtype and device (shared: do not modify).
+        """
+        key = (like.dtype, like.device)
+        b = self._buffers.get(key)
+        if b is None:
+            check_floating("like", like)
+            dev = like.device
+            b = RobotBuffers(
+                lower=self._lower.to(like),
+                upper=self._upper.to(like),
+                coupling=self._coupling.to(like),
+                offset=self._offset.to(like),
+                radius=self.radius.to(like),
+                home=self._home.to(like),
+                point_frame=self._point_frame.to(dev),
+                point_offset=self._point_offset.to(like),
+                jac_points=self._jac_points.to(dev),
+                jac_cd=self._jac_cd.to(like).permute(1, 2, 0),
+                segments=self._segments.to(dev),
+            )
+            self._buffers[key] = b
+        return b
+
     def limits(self, like: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Lower and upper joint limits, each `(Q,)`, on ``like``'s dtype/device."""
+        """Lower and upper joint limits, each `(Q,)`, on ``like``'s dtype/device.
+
+        Without ``like``: fresh float64 CPU copies. With it: the memoised buffers of
+        :meth:`buffers` (shared, do not modify in place).
+        """
         if like is None:
             return self._lower.clone(), self._upper.clone()
-        return self._lower.to(like), self._upper.to(like)
+        b = self.buffers(like)
+        return b.lower, b.upper
 
     def coupling(self, like: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Coupling matrix `(15, Q)` and offset `(15,)` with ``theta = q @ C.T + c0``."""
+        """Coupling matrix `(15, Q)` and offset `(15,)` with ``theta = q @ C.T + c0``.
+
+        Without ``like``: fresh float64 CPU copies; with it, the shared memoised buffers.
+        """
         if like is None:
             return self._coupling.clone(), self._offset.clone()
-        return self._coupling.to(like), self._offset.to(like)
+        b = self.buffers(like)
+        return b.coupling, b.offset
 
     def radii(self, like: torch.Tensor) -> torch.Tensor:
-        """Collision radii `(K,)` on ``like``'s dtype/device."""
-        return self.radius.to(like)
+        """Collision radii `(K,)` on ``like``'s dtype/device (shared memoised buffer)."""
+        return self.buffers(like).radius
 
     def home(self, batch: int | None = None, like: torch.Tensor | None = None) -> torch.Tensor:
         """The start posture: arm bent over the table edge, palm down, hand half open.
 
         Returns:
-            `(Q,)` or, with ``batch``, `(B, Q)` (float64 CPU unless ``like`` is given).
+            A fresh `(Q,)` or, with ``batch``, `(B, Q)` (float64 CPU unless ``like`` is given).
         """
+        q = self._home if like is None else self.buffers(like).home
+        return q.clone() if batch is None else q.expand(batch, -1).clone()
+
+    def _home_posture(self) -> torch.Tensor:
+        """:meth:`home`'s posture `(Q,)`, float64 CPU (built once)."""
         q = torch.zeros(self.n_joints, dtype=torch.float64)
         arm = {"arm_2_joint": 0.5, "arm_4_joint": 1.2, "arm_6_joint": 1.3}
         hand = {"knuckle_joint": torch.pi / 3}
@@ -426,9 +511,7 @@ class Robot:
             hand[f"{f}_distal_joint"] = 0.3
         for n, v in {**arm, **hand}.items():
             q[self.joint_index(n)] = v
-        if like is not None:
-            q = q.to(like)
-        return q if batch is None else q.expand(batch, -1).clone()
+        return q
 
     def to_urdf(self, q: torch.Tensor) -> torch.Tensor:
         """Independent joints `(B, Q)` -> all URDF joints `(B, 15)` (mimic joints filled in)."""
@@ -459,10 +542,8 @@ class Robot:
         Returns:
             `(B, S, 2, 3)` segment end points (world frame).
         """
-        chain = self._chain(q.dtype, q.device)
         T = self.frames(q)[..., :3, 3]  # (F, B, 3)
-        pairs = [(int(p[-2]), int(p[-1])) for p in chain.parents_indices if len(p) > 1]
-        idx = torch.tensor(pairs, device=q.device)
+        idx = self.buffers(q).segments
         return torch.stack([T[idx[:, 0]], T[idx[:, 1]]], dim=-2).transpose(0, 1)
 
     # ------------------------------------------------------------------------------ kinematics
@@ -543,17 +624,18 @@ class Robot:
         q = self._check(q)
         kin = self.kinematics(q.detach() if autograd else q, check=False)
         if jacobian:
-            t, n_k = self.tree(q), len(self.points)
-            idx = self._jac_points.to(q.device)
-            cd = self._jac_cd.to(q).permute(1, 2, 0).expand(q.shape[0], -1, -1, -1)
+            t, n_k, b = self.tree(q), len(self.points), self.buffers(q)
+            idx = b.jac_points
+            cd = b.jac_cd.expand(q.shape[0], -1, -1, -1)
             rows = point_rows(kin, t.mask[idx], kin.frames[..., idx], cd)
             jac = (rows @ t.coupling).unflatten(1, (n_k, 2, 3))  # (B, K, 2, 3, Q)
             kin.jac_pos, kin.jac_z = jac[:, :, 0], jac[:, :, 1]
         if autograd:
             T = self.frames(q, autograd=True)
-            tp = T[self._point_frame.to(q.device)]  # (K, B, 4, 4)
+            b = self.buffers(q)
+            tp = T[b.point_frame]  # (K, B, 4, 4)
             rot, trans = tp[..., :3, :3], tp[..., :3, 3]
-            off = self._point_offset.to(q)[:, None, :, None]
+            off = b.point_offset[:, None, :, None]
             kin.pos = (trans + (rot @ off).squeeze(-1)).transpose(0, 1)
             kin.z = rot[..., :, 2].transpose(0, 1)
             kin.frames = kin.twist = None
