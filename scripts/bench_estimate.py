@@ -1,9 +1,12 @@
 """fit_shape on pybullet_data meshes: similarity and time per remedy and number of points.
 
 Usage: python scripts/bench_estimate.py [--meshes bunny duck] [--counts 50 100 200] [--size 0.1]
-       python scripts/bench_estimate.py --update   (Posterior.update vs condition per count)
-Prints one row per (mesh, count, remedy): similarity, IoU and seconds (fit + condition), the
-median over --repeats random point draws (batched: all draws are one batch).
+           [--device cpu|cuda]
+       python scripts/bench_estimate.py --update [--device cuda]  (update vs condition per count)
+Prints the device, then one row per (mesh, count, remedy): similarity, IoU and seconds (fit +
+condition), the median over --repeats random point draws (batched: all draws are one batch).
+The draws are made on the CPU (the same points on every device) and moved to --device, where
+the fit, the grid and the inside tests run.
 """
 
 from __future__ import annotations
@@ -13,9 +16,16 @@ import time
 
 import torch
 
+from torch_gpis.experiments._args import device as device_arg
 from torch_gpis.geometry import grid_points, inside, iou_from_inside, similarity_from_inside
 from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
 from torch_gpis.gp.estimator import REMEDIES, estimate_shape
+
+
+def sync(device: torch.device) -> None:
+    """Wait for ``device``'s queued kernels, so that a wall clock reads their time."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def main() -> None:
@@ -28,24 +38,30 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=48)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--update", action="store_true", help="only time update vs condition")
+    ap.add_argument("--device", type=device_arg, default=torch.device("cpu"), help="default cpu")
     args = ap.parse_args()
+    dev = args.device
     if args.update:
-        update_vs_condition(objects=args.repeats)
+        update_vs_condition(objects=args.repeats, device=dev)
         return
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
+    print(f"device {dev}, float64, 1 thread")
     print(f"{'mesh':6} {'N':>4} {'remedy':10} {'similarity':>10} {'IoU':>6} {'seconds':>8}")
     for name in args.meshes:
         mesh = load_pybullet_mesh(name, size=args.size)
         half = 0.6 * args.size
-        grid, _, _ = grid_points(-half, half, args.resolution, dim=3)
+        grid, _, _ = grid_points(-half, half, args.resolution, dim=3, device=dev)
         truth = inside(mesh, grid)
         for n in args.counts:
             gen = torch.Generator().manual_seed(args.seed + n)
             pts, nrm = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
+            pts, nrm = pts.to(dev), nrm.to(dev)
             for remedy in args.remedies:
+                sync(dev)
                 t0 = time.perf_counter()
                 fit = estimate_shape(pts, nrm, remedy=remedy)
+                sync(dev)
                 dt = (time.perf_counter() - t0) / args.repeats
                 est = inside(fit.posterior, grid)
                 sim = similarity_from_inside(est, truth).median()
@@ -59,8 +75,13 @@ def main() -> None:
                 )
 
 
-def update_vs_condition(objects: int = 300, counts: int = 30, dim: int = 2) -> None:
-    """Time the per-count loop: Posterior.update by one touch vs condition from scratch."""
+def update_vs_condition(
+    objects: int = 300, counts: int = 30, dim: int = 2, device: torch.device | None = None
+) -> None:
+    """Time the per-count loop: Posterior.update by one touch vs condition from scratch.
+
+    The shapes and their surface points are drawn on the CPU and moved to ``device``.
+    """
     from torch_gpis.geometry.mesh import sample_potential_surface
     from torch_gpis.gp.estimator import mean_slope
     from torch_gpis.gp.gpis import GPIS
@@ -73,22 +94,27 @@ def update_vs_condition(objects: int = 300, counts: int = 30, dim: int = 2) -> N
     p, n = sample_potential_surface(
         shapes, counts, -1.0, 1.0, resolution=96, dim=dim, generator=gen
     )
+    q = torch.rand(objects, 50, dim, generator=gen, dtype=torch.float64) * 2 - 1
+    device = torch.device("cpu") if device is None else device
+    p, n, q = p.to(device), n.to(device), q.to(device)
     c = mean_slope(dim) / 0.3
     gp = GPIS(SquaredExponential(length_scale=0.3), 1.0)
     kw = {"point_noise": 1e-4, "normal_noise": 1e-2, "normal_scale": c}
+    sync(device)
     t0 = time.perf_counter()
     post = gp.condition(p[:, :1], n[:, :1], **kw)
     for k in range(2, counts + 1):
         post = post.update(p[:, k - 1 : k], n[:, k - 1 : k], **kw)
+    sync(device)
     t_update = time.perf_counter() - t0
     t0 = time.perf_counter()
     for k in range(1, counts + 1):
         ref = gp.condition(p[:, :k], n[:, :k], **kw)
+    sync(device)
     t_condition = time.perf_counter() - t0
-    q = torch.rand(objects, 50, dim, generator=gen, dtype=torch.float64) * 2 - 1
     err = float((post.mean(q) - ref.mean(q)).abs().max())
     print(
-        f"{objects} objects, {counts} counts, {dim}-D: update {t_update:.2f} s, "
+        f"device {device}: {objects} objects, {counts} counts, {dim}-D: update {t_update:.2f} s, "
         f"condition {t_condition:.2f} s, ratio {t_condition / t_update:.1f}, max diff {err:.1e}"
     )
 

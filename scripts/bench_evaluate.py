@@ -10,7 +10,11 @@
   stepping puts on the ratio (B = 1 wall time / stepping time: the stepping of an episode costs
   the same at any B, only the rest can be batched away).
 
-Usage: python scripts/bench_evaluate.py [--episodes 24] [--shape-source parametric]
+Usage: python scripts/bench_evaluate.py [--episodes 24] [--shape-source parametric] [--device cpu]
+
+``--device`` is the controller's device, as ``torch-gpis evaluate --device``: the PyBullet
+episodes run on the CPU, so like the command it accepts only ``cpu`` for now (it is checked
+with the command's device type and printed in the header).
 """
 
 from __future__ import annotations
@@ -22,9 +26,11 @@ import types
 from collections import defaultdict
 
 import pybullet
+import torch
 
 from torch_gpis.control.controller import ReachGraspController
 from torch_gpis.evaluation import make_specs, run_evaluation
+from torch_gpis.experiments._args import device as device_arg
 from torch_gpis.sim.batch import run_episode_records
 from torch_gpis.sim.scene import REACHABLE_X, REACHABLE_Y
 
@@ -82,8 +88,6 @@ class Timers:
 
 def split(sp, batch: int) -> dict[str, float]:
     """The episodes in-process on ``batch`` slots: seconds per part."""
-    import torch
-
     torch.set_num_threads(1)  # as on the workers
     eps = [s.to_dict() for s in sp]
     with Timers() as tm:
@@ -100,8 +104,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=24)
     ap.add_argument("--shape-source", default="parametric")
+    ap.add_argument(
+        "--device",
+        type=device_arg,
+        default=torch.device("cpu"),
+        help="controller device (default cpu; the PyBullet episodes run on cpu only)",
+    )
     args = ap.parse_args()
+    if args.device.type != "cpu":  # as torch-gpis evaluate
+        ap.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
     sp = specs(args.episodes, args.shape_source)
+    print(f"device {args.device} (controller and PyBullet)")
     print(f"{len(sp)} episodes ({args.shape_source}), the runner end to end on 1 worker:")
     rates, wins = {}, {}
     for b in (1, 4, 8, 16):

@@ -6,6 +6,10 @@ One more episode (the first) runs alone to time B = 1. Results are appended to
 ``--out/episodes.jsonl`` as each batch finishes, and a table is printed at the end.
 
     python scripts/bench_grasp.py --sources parametric camera+touch --out results/bench_grasp
+
+``--device`` is the controller's device, as ``torch-gpis grasp --device``: the PyBullet episodes
+run on the CPU, so like the command it accepts only ``cpu`` for now (checked with the command's
+device type, printed in the header and written to ``summary.json``).
 """
 
 from __future__ import annotations
@@ -17,8 +21,10 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from torch_gpis.control.robot import Robot
+from torch_gpis.experiments._args import device as device_arg
 from torch_gpis.sim.episode import EpisodeConfig, run_episodes
 from torch_gpis.sim.scene import ObjectSpec
 
@@ -27,8 +33,9 @@ POSITIONS = [(0.55, 0.0), (0.47, 0.12), (0.47, -0.12), (0.63, 0.12), (0.63, -0.1
 YAW = {"box": 0.3, "cylinder": 0.0, "ball": 0.0}
 
 
-def episodes() -> list[ObjectSpec]:
-    return [ObjectSpec(k, position=p, yaw=YAW[k]) for k in YAW for p in POSITIONS]
+def episodes(positions: int = len(POSITIONS)) -> list[ObjectSpec]:
+    """Every object at the first ``positions`` of :data:`POSITIONS`."""
+    return [ObjectSpec(k, position=p, yaw=YAW[k]) for k in YAW for p in POSITIONS[:positions]]
 
 
 def run_batch(specs, source, seed, robot, **settings):
@@ -45,11 +52,25 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("results/bench_grasp"))
     ap.add_argument("--gp-standoff", type=float, default=None, help="override (metres)")
+    ap.add_argument(
+        "--device",
+        type=device_arg,
+        default=torch.device("cpu"),
+        help="controller device (default cpu; the PyBullet episodes run on cpu only)",
+    )
+    ap.add_argument(
+        "--positions", type=int, default=len(POSITIONS), help="first N positions per object"
+    )
     args = ap.parse_args()
+    if args.device.type != "cpu":  # as torch-gpis grasp
+        ap.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
+    if not 1 <= args.positions <= len(POSITIONS):
+        ap.error(f"argument --positions: must be in 1..{len(POSITIONS)}, got {args.positions}")
+    print(f"device {args.device} (controller and PyBullet)", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     log = (args.out / "episodes.jsonl").open("a")
     robot = Robot()
-    specs = episodes()
+    specs = episodes(args.positions)
     settings = {} if args.gp_standoff is None else {"gp_standoff": args.gp_standoff}
     table = []
     for source in args.sources:
@@ -76,6 +97,7 @@ def main() -> None:
         table.append(
             {
                 "source": source,
+                "device": str(args.device),
                 "success": f"{n_ok}/{len(outcomes)}",
                 "per_object": per_kind,
                 "episode_wall_B1_s": wall1,

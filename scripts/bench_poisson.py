@@ -8,6 +8,9 @@ Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50
        python scripts/bench_poisson.py --time-fit 400 [--threads 1]   (seconds of one fit)
 Needs the optional benchmark dependency open3d (pip install open3d, or the `bench` extra)
 besides the mesh, sim and viz extras (not for --tune, --fit-from and --time-fit).
+``--device cuda`` runs the GP (fits, grid fields, inside tests and measures) there; the surface
+draws are made on the CPU (the same points on every device) and Open3D's Poisson stays on the
+CPU; ``fields.pt`` holds CPU tensors, so --fit-from and --recalibrate run on the CPU.
 
 For each pybullet_data mesh (scaled to --size, default 0.1 m), point count, observation mode and
 draw (all draws of a count are one batch for the GP), from the same surface points:
@@ -55,6 +58,7 @@ import numpy as np
 import torch
 
 from torch_gpis._optional import pyplot
+from torch_gpis.experiments._args import device as device_arg
 from torch_gpis.geometry import grid_points, inside, similarity_from_inside
 from torch_gpis.geometry.calibration import (
     FIT_SHAPE_CALIBRATION,
@@ -198,10 +202,21 @@ def poisson_oracle(o3d, pts: np.ndarray, nrm: np.ndarray | None, grid32, truth: 
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
             occ = scene.compute_occupancy(grid32, nthreads=1, nsamples=3).numpy() > 0.5
-            sim = float(similarity_from_inside(torch.from_numpy(occ), truth))
+            sim = float(similarity_from_inside(torch.from_numpy(occ).to(truth.device), truth))
         if sim > best[0]:
             best = (sim, depth, dt)
     return best[0], best[1], best[2], t_all
+
+
+def sync(device: torch.device) -> None:
+    """Wait for ``device``'s queued kernels, so that a wall clock reads their time."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _settings(args) -> dict:
+    """``args`` as JSON-ready settings (the device as text)."""
+    return {**vars(args), "device": str(args.device)}
 
 
 def _short(name: str) -> str:
@@ -228,7 +243,7 @@ def _cells(dirs):
     """``{(mesh, n, mode): (P, truth)}``: the posteriors' own P(inside) `(R, G)` of --out runs."""
     cells = {}
     for d in dirs:
-        for key, f in torch.load(os.path.join(d, "fields.pt")).items():
+        for key, f in torch.load(os.path.join(d, "fields.pt"), map_location="cpu").items():
             mesh, n, mode = key.split("/")
             cells[(mesh, int(n), mode)] = (inside_probability(f["mean"], f["var"]), f["truth"])
     return cells
@@ -302,7 +317,7 @@ def recalibrate(args, cals) -> None:
     """Redo the calibration entries of --out's results from its saved fields with ``cals``."""
     with open(os.path.join(args.out, "results.json")) as fh:
         saved = json.load(fh)
-    fields = torch.load(os.path.join(args.out, "fields.pt"))
+    fields = torch.load(os.path.join(args.out, "fields.pt"), map_location="cpu")
     rows = saved["rows"]
     for row in rows:
         f = fields[f"{row['mesh']}/{row['n']}/{row['mode']}"]
@@ -350,25 +365,32 @@ def print_rows(rows) -> None:
         print_row(r)
 
 
-def time_fit(n: int, size: float, threads: int, repeats: int = 5) -> None:
+def time_fit(
+    n: int, size: float, threads: int, repeats: int = 5, device: torch.device | None = None
+) -> None:
     """Seconds of one ``fit_shape`` (and the old default) of ``n`` points with normals.
 
     Prints the wall-clock time and the process's CPU time (what the fit would take on idle
     cores: on shared cores the wall clock also counts the waits for them) with the load average
-    of the run. With more than one thread the CPU time adds the threads up.
+    of the run. With more than one thread the CPU time adds the threads up. The points are
+    drawn on the CPU and fitted on ``device`` (default cpu).
     """
+    device = torch.device("cpu") if device is None else device
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(threads)
+    print(f"device {device}, float64")
     mesh = load_pybullet_mesh("bunny", size=size)
     pts, nrm = sample_mesh_surface([mesh], n, generator=torch.Generator().manual_seed(0))
-    pts, nrm = pts[0], nrm[0]
+    pts, nrm = pts[0].to(device), nrm[0].to(device)
     times = {}
     for name, fn in (("fit_shape", fit_shape), ("old default", estimate_shape)):
         fn(pts, nrm)  # warm-up
         wall, cpu = [], []
         for _ in range(repeats):
+            sync(device)
             t0, c0 = time.perf_counter(), time.process_time()
             fn(pts, nrm)
+            sync(device)
             wall.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
         times[name] = statistics.median(wall)
@@ -426,9 +448,16 @@ def main() -> None:
         help="only time one fit of N bunny points with normals (new and old), --threads threads",
     )
     ap.add_argument("--threads", type=int, default=2, help="torch threads of --time-fit")
+    ap.add_argument(
+        "--device",
+        type=device_arg,
+        default=torch.device("cpu"),
+        help="torch device of the GP (default cpu; Open3D runs on the cpu)",
+    )
     args = ap.parse_args()
+    dev = args.device
     if args.time_fit:
-        time_fit(args.time_fit, args.size, args.threads)
+        time_fit(args.time_fit, args.size, args.threads, device=dev)
         return
     if args.fit_from:
         fit_from(args)
@@ -451,34 +480,41 @@ def main() -> None:
     os.makedirs(args.out, exist_ok=True)
 
     rows, fields = [], {}
+    print(f"device {dev} (the GP; Open3D on cpu), float64, 1 thread")
     print(HEAD, flush=True)
     for name in meshes:
         mesh = load_pybullet_mesh(name, size=args.size)
         short = _short(name)
         half = 0.6 * args.size
-        grid, _, _ = grid_points(-half, half, args.resolution, dim=3)
+        grid, _, _ = grid_points(-half, half, args.resolution, dim=3, device=dev)
         truth = inside(mesh, grid)
         near = surface_band(truth, args.resolution)
-        grid32 = None if o3d is None else o3d.core.Tensor(grid.numpy().astype(np.float32))
+        grid32 = None if o3d is None else o3d.core.Tensor(grid.cpu().numpy().astype(np.float32))
         for n in args.counts:
             gen = torch.Generator().manual_seed(args.seed + n)
             both = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
+            both = tuple(t.to(dev) for t in both)
             side = None
             for mode in args.modes:
                 with_normals, one_sided = MODES[mode]
                 if one_sided and side is None:
                     gen_side = torch.Generator().manual_seed(args.seed + n + 7919)
                     side = one_sided_sample(mesh, args.repeats, n, gen_side)
+                    side = tuple(t.to(dev) for t in side)
                 pts, nrm = side if one_sided else both
                 nr = nrm if with_normals else None
+                sync(dev)
                 t0 = time.perf_counter()
                 post = fit_shape(pts, nr)
+                sync(dev)
                 t_fit = (time.perf_counter() - t0) / args.repeats
                 t0 = time.perf_counter()
                 mean, var = gp_mean_variance(post, grid)
+                sync(dev)
                 t_grid = (time.perf_counter() - t0) / args.repeats
                 key = f"{short}/{n}/{mode}"
-                fields[key] = {"mean": mean, "var": var, "truth": truth, "near": near}
+                field = {"mean": mean, "var": var, "truth": truth, "near": near}
+                fields[key] = {k: v.cpu() for k, v in field.items()}
                 raw = inside_probability(mean, var)
                 sim_gp = similarity_from_inside(mean < 0, truth)
                 sim_old = None
@@ -490,8 +526,8 @@ def main() -> None:
                     pois = [
                         poisson_oracle(
                             o3d,
-                            pts[r].numpy(),
-                            nrm[r].numpy() if with_normals else None,
+                            pts[r].cpu().numpy(),
+                            nrm[r].cpu().numpy() if with_normals else None,
                             grid32,
                             truth,
                         )
@@ -522,12 +558,12 @@ def main() -> None:
         # after every mesh, so that an interrupted run keeps what it has
         torch.save(fields, os.path.join(args.out, "fields.pt"))
         with open(os.path.join(args.out, "results.json"), "w") as fh:
-            json.dump({"args": vars(args), "rows": rows}, fh, indent=1)
+            json.dump({"args": _settings(args), "rows": rows}, fh, indent=1)
     print_reliability(rows, args.counts)
     fitted = {}
     torch.save(fields, os.path.join(args.out, "fields.pt"))
     with open(os.path.join(args.out, "results.json"), "w") as fh:
-        out = {"args": vars(args), "rows": rows}
+        out = {"args": _settings(args), "rows": rows}
         out["calibration"] = {k: asdict(c) for k, c in fitted.items()}
         json.dump(out, fh, indent=1)
     plot(rows, args, os.path.join(args.out, "bench_poisson.png"))
