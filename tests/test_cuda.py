@@ -149,6 +149,36 @@ def test_shapes(target):
     check(run(lambda a: like(a, target)), run(lambda a: a), target)
 
 
+@pytest.mark.parametrize("target", TARGETS)
+def test_combinators_and_parametric_fits(target):
+    from torch_gpis.shapes import concat_shapes, inflate
+    from torch_gpis.sim.perception import fit_parametric
+
+    a = Sphere(torch.tensor([[0.5, 0.0, 0.04]], dtype=D), torch.tensor([0.04], dtype=D))
+    b = Box(torch.tensor([[0.6, 0.1, 0.05]], dtype=D), torch.tensor([[0.03, 0.02, 0.05]], dtype=D),
+            yaw=torch.tensor([0.2], dtype=D))  # fmt: skip
+    c = Cylinder(torch.tensor([[0.45, -0.1, 0.05]], dtype=D), torch.tensor([0.03], dtype=D),
+                 torch.tensor([0.05], dtype=D))  # fmt: skip
+    x = 0.5 + 0.1 * torch.randn(3, 5, 3, generator=gen(12), dtype=D)
+
+    def run(device, dtype):
+        def t(v):
+            return v.to(device=device, dtype=dtype)
+
+        moved = [s.to(device=device, dtype=dtype) for s in (a, b, c)]
+        both = concat_shapes([moved[0], moved[1], moved[0]])  # interleaved: a ConcatPotential
+        assert all(r.device == moved[0].device for r in both.rows)  # no copy per call
+        out = list(both.mean_grad_hess(t(x)))
+        out += list(inflate(moved[1], 0.01).mean_grad_hess(t(x[:1])))
+        for kind, shape in (("box", b), ("cylinder", c), ("ball", a)):
+            p, n = shape.sample_surface(400, generator=gen(13))
+            out.append(fit_parametric(kind, t(p[0]), t(n[0]), table_height=0.0).center)
+        return out
+
+    tol = {"atol": 1e-3, "rtol": 1e-3} if target[1] == torch.float32 else None
+    check(run(*target), run("cpu", D), target, tol)
+
+
 @pytest.fixture(scope="module")
 def robot():
     pytest.importorskip("pytorch_kinematics")

@@ -203,6 +203,34 @@ def test_controller_sees_only_the_interface_and_float32(robot):
     torch.testing.assert_close(r32.q.double(), ctl.step(pot, q).q, atol=2e-4, rtol=0)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_posture_target_is_converted_once(robot, dtype, monkeypatch):
+    from torch_gpis.control.tasks import HandPosture
+
+    q = configurations(robot, seed=11).to(dtype)
+    pot = objects_near_hand(robot, q.double(), 0.05)["sphere"]
+    pot = Sphere(pot.center.to(dtype), 0.04)
+    ctl = ReachGraspController(robot, tasks=None)
+    task = ctl.tasks[[t.name for t in ctl.tasks].index("posture")]
+    assert isinstance(task, HandPosture)
+    seen = []
+    to = torch.Tensor.to
+
+    def spy(self, *args, **kwargs):
+        seen.extend([self.shape] if self is task.open_q else [])
+        return to(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.Tensor, "to", spy)
+    first = ctl.evaluate(ctl.context(pot, q))["posture"]
+    assert len(seen) == 1
+    second = ctl.evaluate(ctl.context(pot, q))["posture"]
+    assert len(seen) == 1  # the second evaluation reuses the converted posture
+    assert first.target.dtype == dtype and torch.equal(first.target, second.target)
+    assert torch.equal(first.target[0], to(task.open_q, q))
+    k = robot.joint_index("arm_4_joint")
+    assert float(first.target[0, k]) == pytest.approx(1.2)  # the home arm posture
+
+
 def test_bad_inputs(robot):
     q = configurations(robot, seed=11)
     pot = objects_near_hand(robot, q, 0.05)["sphere"]

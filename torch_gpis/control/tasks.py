@@ -290,6 +290,18 @@ class HandPosture(TaskVariable):
         self.open_q = open_q
         self.arm_weight = float(arm_weight)
         self.n_arm = n_arm
+        self._open_on: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
+
+    def posture_on(self, like: torch.Tensor) -> torch.Tensor:
+        """``open_q`` `(Q,)` on ``like``'s dtype/device, converted once and memoised (shared).
+
+        ``open_q`` is fixed once the task is built: its copies are not refreshed.
+        """
+        key = (like.dtype, like.device)
+        t = self._open_on.get(key)
+        if t is None:
+            t = self._open_on[key] = self.open_q.to(like)
+        return t
 
     def evaluate(self, ctx, robot):
         """Value, target, precision and Jacobian for the batch (see the class docstring)."""
@@ -299,7 +311,7 @@ class HandPosture(TaskVariable):
         rho[:, : self.n_arm] = self.arm_weight
         rho[:, self.n_arm :] = (self.weight * fh)[:, None]
         eye = torch.eye(q.shape[-1], dtype=q.dtype, device=q.device).expand(q.shape[0], -1, -1)
-        return TaskEval(q, self.open_q.to(q).expand_as(q), rho, eye)
+        return TaskEval(q, self.posture_on(q).expand_as(q), rho, eye)
 
 
 class JointLimits(TaskVariable):

@@ -38,12 +38,14 @@ class ConcatPotential(Potential):
             range(sum(self.sizes))
         ):
             raise InputDataError("`rows` must split range(B) into the parts' batch sizes")
-        self.rows = [torch.tensor(r, dtype=torch.long) for r in rows]
+        # on the parts' device (to() moves them with the parts): no copy per call
+        dev = parts[0].device
+        self.rows = [torch.tensor(r, dtype=torch.long, device=dev) for r in rows]
         self._inverse = torch.argsort(torch.cat(self.rows))
 
     def mean_grad_hess(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Value `(B, M)`, gradient `(B, M, d)`, Hessian `(B, M, d, d)` at `(B, M, d)`."""
-        inv = self._inverse.to(x.device)
+        inv = self._inverse.to(x.device)  # a no-op on the parts' device
         outs = [p.mean_grad_hess(x[r.to(x.device)]) for p, r in zip(self.parts, self.rows,
                                                                       strict=True)]  # fmt: skip
         return tuple(torch.cat(o)[inv] for o in zip(*outs, strict=True))
@@ -130,7 +132,8 @@ def inflate(shape: ParametricShape, delta: float) -> ParametricShape:
     if isinstance(shape, Box):
         c = shape.center.clone()
         c[..., 2] += delta / 2
-        he = shape.half_extents + torch.tensor([delta, delta, delta / 2], dtype=c.dtype)
+        grow = torch.tensor([delta, delta, delta / 2], dtype=c.dtype, device=c.device)
+        he = shape.half_extents + grow
         return Box(c, he, yaw=shape.yaw)
     c = shape.center.clone()
     c[..., 2] += delta / 2

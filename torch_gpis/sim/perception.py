@@ -35,11 +35,13 @@ TOUCH_SOURCES = ("camera+touch", "camera+explore")
 def _rect_fit(xy: torch.Tensor) -> tuple[torch.Tensor, float, torch.Tensor]:
     """Minimum-area rectangle of 2-D points `(N, 2)` with robust extents: centre, yaw, half."""
     best = None
-    for deg in range(0, 90):
-        a = math.radians(deg)
-        rot = torch.tensor(
-            [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]], dtype=xy.dtype
-        )
+    angles = [math.radians(deg) for deg in range(0, 90)]
+    rots = torch.tensor(
+        [[[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]] for a in angles],
+        dtype=xy.dtype,
+        device=xy.device,
+    )  # (90, 2, 2): one copy to the points' device
+    for a, rot in zip(angles, rots, strict=True):
         loc = xy @ rot  # coordinates along the rotated axes
         lo = torch.quantile(loc, 0.005, dim=0)
         hi = torch.quantile(loc, 0.995, dim=0)
@@ -118,10 +120,11 @@ def fit_parametric(
         xy = points[side, :2] if int(side.sum()) >= 10 else points[:, :2]
         c, r = _circle_geometric(xy)
         centre = torch.cat([c, (table_height + height / 2)[None]])
-        return Cylinder(centre[None], r[None], (height / 2)[None], yaw=torch.zeros(1, dtype=dt))
+        yaw = torch.zeros(1, dtype=dt, device=points.device)
+        return Cylinder(centre[None], r[None], (height / 2)[None], yaw=yaw)
     # Footprint from all points: the top face reaches the far edges, the side faces the near
     # ones (the top face's rim is lost to the normal stencil).
     c, yaw, half = _rect_fit(points[:, :2])
     centre = torch.cat([c, (table_height + height / 2)[None]])
     half = torch.cat([half.clamp_min(0.005), (height / 2)[None]])
-    return Box(centre[None], half[None], yaw=torch.tensor([yaw], dtype=dt))
+    return Box(centre[None], half[None], yaw=torch.tensor([yaw], dtype=dt, device=points.device))
