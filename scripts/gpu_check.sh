@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # The GPU measurements of docs/experiments.md in one run: the CUDA-marked tests, bench_gp's
-# batched-versus-loop case (B = 64 x N = 200), bench_control (B = 1 .. 16 384 robots) and
-# bench_local's scaling at N = 10 000 and 100 000; every figure is printed with its device.
+# batched-versus-loop case (B = 64 x N = 200), bench_control (B = 1 .. 16 384 robots),
+# bench_local's scaling at N = 10 000 and 100 000, and short runs of bench_estimate (one mesh,
+# one count; update vs condition) and bench_poisson (the GP's grid fields, one fit's time);
+# every figure is printed with its device. bench_evaluate and bench_grasp are left out: their
+# PyBullet episodes run on the CPU only (their --device accepts only cpu, as the commands').
 # Exits with an error when no CUDA device is visible (the CPU suite is scripts/test.sh).
 # Usage: bash scripts/gpu_check.sh [--skip-tests]   (VENV: the environment, default .venv)
 set -euo pipefail
@@ -25,4 +28,13 @@ stage "bench_control: B = 1 .. 16384"
 "$py" scripts/bench_control.py --device cuda
 stage "bench_local: N = 10 000 and 100 000 (ratio <= 15)"
 "$py" scripts/bench_local.py --device cuda --skip-accuracy --sizes 10000 100000
+stage "bench_estimate: bunny, 100 points, 4 draws; update vs condition, 100 objects"
+"$py" scripts/bench_estimate.py --device cuda --meshes bunny --counts 100 --repeats 4
+"$py" scripts/bench_estimate.py --device cuda --update --repeats 100
+stage "bench_poisson: the GP's grid fields (bunny, 100 points, 3 draws); one fit of 400 points"
+out="$(mktemp -d)"
+trap 'rm -rf "$out"' EXIT
+"$py" scripts/bench_poisson.py --device cuda --tune --meshes bunny --counts 100 --repeats 3 \
+  --modes normals --no-old --out "$out"
+"$py" scripts/bench_poisson.py --device cuda --time-fit 400 --threads 1
 stage "done"
