@@ -227,3 +227,30 @@ def test_ray_queues_match_local_queues(tmp_path):
                           progress=False)  # fmt: skip
     assert outcomes(ray_) == outcomes(local)
     assert {r["batch_size"] for r in ray_} == {2}
+
+
+def test_ray_queue_killed_halfway_keeps_its_streamed_records(tmp_path):
+    # On Ray too a queue's records stream back as its episodes end: a worker killed halfway
+    # through its queue loses only the unfinished episodes, which run again.
+    pytest.importorskip("ray")
+    marker = tmp_path / "marker"
+    sp = specs(2, extra={"hang_marker": str(marker), "hang": 120})  # 6 per shape source
+
+    def killer():
+        for _ in range(6000):
+            if marker.exists() and marker.read_text():
+                os.kill(int(marker.read_text()), signal.SIGKILL)
+                return
+            time.sleep(0.05)
+
+    import threading
+
+    th = threading.Thread(target=killer)
+    th.start()
+    recs = run_evaluation(sp, QUEUE_FN, tmp_path / "out", batch_size=2, workers=1, timeout=300,
+                          backend="ray", progress=False)  # fmt: skip
+    th.join()
+    assert outcomes(recs) == {s.episode_id: outcome(s.to_dict()) for s in sp}
+    # the first queue (6 episodes) was killed after 3 records: only the other 3 ran again
+    assert sorted(r["attempts"] for r in recs) == [1] * 9 + [2] * 3
+    assert len((tmp_path / "out" / "episodes.jsonl").read_text().splitlines()) == 12

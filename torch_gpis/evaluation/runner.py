@@ -16,8 +16,8 @@ Two ways to feed it:
   and is written as soon as its episode ends. A queue that crashes its worker, raises or runs
   past ``timeout`` per ``batch_size`` episodes loses only its unfinished episodes: they are
   retried (as a new queue) ``retries`` times and then recorded as failed with the reason. On
-  Ray, queues hold at most ``4 * batch_size`` episodes and their records come back when the
-  queue ends.
+  Ray the records stream back through a Ray queue in the same way, and queues hold at most
+  ``4 * batch_size`` episodes (smaller shares balance a cluster's nodes).
 - **Batches** (any other batch function): chunks of ``batch_size`` episodes, one call each,
   retried and recorded as failed as a whole.
 
@@ -147,6 +147,67 @@ def _queues(todo: list[dict], parts: int, most: int | None, group_key: str | Non
     return out
 
 
+class _Work:
+    """Batches or queues of episodes to run: their attempts and the episodes each recorded.
+
+    A job that ends (normally or not) leaves its unrecorded episodes: they go back as a new job
+    ``retries`` times, then are recorded as failed with the job's reason.
+    """
+
+    def __init__(self, items: list[list[dict]], retries: int) -> None:
+        self.pending = [(b, 1) for b in items]
+        self.retries = retries
+        self.jobs: dict[int, tuple[list[dict], int, set]] = {}  # key -> (episodes, attempt, done)
+        self._keys = 0
+
+    def start(self) -> tuple[int, list[dict]]:
+        """The next job's key and episodes."""
+        b, attempt = self.pending.pop(0)
+        key, self._keys = self._keys, self._keys + 1
+        self.jobs[key] = (b, attempt, set())
+        return key, b
+
+    def recorded(self, key: int, recs: list[dict]) -> list[dict]:
+        """Records of job ``key`` (marked done), with its attempt number."""
+        _, attempt, done = self.jobs[key]
+        done.update(r["episode_id"] for r in recs)
+        return [{**r, "attempts": attempt} for r in recs]
+
+    def end(self, key: int, reason: str | None) -> list[dict]:
+        """Job ``key`` ended: retry its unrecorded episodes, or return them as failed records."""
+        b, attempt, done = self.jobs.pop(key)
+        left = [ep for ep in b if ep["episode_id"] not in done]
+        if not left:
+            return []
+        if attempt <= self.retries:
+            self.pending.append((left, attempt + 1))
+            return []
+        return _failed(left, reason or "batch function skipped the episode", attempt)
+
+
+def _pebble_result(job, what: str, limit: float, expired: type):
+    """A finished pebble job's ``(result, None)``, or ``(None, why it failed)``."""
+    try:
+        return job.result(), None
+    except FutureTimeout:
+        return None, f"{what} timed out after {limit:g} s"
+    except expired as exc:
+        return None, f"worker died ({exc})"
+    except Exception as exc:  # the batch function raised: recorded, never fatal
+        return None, f"batch raised {type(exc).__name__}: {exc}"
+
+
+def _drain(sink, empty: type, wait: float) -> Iterator[tuple[int, dict]]:
+    """``(key, record)`` pairs a queue sink holds now (waiting up to ``wait`` for the first)."""
+    while True:
+        try:
+            item = sink.get(timeout=wait) if wait else sink.get_nowait()
+        except empty:
+            return
+        wait = 0.0
+        yield item
+
+
 def _local_queues(
     batch_fn: str,
     queues: list[list[dict]],
@@ -161,55 +222,31 @@ def _local_queues(
     import queue as queue_mod
 
     pebble = require("pebble", extra="eval")
-    ProcessExpired, ProcessPool = pebble.ProcessExpired, pebble.ProcessPool
-
     ctx = multiprocessing.get_context("spawn")
-    pending = [(q, 1) for q in queues]
-    with ctx.Manager() as manager, ProcessPool(max_workers=workers, context=ctx) as pool:
+    work = _Work(queues, retries)
+    with ctx.Manager() as manager, pebble.ProcessPool(max_workers=workers, context=ctx) as pool:
         sink = manager.Queue()
         running: dict = {}  # job -> key
-        jobs: dict[int, tuple[list[dict], int, set]] = {}  # key -> (queue, attempt, ids done)
 
         def drain(wait: float) -> Iterator[list[dict]]:
-            while True:
-                try:
-                    key, rec = sink.get(timeout=wait) if wait else sink.get_nowait()
-                except queue_mod.Empty:
-                    return
-                wait = 0.0
-                jobs[key][2].add(rec["episode_id"])
-                yield [{**rec, "attempts": jobs[key][1]}]
+            for key, rec in _drain(sink, queue_mod.Empty, wait):
+                yield work.recorded(key, [rec])
 
-        while pending or running:
-            while pending and len(running) < workers:
-                q, attempt = pending.pop(0)
-                key = len(jobs)
-                jobs[key] = (q, attempt, set())
-                limit = job_limit(q, slots, timeout)
+        while work.pending or running:
+            while work.pending and len(running) < workers:
+                key, q = work.start()
                 job = pool.schedule(run_queue, args=(batch_fn, q, options, slots, sink, key),
-                                    timeout=limit)  # fmt: skip
+                                    timeout=job_limit(q, slots, timeout))  # fmt: skip
                 running[job] = key
             yield from drain(0.2)
             for job in [j for j in running if j.done()]:
                 key = running.pop(job)
                 yield from drain(0.0)  # a worker's puts reach the manager before it returns
-                q, attempt, got = jobs[key]
-                try:
-                    job.result()
-                    reason = "batch function skipped the episode"
-                except FutureTimeout:
-                    reason = f"queue timed out after {job_limit(q, slots, timeout):g} s"
-                except ProcessExpired as exc:
-                    reason = f"worker died ({exc})"
-                except Exception as exc:  # the batch function raised: recorded, never fatal
-                    reason = f"batch raised {type(exc).__name__}: {exc}"
-                left = [ep for ep in q if ep["episode_id"] not in got]
-                if not left:
-                    continue
-                if attempt <= retries:
-                    pending.append((left, attempt + 1))
-                else:
-                    yield _failed(left, reason, attempt)
+                limit = job_limit(work.jobs[key][0], slots, timeout)
+                _, reason = _pebble_result(job, "queue", limit, pebble.ProcessExpired)
+                failed = work.end(key, reason)
+                if failed:
+                    yield failed
 
 
 def job_limit(q: list[dict], slots: int, timeout: float) -> float:
@@ -250,32 +287,23 @@ def _local(
     import multiprocessing
 
     pebble = require("pebble", extra="eval")
-    ProcessExpired, ProcessPool = pebble.ProcessExpired, pebble.ProcessPool
-
-    queue = [(b, 1) for b in batches]
-    with ProcessPool(max_workers=workers, context=multiprocessing.get_context("spawn")) as pool:
+    work = _Work(batches, retries)
+    ctx = multiprocessing.get_context("spawn")
+    with pebble.ProcessPool(max_workers=workers, context=ctx) as pool:
         running = {}
-        while queue or running:
-            while queue and len(running) < workers:
-                b, attempt = queue.pop(0)
+        while work.pending or running:
+            while work.pending and len(running) < workers:
+                key, b = work.start()
                 job = pool.schedule(run_batch, args=(batch_fn, b, options), timeout=timeout)
-                running[job] = (b, attempt)
+                running[job] = key
             done = next(iter(_wait_any(running)))
-            b, attempt = running.pop(done)
-            try:
-                recs = done.result()
-                yield [{**r, "attempts": attempt} for r in recs]
-                continue
-            except FutureTimeout:
-                reason = f"batch timed out after {timeout:g} s"
-            except ProcessExpired as exc:
-                reason = f"worker died ({exc})"
-            except Exception as exc:  # the batch function raised: recorded, never fatal
-                reason = f"batch raised {type(exc).__name__}: {exc}"
-            if attempt <= retries:
-                queue.append((b, attempt + 1))
-            else:
-                yield _failed(b, reason, attempt)
+            key = running.pop(done)
+            recs, reason = _pebble_result(done, "batch", timeout, pebble.ProcessExpired)
+            if recs is not None:
+                yield work.recorded(key, recs)
+            failed = work.end(key, reason)
+            if failed:
+                yield failed
 
 
 def _wait_any(futures):
@@ -295,7 +323,11 @@ def _ray(
     options: dict,
     slots: int | None = None,
 ) -> Iterator[list[dict]]:
-    """The batches (or with ``slots``, queues) as Ray tasks (a local instance or a cluster)."""
+    """The batches (or with ``slots``, queues) as Ray tasks (a local instance or a cluster).
+
+    A queue's records stream back through a Ray queue (an actor) as its episodes end, so a
+    queue that dies or times out loses only its unfinished episodes, as on the local backend.
+    """
     try:
         ray = require("ray", extra="ray")
     except ImportError as exc:
@@ -307,43 +339,63 @@ def _ray(
         kw = {"address": address} if address else {"num_cpus": workers}
         ray.init(include_dashboard=False, log_to_driver=False, **kw)
     task = ray.remote(max_retries=0, num_cpus=1)(run_batch if slots is None else run_queue)
-    extra = () if slots is None else (slots,)
+    work = _Work(batches, retries)
+    sink = None
+    if slots is not None:
+        from ray.util.queue import Empty, Queue
+
+        sink = Queue(actor_options={"num_cpus": 0})
 
     def limit(b: list[dict]) -> float:
         return timeout if slots is None else job_limit(b, slots, timeout)
 
-    queue = [(b, 1) for b in batches]
-    running: dict = {}
+    def drain() -> Iterator[list[dict]]:
+        if sink is not None:
+            for key, rec in _drain(sink, Empty, 0.0):
+                yield work.recorded(key, [rec])
+
+    running: dict = {}  # ref -> (key, start time)
     try:
-        while queue or running:
-            while queue and len(running) < workers:
-                b, attempt = queue.pop(0)
-                running[task.remote(batch_fn, b, options, *extra)] = (b, attempt, time.monotonic())
+        while work.pending or running:
+            while work.pending and len(running) < workers:
+                key, b = work.start()
+                args = (batch_fn, b, options) if sink is None else (
+                    batch_fn, b, options, slots, sink, key)  # fmt: skip
+                running[task.remote(*args)] = (key, time.monotonic())
             ready, _ = ray.wait(list(running), num_returns=1, timeout=1.0)
-            reason = None
+            yield from drain()
             if ready:
                 ref = ready[0]
-                b, attempt, _ = running.pop(ref)
+                key, _ = running.pop(ref)
+                yield from drain()  # a task's puts reach the queue actor before it returns
                 try:
-                    yield [{**r, "attempts": attempt} for r in ray.get(ref)]
-                    continue
+                    recs, reason = ray.get(ref), None
                 except Exception as exc:  # worker crash or the batch function raised
+                    recs = None
                     reason = (
                         f"batch failed on Ray: {type(exc).__name__}: {str(exc).splitlines()[0]}"
                     )
+                if recs:
+                    yield work.recorded(key, recs)
             else:
-                late = [r for r, (b, _, t0) in running.items() if time.monotonic() - t0 > limit(b)]
+                late = [
+                    r for r, (k, t0) in running.items()
+                    if time.monotonic() - t0 > limit(work.jobs[k][0])
+                ]  # fmt: skip
                 if not late:
                     continue
                 ref = late[0]
-                b, attempt, _ = running.pop(ref)
+                key, _ = running.pop(ref)
                 ray.cancel(ref, force=True)
-                reason = f"batch timed out after {limit(b):g} s"
-            if attempt <= retries:
-                queue.append((b, attempt + 1))
-            else:
-                yield _failed(b, reason, attempt)
+                yield from drain()
+                what = "batch" if slots is None else "queue"
+                reason = f"{what} timed out after {limit(work.jobs[key][0]):g} s"
+            failed = work.end(key, reason)
+            if failed:
+                yield failed
     finally:
+        if sink is not None:
+            sink.shutdown()
         if started_here:
             ray.shutdown()
 
