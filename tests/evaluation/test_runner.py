@@ -3,6 +3,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -27,6 +28,24 @@ def specs(n_place=4, extra=None):
 
 def outcomes(records):
     return {r["episode_id"]: r["success"] for r in records}
+
+
+def kill_when_marked(marker: Path, within: float) -> threading.Thread:
+    """A started thread that SIGKILLs the pid the marker file names once it appears.
+
+    ``within`` seconds at most (a loaded machine may take long to start the worker).
+    """
+
+    def killer():
+        for _ in range(int(within / 0.05)):
+            if marker.exists() and marker.read_text():
+                os.kill(int(marker.read_text()), signal.SIGKILL)
+                return
+            time.sleep(0.05)
+
+    th = threading.Thread(target=killer)
+    th.start()
+    return th
 
 
 def test_local_two_workers_runs_every_episode_once(tmp_path):
@@ -66,17 +85,7 @@ def test_killed_worker_costs_only_its_batch(tmp_path):
     marker = tmp_path / "marker"
     sp = specs(2, extra={"hang_marker": str(marker), "hang": 60})
 
-    def killer():
-        for _ in range(600):
-            if marker.exists() and marker.read_text():
-                os.kill(int(marker.read_text()), signal.SIGKILL)
-                return
-            time.sleep(0.05)
-
-    import threading
-
-    th = threading.Thread(target=killer)
-    th.start()
+    th = kill_when_marked(marker, 30)
     recs = run_evaluation(
         sp, FN, tmp_path / "out", batch_size=4, workers=2, timeout=120, progress=False
     )
@@ -183,17 +192,7 @@ def test_queue_killed_halfway_retries_only_its_unfinished_episodes(tmp_path):
     marker = tmp_path / "marker"
     sp = specs(2, extra={"hang_marker": str(marker), "hang": 60})  # 6 per shape source
 
-    def killer():
-        for _ in range(6000):  # a loaded machine may take long to start the worker
-            if marker.exists() and marker.read_text():
-                os.kill(int(marker.read_text()), signal.SIGKILL)
-                return
-            time.sleep(0.05)
-
-    import threading
-
-    th = threading.Thread(target=killer)
-    th.start()
+    th = kill_when_marked(marker, 300)
     recs = run_evaluation(sp, QUEUE_FN, tmp_path / "out", batch_size=2, workers=1, timeout=120,
                           progress=False)  # fmt: skip
     th.join()
@@ -236,17 +235,7 @@ def test_ray_queue_killed_halfway_keeps_its_streamed_records(tmp_path):
     marker = tmp_path / "marker"
     sp = specs(2, extra={"hang_marker": str(marker), "hang": 120})  # 6 per shape source
 
-    def killer():
-        for _ in range(6000):
-            if marker.exists() and marker.read_text():
-                os.kill(int(marker.read_text()), signal.SIGKILL)
-                return
-            time.sleep(0.05)
-
-    import threading
-
-    th = threading.Thread(target=killer)
-    th.start()
+    th = kill_when_marked(marker, 300)
     recs = run_evaluation(sp, QUEUE_FN, tmp_path / "out", batch_size=2, workers=1, timeout=300,
                           backend="ray", progress=False)  # fmt: skip
     th.join()
