@@ -61,13 +61,16 @@ from torch_gpis.gp.partition import data_cells, query_cells, thin
 from torch_gpis.potential import Potential
 
 # Largest number of Gram-matrix entries conditioned at once (a group of cells): bounds the peak
-# memory of conditioning (Gram matrix and factor) to a few times this many floats.
-BUCKET_ELEMENTS = 2**25
+# memory of conditioning (Gram matrix and factor) to a few times this many floats. Both chunk
+# sizes keep most temporaries near glibc's largest heap-served block (32 MB): larger ones are
+# fresh mmaps whose pages fault on every use (at 2^25 / 2^24 a quarter of the CPU time of a
+# 10 000-point fit was system time; at 2^22 / 2^21 a tenth, at the same user time).
+BUCKET_ELEMENTS = 2**22
 # A group of cells pads to its first (largest) cell; a cell smaller than this fraction of it
 # starts a new group (the padded Cholesky then wastes at most ~1 / PAD_RATIO^3 of its work).
 PAD_RATIO = 0.8
 # Pairwise (query, observation) entries evaluated per chunk of a group's queries.
-QUERY_ELEMENTS = 2**24
+QUERY_ELEMENTS = 2**21
 # From one level to the next coarser one the thinning spacing, cells and ramps grow by this
 # factor (the data get ~COARSE_GROWTH^2 sparser on a surface); the overlap grows by the second
 # from the model to its first coarse level (whose far field the experts rely on) and by the
