@@ -125,3 +125,45 @@ def test_float32_and_bad_input(robot):
         touch_targets(post, robot, robot.home(2).float(), c, torch.tensor([0.08]))
     with pytest.raises(InputDataError, match="`radius`"):
         touch_targets(post, robot, q, c, torch.tensor([-1.0]))
+
+
+def test_the_random_policy_draws_reachable_surface_targets(robot):
+    post, c = _gp([(0.55, 0.0, 0.1)], side=0.2)
+    rad, slope = (
+        torch.tensor([0.08], dtype=torch.float64),
+        torch.tensor([SLOPE], dtype=torch.float64),
+    )
+    q = robot.home(1)
+    best = touch_targets(post, robot, q, c, rad, k=4, slope=slope)
+
+    def drawn(seed):
+        g = torch.Generator().manual_seed(seed)
+        return touch_targets(post, robot, q, c, rad, k=4, slope=slope, policy="random",
+                             generator=g)  # fmt: skip
+
+    a, b, other = drawn(3), drawn(3), drawn(4)
+    assert a.valid.all()
+    torch.testing.assert_close(a.points, b.points, rtol=0, atol=0)  # deterministic for a seed
+    assert not torch.equal(a.points, other.points)
+    # the same candidates and filters as the variance policy; only the choice differs
+    torch.testing.assert_close(a.candidates, best.candidates, rtol=0, atol=0)
+    assert torch.equal(a.reachable, best.reachable)
+    kept = a.candidates[0][a.reachable[0]]
+    assert (torch.cdist(a.points[0], kept).min(-1).values == 0).all()  # each one a kept one
+    assert not torch.equal(a.points, best.points)
+    # their scores are still the variances there (not in descending order)
+    torch.testing.assert_close(a.scores, post.variance(a.points) / SLOPE**2)
+    assert a.scores.sum() < best.scores.sum()
+    d = torch.cdist(a.points[0], a.points[0]) + torch.eye(4, dtype=torch.float64)
+    assert d.min() >= 0.02
+    # one generator per member; a None member draws nothing and is ordered by score
+    g = torch.Generator().manual_seed(3)
+    per = touch_targets(post, robot, q, c, rad, k=4, slope=slope, policy="random", generator=[g])
+    torch.testing.assert_close(per.points, a.points, rtol=0, atol=0)
+    none = touch_targets(post, robot, q, c, rad, k=4, slope=slope, policy="random",
+                         generator=[None])  # fmt: skip
+    torch.testing.assert_close(none.points, best.points, rtol=0, atol=0)
+    with pytest.raises(InputDataError, match="`policy`"):
+        touch_targets(post, robot, q, c, rad, policy="greedy")
+    with pytest.raises(InputDataError, match="`generator`"):
+        touch_targets(post, robot, q, c, rad, policy="random", generator=[g, g])

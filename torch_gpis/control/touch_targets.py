@@ -28,11 +28,16 @@ targets per object, with their outward normals and scores (docs/episodes.md, *ex
 The ``k`` targets are the best-scoring kept candidates, greedily at least ``separation`` apart
 (two touches at one spot teach little more than one). Members with fewer than ``k`` kept
 candidates have their remaining rows masked out (``valid`` False, zeros in the tensors).
+
+``policy="random"`` is the baseline of the active choice: the same kept candidates, drawn in
+a uniformly random order (a key per candidate from ``generator``) instead of by score, still
+greedily ``separation`` apart; the scores reported are still the variances there.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -42,7 +47,10 @@ from torch_gpis.control.robot import TIPS, Robot
 from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.potential import Potential
 
-__all__ = ["TouchTargets", "fibonacci_sphere", "project_to_surface", "touch_targets"]
+__all__ = ["POLICIES", "TouchTargets", "fibonacci_sphere", "project_to_surface", "touch_targets"]
+
+#: How :func:`touch_targets` orders the kept candidates: by score, or uniformly at random.
+POLICIES = ("variance", "random")
 
 
 @dataclass
@@ -54,7 +62,7 @@ class TouchTargets:
         normals: Outward unit normals of the estimate there `(B, k, 3)` (the fingertip moves
             along ``-normals``).
         scores: Their scores `(B, k)` (posterior variance, over ``slope^2`` when given),
-            descending per member.
+            descending per member (in the drawn order with ``policy="random"``).
         valid: `(B, k)` bool: False for rows without a reachable candidate left.
         candidates: All projected candidates `(B, M, 3)` (for inspection).
         candidate_scores: Their scores `(B, M)`.
@@ -144,6 +152,8 @@ def touch_targets(
     shoulder: str = "arm_2_link",
     ray_samples: int = 8,
     exclude: torch.Tensor | None = None,
+    policy: str = "variance",
+    generator: torch.Generator | Sequence[torch.Generator | None] | None = None,
 ) -> TouchTargets:
     """The ``k`` best reachable touch targets per object (see the module docstring).
 
@@ -172,6 +182,11 @@ def touch_targets(
         ray_samples: Samples of the free-side ray.
         exclude: Optional points `(B, E, 3)` (earlier touches): candidates within
             ``separation`` of them are dropped (pad with far-away points).
+        policy: ``"variance"`` (the best scores first) or ``"random"`` (the kept candidates
+            in a uniformly random order: the baseline).
+        generator: ``"random"``: one generator for the whole batch, or one per member (a
+            member's draws then do not depend on its batch mates; a None entry draws nothing
+            and orders that member by score). Default: torch's global generator.
 
     Returns:
         :class:`TouchTargets`.
@@ -196,6 +211,14 @@ def touch_targets(
         raise InputDataError(f"`k` must be an int >= 1, got {k!r}")
     if candidates < k:
         raise InputDataError(f"`candidates` must be >= k = {k}, got {candidates}")
+    if policy not in POLICIES:
+        raise InputDataError(f"`policy` must be one of {POLICIES}, got {policy!r}")
+    gens = None
+    if policy == "random" and isinstance(generator, Sequence):
+        gens = list(generator)
+        if len(gens) != b:
+            raise InputDataError(f"`generator` must give one generator per member ({b}), got "
+                                 f"{len(gens)}")  # fmt: skip
     opts = {"dtype": q.dtype, "device": q.device}
     center, radius = center.to(**opts), radius.to(**opts)
 
@@ -227,8 +250,18 @@ def touch_targets(
         near = (x[:, :, None] - exclude.to(**opts)[:, None]).norm(dim=-1) < separation
         ok &= ~near.any(-1)
 
-    # the k best, greedily `separation` apart
-    remaining = torch.where(ok, score, torch.full_like(score, -math.inf))
+    # the k best (or the first k drawn), greedily `separation` apart
+    key = score
+    if policy == "random":
+        m = score.shape[-1]
+        if gens is None:
+            key = torch.rand(b, m, generator=generator, dtype=score.dtype).to(score.device)
+        else:
+            key = score.clone()
+            for i, g in enumerate(gens):
+                if g is not None:
+                    key[i] = torch.rand(m, generator=g, dtype=score.dtype).to(score.device)
+    remaining = torch.where(ok, key, torch.full_like(key, -math.inf))
     rows = torch.arange(b, device=q.device)
     pts = torch.zeros(b, k, 3, **opts)
     nrm = torch.zeros_like(pts)

@@ -6,6 +6,10 @@ of missed guarded moves (docs/evaluation.md#episode-data). Conditioning on them 
 posterior the episode had at lift-off, so a learning pipeline can query the estimate anywhere
 (its mean, gradient and variance at other points than the recorded contacts). Float32 storage
 keeps it equal to the episode's own to about 1e-5 in potential units.
+
+:func:`explore_prefix` cuts a ``camera+explore`` episode's arrays to the first look plus its
+first ``k`` exploratory touches (their contacts and misses), so ``episode_posterior`` of the
+cut gives the estimate after ``k`` touches (scripts/touch_similarity.py).
 """
 
 from __future__ import annotations
@@ -16,6 +20,42 @@ import torch
 from torch_gpis.errors import InputDataError
 from torch_gpis.gp.gpis import Posterior
 from torch_gpis.sim.camera_gp import CameraEstimate, batch_estimates
+
+#: The per-observation arrays of the touches and of the free space, with their tick arrays.
+TOUCH_KEYS = ("touch_points", "touch_normals", "touch_pad", "touch_tick", "touch_point_noise",
+              "touch_normal_noise")  # fmt: skip
+FREE_KEYS = ("free_points", "free_values", "free_point_noise", "free_tick")
+
+
+def explore_prefix(data: dict, explore: dict, k: int) -> dict:
+    """The arrays of the first look plus the first ``k`` exploratory touches.
+
+    Touch ``j`` (of ``Outcome.explore``) began at tick ``explore["ticks"][j]``; exploring ended
+    at ``explore["end_tick"]``. The contacts and the free-space points recorded before the
+    start of touch ``k`` (before the end of exploring when ``k`` is at least the number of
+    touches made) are kept, every later one (later touches, the reach's) is dropped.
+
+    Args:
+        data: One episode's arrays (``record_data``).
+        explore: The episode's ``explore`` record (with ``ticks`` and ``end_tick``).
+        k: Touches to keep, >= 0.
+
+    Returns:
+        A shallow copy of ``data`` with the touch and free-space rows cut.
+    """
+    if not isinstance(k, int) or k < 0:
+        raise InputDataError(f"`k` must be an int >= 0, got {k!r}")
+    if "ticks" not in explore or "end_tick" not in explore:
+        raise InputDataError("`explore` holds no `ticks`/`end_tick` (not a camera+explore "
+                             "episode, or recorded before they were kept)")  # fmt: skip
+    ticks = list(explore["ticks"])
+    cut = ticks[k] if k < len(ticks) else explore["end_tick"]
+    out = dict(data)
+    for keys, tick in ((TOUCH_KEYS, "touch_tick"), (FREE_KEYS, "free_tick")):
+        keep = np.asarray(data[tick]) < cut
+        for key in keys:
+            out[key] = np.asarray(data[key])[keep]
+    return out
 
 
 def episode_posterior(data: dict, dtype: torch.dtype = torch.float64) -> Posterior:

@@ -75,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
-    """``--attempts``, ``--touches`` and ``--scorer`` (shared with ``torch-gpis evaluate``)."""
+    """``--attempts``, ``--touches``, ``--touch-policy`` and ``--scorer`` (shared with evaluate)."""
     parser.add_argument(
         "--attempts", type=_args.positive_int, default=None,
         help="grasp attempts: a failed closing or a lost lift opens the hand and regrasps from "
@@ -86,6 +86,11 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         help="exploratory touches before the reach (shape source camera+explore; default 4)",
     )  # fmt: skip
     parser.add_argument(
+        "--touch-policy", choices=("variance", "random"), default=None,
+        help="camera+explore: touch where the estimate is least sure (variance, the default) "
+        "or at random reachable points of the estimated surface (the baseline)",
+    )  # fmt: skip
+    parser.add_argument(
         "--scorer", type=_args.scorer, default=None, metavar="PATH",
         help="learned grasp scorer checkpoint (scripts/train_grasp_scorer.py) as the pre-lift "
         "check: a grasp it scores below its threshold is reopened and regrasped while attempts "
@@ -94,8 +99,8 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
 
 
 def episode_options(args: argparse.Namespace) -> dict:
-    """The given ``--attempts``/``--touches``/``--scorer`` as EpisodeConfig keywords."""
-    keys = ("attempts", "touches", "scorer")
+    """The given ``--attempts``/``--touches``/``--touch-policy``/``--scorer`` as config keywords."""
+    keys = ("attempts", "touches", "touch_policy", "scorer")
     return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
 
 

@@ -10,8 +10,9 @@ ends (the runner writes it at once). All episodes of a call share a shape source
 groups them so); each keeps its own seed, and its outcome does not depend on its batch mates or
 on ``slots`` (docs/episodes.md#continuous-batching). Per-episode options may be given in
 ``extra``: ``size``, ``mass``, ``friction``; episode settings shared by the call: ``attempts``
-(:attr:`EpisodeConfig.attempts`), ``touches`` (:attr:`EpisodeConfig.touches`) and ``scorer``
-(:attr:`EpisodeConfig.scorer`, a checkpoint path that every worker loads itself). The outcome's
+(:attr:`EpisodeConfig.attempts`), ``touches`` (:attr:`EpisodeConfig.touches`), ``touch_policy``
+(:attr:`EpisodeConfig.touch_policy`) and ``scorer`` (:attr:`EpisodeConfig.scorer`, a checkpoint
+path that every worker loads itself). The outcome's
 per-attempt records (:attr:`Outcome.attempts`) are returned as ``grasp_attempts``: the
 evaluation runner's own ``attempts`` field counts its tries of a queue.
 """
@@ -33,9 +34,9 @@ ARRAYS_KEY = "_arrays"
 
 
 #: ``extra`` keys that set EpisodeConfig fields (the same for every episode of a batch).
-SHARED_SETTINGS = ("attempts", "touches", "scorer")
+SHARED_SETTINGS = ("attempts", "touches", "scorer", "touch_policy")
 #: Their types (JSON gives them back as plain values).
-_SETTING_TYPES = {"attempts": int, "touches": int, "scorer": str}
+_SETTING_TYPES = {"attempts": int, "touches": int, "scorer": str, "touch_policy": str}
 
 
 def _shared_settings(episodes: list[dict]) -> dict:

@@ -213,6 +213,9 @@ class EpisodeConfig:
         explore_choices: Best targets asked of
             :func:`~torch_gpis.control.touch_targets.touch_targets` per touch; the first one
             the pad faces is touched.
+        touch_policy: How those targets are ordered: ``"variance"`` (the next-best touch) or
+            ``"random"`` (the baseline: reachable candidates in a random order drawn from a
+            generator seeded with the episode's seed plus 104729).
         closure_check: A closing whose sensed grasp (the pad model's contacts, as
             ``epsilon``) is not in force closure counts as failed and is retried. Off by
             default: on the development set many grasps with a sensed ``epsilon`` of 0 hold
@@ -289,6 +292,7 @@ class EpisodeConfig:
     explore_hand: tuple[float, ...] = (0.785, -1.5, 0.0, 0.0, 0.0, -1.5, 0.0)
     explore_finger: str = "f2"
     explore_choices: int = 8
+    touch_policy: str = "variance"
     closure_check: bool = False
     slip_pressure: float = 500.0
     slip_fraction: float = 0.2
@@ -326,6 +330,9 @@ class EpisodeConfig:
             raise InputDataError(
                 "`touches` must be >= 0, `explore_ticks` >= 1 and `explore_speed` > 0"
             )
+        if self.touch_policy not in ("variance", "random"):
+            raise InputDataError(f"`touch_policy` must be 'variance' or 'random', got "
+                                 f"{self.touch_policy!r}")  # fmt: skip
         if self.slip_ticks < 1 or not self.retreat_time > 0 or self.retreat_distance < 0:
             raise InputDataError(
                 "`slip_ticks` must be >= 1, `retreat_time` > 0 and `retreat_distance` >= 0"
@@ -488,6 +495,7 @@ class _Env:
         self.touch: dict | None = None
         self.touches_left = 0
         self.explore_frame: tuple | None = None  # hand points, tip, pad normal at the start
+        self.touch_gen: torch.Generator | None = None  # touch_policy "random"
         self.data: dict[str, list] = {}  # record_data: what the episode perceived and did
         self.tick = 0  # control ticks this episode has run
         self.traj: dict | None = None  # record_trajectory: per-tick lists
@@ -1166,7 +1174,8 @@ class GraspEpisodes:
             env = self.envs[self.alive[i]]
             env.phase, env.touches_left = EXPLORE, cfg.touches
             env.explore = {"targets": [], "normals": [], "scores": [], "contacts": [],
-                           "touches": 0}  # fmt: skip
+                           "touches": 0, "ticks": []}  # fmt: skip
+            env.touch_gen = torch.Generator().manual_seed(self.seeds[self.alive[i]] + 104729)
 
     def _next_touches(self, potential, rows: list[int], alive, q_meas, q_cmd) -> None:
         """New touch targets for ``rows`` (one batched call), or the end of their exploring."""
@@ -1179,10 +1188,13 @@ class GraspEpisodes:
             if pts:
                 exclude[i, : len(pts)] = torch.tensor(pts, dtype=q_meas.dtype)
             exclude[i, len(pts) :] = math.inf  # padding: far from every candidate
+        # only the rows that choose now draw (a row's draws do not depend on its batch mates)
+        gens = [self.envs[b].touch_gen if i in rows else None for i, b in enumerate(alive)]
         tt = touch_targets(potential, self.robot, q_meas, self.centers, self.radii,
                            k=cfg.explore_choices, slope=self.slopes,
                            table_height=cfg.scene.table_height, approach=cfg.explore_approach,
-                           exclude=exclude, table_clearance=cfg.explore_clearance)  # fmt: skip
+                           exclude=exclude, table_clearance=cfg.explore_clearance,
+                           policy=cfg.touch_policy, generator=gens)  # fmt: skip
         tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
         kin = self.robot.forward(q_meas, jacobian=False)
         for i in rows:
@@ -1217,11 +1229,13 @@ class GraspEpisodes:
             rec["normals"].append(n.tolist())
             rec["scores"].append(float(tt.scores[i, j]))
             rec["contacts"].append(False)
+            rec["ticks"].append(sum(env.ticks.values()) + sum(env.ticks_done.values()))
 
     def _end_explore(self, potential, i: int, env: _Env, q_cmd: torch.Tensor) -> None:
         env.phase, env.touch = REACH, None
         rec = env.explore
         rec["touches"] = env.touches
+        rec["end_tick"] = sum(env.ticks.values()) + sum(env.ticks_done.values())
         if rec["targets"]:  # what the touches taught: the variance at the targets now
             x = torch.zeros(len(self.slopes), len(rec["targets"]), 3, dtype=q_cmd.dtype)
             x[i] = torch.tensor(rec["targets"], dtype=q_cmd.dtype)
@@ -1303,6 +1317,7 @@ class GraspEpisodes:
         obs = free_space(pos.reshape(-1, 3), values.reshape(-1))
         p, _, kw = self._gp_kwargs(pos, None, mask, 0.0, 0.0, values=values.clone())
         kw["point_noise"] = obs.point_noise.reshape(mask.shape)
+        self._record_misses(rows, pos, values, kw["point_noise"])
         return potential.update(p, None, **kw)
 
     # ----------------------------------------------------------------------------- regrasp
