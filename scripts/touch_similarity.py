@@ -106,12 +106,16 @@ def similarity_curve(data: dict, explore: dict, grid: torch.Tensor, truth: torch
     sims, n_touch, n_free = [], [], []
     for k in range(touches + 1):
         cut = explore_prefix(data, explore, k)
-        post = episode_posterior(cut)
-        with torch.no_grad():
-            f = torch.cat([post.mean(c[None])[0] for c in grid.split(20000)])
-        sims.append(float(similarity_from_inside(f < 0, truth, torch.float64)))
-        n_touch.append(int(cut["touch_points"].shape[0]))
-        n_free.append(int(cut["free_points"].shape[0]))
+        rows = (int(cut["touch_points"].shape[0]), int(cut["free_points"].shape[0]))
+        if k and rows == (n_touch[-1], n_free[-1]):  # nothing new (no touch left): the same GP
+            sims.append(sims[-1])
+        else:
+            post = episode_posterior(cut)
+            with torch.no_grad():
+                f = torch.cat([post.mean(c[None])[0] for c in grid.split(20000)])
+            sims.append(float(similarity_from_inside(f < 0, truth, torch.float64)))
+        n_touch.append(rows[0])
+        n_free.append(rows[1])
     return sims, n_touch, n_free
 
 

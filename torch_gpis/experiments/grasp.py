@@ -18,8 +18,11 @@ Outputs in ``--out``: ``summary.json`` (per episode: ``success``, ``reason`` (No
 success), ``final_pressure`` (six pads, Pa), ``finger_pressure``, ``contact_count``, ``slip``
 (m), ``lift`` (m), ``time_to_contact`` (s), phase ticks and the episode's parameters),
 ``trajectory.npz`` (joints, phases, pad pressures, f at the fingertips, object position, task
-costs per tick), ``frame_*.png`` (camera view at perception, contact, grasp and end of hold) and
-``plot.png`` (pressures, f at the fingertips and task costs over time).
+costs per tick), ``frame_*.png`` (camera view at perception, contact, grasp and end of hold),
+``plot.png`` (pressures, f at the fingertips and task costs over time) and, for
+``camera+explore``, ``estimate_B.png`` per episode ``B``: slices of the estimate after the first
+look and after the touches, its zero contour over the posterior standard deviation, the touches
+marked (:mod:`torch_gpis.evaluation.explore_plot`).
 """
 
 from __future__ import annotations
@@ -191,12 +194,16 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
         for k in kinds
     ]
+    # camera+explore records its arrays for estimate_*.png; the look again after a lost lift
+    # stays on as without them (the arrays keep the first look, the pictures need no more)
+    explore = args.shape_source == "camera+explore"
     config = EpisodeConfig(
         shape_source=args.shape_source,
         seed=args.seed,
         pressure_threshold=args.pressure_threshold,
         record_frames=True,
         scene=SceneConfig(table_height=args.table_height),
+        **({"record_data": True, "relook": True} if explore else {}),
         **episode_options(args),
     )
     result = run_episodes(specs, config, gui=args.gui)
@@ -234,6 +241,12 @@ def run(args: argparse.Namespace) -> int:
     Image = require("PIL.Image", extra="viz")
     for i, (label, frame) in enumerate(result.frames):
         Image.fromarray(frame.rgb).save(out / f"frame_{i}_{label}.png")
+    if explore and result.data:
+        from torch_gpis.evaluation.explore_plot import plot_exploration
+
+        for b, (o, data) in enumerate(zip(result.outcomes, result.data, strict=True)):
+            if o.explore is not None and data["cam_points"].shape[0]:
+                plot_exploration(data, o.explore, out / f"estimate_{b}.png")
     print(f"{'object':>10} {'success':>8} {'tries':>5} {'lift cm':>8} {'slip mm':>8} "
           f"{'contact s':>9} {'pressures kPa (f1 f2 f3)':>26}  reason")  # fmt: skip
     for o in result.outcomes:

@@ -1,0 +1,18 @@
+"""The before/after picture of an exploring episode's estimate."""
+
+from __future__ import annotations
+
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from tests.evaluation.test_explore_prefix import _episode  # noqa: E402
+from torch_gpis.evaluation.explore_plot import plot_exploration  # noqa: E402
+
+
+def test_the_picture_is_written(tmp_path):
+    data, explore = _episode()
+    explore["targets"] = data["touch_points"][[0, 2, 4]].tolist()
+    path = plot_exploration(data, explore, tmp_path / "estimate.png", resolution=12)
+    head = path.read_bytes()[:8]
+    assert head == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 20_000
