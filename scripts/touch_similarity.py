@@ -19,7 +19,8 @@ finishes; a rerun skips the lines there), ``data/*.npz`` (the episodes' arrays a
 records), ``touch_similarity.json`` (the table) and ``touch_similarity.png`` (median and
 interquartile range per k and policy). ``--runs DIR ...`` adds a panel of the success rate
 against ``--touches`` per policy from ``torch-gpis evaluate`` output folders (one touches value
-and policy per run: evaluate itself cannot plot over them). Prints the table.
+and policy per run, so evaluate itself has nothing to plot over; they are read from the
+records' ``extra``). Prints the table.
 
 Example (the development set's first 20 objects)::
 
@@ -169,20 +170,24 @@ def table(rows: list[dict], touches: int) -> dict:
 
 
 def success_by_touches(runs: list[Path]) -> dict:
-    """Success rate per (policy, touches) of ``torch-gpis evaluate`` folders."""
+    """Success rate per policy and touches of ``camera+explore`` records of evaluate folders.
+
+    A record's ``extra`` holds the run's ``touches`` and ``touch_policy`` when they were given
+    (else the defaults, 4 and ``variance``).
+    """
     from torch_gpis.evaluation import load_episodes
 
     acc: dict = {}
     for run in runs:
-        params = json.loads((run / "summary.json").read_text())["parameters"]
-        policy = params.get("touch_policy") or "variance"
-        touches = params.get("touches")
-        touches = 4 if touches is None else int(touches)
-        recs = load_episodes(run)
-        ok = [bool(r.get("success")) for r in recs if r.get("shape_source") == "camera+explore"]
-        a = acc.setdefault(policy, {}).setdefault(touches, [0, 0])
-        a[0], a[1] = a[0] + sum(ok), a[1] + len(ok)
-    return {p: {t: s / n for t, (s, n) in sorted(d.items()) if n} for p, d in acc.items()}
+        for r in load_episodes(run):
+            if r.get("shape_source") != "camera+explore":
+                continue
+            extra = r.get("extra") or {}
+            policy = extra.get("touch_policy") or "variance"
+            touches = int(extra["touches"]) if extra.get("touches") is not None else 4
+            a = acc.setdefault(policy, {}).setdefault(touches, [0, 0])
+            a[0], a[1] = a[0] + bool(r.get("success")), a[1] + 1
+    return {p: {t: s / n for t, (s, n) in sorted(d.items())} for p, d in acc.items()}
 
 
 def plot(summary: dict, success: dict | None, path: Path) -> None:

@@ -1,0 +1,67 @@
+"""scripts/touch_similarity.py on one object and two touches: table, plot, per-object lines."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("pybullet")
+pytest.importorskip("matplotlib")
+pytest.importorskip("trimesh")
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "touch_similarity.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("touch_similarity", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _fake_run(folder: Path, touches: int, policy: str, successes: list[bool]) -> Path:
+    """An evaluate folder's results file with camera+explore records."""
+    folder.mkdir()
+    lines = [json.dumps({"episode_id": f"{policy}{touches}-{i}", "shape_source": "camera+explore",
+                         "extra": {"touches": touches, "touch_policy": policy}, "success": ok})
+             for i, ok in enumerate(successes)]  # fmt: skip
+    (folder / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    return folder
+
+
+def test_similarity_after_each_touch_for_both_policies(tmp_path, capsys):
+    mod = _script()
+    out = tmp_path / "out"
+    runs = [_fake_run(tmp_path / "a", 2, "variance", [True, False]),
+            _fake_run(tmp_path / "b", 4, "variance", [True, True]),
+            _fake_run(tmp_path / "c", 2, "random", [False, False])]  # fmt: skip
+    # object 003 stands 9 cm tall: its unseen sides have reachable targets
+    argv = ["--objects", "random_urdfs:003-003", "--base-seed", "21", "--touches", "2",
+            "--resolution", "12", "--out", str(out), "--runs", *map(str, runs)]  # fmt: skip
+    assert mod.main(argv) == 0
+    rows = [json.loads(line) for line in (out / "objects.jsonl").read_text().splitlines()]
+    assert [r["policy"] for r in rows] == ["variance", "random"]
+    for r in rows:
+        assert len(r["similarity"]) == 3 and all(-1 < s <= 1 for s in r["similarity"])
+        # the rebuilt GPs take the touches' rows in order, never fewer with more touches
+        assert r["touch_rows"][0] == 0 and r["free_rows"][0] == 0
+        assert r["touch_rows"] == sorted(r["touch_rows"])
+        assert r["free_rows"] == sorted(r["free_rows"])
+        assert 1 <= r["targets"] <= 2
+        grew = r["touch_rows"][-1] + r["free_rows"][-1]
+        assert grew >= 1  # each touch ends in contact rows or a miss
+    # both start from the same first look (same object, placement and camera seed)
+    assert rows[0]["similarity"][0] == rows[1]["similarity"][0]
+    table = json.loads((out / "touch_similarity.json").read_text())
+    assert table["similarity"]["variance"]["n"] == 1
+    assert table["similarity"]["random"]["median"] == rows[1]["similarity"]
+    assert table["success"] == {"variance": {"2": 0.5, "4": 1.0}, "random": {"2": 0.0}}
+    png = out / "touch_similarity.png"
+    assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 10_000
+    assert "objects: variance 1, random 1" in capsys.readouterr().out
+    # a rerun finds both lines and runs nothing
+    assert mod.main(argv) == 0
+    assert len((out / "objects.jsonl").read_text().splitlines()) == 2
