@@ -53,6 +53,8 @@ BAD = [
     (["evaluate", "--region", "0.45", "0.6", "nan", "0.1"], "--region"),
     (["evaluate", "--episode-fn", "torch_gpis.sim.batch:nosuch"], "--episode-fn"),
     (["evaluate", "--ray-address", "auto"], "--ray-address"),
+    (["evaluate", "--touch-policy", "greedy"], "--touch-policy"),
+    (["grasp", "--touch-policy", "best"], "--touch-policy"),
     (["estimate", "--objects", "0"], "--objects"),
     (["estimate", "--length-scale", "-1"], "--length-scale"),
     (["estimate", "--resolution", "1"], "--resolution"),
@@ -129,6 +131,15 @@ def test_grasp_and_evaluate_accept_the_same_names():
     assert parse(["evaluate", "--objects", "duck_vhacd.urdf"]).objects == ["duck_vhacd.urdf"]
     assert parse(["evaluate"]).objects == ["box", "cylinder", "ball"]
     assert parse(["grasp"]).object == ["box"]
+
+
+def test_touch_policy_reaches_the_episodes_only_when_given():
+    from torch_gpis.experiments.grasp import episode_options
+
+    for name in ("grasp", "evaluate"):
+        args = parse([name, "--touch-policy", "random", "--touches", "3"])
+        assert episode_options(args) == {"touches": 3, "touch_policy": "random"}
+        assert "touch_policy" not in episode_options(parse([name]))  # the episode ids stay
 
 
 def test_evaluate_accepts_shape_source_aliases():

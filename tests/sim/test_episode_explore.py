@@ -59,3 +59,20 @@ def test_exploring_comes_first_and_does_not_push_the_object(explored):
 def test_bad_touches():
     with pytest.raises(InputDataError, match="touches"):
         EpisodeConfig(shape_source="camera+explore", touches=-1)
+
+
+def test_random_touches_are_drawn_per_episode(explored):
+    # The random policy's target of an episode is its own: the same alone and beside another
+    # episode (its generator draws only when it chooses), and not the variance policy's.
+    cfg = EpisodeConfig(shape_source="camera+explore", touches=1, touch_policy="random", **SHORT)
+    spec = ObjectSpec("box", position=(0.55, 0.03), yaw=0.4)
+    mate = ObjectSpec("cylinder", position=(0.6, -0.05), yaw=0.0)
+    robot = Robot()
+    alone = GraspEpisodes([spec], cfg, robot=robot).run().outcomes[0].explore
+    pair = GraspEpisodes([spec, mate], cfg, robot=robot, seeds=[0, 5]).run().outcomes[0].explore
+    assert len(alone["targets"]) == 1
+    assert alone["targets"] == pair["targets"] and alone["ticks"] == pair["ticks"]
+    variance = explored.outcomes[0].explore["targets"][0]
+    assert np.linalg.norm(np.array(alone["targets"][0]) - variance) > 0.01
+    with pytest.raises(InputDataError, match="touch_policy"):
+        EpisodeConfig(shape_source="camera+explore", touch_policy="greedy")
