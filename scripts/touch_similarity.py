@@ -16,7 +16,8 @@ reachable targets before K keeps its last estimate for the larger k.
 
 Outputs in ``--out``: ``objects.jsonl`` (one line per object and policy, written as each
 finishes; a rerun skips the lines there), ``data/*.npz`` (the episodes' arrays and explore
-records), ``touch_similarity.json`` (the table) and ``touch_similarity.png`` (median and
+records), ``touch_similarity.json`` (the table, and the paired per-object differences variance minus
+random with how often each policy is ahead) and ``touch_similarity.png`` (median and
 interquartile range per k and policy). ``--runs DIR ...`` adds a panel of the success rate
 against ``--touches`` per policy from ``torch-gpis evaluate`` output folders (one touches value
 and policy per run, so evaluate itself has nothing to plot over; they are read from the
@@ -155,6 +156,22 @@ def run_one(spec_dict: dict, policy: str, touches: int, resolution: int, out: Pa
             "contacts": o.explore["contacts"], "episode_s": round(wall, 1)}  # fmt: skip
 
 
+def paired(rows: list[dict], touches: int) -> dict | None:
+    """Per object (both policies measured): variance minus random per k, its median and wins."""
+    by = {}
+    for r in rows:
+        if r["similarity"] is not None:
+            by.setdefault(r["object"], {})[r["policy"]] = r["similarity"]
+    d = np.array([v["variance"] for v in by.values() if len(v) == 2]) - np.array(
+        [v["random"] for v in by.values() if len(v) == 2]
+    ).reshape(-1, touches + 1)
+    if d.size == 0:
+        return None
+    return {"n": int(d.shape[0]), "median_difference": np.median(d, 0).tolist(),
+            "mean_difference": d.mean(0).tolist(), "variance_better": (d > 1e-9).sum(0).tolist(),
+            "random_better": (d < -1e-9).sum(0).tolist()}  # fmt: skip
+
+
 def table(rows: list[dict], touches: int) -> dict:
     """Median, quartiles and count per policy and k."""
     out = {}
@@ -276,15 +293,21 @@ def main(argv: list[str] | None = None) -> int:
                   f"k=0 {sims[0]:.3f} k={args.touches} {sims[-1]:.3f} "
                   f"({row.get('episode_s')} s)", flush=True)  # fmt: skip
     summary = table(rows, args.touches)
+    pairs = paired(rows, args.touches)
     success = success_by_touches(args.runs) if args.runs else None
-    (args.out / "touch_similarity.json").write_text(
-        json.dumps({"similarity": summary, "success": success}, indent=2))  # fmt: skip
+    result = {"similarity": summary, "paired": pairs, "success": success}
+    (args.out / "touch_similarity.json").write_text(json.dumps(result, indent=2))
     plot(summary, success, args.out / "touch_similarity.png")
-    print(f"{'k':>3} " + " ".join(f"{p + ' median [IQR]':>28}" for p in summary))
+    head = " ".join(f"{p + ' median [IQR]':>28}" for p in summary)
+    print(f"{'k':>3} {head}" + ("  paired v-r: median, mean, ahead v/r" if pairs else ""))
     for k in range(args.touches + 1):
         cells = [f"{s['median'][k]:8.3f} [{s['q25'][k]:.3f}, {s['q75'][k]:.3f}]" for s in
                  summary.values()]  # fmt: skip
-        print(f"{k:>3} " + " ".join(f"{c:>28}" for c in cells))
+        extra = ""
+        if pairs:
+            extra = (f"  {pairs['median_difference'][k]:+.3f} {pairs['mean_difference'][k]:+.3f} "
+                     f"{pairs['variance_better'][k]:>3}/{pairs['random_better'][k]}")  # fmt: skip
+        print(f"{k:>3} " + " ".join(f"{c:>28}" for c in cells) + extra)
     print("objects: " + ", ".join(f"{p} {s['n']}" for p, s in summary.items()))
     return 0
 

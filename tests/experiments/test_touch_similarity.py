@@ -57,6 +57,8 @@ def test_similarity_after_each_touch_for_both_policies(tmp_path, capsys):
     assert rows[0]["similarity"][0] == rows[1]["similarity"][0]
     table = json.loads((out / "touch_similarity.json").read_text())
     assert table["similarity"]["variance"]["n"] == 1
+    diff = [v - r for v, r in zip(rows[0]["similarity"], rows[1]["similarity"], strict=True)]
+    assert table["paired"]["n"] == 1 and table["paired"]["mean_difference"] == diff
     assert table["similarity"]["random"]["median"] == rows[1]["similarity"]
     assert table["success"] == {"variance": {"2": 0.5, "4": 1.0}, "random": {"2": 0.0}}
     png = out / "touch_similarity.png"
