@@ -18,8 +18,11 @@ Outputs in ``--out``: ``summary.json`` (per episode: ``success``, ``reason`` (No
 success), ``final_pressure`` (six pads, Pa), ``finger_pressure``, ``contact_count``, ``slip``
 (m), ``lift`` (m), ``time_to_contact`` (s), phase ticks and the episode's parameters),
 ``trajectory.npz`` (joints, phases, pad pressures, f at the fingertips, object position, task
-costs per tick), ``frame_*.png`` (camera view at perception, contact, grasp and end of hold) and
-``plot.png`` (pressures, f at the fingertips and task costs over time).
+costs per tick), ``frame_*.png`` (camera view at perception, contact, grasp and end of hold),
+``plot.png`` (pressures, f at the fingertips and task costs over time) and, for
+``camera+explore``, ``estimate_B.png`` per episode ``B``: slices of the estimate after the first
+look and after the touches, its zero contour over the posterior standard deviation, the touches
+marked (:mod:`torch_gpis.evaluation.explore_plot`).
 """
 
 from __future__ import annotations
@@ -75,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
-    """``--attempts``, ``--touches`` and ``--scorer`` (shared with ``torch-gpis evaluate``)."""
+    """``--attempts``, ``--touches``, ``--touch-policy`` and ``--scorer`` (shared with evaluate)."""
     parser.add_argument(
         "--attempts", type=_args.positive_int, default=None,
         help="grasp attempts: a failed closing or a lost lift opens the hand and regrasps from "
@@ -86,6 +89,11 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         help="exploratory touches before the reach (shape source camera+explore; default 4)",
     )  # fmt: skip
     parser.add_argument(
+        "--touch-policy", choices=("variance", "random"), default=None,
+        help="camera+explore: touch where the estimate is least sure (variance, the default) "
+        "or at random reachable points of the estimated surface (the baseline)",
+    )  # fmt: skip
+    parser.add_argument(
         "--scorer", type=_args.scorer, default=None, metavar="PATH",
         help="learned grasp scorer checkpoint (scripts/train_grasp_scorer.py) as the pre-lift "
         "check: a grasp it scores below its threshold is reopened and regrasped while attempts "
@@ -94,8 +102,8 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
 
 
 def episode_options(args: argparse.Namespace) -> dict:
-    """The given ``--attempts``/``--touches``/``--scorer`` as EpisodeConfig keywords."""
-    keys = ("attempts", "touches", "scorer")
+    """The given ``--attempts``/``--touches``/``--touch-policy``/``--scorer`` as config keywords."""
+    keys = ("attempts", "touches", "touch_policy", "scorer")
     return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
 
 
@@ -186,12 +194,16 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
         for k in kinds
     ]
+    # camera+explore records its arrays for estimate_*.png; the look again after a lost lift
+    # stays on as without them (the arrays keep the first look, the pictures need no more)
+    explore = args.shape_source == "camera+explore"
     config = EpisodeConfig(
         shape_source=args.shape_source,
         seed=args.seed,
         pressure_threshold=args.pressure_threshold,
         record_frames=True,
         scene=SceneConfig(table_height=args.table_height),
+        **({"record_data": True, "relook": True} if explore else {}),
         **episode_options(args),
     )
     result = run_episodes(specs, config, gui=args.gui)
@@ -229,6 +241,12 @@ def run(args: argparse.Namespace) -> int:
     Image = require("PIL.Image", extra="viz")
     for i, (label, frame) in enumerate(result.frames):
         Image.fromarray(frame.rgb).save(out / f"frame_{i}_{label}.png")
+    if explore and result.data:
+        from torch_gpis.evaluation.explore_plot import plot_exploration
+
+        for b, (o, data) in enumerate(zip(result.outcomes, result.data, strict=True)):
+            if o.explore is not None and data["cam_points"].shape[0]:
+                plot_exploration(data, o.explore, out / f"estimate_{b}.png")
     print(f"{'object':>10} {'success':>8} {'tries':>5} {'lift cm':>8} {'slip mm':>8} "
           f"{'contact s':>9} {'pressures kPa (f1 f2 f3)':>26}  reason")  # fmt: skip
     for o in result.outcomes:
