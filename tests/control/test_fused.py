@@ -8,7 +8,7 @@ import torch
 from tests.control.test_controller import configurations, gp_near_hand, objects_near_hand
 from tests.helpers import gen
 from torch_gpis.control import ControllerConfig, ReachGraspController, default_tasks
-from torch_gpis.control.robot import Robot, point_rows
+from torch_gpis.control.robot import TIPS, Robot, point_rows
 
 
 @pytest.fixture(scope="module")
@@ -140,3 +140,52 @@ def test_point_rows_are_weighted_jacobians(robot):
     ref = (c.unsqueeze(-1) * kin.jac_pos[:, pts]).sum(-2)
     ref = ref + (d.unsqueeze(-1) * kin.jac_z[:, pts]).sum(-2)
     torch.testing.assert_close(rows, ref, atol=1e-12, rtol=1e-10)
+
+
+def tip_sites(robot: Robot, q: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sites a few centimetres from the tips and per-robot scales (one robot's sites off)."""
+    tips = robot.forward(q, jacobian=False).pos[:, robot.index(*TIPS)]
+    sites = tips + 0.03 * torch.randn(tips.shape, generator=gen(seed), dtype=torch.float64)
+    scale = torch.rand(q.shape[0], generator=gen(seed + 1), dtype=torch.float64) + 0.5
+    scale[0] = 0.0
+    return sites, scale
+
+
+@pytest.mark.parametrize("source", ["parametric", "gp"])
+def test_fused_step_equals_task_variables_with_sites(robot, source):
+    q = configurations(robot, seed=31)
+    if source == "gp":
+        pot, atol = gp_near_hand(robot, q), 1e-7
+    else:
+        pot, atol = objects_near_hand(robot, q, 0.02)["box"], 1e-12
+    fast, ref = pair(robot, ControllerConfig())
+    sites, scale = tip_sites(robot, q, 32)
+    v = 0.01 * torch.randn(q.shape, generator=gen(33), dtype=torch.float64)
+    kw = {"velocity": v, "sites": sites, "site_scale": scale}
+    res = assert_same_step(fast, ref, pot, q, atol=atol, **kw)
+    # The sites act: the cost is positive where the scale is, zero where it is 0 ...
+    assert float(res.costs["tip_site"][1:].min()) > 0 and float(res.costs["tip_site"][0]) == 0
+    # ... and change the step; a robot with scale 0 steps as without sites, to the last bit.
+    plain = fast.step(pot, q, velocity=v)
+    assert float((res.dq[1:] - plain.dq[1:]).abs().max()) > 1e-4
+    assert torch.equal(res.dq[0], plain.dq[0])
+    assert float(plain.costs["tip_site"].abs().max()) == 0.0
+
+
+def test_fused_system_with_sites(robot):
+    q = configurations(robot, seed=34)
+    pot = objects_near_hand(robot, q, 0.01)["sphere"]
+    fast, ref = pair(robot, ControllerConfig())
+    sites, scale = tip_sites(robot, q, 35)
+    evals = ref.evaluate(ref.context(pot, q, None, sites, scale))
+    jac = torch.cat([e.jac for e in evals.values()], 1)
+    rho = torch.cat([e.precision for e in evals.values()], 1)
+    err = torch.cat([e.target - e.value for e in evals.values()], 1)
+    a_ref = jac.mT @ (rho.unsqueeze(-1) * jac)
+    b_ref = (jac.mT @ (rho * err).unsqueeze(-1)).squeeze(-1)
+    kin = fast.robot.kinematics(q)
+    fgh = pot.mean_grad_hess(kin.pos[:, fast.field_points])
+    a, b, *_ = fast.fused.normal_equations(q, kin, fgh, None, sites, scale)
+    scale_a = a_ref.abs().amax((-1, -2), keepdim=True)
+    torch.testing.assert_close(a / scale_a, a_ref / scale_a, atol=1e-14, rtol=0)
+    torch.testing.assert_close(b / scale_a[..., 0], b_ref / scale_a[..., 0], atol=1e-14, rtol=0)

@@ -40,6 +40,7 @@ from torch_gpis.control.tasks import (
     TaskVariable,
     TipAlignment,
     TipPotential,
+    TipSite,
     robot_tips,
 )
 from torch_gpis.errors import InputDataError, ShapeError
@@ -80,6 +81,8 @@ class ControllerConfig:
         tip: Fingertip potential weight (times ``1 - f(tip)``).
         align: Fingertip alignment weight (times ``1 - f(tip)``).
         opposition: Finger opposition weight (times ``f(y_h)``).
+        site: Grasp-site weight (times ``1 - f(tip)`` and the per-robot scale the caller passes
+            with the sites to :meth:`ReachGraspController.step`; without sites it is unused).
         posture: Hand-opening weight (times ``f(y_h)``).
         arm_posture: Constant pull of the arm towards its start posture (redundancy only).
         joint_limits, joint_margin, joint_width: Joint-limit weight, margin and soft-hinge
@@ -109,6 +112,7 @@ class ControllerConfig:
     tip: float = 30.0
     align: float = 0.01
     opposition: float = 0.01
+    site: float = 30.0
     posture: float = 0.01
     arm_posture: float = 1e-5
     joint_limits: float = 1.0
@@ -177,6 +181,7 @@ def default_tasks(robot: Robot, cfg: ControllerConfig) -> list[TaskVariable]:
         JointLimits(cfg.joint_limits, cfg.joint_margin, cfg.joint_width),
         TableCollision(cfg.table, cfg.table_margin, cfg.contact_width, TABLE_POINTS),
         ObjectCollision(cfg.object, cfg.object_margin, cfg.contact_width, OBJECT_POINTS),
+        TipSite(cfg.site),
     ]
 
 
@@ -253,12 +258,30 @@ class ReachGraspController:
         return self._consts[key]
 
     def context(
-        self, potential: Potential, q: torch.Tensor, approach: torch.Tensor | None = None
+        self,
+        potential: Potential,
+        q: torch.Tensor,
+        approach: torch.Tensor | None = None,
+        sites: torch.Tensor | None = None,
+        site_scale: torch.Tensor | None = None,
     ) -> StepContext:
         """Kinematics and potential at ``q`` `(B, Q)`: the input of every task variable."""
         kin = self.robot.forward(q)
         f, g, h = potential.mean_grad_hess(kin.pos[:, self.field_points])
-        return self._context(q, kin, (f, g, h), approach)
+        return self._context(q, kin, (f, g, h), approach, sites, site_scale)
+
+    def _check_sites(self, q, sites, site_scale) -> None:
+        if (sites is None) != (site_scale is None):
+            raise InputDataError("`sites` and `site_scale` must be given together")
+        if sites is None:
+            return
+        check_same_device_dtype("sites", sites, "q", q)
+        check_same_device_dtype("site_scale", site_scale, "q", q)
+        if sites.shape != (q.shape[0], 3, 3) or site_scale.shape != (q.shape[0],):
+            raise ShapeError(
+                f"`sites` must have shape (B, 3, 3) and `site_scale` (B,) with B = {q.shape[0]}, "
+                f"got {tuple(sites.shape)} and {tuple(site_scale.shape)}"
+            )
 
     def _check_inputs(self, q, fgh, approach, velocity) -> None:
         if approach is not None:
@@ -283,8 +306,9 @@ class ReachGraspController:
                 "batch shape (B,) or ()?)"
             )
 
-    def _context(self, q, kin, fgh, approach) -> StepContext:
+    def _context(self, q, kin, fgh, approach, sites=None, site_scale=None) -> StepContext:
         self._check_inputs(q, fgh, approach, None)
+        self._check_sites(q, sites, site_scale)
         f, g, h = fgh
         lo, hi = self.robot.limits(q)
         return StepContext(
@@ -297,6 +321,8 @@ class ReachGraspController:
             approach=approach,
             table_height=self.config.table_height,
             config=self.config,
+            sites=sites,
+            site_scale=site_scale,
         )
 
     def evaluate(self, ctx: StepContext) -> dict[str, TaskEval]:
@@ -350,6 +376,8 @@ class ReachGraspController:
         velocity: torch.Tensor | None = None,
         approach: torch.Tensor | None = None,
         damping_scale: torch.Tensor | None = None,
+        sites: torch.Tensor | None = None,
+        site_scale: torch.Tensor | None = None,
     ) -> StepResult:
         """One control step for ``B`` robots.
 
@@ -365,26 +393,35 @@ class ReachGraspController:
             velocity: The previous step `(B, Q)` (dynamic form), or None (treated as zero).
             approach: Optional approach points `(B, 3)` used where the potential is flat.
             damping_scale: Per-robot damping multipliers `(B,)` from the previous step, or None.
+            sites: Optional fingertip sites `(B, 3, 3)` (:class:`~torch_gpis.control.tasks.
+                TipSite`; tips in ``robot_tips`` order).
+            site_scale: With ``sites``, the per-robot scale `(B,)` of
+                ``ControllerConfig.site`` (0 turns a robot's sites off).
 
         Returns:
             A :class:`StepResult` with the new joints and per-task diagnostics.
         """
         if self.fused is None:
-            return self._step_tasks(potential, q, velocity, approach, damping_scale)
+            return self._step_tasks(potential, q, velocity, approach, damping_scale, sites,
+                                    site_scale)  # fmt: skip
         kin = self.robot.kinematics(q)
         dev = q.device
         if dev not in self._field_index_t:
             self._field_index_t[dev] = torch.tensor(self.field_points, device=dev)
         fgh = potential.mean_grad_hess(kin.pos[:, self._field_index_t[dev]])
         self._check_inputs(q, fgh, approach, velocity)
-        a, b, res, rho, tips = self.fused.normal_equations(q, kin, fgh, approach)
+        self._check_sites(q, sites, site_scale)
+        a, b, res, rho, tips = self.fused.normal_equations(q, kin, fgh, approach, sites,
+                                                           site_scale)  # fmt: skip
         dq = self._regularised_solve(a, b, q, velocity, damping_scale)
         errors, costs = self.fused.diagnostics(res, rho)
         return self._finish(q, dq, velocity, damping_scale, errors, costs, tips)
 
-    def _step_tasks(self, potential, q, velocity, approach, damping_scale) -> StepResult:
+    def _step_tasks(
+        self, potential, q, velocity, approach, damping_scale, sites=None, site_scale=None
+    ) -> StepResult:
         """:meth:`step` through the individual task variables."""
-        ctx = self.context(potential, q, approach)
+        ctx = self.context(potential, q, approach, sites, site_scale)
         evals = self.evaluate(ctx)
         self._check_inputs(q, (ctx.field.f,), approach, velocity)
         dq = self.solve(evals, q, velocity, damping_scale)

@@ -10,7 +10,10 @@ matmul of a few per-robot factors with a constant selection matrix. Index maps a
 
 Row layout (``R = 61`` point rows, then ``Q`` posture and ``Q`` joint-limit rows): palm position
 (3), table (one per table probe), object (one per object probe), tip potential (3), palm axis
-(1), tip alignment (3), finger opposition (3, each the sum of the three tips' z-axis rows).
+(1), tip alignment (3), finger opposition (3, each the sum of the three tips' z-axis rows);
+with grasp sites, the tip-site rows (9: tip ``t``'s position component ``k`` at ``3 t + k``)
+follow the joint-limit rows, from a second :func:`~torch_gpis.control.robot.point_rows` call
+(without sites they do not exist, so the system is exactly the one without the variable).
 Hinge rows (table, object, joint limits) carry their hinge slope as a row scale ``s``: the row
 is ``s J`` and enters the normal equations as ``rho s^2 J^T J``. Rows are linear in their
 weights ``(c, d)``, so the contributions are scaled by ``sqrt(rho) s`` before the contraction
@@ -37,6 +40,7 @@ TASK_NAMES = (
     "joint_limits",
     "table",
     "object",
+    "tip_site",
 )
 #: The precision weights of :class:`~torch_gpis.control.controller.ControllerConfig` that may
 #: be tensors (requiring grad) to differentiate the step with respect to them.
@@ -157,7 +161,8 @@ class FusedTasks:
             "posture": (o, o + nq),
             "joint_limits": (o + nq, rows),
         }
-        group = torch.zeros(rows, len(TASK_NAMES), dtype=torch.float64)
+        sizes["tip_site"] = (rows, rows + 9)
+        group = torch.zeros(rows + 9, len(TASK_NAMES), dtype=torch.float64)
         for i, name in enumerate(TASK_NAMES):
             a, b = sizes[name]
             group[a:b, i] = 1.0
@@ -178,6 +183,9 @@ class FusedTasks:
                 "cd_tail": self._cd_tail.to(like).permute(1, 2, 0).contiguous(),
                 "tab": torch.tensor(self.tab, device=dev),
                 "palm_tips": torch.tensor([self.palm, *self.tips], device=dev),
+                "site_mask": tree.mask[[t for t in self.tips for _ in range(3)]],
+                "site_points": torch.tensor([t for t in self.tips for _ in range(3)], device=dev),
+                "site_c": torch.eye(3, dtype=like.dtype, device=dev).repeat(3, 1).mT.contiguous(),
                 "dist_index": torch.tensor(self.dist_index, device=dev),
                 "contact_off": self._contact_off.to(like),
                 "limit_off": self._limit_off.to(like),
@@ -196,6 +204,8 @@ class FusedTasks:
         kin: Kinematics,
         fgh: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
         approach: torch.Tensor | None,
+        sites: torch.Tensor | None = None,
+        site_scale: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Normal equations of all task variables and their residuals.
 
@@ -205,11 +215,14 @@ class FusedTasks:
             fgh: The potential's value `(B, M)`, gradient `(B, M, 3)` and Hessian
                 `(B, M, 3, 3)` at the field points.
             approach: Approach points `(B, 3)` or None.
+            sites: Optional fingertip sites `(B, 3, 3)` (:class:`~torch_gpis.control.tasks.
+                TipSite`).
+            site_scale: Their per-robot scales `(B,)` (with ``sites``).
 
         Returns:
             ``A`` `(B, Q, Q)` (``sum rho J^T J``), ``b`` `(B, Q)` (``sum J^T rho (y* - y)``),
-            the residuals ``y - y*`` `(B, R + 2Q)`, the precisions ``rho`` `(B, R + 2Q)` and
-            the tip distances ``f / sigma`` `(B, 3)`.
+            the residuals ``y - y*`` `(B, R + 2Q)` (`(B, R + 2Q + 9)` with sites), the
+            precisions ``rho`` likewise and the tip distances ``f / sigma`` `(B, 3)`.
         """
         cfg, k = self.config, self._consts(q)
         f, g, h = fgh
@@ -298,6 +311,21 @@ class FusedTasks:
         rs = rho[:, n_r:] * s[:, n_r:]
         a.diagonal(dim1=-2, dim2=-1).add_((rs * s[:, n_r:]).unflatten(1, (2, nq)).sum(1))
         b = b - (rs * res[:, n_r:]).unflatten(1, (2, nq)).sum(1)
+        if sites is not None:
+            # Tip sites: rows sqrt(rho) e_k^T dp_tip/dq, rho = w s (1 - f(tip)) per tip.
+            rho_s = cfg.site * site_scale[:, None] * (1.0 - f[:, 1:4]).clamp_min(0.0)
+            rho_s = rho_s.repeat_interleave(3, dim=1)  # (B, 9)
+            sq_s = rho_s.sqrt()
+            if sq_s.requires_grad:
+                pos = rho_s > 0
+                sq_s = torch.where(pos, rho_s, 1.0).sqrt() * pos
+            res_s = (kin.pos[:, self.tips] - sites).flatten(1)
+            c_s = k["site_c"].expand(n_b, -1, -1)
+            cd_s = torch.stack([c_s, torch.zeros_like(c_s)], 1) * sq_s[:, None, None]
+            js = point_rows(kin, k["site_mask"], fr[..., k["site_points"]], cd_s)  # (B, 9, J)
+            a = a + cpl.mT @ (js.mT @ js) @ cpl
+            b = b - (cpl.mT @ (js.mT @ (sq_s * res_s).unsqueeze(-1))).squeeze(-1)
+            res, rho = torch.cat([res, res_s], 1), torch.cat([rho, rho_s], 1)
         return a, b, res, rho, dist[:, 1:4]
 
     def _selection(self, k: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -314,9 +342,10 @@ class FusedTasks:
     def diagnostics(
         self, res: torch.Tensor, rho: torch.Tensor
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """Per task ``|y* - y|`` and ``sum rho (y* - y)^2``, each `(B,)`."""
+        """Per task ``|y* - y|`` and ``sum rho (y* - y)^2``, each `(B,)` (tip_site 0 without)."""
         sq = res * res
-        both = torch.stack([sq, rho * sq]) @ self._consts(res)["group"]  # (2, B, T)
+        group = self._consts(res)["group"][: res.shape[1]]
+        both = torch.stack([sq, rho * sq]) @ group  # (2, B, T)
         errors = dict(zip(TASK_NAMES, both[0].sqrt().unbind(1), strict=True))
         costs = dict(zip(TASK_NAMES, both[1].unbind(1), strict=True))
         return errors, costs

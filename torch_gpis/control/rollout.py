@@ -63,6 +63,8 @@ def rollout(
     settle: int = 10,
     stop_early: bool = True,
     differentiable: bool = False,
+    sites: torch.Tensor | None = None,
+    site_scale: torch.Tensor | None = None,
 ) -> Trajectory:
     """Run the controller from ``q0`` until the fingertips rest on the surface.
 
@@ -84,6 +86,9 @@ def rollout(
         differentiable: Run exactly ``steps`` steps without freezing converged robots, so that
             the trajectory is a smooth function of its inputs (``converged`` and ``steps`` are
             still reported). Gradients flow through every step; memory grows with ``steps``.
+        sites: Optional fingertip sites `(B, 3, 3)` (see :meth:`ReachGraspController.step`),
+            fixed over the rollout.
+        site_scale: Their per-robot scales `(B,)` (with ``sites``).
 
     Returns:
         A :class:`Trajectory`.
@@ -104,7 +109,8 @@ def rollout(
     errors: dict[str, list[torch.Tensor]] = {}
     costs: dict[str, list[torch.Tensor]] = {}
     for t in range(steps):
-        res = controller.step(potential, q, velocity, approach=approach, damping_scale=scale)
+        res = controller.step(potential, q, velocity, approach=approach, damping_scale=scale,
+                              sites=sites, site_scale=site_scale)  # fmt: skip
         # Freezing a converged robot makes the trajectory jump where convergence happens, so the
         # differentiable rollout does not freeze.
         dq = res.dq if differentiable else torch.where(done[:, None], 0.0, res.dq)

@@ -25,6 +25,9 @@ potential ``1 - exp(-s/decay)``, whose slope is ``1/decay``, e.g. 10):
   parametric shape and for none (or a random one) far from a GP's data.
 * Finger opposition is the vector ``c = sum_tips z_tip`` with target 0; its cost ``rho |c|^2``
   equals the paper's ``rho |y_o|^2`` with ``y_o = |c|`` but stays smooth at ``c = 0``.
+* Grasp sites (optional, :class:`TipSite`): each fingertip is attracted to a site point the
+  caller chose from the estimate (:mod:`torch_gpis.control.grasp_site`), with the tip
+  potential's factor ``1 - f(tip)`` times a per-robot scale; without sites its precision is 0.
 """
 
 from __future__ import annotations
@@ -115,6 +118,8 @@ class StepContext:
         approach: Optional approach points `(B, 3)` (or None).
         table_height: Height of the table plane (metres).
         config: The controller configuration (weights, margins).
+        sites: Optional fingertip site points `(B, 3, 3)` (tips in ``robot_tips`` order).
+        site_scale: Their per-robot precision scales `(B,)` (with ``sites``).
     """
 
     q: torch.Tensor
@@ -126,6 +131,8 @@ class StepContext:
     approach: torch.Tensor | None
     table_height: float
     config: object
+    sites: torch.Tensor | None = None
+    site_scale: torch.Tensor | None = None
 
     def at(self, *points: int) -> Field:
         """Field at tracked points (by tracked-point index)."""
@@ -259,6 +266,28 @@ class TipAlignment(TaskVariable):
         dz = (ft.n.unsqueeze(-1) * ctx.kin.jac_z[:, idx]).sum(-2)
         dx = ((ft.dn.transpose(-1, -2) @ z.unsqueeze(-1)) * ctx.kin.jac_pos[:, idx]).sum(-2)
         return TaskEval(y, torch.full_like(y, -1.0), _tip_weight(self.weight, ft.f), dz + dx)
+
+
+class TipSite(TaskVariable):
+    """``y = tip position`` per fingertip, target its site, precision ``w s (1 - f(tip))``.
+
+    ``s`` is the per-robot scale ``ctx.site_scale``; without ``ctx.sites`` the rows have
+    precision 0 (and target = value), so they add nothing.
+    """
+
+    name = "tip_site"
+
+    def evaluate(self, ctx, robot):
+        """Value, target, precision and Jacobian for the batch (see the class docstring)."""
+        idx = robot.index(*robot_tips(robot))
+        pos = ctx.kin.pos[:, idx].flatten(1)  # (B, 9)
+        jac = ctx.kin.jac_pos[:, idx].flatten(1, 2)  # (B, 9, Q)
+        if ctx.sites is None:
+            return TaskEval(pos, pos, torch.zeros_like(pos), jac)
+        ft = ctx.at(*idx)
+        rho = self.weight * ctx.site_scale[:, None] * (1.0 - ft.f).clamp_min(0.0)  # (B, 3)
+        rho = rho.repeat_interleave(3, dim=1)
+        return TaskEval(pos, ctx.sites.flatten(1), rho, jac)
 
 
 class FingerOpposition(TaskVariable):
