@@ -143,3 +143,16 @@ def test_reach_onto_sites_beside_a_flat_box(robot):
     assert float(tips[1.0][..., 2].max()) < 0.025 - 2e-3  # all beside, below the top face
     d = box.signed_distance(tips[1.0])
     torch.testing.assert_close(d, torch.full_like(d, standoff), atol=1.5e-3, rtol=0)
+
+
+def test_a_given_top_sets_the_height(robot):
+    # A camera's top (its highest seen points) overrides the ray's: mid-height of 6 cm is 3 cm.
+    box, c, half, _ = flat_boxes(0.025)
+    drv, n = inflate(box, 0.025), c.shape[0]
+    s = torch.full((n,), 0.025, dtype=F64)
+    top = torch.full((n,), 0.06, dtype=F64)
+    out = grasp_sites(drv, c, half.norm(dim=-1), home_tips(robot, n), 0.0, s, top=top)
+    assert out.valid.all() and torch.equal(out.top, top)
+    torch.testing.assert_close(out.sites[..., 2], torch.full((n, 3), 0.03, dtype=F64))
+    with pytest.raises(ShapeError, match="top"):
+        grasp_sites(drv, c, half.norm(dim=-1), home_tips(robot, n), 0.0, s, top=top[:1])

@@ -20,7 +20,8 @@ the current fingertips. Steps, batched over ``B`` estimates:
 2. *Height.* Vertical rays from the centroid's vertical (or, where the estimate is not
    inside there, the inside point nearest to it), up and
    down to the zero level, give the top of the driven surface (less ``standoff`` it is the
-   object's top) and its bottom. The sites lie at mid-height between the
+   object's top; or the caller gives the top, e.g. a camera's highest seen points) and its
+   bottom. The sites lie at mid-height between the
    table and that top, raised to ``clearance`` above the table (a fingertip's end face is
    below its tip point when the finger points down), but never above the top less 5 mm nor
    below the driven bottom plus 2 mm (an estimate that ends above the table).
@@ -125,6 +126,7 @@ def grasp_sites(
     clearance: float = 0.025,
     spacing: float = 0.05,
     grid: int = 20,
+    top: torch.Tensor | None = None,
 ) -> GraspSites:
     """Fingertip sites beside the estimate, across its smallest horizontal extent.
 
@@ -139,6 +141,9 @@ def grasp_sites(
         clearance: Lowest site height above the table (metres).
         spacing: Distance of the two fingers' sites along the major axis (metres).
         grid: Lattice points per axis of the inside-point search.
+        top: Optional object tops `(B,)` (world z) known otherwise (e.g. a camera's highest
+            seen points), used instead of the vertical ray's (a one-view GP's zero level can
+            bulge centimetres above a flat object).
 
     Returns:
         :class:`GraspSites`.
@@ -177,7 +182,10 @@ def grasp_sites(
     up = torch.zeros(n_b, 2, 3, dtype=dt, device=dev)
     up[:, 0, 2], up[:, 1, 2] = 1.0, -1.0
     run, ok_z = ray_to_surface(potential, start.expand(-1, 2, -1), up, 2.0 * reach)
-    top = start[:, 0, 2] + run[:, 0] - standoff
+    if top is None:
+        top = start[:, 0, 2] + run[:, 0] - standoff
+    elif top.shape != (n_b,):
+        raise ShapeError(f"`top` must have shape (B,) = ({n_b},), got {tuple(top.shape)}")
     bottom = start[:, 0, 2] - run[:, 1]  # where the estimate ends below (the table, or above)
     mid = 0.5 * (table_height + top)
     h = torch.maximum(mid, torch.minimum(torch.full_like(mid, table_height + clearance),
