@@ -38,16 +38,18 @@ class LockedSpec(ObjectSpec):
 SHORT = {"hold_time": 0.2, "max_reach_ticks": 40, "lift_time": 0.5, "lift_height": 0.02}
 
 
-def _locked_run(source: str):
+def _locked_run(source: str, **kw):
     specs = [LockedSpec("box", position=(0.55, 0.02), yaw=0.3)]
-    ep = GraspEpisodes(specs, EpisodeConfig(shape_source=source, **SHORT), robot=Robot())
+    ep = GraspEpisodes(specs, EpisodeConfig(shape_source=source, **SHORT, **kw), robot=Robot())
     for s in specs:
         s.lock()
     return ep.run()
 
 
-def test_gp_source_never_reads_the_object_spec():
-    res = _locked_run("camera+touch")
+@pytest.mark.parametrize("grasp_site", [False, True])
+def test_gp_source_never_reads_the_object_spec(grasp_site):
+    # The grasp sites are chosen from the estimate alone.
+    res = _locked_run("camera+touch", grasp_site=grasp_site)
     o = res.outcomes[0]
     # The episode ran its phases (no perception failure) and kept its labels for the record.
     assert o.reason is None or "perception" not in o.reason

@@ -22,6 +22,7 @@ from torch_gpis.control.tasks import (
     TaskVariable,
     TipAlignment,
     TipPotential,
+    TipSite,
 )
 
 __all__ = [
@@ -43,5 +44,6 @@ __all__ = [
     "TaskVariable",
     "TipAlignment",
     "TipPotential",
+    "TipSite",
     "default_tasks",
 ]

@@ -75,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
-    """``--attempts``, ``--touches`` and ``--scorer`` (shared with ``torch-gpis evaluate``)."""
+    """``--attempts``, ``--touches``, ``--scorer``, ``--grasp-site`` (shared with evaluate)."""
     parser.add_argument(
         "--attempts", type=_args.positive_int, default=None,
         help="grasp attempts: a failed closing or a lost lift opens the hand and regrasps from "
@@ -91,11 +91,16 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         "check: a grasp it scores below its threshold is reopened and regrasped while attempts "
         "are left (GP shape sources only)",
     )  # fmt: skip
+    parser.add_argument(
+        "--grasp-site", action="store_true", default=None,
+        help="aim the fingertips at grasp sites chosen from the estimate: beside the object "
+        "across its smallest horizontal extent, at mid-height (EpisodeConfig.grasp_site)",
+    )  # fmt: skip
 
 
 def episode_options(args: argparse.Namespace) -> dict:
-    """The given ``--attempts``/``--touches``/``--scorer`` as EpisodeConfig keywords."""
-    keys = ("attempts", "touches", "scorer")
+    """The given ``--attempts``/``--touches``/``--scorer``/``--grasp-site`` as keywords."""
+    keys = ("attempts", "touches", "scorer", "grasp_site")
     return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
 
 

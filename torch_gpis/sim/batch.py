@@ -33,9 +33,9 @@ ARRAYS_KEY = "_arrays"
 
 
 #: ``extra`` keys that set EpisodeConfig fields (the same for every episode of a batch).
-SHARED_SETTINGS = ("attempts", "touches", "scorer")
+SHARED_SETTINGS = ("attempts", "touches", "scorer", "grasp_site")
 #: Their types (JSON gives them back as plain values).
-_SETTING_TYPES = {"attempts": int, "touches": int, "scorer": str}
+_SETTING_TYPES = {"attempts": int, "touches": int, "scorer": str, "grasp_site": bool}
 
 
 def _shared_settings(episodes: list[dict]) -> dict:

@@ -83,10 +83,11 @@ import torch
 
 from torch_gpis.control import ControllerConfig, ReachGraspController
 from torch_gpis.control.grasp_scorer import load_grasp_scorer
+from torch_gpis.control.grasp_site import grasp_sites
 from torch_gpis.control.robot import FINGERS, PADS, Robot
 from torch_gpis.errors import InputDataError
 from torch_gpis.geometry.grasp_quality import epsilon_quality
-from torch_gpis.shapes import Sphere
+from torch_gpis.shapes import Box, Cylinder, Sphere
 from torch_gpis.shapes.combinators import inflate
 from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
 from torch_gpis.sim.camera_gp import batch_estimates, camera_estimate, free_space
@@ -235,6 +236,19 @@ class EpisodeConfig:
             closing whose grasp scores below the checkpoint's threshold counts as failed and
             is retried (item *regrasp* of docs/episodes.md), from what the robot knows before
             lifting (docs/evaluation.md#a-learned-grasp-scorer). None: no such check.
+        grasp_site: Every reach (the first and each regrasp's, and the one after exploring)
+            aims the fingertips at grasp sites chosen from the estimate
+            (:func:`~torch_gpis.control.grasp_site.grasp_sites`: beside the object across its
+            smallest horizontal extent, thumb opposite the two fingers, at mid-height) with the
+            controller's :class:`~torch_gpis.control.tasks.TipSite` variable; the guarded move
+            shifts them inward with the standoff. Off: the reach is bit-identical to one
+            without the variable.
+        site_clearance: Lowest site height above the table (metres): a finger pointing down
+            has its end face below its tip point (``f*_end``, 1.1 cm radius, 8 mm further).
+        site_spacing: Distance between the two fingers' sites (metres).
+        site_max_height: Sites only for an estimate whose top is at most this above the table
+            (metres; None: any). The plain reach fails on flat objects (the nearest surface of
+            a palm above them is the top face); around a tall one its tips find the sides.
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         record_data: Keep what each episode perceived and did as arrays
             (:attr:`EpisodeResult.data`, the fields of docs/evaluation.md#episode-data).
@@ -297,6 +311,10 @@ class EpisodeConfig:
     retreat_time: float = 1.0
     relook: bool | None = None
     scorer: str | None = None
+    grasp_site: bool = False
+    site_clearance: float = 0.025
+    site_spacing: float = 0.05
+    site_max_height: float | None = 0.06
     record_frames: bool = False
     record_data: bool = False
     record_trajectory: bool = True
@@ -500,6 +518,17 @@ class _Env:
             self.scene.close()
 
 
+def _bounding_radius(shape) -> torch.Tensor:
+    """Radius `(1,)` of a sphere about a fitted shape's centre that holds it."""
+    if isinstance(shape, Sphere):
+        return shape.radius.reshape(1)
+    if isinstance(shape, Box):
+        return shape.half_extents.reshape(1, 3).norm(dim=-1)
+    if isinstance(shape, Cylinder):
+        return torch.hypot(shape.radius, shape.half_height).reshape(1)
+    raise InputDataError(f"no bounding radius for a fitted {type(shape).__name__}")
+
+
 def _towards(touch: dict, goal: torch.Tensor, speed: float) -> bool:
     """Move a touch's commanded tip point ``speed`` towards ``goal``; True once there."""
     d = goal - touch["cmd"]
@@ -680,10 +709,45 @@ class GraspEpisodes:
             self.slopes[i] = found.normal_scale
             self.centers[i] = found.center
             self.radii[i] = found.radius
+            self.tops[i] = found.top
             self.approach[i] = found.center
             member = batch_estimates([found])
         self.base_offsets[i] = self.offsets[i]
         return member
+
+    def _drive_member(self, i: int, member):
+        """:meth:`_drive` of row ``i``'s new member (batch `(1,)`), before the rows have it."""
+        if self.config.shape_source == "parametric":
+            return member
+        r = slice(i, i + 1)
+        return StandoffPotential(member, self.slopes[r], self.offsets[r], self.centers[r],
+                                 self.radii[r])  # fmt: skip
+
+    def _choose_sites(self, i: int, driven, q: torch.Tensor) -> None:
+        """Row ``i``'s grasp sites on its driven estimate (``grasp_site``; else none)."""
+        self.site_scale[i] = 0.0
+        if not self.config.grasp_site:
+            return
+        top = None  # a fitted shape's top is exact on the driven potential
+        if self.config.shape_source == "parametric":
+            center, radius = driven.center.reshape(1, 3), _bounding_radius(driven)
+        else:
+            # The camera's top (its highest seen points): a one-view GP's zero level can
+            # bulge centimetres above a flat object, and sites at that mid-height miss it.
+            r = slice(i, i + 1)
+            center, radius, top = self.centers[r], self.radii[r], self.tops[r]
+        tips = self.robot.forward(q[None], jacobian=False).pos[:, self.tip_index]
+        cfg = self.config
+        with torch.no_grad():
+            found = grasp_sites(driven, center, radius, tips, cfg.scene.table_height,
+                                self.offsets[i : i + 1], clearance=cfg.site_clearance,
+                                spacing=cfg.site_spacing, top=top)  # fmt: skip
+        tall = cfg.site_max_height is not None and bool(
+            found.top[0] - cfg.scene.table_height > cfg.site_max_height
+        )
+        if bool(found.valid[0]) and not tall:
+            self.sites[i], self.site_out[i] = found.sites[0], found.outward[0]
+            self.site_scale[i] = 1.0
 
     def _drive(self, potential, rows: list[int]):
         """What the controller sees for ``rows``: GPs moved out (the tips stop short)."""
@@ -723,6 +787,10 @@ class GraspEpisodes:
         self.slopes = torch.ones(n, dtype=f64)
         self.centers = torch.zeros(n, 3, dtype=f64)
         self.radii = torch.ones(n, dtype=f64)
+        self.sites = torch.zeros(n, 3, 3, dtype=f64)  # grasp sites at the base standoff
+        self.site_out = torch.zeros(n, 3, 3, dtype=f64)  # their outward directions
+        self.site_scale = torch.zeros(n, dtype=f64)  # 0: no sites for the row
+        self.tops = torch.zeros(n, dtype=f64)  # GP sources: the camera's top of the object
         self.tick_count = 0
         self.tick_wall: list[float] = []
         self._lo, self._hi = robot.limits()
@@ -738,7 +806,8 @@ class GraspEpisodes:
             members.append(member)
         n = len(members)  # fewer when episodes failed before the controller
         for name in ("q_cmd", "velocity", "damping", "approach", "offsets", "base_offsets",
-                     "slopes", "centers", "radii"):  # fmt: skip
+                     "slopes", "centers", "radii", "sites", "site_out", "site_scale",
+                     "tops"):  # fmt: skip
             setattr(self, name, getattr(self, name)[:n])
         self.potential = RowPotential(members) if members else None
 
@@ -765,6 +834,7 @@ class GraspEpisodes:
             self.q_cmd[i] = self.robot.home()
             self.velocity[i] = 0.0
             self.damping[i] = 1.0
+            self._choose_sites(i, self._drive_member(i, member), self.q_cmd[i])
             if self.config.shape_source == "camera+explore" and self.config.touches > 0:
                 self._start_explore([i], self.q_cmd)
             return member
@@ -862,9 +932,15 @@ class GraspEpisodes:
         rows = [i for i, b in enumerate(self.alive) if self.envs[b].phase in (REACH, GUARD)]
         if not rows:
             return
+        site = {}
+        if self.config.grasp_site:
+            # The guarded move's shrinking standoff moves the sites inward with it.
+            shift = (self.base_offsets - self.offsets)[rows, None, None]
+            site = {"sites": self.sites[rows] - shift * self.site_out[rows],
+                    "site_scale": self.site_scale[rows]}  # fmt: skip
         res = self.controller.step(self._drive(potential, rows), t.q_meas[rows],
                                    self.velocity[rows], approach=self.approach[rows],
-                                   damping_scale=self.damping[rows])  # fmt: skip
+                                   damping_scale=self.damping[rows], **site)  # fmt: skip
         self.velocity[rows] = res.dq
         self.damping[rows] = res.damping_scale
         n = len(self.alive)
@@ -1228,6 +1304,7 @@ class GraspEpisodes:
             var = potential.variance(x)[i] / self.slopes[i].square()
             rec["scores_after"] = var.tolist()
         q_cmd[i, 7:] = self.robot.home(like=q_cmd)[7:]
+        self._choose_sites(i, self._drive(potential, [i]), q_cmd[i])
 
     def _explore_tick(self, potential, rows, alive, q_cmd, q_meas, readings):
         """One tick of the touches of ``rows``: targets, guarded moves, one batched IK.
@@ -1467,6 +1544,7 @@ class GraspEpisodes:
         env.close_record = {}
         env.slip_count = 0
         self.offsets[i] = self.base_offsets[i]
+        self._choose_sites(i, self._drive(potential, [i]), self.q_cmd[i])
         return potential
 
     def _look_again(self, b: int, i: int):
