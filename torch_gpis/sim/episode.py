@@ -246,6 +246,9 @@ class EpisodeConfig:
         site_clearance: Lowest site height above the table (metres): a finger pointing down
             has its end face below its tip point (``f*_end``, 1.1 cm radius, 8 mm further).
         site_spacing: Distance between the two fingers' sites (metres).
+        site_gap: With sites, the first guarded move shrinks the standoff until the sites are
+            this far from the grasp centre (metres; at least ``guard_margin`` into the
+            estimate): a one-view estimate is often centimetres too wide.
         site_max_height: Sites only for an estimate whose top is at most this above the table
             (metres; None: any). The plain reach fails on flat objects (the nearest surface of
             a palm above them is the top face); around a tall one its tips find the sides.
@@ -315,6 +318,7 @@ class EpisodeConfig:
     site_clearance: float = 0.025
     site_spacing: float = 0.05
     site_max_height: float | None = 0.06
+    site_gap: float = 0.01
     record_frames: bool = False
     record_data: bool = False
     record_trajectory: bool = True
@@ -726,6 +730,7 @@ class GraspEpisodes:
     def _choose_sites(self, i: int, driven, q: torch.Tensor) -> None:
         """Row ``i``'s grasp sites on its driven estimate (``grasp_site``; else none)."""
         self.site_scale[i] = 0.0
+        self.site_depth[i] = 0.0
         if not self.config.grasp_site:
             return
         top = None  # a fitted shape's top is exact on the driven potential
@@ -748,6 +753,11 @@ class GraspEpisodes:
         if bool(found.valid[0]) and not tall:
             self.sites[i], self.site_out[i] = found.sites[0], found.outward[0]
             self.site_scale[i] = 1.0
+            # The guarded move squeezes the sites towards each other until they are
+            # ``site_gap`` from the grasp centre (the estimate may be too wide by more than
+            # ``guard_margin``), not only ``guard_margin`` into the estimate.
+            depth = ((found.sites[0] - found.center[0]) * found.outward[0]).sum(-1).amin()
+            self.site_depth[i] = depth - self.offsets[i] - cfg.site_gap
 
     def _drive(self, potential, rows: list[int]):
         """What the controller sees for ``rows``: GPs moved out (the tips stop short)."""
@@ -791,6 +801,7 @@ class GraspEpisodes:
         self.site_out = torch.zeros(n, 3, 3, dtype=f64)  # their outward directions
         self.site_scale = torch.zeros(n, dtype=f64)  # 0: no sites for the row
         self.tops = torch.zeros(n, dtype=f64)  # GP sources: the camera's top of the object
+        self.site_depth = torch.zeros(n, dtype=f64)  # how far a guarded move squeezes the sites
         self.tick_count = 0
         self.tick_wall: list[float] = []
         self._lo, self._hi = robot.limits()
@@ -807,7 +818,7 @@ class GraspEpisodes:
         n = len(members)  # fewer when episodes failed before the controller
         for name in ("q_cmd", "velocity", "damping", "approach", "offsets", "base_offsets",
                      "slopes", "centers", "radii", "sites", "site_out", "site_scale",
-                     "tops"):  # fmt: skip
+                     "tops", "site_depth"):  # fmt: skip
             setattr(self, name, getattr(self, name)[:n])
         self.potential = RowPotential(members) if members else None
 
@@ -1005,7 +1016,7 @@ class GraspEpisodes:
             elif env.phase == GUARD:
                 if env.guard is None:
                     self.offsets[i] -= cfg.guard_step
-                    ended = self.offsets[i] < -cfg.guard_margin
+                    ended = self.offsets[i] < -max(cfg.guard_margin, float(self.site_depth[i]))
                 else:
                     start, axis, travel = env.guard
                     travel += cfg.guard_step
