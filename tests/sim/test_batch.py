@@ -57,3 +57,19 @@ def test_continuous_batching_gives_every_episode_the_outcome_it_has_alone(source
     assert sorted(streamed) == list(range(n))
     assert all(streamed[k]["success"] == more[k]["success"] for k in streamed)
     assert len({sum(r["ticks"].values()) for r in one}) > 1  # they end at different ticks
+
+
+def test_continuous_batching_with_grasp_sites():
+    # Two flat boxes get sites, the ball (8 cm tall) does not: a row without sites next to
+    # rows with them gets exact zeros, so every record is the one it has alone, to the bit.
+    flat = {"size": [0.12, 0.07, 0.03]}
+    eps = [
+        EpisodeSpec("box", (0.55, 0.02), 0.3, "camera+touch", 7, flat).to_dict(),
+        EpisodeSpec("ball", (0.55, 0.05), 0.0, "camera+touch", 3).to_dict(),
+        EpisodeSpec("box", (0.5, -0.08), -0.5, "camera+touch", 8, flat).to_dict(),
+    ]
+    config = {"hold_time": 0.2, "lift_time": 0.3, "lift_height": 0.02, "max_reach_ticks": 30,
+              "gp_max_points": 30, "attempts": 1, "grasp_site": True}  # fmt: skip
+    one = run_episode_records(eps, config=config, slots=1)
+    more = run_episode_records(eps, config=config, slots=2)
+    assert [_record_without_wall(r) for r in more] == [_record_without_wall(r) for r in one]

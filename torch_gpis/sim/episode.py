@@ -741,8 +741,11 @@ class GraspEpisodes:
             # bulge centimetres above a flat object, and sites at that mid-height miss it.
             r = slice(i, i + 1)
             center, radius, top = self.centers[r], self.radii[r], self.tops[r]
-        tips = self.robot.forward(q[None], jacobian=False).pos[:, self.tip_index]
         cfg = self.config
+        if top is not None and cfg.site_max_height is not None:
+            if float(top[0]) - cfg.scene.table_height > cfg.site_max_height:
+                return  # tall: no sites (and nothing computed)
+        tips = self.robot.forward(q[None], jacobian=False).pos[:, self.tip_index]
         with torch.no_grad():
             found = grasp_sites(driven, center, radius, tips, cfg.scene.table_height,
                                 self.offsets[i : i + 1], clearance=cfg.site_clearance,
@@ -944,8 +947,9 @@ class GraspEpisodes:
         if not rows:
             return
         site = {}
-        if self.config.grasp_site:
-            # The guarded move's shrinking standoff moves the sites inward with it.
+        if self.config.grasp_site and bool((self.site_scale[rows] > 0).any()):
+            # The guarded move's shrinking standoff moves the sites inward with it (rows
+            # without sites get precision 0: their rows add exact zeros).
             shift = (self.base_offsets - self.offsets)[rows, None, None]
             site = {"sites": self.sites[rows] - shift * self.site_out[rows],
                     "site_scale": self.site_scale[rows]}  # fmt: skip
