@@ -201,3 +201,12 @@ def test_late_input_error_is_a_usage_error(monkeypatch, tmp_path, capsys):
         main([*REACH, "--out", str(tmp_path)])
     assert exc.value.code == 2
     assert capsys.readouterr().err.splitlines()[-1] == "torch-gpis reach: error: `points` hold NaN"
+
+
+def test_grasp_site_option_passes_through_only_when_given():
+    from torch_gpis.experiments.grasp import episode_options
+
+    assert "grasp_site" not in episode_options(parse(["evaluate"]))  # the source's default
+    assert episode_options(parse(["evaluate", "--grasp-site"]))["grasp_site"] is True
+    assert episode_options(parse(["evaluate", "--no-grasp-site"]))["grasp_site"] is False
+    assert episode_options(parse(["grasp", "--no-grasp-site"]))["grasp_site"] is False

@@ -35,3 +35,11 @@ def test_camera_touch_reach_ends_beside_a_flat_box_across_its_width():
     # The thumb (f3) on one side, both fingers on the other, each outside the box's face.
     assert across[2] * across[0] < 0 and across[2] * across[1] < 0
     assert np.abs(across).min() > size[1] / 2
+
+
+def test_grasp_sites_default_on_for_camera_touch_only():
+    assert EpisodeConfig(shape_source="camera+touch").uses_grasp_sites
+    assert not EpisodeConfig(shape_source="camera+touch", grasp_site=False).uses_grasp_sites
+    for source in ("parametric", "camera", "camera+explore"):
+        assert not EpisodeConfig(shape_source=source).uses_grasp_sites
+        assert EpisodeConfig(shape_source=source, grasp_site=True).uses_grasp_sites

@@ -92,9 +92,10 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         "are left (GP shape sources only)",
     )  # fmt: skip
     parser.add_argument(
-        "--grasp-site", action="store_true", default=None,
-        help="aim the fingertips at grasp sites chosen from the estimate: beside the object "
-        "across its smallest horizontal extent, at mid-height (EpisodeConfig.grasp_site)",
+        "--grasp-site", action=argparse.BooleanOptionalAction, default=None,
+        help="aim the fingertips at grasp sites chosen from the estimate: beside a flat object "
+        "across its smallest horizontal extent, at mid-height (EpisodeConfig.grasp_site; "
+        "default on for camera+touch, off for the other sources)",
     )  # fmt: skip
 
 

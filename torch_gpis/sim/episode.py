@@ -242,7 +242,8 @@ class EpisodeConfig:
             smallest horizontal extent, thumb opposite the two fingers, at mid-height) with the
             controller's :class:`~torch_gpis.control.tasks.TipSite` variable; the guarded move
             shifts them inward with the standoff. Off: the reach is bit-identical to one
-            without the variable.
+            without the variable. None: on for ``camera+touch`` (measured, docs/episodes.md),
+            off for the other sources (not measured).
         site_clearance: Lowest site height above the table (metres): a finger pointing down
             has its end face below its tip point (``f*_end``, 1.1 cm radius, 8 mm further).
         site_spacing: Distance between the two fingers' sites (metres).
@@ -314,7 +315,7 @@ class EpisodeConfig:
     retreat_time: float = 1.0
     relook: bool | None = None
     scorer: str | None = None
-    grasp_site: bool = False
+    grasp_site: bool | None = None
     site_clearance: float = 0.025
     site_spacing: float = 0.05
     site_max_height: float | None = 0.06
@@ -361,6 +362,13 @@ class EpisodeConfig:
     def relooks(self) -> bool:
         """``relook`` resolved: on unless ``record_data`` when None."""
         return (not self.record_data) if self.relook is None else bool(self.relook)
+
+    @property
+    def uses_grasp_sites(self) -> bool:
+        """``grasp_site`` resolved: on for ``camera+touch`` when None."""
+        if self.grasp_site is None:
+            return self.shape_source == "camera+touch"
+        return bool(self.grasp_site)
 
     @property
     def max_attempts(self) -> int:
@@ -531,6 +539,18 @@ def _bounding_radius(shape) -> torch.Tensor:
     if isinstance(shape, Cylinder):
         return torch.hypot(shape.radius, shape.half_height).reshape(1)
     raise InputDataError(f"no bounding radius for a fitted {type(shape).__name__}")
+
+
+def _shape_top(shape) -> torch.Tensor:
+    """Top `(1,)` (world z) of a fitted shape."""
+    z = shape.center.reshape(3)[2:]
+    if isinstance(shape, Sphere):
+        return z + shape.radius.reshape(1)
+    if isinstance(shape, Box):
+        return z + shape.half_extents.reshape(3)[2:]
+    if isinstance(shape, Cylinder):
+        return z + shape.half_height.reshape(1)
+    raise InputDataError(f"no top for a fitted {type(shape).__name__}")
 
 
 def _towards(touch: dict, goal: torch.Tensor, speed: float) -> bool:
@@ -731,18 +751,18 @@ class GraspEpisodes:
         """Row ``i``'s grasp sites on its driven estimate (``grasp_site``; else none)."""
         self.site_scale[i] = 0.0
         self.site_depth[i] = 0.0
-        if not self.config.grasp_site:
+        if not self.config.uses_grasp_sites:
             return
-        top = None  # a fitted shape's top is exact on the driven potential
         if self.config.shape_source == "parametric":
             center, radius = driven.center.reshape(1, 3), _bounding_radius(driven)
+            top = _shape_top(driven) - self.offsets[i : i + 1]  # the fit, less its inflation
         else:
             # The camera's top (its highest seen points): a one-view GP's zero level can
             # bulge centimetres above a flat object, and sites at that mid-height miss it.
             r = slice(i, i + 1)
             center, radius, top = self.centers[r], self.radii[r], self.tops[r]
         cfg = self.config
-        if top is not None and cfg.site_max_height is not None:
+        if cfg.site_max_height is not None:
             if float(top[0]) - cfg.scene.table_height > cfg.site_max_height:
                 return  # tall: no sites (and nothing computed)
         tips = self.robot.forward(q[None], jacobian=False).pos[:, self.tip_index]
@@ -750,10 +770,7 @@ class GraspEpisodes:
             found = grasp_sites(driven, center, radius, tips, cfg.scene.table_height,
                                 self.offsets[i : i + 1], clearance=cfg.site_clearance,
                                 spacing=cfg.site_spacing, top=top)  # fmt: skip
-        tall = cfg.site_max_height is not None and bool(
-            found.top[0] - cfg.scene.table_height > cfg.site_max_height
-        )
-        if bool(found.valid[0]) and not tall:
+        if bool(found.valid[0]):
             self.sites[i], self.site_out[i] = found.sites[0], found.outward[0]
             self.site_scale[i] = 1.0
             # The guarded move squeezes the sites towards each other until they are
@@ -947,7 +964,7 @@ class GraspEpisodes:
         if not rows:
             return
         site = {}
-        if self.config.grasp_site and bool((self.site_scale[rows] > 0).any()):
+        if self.config.uses_grasp_sites and bool((self.site_scale[rows] > 0).any()):
             # The guarded move's shrinking standoff moves the sites inward with it (rows
             # without sites get precision 0: their rows add exact zeros).
             shift = (self.base_offsets - self.offsets)[rows, None, None]
