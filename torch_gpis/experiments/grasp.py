@@ -78,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
-    """``--attempts``, ``--touches``, ``--touch-policy`` and ``--scorer`` (shared with evaluate)."""
+    """The episode options shared with evaluate: attempts, touches, policy, scorer, sites."""
     parser.add_argument(
         "--attempts", type=_args.positive_int, default=None,
         help="grasp attempts: a failed closing or a lost lift opens the hand and regrasps from "
@@ -99,11 +99,17 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         "check: a grasp it scores below its threshold is reopened and regrasped while attempts "
         "are left (GP shape sources only)",
     )  # fmt: skip
+    parser.add_argument(
+        "--grasp-site", action=argparse.BooleanOptionalAction, default=None,
+        help="aim the fingertips at grasp sites chosen from the estimate: beside a flat object "
+        "across its smallest horizontal extent, at mid-height (EpisodeConfig.grasp_site; "
+        "default on for camera+touch, off for the other sources)",
+    )  # fmt: skip
 
 
 def episode_options(args: argparse.Namespace) -> dict:
-    """The given ``--attempts``/``--touches``/``--touch-policy``/``--scorer`` as config keywords."""
-    keys = ("attempts", "touches", "touch_policy", "scorer")
+    """The given ``--attempts``/``--touches``/``--touch-policy``/``--scorer``/``--grasp-site``."""
+    keys = ("attempts", "touches", "touch_policy", "scorer", "grasp_site")
     return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
 
 
