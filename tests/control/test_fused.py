@@ -40,8 +40,12 @@ def assert_same_system(fast, ref, pot, q, approach):
     torch.testing.assert_close(b / scale[..., 0], b_ref / scale[..., 0], atol=1e-14, rtol=0)
 
 
-def assert_same_step(fast, ref, pot, q, atol=1e-12, **kw):
-    """Same step and diagnostics; ``atol`` on joints allows for the solve's conditioning."""
+def assert_same_step(fast, ref, pot, q, atol=1e-11, **kw):
+    """Same step and diagnostics; ``atol`` on joints allows for the solve's conditioning.
+
+    (1e-11 rad: MKL's reproducible mode, which the test session sets, rounds differently from
+    its default paths, and one joint of a sphere step differed by 1.07e-12.)
+    """
     assert_same_system(fast, ref, pot, q, kw.get("approach"))
     a, b = fast.step(pot, q, **kw), ref.step(pot, q, **kw)
     tol = {"atol": 1e-12, "rtol": 1e-9}
