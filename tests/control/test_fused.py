@@ -43,7 +43,7 @@ def assert_same_system(fast, ref, pot, q, approach):
 def assert_same_step(fast, ref, pot, q, atol=1e-11, **kw):
     """Same step and diagnostics; ``atol`` on joints allows for the solve's conditioning.
 
-    (1e-11 rad: MKL's reproducible mode, which the test session sets, rounds differently from
+    (1e-11 rad: MKL's reproducible mode, which tests/conftest.py sets, rounds differently from
     its default paths, and one joint of a sphere step differed by 1.07e-12.)
     """
     assert_same_system(fast, ref, pot, q, kw.get("approach"))
