@@ -24,9 +24,9 @@ def pair(robot: Robot, cfg: ControllerConfig):
     return fast, ref
 
 
-def assert_same_system(fast, ref, pot, q, approach):
+def assert_same_system(fast, ref, pot, q, approach, sites=None, site_scale=None):
     """The fused normal equations equal ``sum J^T rho J`` and ``sum J^T rho (y* - y)``."""
-    evals = ref.evaluate(ref.context(pot, q, approach))
+    evals = ref.evaluate(ref.context(pot, q, approach, sites, site_scale))
     jac = torch.cat([e.jac for e in evals.values()], 1)
     rho = torch.cat([e.precision for e in evals.values()], 1)
     err = torch.cat([e.target - e.value for e in evals.values()], 1)
@@ -34,7 +34,7 @@ def assert_same_system(fast, ref, pot, q, approach):
     b_ref = (jac.mT @ (rho * err).unsqueeze(-1)).squeeze(-1)
     kin = fast.robot.kinematics(q)
     fgh = pot.mean_grad_hess(kin.pos[:, fast.field_points])
-    a, b, *_ = fast.fused.normal_equations(q, kin, fgh, approach)
+    a, b, *_ = fast.fused.normal_equations(q, kin, fgh, approach, sites, site_scale)
     scale = a_ref.abs().amax((-1, -2), keepdim=True)
     torch.testing.assert_close(a / scale, a_ref / scale, atol=1e-14, rtol=0)
     torch.testing.assert_close(b / scale[..., 0], b_ref / scale[..., 0], atol=1e-14, rtol=0)
@@ -180,16 +180,4 @@ def test_fused_system_with_sites(robot):
     q = configurations(robot, seed=34)
     pot = objects_near_hand(robot, q, 0.01)["sphere"]
     fast, ref = pair(robot, ControllerConfig())
-    sites, scale = tip_sites(robot, q, 35)
-    evals = ref.evaluate(ref.context(pot, q, None, sites, scale))
-    jac = torch.cat([e.jac for e in evals.values()], 1)
-    rho = torch.cat([e.precision for e in evals.values()], 1)
-    err = torch.cat([e.target - e.value for e in evals.values()], 1)
-    a_ref = jac.mT @ (rho.unsqueeze(-1) * jac)
-    b_ref = (jac.mT @ (rho * err).unsqueeze(-1)).squeeze(-1)
-    kin = fast.robot.kinematics(q)
-    fgh = pot.mean_grad_hess(kin.pos[:, fast.field_points])
-    a, b, *_ = fast.fused.normal_equations(q, kin, fgh, None, sites, scale)
-    scale_a = a_ref.abs().amax((-1, -2), keepdim=True)
-    torch.testing.assert_close(a / scale_a, a_ref / scale_a, atol=1e-14, rtol=0)
-    torch.testing.assert_close(b / scale_a[..., 0], b_ref / scale_a[..., 0], atol=1e-14, rtol=0)
+    assert_same_system(fast, ref, pot, q, None, *tip_sites(robot, q, 35))

@@ -747,14 +747,6 @@ class GraspEpisodes:
         self.base_offsets[i] = self.offsets[i]
         return member
 
-    def _drive_member(self, i: int, member):
-        """:meth:`_drive` of row ``i``'s new member (batch `(1,)`), before the rows have it."""
-        if self.config.shape_source == "parametric":
-            return member
-        r = slice(i, i + 1)
-        return StandoffPotential(member, self.slopes[r], self.offsets[r], self.centers[r],
-                                 self.radii[r])  # fmt: skip
-
     def _choose_sites(self, i: int, driven, q: torch.Tensor) -> None:
         """Row ``i``'s grasp sites on its driven estimate (``grasp_site``; else none)."""
         self.site_scale[i] = 0.0
@@ -789,10 +781,14 @@ class GraspEpisodes:
 
     def _drive(self, potential, rows: list[int]):
         """What the controller sees for ``rows``: GPs moved out (the tips stop short)."""
+        return self._driven(potential.take(rows), rows)
+
+    def _driven(self, part, rows):
+        """``part`` (the estimates of ``rows``, a list or slice) as the controller sees them."""
         if self.config.shape_source == "parametric":
-            return potential.take(rows)
-        return StandoffPotential(potential.take(rows), self.slopes[rows], self.offsets[rows],
-                                 self.centers[rows], self.radii[rows])  # fmt: skip
+            return part
+        return StandoffPotential(part, self.slopes[rows], self.offsets[rows], self.centers[rows],
+                                 self.radii[rows])  # fmt: skip
 
     # -------------------------------------------------------------------------------- run
     def run(self, on_outcome=None) -> EpisodeResult:
@@ -873,7 +869,7 @@ class GraspEpisodes:
             self.q_cmd[i] = self.robot.home()
             self.velocity[i] = 0.0
             self.damping[i] = 1.0
-            self._choose_sites(i, self._drive_member(i, member), self.q_cmd[i])
+            self._choose_sites(i, self._driven(member, slice(i, i + 1)), self.q_cmd[i])
             if self.config.shape_source == "camera+explore" and self.config.touches > 0:
                 self._start_explore([i], self.q_cmd)
             return member
