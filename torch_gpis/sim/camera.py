@@ -61,11 +61,13 @@ class CameraConfig:
     far: float = 3.0
     max_points: int = 150
 
-    def stereo_camera(self, dtype: torch.dtype = torch.float64) -> StereoCamera:
-        """The matching :class:`~torch_gpis.sensing.StereoCamera` (sensor model)."""
+    def stereo_camera(
+        self, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None
+    ) -> StereoCamera:
+        """The matching :class:`~torch_gpis.sensing.StereoCamera` (sensor model), on ``device``."""
         return StereoCamera.look_at(
-            torch.tensor(self.eye, dtype=dtype),
-            torch.tensor(self.target, dtype=dtype),
+            torch.tensor(self.eye, dtype=dtype, device=device),
+            torch.tensor(self.target, dtype=dtype, device=device),
             focal_length=self.focal_length,
             baseline=self.baseline,
             disparity_std=self.disparity_std,

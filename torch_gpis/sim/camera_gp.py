@@ -115,13 +115,14 @@ def voxel_subsample(points: torch.Tensor, max_points: int, voxel: float = 0.002)
         Sorted indices `(K,)`, ``K <= max_points`` (the first point of each voxel).
     """
     n = points.shape[0]
+    index = {"dtype": torch.int64, "device": points.device}
     if n <= max_points:
-        return torch.arange(n)
+        return torch.arange(n, **index)
     while True:
         keys = torch.floor(points / voxel).to(torch.int64)
         _, inv = torch.unique(keys, dim=0, return_inverse=True)
-        first = torch.full((int(inv.max()) + 1,), n, dtype=torch.int64)
-        first = first.scatter_reduce(0, inv, torch.arange(n), reduce="amin")
+        first = torch.full((int(inv.max()) + 1,), n, **index)
+        first = first.scatter_reduce(0, inv, torch.arange(n, **index), reduce="amin")
         if first.numel() <= max_points:
             return first.sort().values
         voxel *= 1.25
@@ -133,7 +134,7 @@ def view_frame(eye: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     u = torch.stack([d[0], d[1], torch.zeros_like(d[0])])
     u = u / u.norm()
     v = torch.stack([-u[1], u[0], torch.zeros_like(u[0])])
-    z = torch.tensor([0.0, 0.0, 1.0], dtype=points.dtype)
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=points.dtype, device=points.device)
     return torch.stack([u, v, z])
 
 
@@ -158,8 +159,9 @@ def centre_and_size(
     cv = (lo[1] + hi[1]) / 2
     h = max(top - table_height, 0.01) / 2
     c = cu * rot[0] + cv * rot[1]
-    c = torch.stack([c[0], c[1], torch.tensor(table_height + h, dtype=points.dtype)])
-    return c, torch.stack([half_u, half_v, torch.tensor(h, dtype=points.dtype)]), top
+    opts = {"dtype": points.dtype, "device": points.device}
+    c = torch.stack([c[0], c[1], torch.tensor(table_height + h, **opts)])
+    return c, torch.stack([half_u, half_v, torch.tensor(h, **opts)]), top
 
 
 def mirror_completion(
@@ -177,11 +179,12 @@ def mirror_completion(
         Observations `(N, 3)` of the mirrored points.
     """
     c = center.reshape(3)
-    flip = torch.tensor([-1.0, -1.0, 1.0], dtype=c.dtype)
-    centre_xy = torch.tensor([1.0, 1.0, 0.0], dtype=c.dtype) * c
+    opts = {"dtype": c.dtype, "device": c.device}
+    flip = torch.tensor([-1.0, -1.0, 1.0], **opts)
+    centre_xy = torch.tensor([1.0, 1.0, 0.0], **opts) * c
     points = (obs.points - centre_xy) * flip + centre_xy
     rot = torch.diag(flip)
-    eye = torch.eye(3, dtype=c.dtype)
+    eye = torch.eye(3, **opts)
     cov = spread**2 * (rot @ obs.point_cov @ rot) + (2 * centre_std) ** 2 * eye
     return replace(
         obs,
@@ -195,23 +198,24 @@ def mirror_completion(
 def free_space(points: torch.Tensor, values: torch.Tensor) -> Observations:
     """Value observations `(K, 3)` of free space: ``f = values`` with ``FREE_NOISE`` noise."""
     k = points.shape[0]
-    z = torch.zeros(k, 3, dtype=points.dtype)
+    opts = {"dtype": points.dtype, "device": points.device}
+    z = torch.zeros(k, 3, **opts)
     up = z.clone()
     up[:, 2] = 1.0
     return Observations(
         points=points,
-        point_cov=torch.zeros(k, 3, 3, dtype=points.dtype),
+        point_cov=torch.zeros(k, 3, 3, **opts),
         point_noise=(FREE_NOISE * values).square() + 1e-4,
         normals=up,
-        normal_noise=torch.eye(3, dtype=points.dtype).expand(k, 3, 3).clone(),
-        mask=torch.ones(k, dtype=torch.bool),
-        normal_mask=torch.zeros(k, dtype=torch.bool),
+        normal_noise=torch.eye(3, **opts).expand(k, 3, 3).clone(),
+        mask=torch.ones(k, dtype=torch.bool, device=points.device),
+        normal_mask=torch.zeros(k, dtype=torch.bool, device=points.device),
         values=values,
     )
 
 
-def _silhouette_rays(frame, body, cfg: CameraConfig, table_height, depths, stride=3):
-    """Free points along the rays of the pixels just outside the object's silhouette."""
+def _silhouette_rays(frame, body, cfg: CameraConfig, table_height, depths, stride=3, device=None):
+    """Free points (on ``device``) along the rays of the pixels just outside the silhouette."""
     mask = frame.segmentation == body
     h, w = mask.shape
     grown, rings = mask.copy(), []
@@ -223,22 +227,23 @@ def _silhouette_rays(frame, body, cfg: CameraConfig, table_height, depths, strid
         nxt[:, :-1] |= grown[:, 1:]
         rings.append(nxt & ~grown)
         grown = nxt
-    cam = cfg.stereo_camera()
+    cam = cfg.stereo_camera(device=device)
+    f64 = {"dtype": torch.float64, "device": device}
     pts = []
     for ring in rings:
         ii, jj = np.nonzero(ring)
         ii, jj = ii[::stride], jj[::stride]
         if ii.size == 0:
             continue
-        uv = torch.tensor(np.stack([jj + 0.5 - w / 2, ii + 0.5 - h / 2], -1), dtype=torch.float64)
-        seen = torch.tensor(frame.depth[ii, jj], dtype=torch.float64)
+        uv = torch.tensor(np.stack([jj + 0.5 - w / 2, ii + 0.5 - h / 2], -1), **f64)
+        seen = torch.tensor(frame.depth[ii, jj], **f64)
         for z in depths:
             zz = torch.full_like(seen, float(z))
             p = cam.triangulate(uv[None], (cfg.focal_length * cfg.baseline / zz)[None])[0]
             ok = (p[:, 2] > table_height + 0.004) & (zz < seen - 0.005)
             pts.append(p[ok])
     if not pts:
-        return torch.zeros(0, 3, dtype=torch.float64)
+        return torch.zeros(0, 3, **f64)
     return torch.cat(pts)
 
 
@@ -267,10 +272,11 @@ def camera_estimate(
     Returns:
         A :class:`CameraEstimate`.
     """
-    dt = obs.points.dtype
+    dt, dev = obs.points.dtype, obs.points.device
+    opts = {"dtype": dt, "device": dev}
     idx = voxel_subsample(obs.points, max_points)
     sub = Observations(**{k: getattr(obs, k)[idx] for k in obs.__dataclass_fields__})
-    eye = torch.tensor(camera.eye, dtype=dt)
+    eye = torch.tensor(camera.eye, **opts)
     # object_points keeps pixels whose +-2 pixel normal stencil lies on the object
     rim = 2.0 * float((obs.points - eye).norm(dim=-1).mean()) / camera.focal_length
     center, half, top = centre_and_size(obs.points, eye, table_height, rim)
@@ -295,12 +301,12 @@ def camera_estimate(
     ray = ray / ray.norm(dim=-1, keepdim=True)
     fp = [sub.points[::stride] - off * ray[::stride] for off, stride in RAY_OFFSETS]
     # Past the silhouette, at the object's depths along the optical axis.
-    fwd = torch.tensor(camera.target, dtype=dt) - eye
+    fwd = torch.tensor(camera.target, **opts) - eye
     fwd = fwd / fwd.norm()
     depth = (obs.points - eye) @ fwd
     d0, d1 = float(depth.min()), float(depth.max()) + 2 * float(half[0])
     fp.append(_silhouette_rays(frame, body, camera, table_height, np.linspace(d0, d1, 3),
-                               stride=6))  # fmt: skip
+                               stride=6, device=dev))  # fmt: skip
     fp = torch.cat(fp)
     # A free point's distance to the surface is at most its distance to the nearest seen (or
     # mirrored) point; that distance is the value's estimate, in the bounded form of the prior
@@ -313,12 +319,12 @@ def camera_estimate(
     # rests on the table, so under the footprint its unseen bottom is TABLE_DEPTH away (the
     # nearest seen point, on the top, would claim the object's height).
     r = float(half[:2].max()) + 0.02
-    g = torch.linspace(-r, r, 5, dtype=dt)
+    g = torch.linspace(-r, r, 5, **opts)
     gx, gy = torch.meshgrid(g, g, indexing="ij")
     below = torch.stack([gx.flatten() + center[0], gy.flatten() + center[1],
-                         torch.full((25,), table_height - TABLE_DEPTH, dtype=dt)], -1)  # fmt: skip
+                         torch.full((25,), table_height - TABLE_DEPTH, **opts)], -1)  # fmt: skip
     fp = torch.cat([fp, below])
-    fv = torch.cat([fv, torch.full((25,), math.tanh(c * TABLE_DEPTH), dtype=dt)])
+    fv = torch.cat([fv, torch.full((25,), math.tanh(c * TABLE_DEPTH), **opts)])
     free = free_space(fp, fv)
     kwargs = fuse(both, free).as_kwargs(normal_scale=c)
     return CameraEstimate(
@@ -339,7 +345,7 @@ def camera_estimate(
 
 
 def _pad(t: torch.Tensor, n: int, fill) -> torch.Tensor:
-    pad = torch.full((n - t.shape[0],) + t.shape[1:], fill, dtype=t.dtype)
+    pad = torch.full((n - t.shape[0],) + t.shape[1:], fill, dtype=t.dtype, device=t.device)
     return torch.cat([t, pad])
 
 
@@ -361,6 +367,7 @@ def batch_estimates(estimates: list[CameraEstimate]) -> Posterior:
     Each member keeps its own length scale, variance, slope and ellipsoid prior mean.
     """
     dt = estimates[0].prior_points.dtype
+    opts = {"dtype": dt, "device": estimates[0].prior_points.device}
     n = max(e.kwargs["points"].shape[0] for e in estimates)
     m = max(e.prior_points.shape[0] for e in estimates)
     kw: dict = {}
@@ -368,16 +375,16 @@ def batch_estimates(estimates: list[CameraEstimate]) -> Posterior:
              "mask": False, "normal_mask": False, "values": 0.0}  # fmt: skip
     for k, fill in fills.items():
         kw[k] = torch.stack([_pad(e.kwargs[k], n, fill) for e in estimates])
-    eye = torch.eye(3, dtype=dt)
+    eye = torch.eye(3, **opts)
     pad_rows = ~kw["mask"]
     kw["normal_noise"] = torch.where(pad_rows[..., None, None], eye, kw["normal_noise"])
-    ls = torch.tensor([e.length_scale for e in estimates], dtype=dt)
-    s2 = torch.tensor([e.variance for e in estimates], dtype=dt)
-    c = torch.tensor([e.normal_scale for e in estimates], dtype=dt)
+    ls = torch.tensor([e.length_scale for e in estimates], **opts)
+    s2 = torch.tensor([e.variance for e in estimates], **opts)
+    c = torch.tensor([e.normal_scale for e in estimates], **opts)
     pp = torch.stack([_pad(e.prior_points, m, 0.0) for e in estimates])
-    pm = torch.stack(
-        [_pad(torch.ones(e.prior_points.shape[0], dtype=torch.bool), m, False) for e in estimates]
-    )
+    real = {"dtype": torch.bool, "device": opts["device"]}
+    pm = torch.stack([_pad(torch.ones(e.prior_points.shape[0], **real), m, False)
+                      for e in estimates])  # fmt: skip
     prior = fit_ellipsoid(pp, pm, 1.0 / c, unit_slope=True)
     gp = camera_gp(SquaredExponential(length_scale=ls, variance=s2), prior, kw["mask"],
                    kw["normal_mask"])  # fmt: skip

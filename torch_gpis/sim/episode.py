@@ -87,6 +87,7 @@ from torch_gpis.control.grasp_site import grasp_sites
 from torch_gpis.control.robot import FINGERS, PADS, Robot
 from torch_gpis.errors import InputDataError
 from torch_gpis.geometry.grasp_quality import epsilon_quality
+from torch_gpis.sensing import Observations
 from torch_gpis.shapes import Box, Cylinder, Sphere
 from torch_gpis.shapes.combinators import inflate
 from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
@@ -261,6 +262,11 @@ class EpisodeConfig:
             (:attr:`EpisodeResult.data`, the fields of docs/evaluation.md#episode-data).
         record_trajectory: Keep the per-tick trajectory (:attr:`EpisodeResult.trajectory`;
             the evaluation, which keeps only outcomes, turns it off).
+        device: Torch device of everything torch in an episode (``"cpu"`` or a CUDA device
+            such as ``"cuda"``): the shape estimate and its touch updates, the kinematics,
+            the controller, grasp sites and touch targets. PyBullet stays on the CPU; per tick
+            the joint states and the pads' new contacts cross to the device and the joint
+            commands back (docs/episodes.md#device).
         scene: Physics settings.
         camera: Camera settings.
         controller: Controller settings (its ``table_height`` is set from the scene).
@@ -327,6 +333,7 @@ class EpisodeConfig:
     record_frames: bool = False
     record_data: bool = False
     record_trajectory: bool = True
+    device: str = "cpu"
     scene: SceneConfig = field(default_factory=SceneConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     controller: ControllerConfig | None = None
@@ -364,6 +371,7 @@ class EpisodeConfig:
             if self.shape_source == "parametric":
                 raise InputDataError("`scorer` needs a GP shape source, got 'parametric'")
             load_grasp_scorer(self.scorer)  # a bad path fails here, not at the first closing
+        self.device = _episode_device(self.device)
 
     @property
     def relooks(self) -> bool:
@@ -383,6 +391,25 @@ class EpisodeConfig:
         if self.attempts is not None:
             return self.attempts
         return 1 if self.shape_source == "parametric" else 3
+
+
+def _episode_device(device) -> str:
+    """``device`` checked and written out (``"cpu"``, ``"cuda"``, ``"cuda:1"``)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise InputDataError(f"`device` must be a torch device ('cpu', 'cuda', 'cuda:1'), "
+                             f"got {device!r}") from None  # fmt: skip
+    if dev.type not in ("cpu", "cuda"):
+        raise InputDataError(f"`device` must be 'cpu' or a CUDA device, got {device!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputDataError(f"`device` {device!r} needs CUDA (torch.cuda.is_available() "
+                                 "is False)")  # fmt: skip
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise InputDataError(f"`device` {device!r}: only {torch.cuda.device_count()} CUDA "
+                                 "device(s)")  # fmt: skip
+    return str(dev)
 
 
 @dataclass
@@ -596,7 +623,8 @@ class _Tick:
     def __init__(self, q_meas: torch.Tensor, readings: list, pos_now: np.ndarray) -> None:
         self.q_meas, self.readings, self.pos_now = q_meas, readings, pos_now
         self.res = None  # per row: q, tip_distance, dq (the reaching rows' from the controller)
-        self.at_table = None  # per row: an axis-guarded row's tips are at the table
+        self.arrived: list[bool] = []  # per row: a reaching row converged on the estimate
+        self.at_table: list[bool] | None = None  # per row: an axis-guarded row's tips at the table
         self.costs: dict[str, torch.Tensor] = {}  # per row, NaN where it did not reach
         self.reached: list[int] = []  # the rows the controller stepped
         self.actuate: list[int] = []  # rows whose world steps this tick
@@ -661,8 +689,13 @@ class GraspEpisodes:
             list(seeds) if seeds is not None else [base + 1000 * b for b in range(len(objects))]
         )
         self.slots = min(slots or len(objects), len(objects))
+        self.device = torch.device(self.config.device)
         self.fingers = _finger_joints(self.robot)
-        self.tip_index = self.robot.index(*[f"{f}_tip" for f in FINGERS])
+        # constant point indices, on the device once (a list index is copied there per call)
+        index = {"dtype": torch.int64, "device": self.device}
+        self.tip_index = torch.tensor(self.robot.index(*[f"{f}_tip" for f in FINGERS]), **index)
+        self._lift_index = torch.tensor(self.robot.index(*self._LIFT_POINTS), **index)
+        self._prox = torch.tensor([j[0] for j in self.fingers], **index)
         self.frames: list[tuple[str, Frame]] = []
 
     # -------------------------------------------------------------------------- perception
@@ -694,6 +727,7 @@ class GraspEpisodes:
             else:
                 th = cfg.scene.table_height
                 kind = env.spec.kind if env.spec.is_primitive else "box"
+                o = self._on_device(o)
                 found = fit_parametric(kind, o.points, o.normals, th)
         except (pb.error, InputDataError) as exc:
             env.fail(f"perception failed: {exc}")
@@ -717,11 +751,16 @@ class GraspEpisodes:
         scene.reset_robot(park)
         return observe(scene, self._camera(), torch.Generator().manual_seed(seed))
 
+    def _on_device(self, o: Observations) -> Observations:
+        """A camera observation (drawn on the CPU, its noise from a CPU generator) on the device."""
+        return replace(o, **{k: getattr(o, k).to(self.device) for k in o.__dataclass_fields__})
+
     def _camera_estimate(self, b: int, o, frame):
         """The class-free camera GP estimate of episode ``b`` from its observation."""
         cfg = self.config
-        return camera_estimate(o, frame, self.envs[b].scene.object_id, self._camera(),
-                               cfg.scene.table_height, max_points=cfg.gp_max_points)  # fmt: skip
+        return camera_estimate(self._on_device(o), frame, self.envs[b].scene.object_id,
+                               self._camera(), cfg.scene.table_height,
+                               max_points=cfg.gp_max_points)  # fmt: skip
 
     def _standoff(self, shape) -> float:
         # A ball rolls away at the lightest touch of a phalanx's edge, so the hand keeps
@@ -808,27 +847,27 @@ class GraspEpisodes:
     def _open(self) -> None:
         """Row state for the slots; every slot takes its first episode."""
         cfg, robot, n = self.config, self.robot, self.slots
-        f64 = torch.float64
+        f64 = {"dtype": torch.float64, "device": self.device}
         self.queue = list(range(len(self.envs)))[::-1]  # pop() takes the next episode
         self.alive: list[int] = []  # the episode each row (slot) runs
         self._alive = self.alive
-        self.q_cmd = robot.home(n)
+        self.q_cmd = robot.home(n, like=torch.zeros((), **f64))
         self.velocity = torch.zeros_like(self.q_cmd)
-        self.damping = torch.ones(n, dtype=f64)
-        self.approach = torch.zeros(n, 3, dtype=f64)
-        self.offsets = torch.zeros(n, dtype=f64)
-        self.base_offsets = torch.zeros(n, dtype=f64)
-        self.slopes = torch.ones(n, dtype=f64)
-        self.centers = torch.zeros(n, 3, dtype=f64)
-        self.radii = torch.ones(n, dtype=f64)
-        self.sites = torch.zeros(n, 3, 3, dtype=f64)  # grasp sites at the base standoff
-        self.site_out = torch.zeros(n, 3, 3, dtype=f64)  # their outward directions
-        self.site_scale = torch.zeros(n, dtype=f64)  # 0: no sites for the row
-        self.tops = torch.zeros(n, dtype=f64)  # GP sources: the camera's top of the object
-        self.site_depth = torch.zeros(n, dtype=f64)  # how far a guarded move squeezes the sites
+        self.damping = torch.ones(n, **f64)
+        self.approach = torch.zeros(n, 3, **f64)
+        self.offsets = torch.zeros(n, **f64)
+        self.base_offsets = torch.zeros(n, **f64)
+        self.slopes = torch.ones(n, **f64)
+        self.centers = torch.zeros(n, 3, **f64)
+        self.radii = torch.ones(n, **f64)
+        self.sites = torch.zeros(n, 3, 3, **f64)  # grasp sites at the base standoff
+        self.site_out = torch.zeros(n, 3, 3, **f64)  # their outward directions
+        self.site_scale = torch.zeros(n, **f64)  # 0: no sites for the row
+        self.tops = torch.zeros(n, **f64)  # GP sources: the camera's top of the object
+        self.site_depth = torch.zeros(n, **f64)  # how far a guarded move squeezes the sites
         self.tick_count = 0
         self.tick_wall: list[float] = []
-        self._lo, self._hi = robot.limits()
+        self._lo, self._hi = robot.limits(like=self.q_cmd)  # shared buffers: read only
         self._substeps = max(1, round(cfg.control_dt / cfg.scene.time_step))
         self._lift_ticks = max(1, round(cfg.lift_time / cfg.control_dt))
         self._retreat_ticks = max(1, round(cfg.retreat_time / cfg.control_dt))
@@ -866,7 +905,7 @@ class GraspEpisodes:
             env.object_z0 = float(env.scene.object_start[0][2])
             env.traj = {"q": [], "phase": [], "pressure": [], "tip_f": [], "object": [],
                         "costs": []} if self.config.record_trajectory else None  # fmt: skip
-            self.q_cmd[i] = self.robot.home()
+            self.q_cmd[i] = self.robot.home(like=self.q_cmd)
             self.velocity[i] = 0.0
             self.damping[i] = 1.0
             self._choose_sites(i, self._driven(member, slice(i, i + 1)), self.q_cmd[i])
@@ -920,11 +959,14 @@ class GraspEpisodes:
         """Joints `(B, Q)`, pad readings and object positions `(B, 3)` of the running rows.
 
         A row whose simulator fails, or whose state is NaN or off the table, ends here (its
-        reading is None; its joints stay the last command, so batched calls stay finite).
+        reading is None; its joints stay the last command, so batched calls stay finite). The
+        joints go to the device in one copy; the readings stay on the CPU (the phase logic
+        reads them there; their contacts go to the GP in one batched copy).
         """
         cfg = self.config
         n = len(self.alive)
         q_meas = self.q_cmd.clone()
+        measured: dict[int, torch.Tensor] = {}
         readings = [None] * n
         pos_now = np.zeros((n, 3))
         for i, b in enumerate(self.alive):
@@ -949,13 +991,15 @@ class GraspEpisodes:
                         else "object thrown off the table"
                     )
                 else:
-                    q_meas[i] = q_i
+                    measured[i] = q_i
             except pb.error as exc:
                 env.fail(f"lost connection to the simulator: {exc}")
             except Exception as exc:  # noqa: BLE001 - one bad world must not end the batch
                 env.fail(f"simulator error: {type(exc).__name__}: {exc}")
             if env.phase == DONE:
                 readings[i] = None
+        if measured:
+            q_meas[list(measured)] = torch.stack(list(measured.values())).to(q_meas.device)
         return q_meas, readings, pos_now
 
     def _control(self, t: _Tick, potential) -> None:
@@ -985,15 +1029,21 @@ class GraspEpisodes:
         tip = res.tip_distance.new_zeros((n, *res.tip_distance.shape[1:]))
         tip[rows] = res.tip_distance
         t.res, t.reached = SimpleNamespace(q=q, dq=dq, tip_distance=tip), rows
+        # which rows arrived on the estimate: read by the phase logic, one copy to the host
+        arrived = (tip.flatten(1).abs().amax(1) < self.config.converge_tip) & (
+            dq.abs().amax(1) < self.config.converge_rest
+        )
+        t.arrived = arrived.tolist()
         for k, c in res.costs.items():
-            t.costs[k] = torch.full((n,), math.nan, dtype=c.dtype)
+            t.costs[k] = torch.full((n,), math.nan, dtype=c.dtype, device=c.device)
             t.costs[k][rows] = c
         # the axis-guarded rows' stop at the table, for all of them in one call
         guarded = [i for i in rows if self.envs[self.alive[i]].phase == GUARD
                    and self.envs[self.alive[i]].guard is not None]  # fmt: skip
         if guarded:
-            t.at_table = torch.zeros(n, dtype=torch.bool)
-            t.at_table[guarded] = self._tips_at_table(q[guarded])
+            t.at_table = [False] * n
+            for i, stop in zip(guarded, self._tips_at_table(q[guarded]).tolist(), strict=True):
+                t.at_table[i] = stop
 
     def _row_tick(self, t: _Tick, i: int, potential) -> None:
         """Row ``i``'s phase logic for this tick (it adds the row to the tick's batched moves)."""
@@ -1010,9 +1060,7 @@ class GraspEpisodes:
         env.ticks[PHASES[env.phase]] += 1
         if env.phase in (REACH, GUARD):
             q_cmd[i] = t.res.q[i]
-            arrived = bool(t.res.tip_distance[i].abs().max() < cfg.converge_tip) and bool(
-                t.res.dq[i].abs().max() < cfg.converge_rest
-            )
+            arrived = t.arrived[i]
             touched = float(rd.force[0].max()) >= cfg.contact_force
             if cfg.shape_source == "parametric":
                 # The baseline may read the simulator: any link's force, object motion.
@@ -1046,7 +1094,7 @@ class GraspEpisodes:
                     start, axis, travel = env.guard
                     travel += cfg.guard_step
                     env.guard = (start, axis, travel)
-                    ended = travel > cfg.guard_travel or bool(t.at_table[i])
+                    ended = travel > cfg.guard_travel or t.at_table[i]
                 if ended:
                     self.offsets[i] = self.base_offsets[i]
                     env.guard_misses += 1
@@ -1078,11 +1126,12 @@ class GraspEpisodes:
             q_cmd[i] = torch.minimum(torch.maximum(q_cmd[i], lo), hi)
             # A finger that is stopped (its target leads by the full max_lead, or it
             # is at its limit) without pad pressure is blocked by a link contact.
-            prox = [j[0] for j in self.fingers]
+            prox = self._prox
             lead = q_cmd[i, prox] - t.q_meas[i, prox]
             blocked = (lead >= cfg.blocked_lead * cfg.max_lead) | (
                 q_cmd[i, prox] >= hi[prox] - 1e-6
             )
+            blocked = blocked.cpu()  # beside the pads' ``passed``, on the host
             gripped = torch.tensor([k in env.gripped for k in range(3)])
             settled = passed | blocked | gripped
             timeout = env.ticks["close"] >= cfg.max_close_ticks
@@ -1141,16 +1190,17 @@ class GraspEpisodes:
         if t.lifting:
             rows = [i for i, _ in t.lifting]
             start = torch.stack([self.envs[alive[i]].lift_start[0] for i in rows])
-            dz = torch.tensor([h for _, h in t.lifting], dtype=q_cmd.dtype)
+            dz = torch.tensor([h for _, h in t.lifting], dtype=q_cmd.dtype, device=q_cmd.device)
             q_cmd[rows] = self._lift_ik(start, q_cmd[rows], dz)
         return potential
 
     def _actuate(self, rows: list[int]) -> None:
         """Send the rows' joint targets and advance their worlds by ``control_dt``."""
+        q_cmd = self.q_cmd.cpu() if rows else None  # one copy to PyBullet's side
         for i in rows:
             env = self.envs[self.alive[i]]
             try:
-                env.scene.command(self.q_cmd[i])
+                env.scene.command(q_cmd[i])
                 env.scene.step(self._substeps)
             except pb.error as exc:
                 env.fail(f"lost connection to the simulator: {exc}")
@@ -1163,7 +1213,11 @@ class GraspEpisodes:
             return
         q = t.q_meas[rows]
         tips = self.robot.forward(q, jacobian=False).pos[:, self.tip_index]
-        tip_f = self.potential.take(rows).mean(tips).detach().numpy()
+        tip_f = self.potential.take(rows).mean(tips).detach().cpu().numpy()
+        q = q.cpu()
+        names = list(t.costs)  # every cost in one copy to the host
+        host = torch.stack([t.costs[k] for k in names]).cpu() if names else []
+        costs = dict(zip(names, host, strict=True))
         for k, i in enumerate(rows):
             b = self.alive[i]
             tr, rd = self.envs[b].traj, t.readings[i]
@@ -1172,7 +1226,7 @@ class GraspEpisodes:
             tr["pressure"].append(rd.pressure[0].numpy() if rd is not None else np.full(6, np.nan))
             tr["tip_f"].append(tip_f[k])
             tr["object"].append(self._object_pos(b))
-            tr["costs"].append({key: float(c[i]) for key, c in t.costs.items()})
+            tr["costs"].append({key: float(c[i]) for key, c in costs.items()})
 
     # ---------------------------------------------------------------------------- helpers
     def _object_pos(self, b: int) -> np.ndarray:
@@ -1253,13 +1307,14 @@ class GraspEpisodes:
         for i, rows in enumerate(new):
             for k, (p, nv) in enumerate(rows):
                 pts[i, k], nrm[i, k], mask[i, k] = torch.from_numpy(p), torch.from_numpy(nv), True
+        pts, nrm, mask = (v.to(self.device) for v in (pts, nrm, mask))  # gathered on the host
         p, nv, kw = self._gp_kwargs(pts, nrm, mask, PAD_POINT_STD, PAD_NORMAL_STD)
         return potential.update(p, nv, **kw)
 
     def _miss_update(self, potential, rows: list[int], q: torch.Tensor):
         """A guarded move that found nothing: the fingertips' positions are free space."""
         pos = self.robot.forward(q, jacobian=False).pos[:, self.tip_index]  # (B, 3, 3)
-        mask = torch.zeros(pos.shape[:2], dtype=torch.bool)
+        mask = torch.zeros(pos.shape[:2], dtype=torch.bool, device=pos.device)
         mask[rows] = True
         values = (self.slopes * self.config.free_value)[:, None].expand(mask.shape)
         obs = free_space(pos.reshape(-1, 3), values.reshape(-1))
@@ -1273,7 +1328,7 @@ class GraspEpisodes:
     def _start_explore(self, rows: list[int], q_cmd: torch.Tensor) -> None:
         """The episodes of ``rows`` explore first, the hand in ``explore_hand``."""
         cfg = self.config
-        q_cmd[rows, 7:] = torch.tensor(cfg.explore_hand, dtype=q_cmd.dtype)
+        q_cmd[rows, 7:] = torch.tensor(cfg.explore_hand, dtype=q_cmd.dtype, device=q_cmd.device)
         for i in rows:
             env = self.envs[self.alive[i]]
             env.phase, env.touches_left = EXPLORE, cfg.touches
@@ -1287,10 +1342,11 @@ class GraspEpisodes:
 
         cfg = self.config
         done = [self.envs[b].explore["targets"] for b in alive]
-        exclude = torch.zeros(len(alive), max(1, max(map(len, done))), 3, dtype=q_meas.dtype)
+        opts = {"dtype": q_meas.dtype, "device": q_meas.device}
+        exclude = torch.zeros(len(alive), max(1, max(map(len, done))), 3, **opts)
         for i, pts in enumerate(done):
             if pts:
-                exclude[i, : len(pts)] = torch.tensor(pts, dtype=q_meas.dtype)
+                exclude[i, : len(pts)] = torch.tensor(pts, **opts)
             exclude[i, len(pts) :] = math.inf  # padding: far from every candidate
         # only the rows that choose now draw (a row's draws do not depend on its batch mates)
         gens = [self.envs[b].touch_gen if i in rows else None for i, b in enumerate(alive)]
@@ -1341,8 +1397,9 @@ class GraspEpisodes:
         rec["touches"] = env.touches
         rec["end_tick"] = sum(env.ticks.values()) + sum(env.ticks_done.values())
         if rec["targets"]:  # what the touches taught: the variance at the targets now
-            x = torch.zeros(len(self.slopes), len(rec["targets"]), 3, dtype=q_cmd.dtype)
-            x[i] = torch.tensor(rec["targets"], dtype=q_cmd.dtype)
+            opts = {"dtype": q_cmd.dtype, "device": q_cmd.device}
+            x = torch.zeros(len(self.slopes), len(rec["targets"]), 3, **opts)
+            x[i] = torch.tensor(rec["targets"], **opts)
             var = potential.variance(x)[i] / self.slopes[i].square()
             rec["scores_after"] = var.tolist()
         q_cmd[i, 7:] = self.robot.home(like=q_cmd)[7:]
@@ -1416,7 +1473,7 @@ class GraspEpisodes:
     def _free_update(self, potential, rows: list[int], points: torch.Tensor):
         """Free space at ``points`` `(B, 3)` of ``rows`` (a touch that found nothing)."""
         pos = points[:, None]
-        mask = torch.zeros(pos.shape[:2], dtype=torch.bool)
+        mask = torch.zeros(pos.shape[:2], dtype=torch.bool, device=pos.device)
         mask[rows] = True
         values = (self.slopes * self.config.free_value)[:, None]
         obs = free_space(pos.reshape(-1, 3), values.reshape(-1))
@@ -1474,22 +1531,24 @@ class GraspEpisodes:
         lift (float32): the features of a recorded lift equal those computed here.
         """
         member = potential.members[i]  # row i's own GP (batch (1,))
-        x = rd.points[0][None]
+        x = rd.points[0][None].to(self.device)
         with torch.no_grad():
             f, g = member.mean_and_grad(x)
             var = member.variance(x)
-        f, g, var = f[0], g[0], var[0]
+        # the scorer's inputs on the host, with the pad reading (the scorer runs on the CPU)
+        f, g, var = f[0].cpu(), g[0].cpu(), var[0].cpu()
         off = ~rd.mask[0]
         nan = torch.tensor(math.nan, dtype=f.dtype)
         k = member.kernel
         hyper = [k.length_scale.reshape(-1)[0], k.variance.reshape(-1)[0], self.slopes[i]]
+        hyper = [h.cpu() for h in hyper]
         env = self.envs[self._alive[i]]
         out = {
             "lift_mask": rd.mask[0], "lift_points": rd.points[0], "lift_normals": rd.normals[0],
             "lift_force": rd.force[0], "lift_pressure": rd.pressure[0],
             "lift_f": torch.where(off, nan, f), "lift_var": torch.where(off, nan, var),
             "lift_grad": torch.where(off[:, None], nan, g), "gp_hyper": torch.stack(hyper),
-            "gp_center": self.centers[i], "gp_radius": self.radii[i],
+            "gp_center": self.centers[i].cpu(), "gp_radius": self.radii[i].cpu(),
             "epsilon": torch.tensor(eps), "touch_observations": torch.tensor(env.touches),
         }  # fmt: skip
         return {key: v.detach().float()[None] if key != "lift_mask" else v[None]
@@ -1597,7 +1656,7 @@ class GraspEpisodes:
         first look does; no simulated time passes), the camera renders with a seed of its own
         per attempt, and the estimate is built as at the start.
         """
-        env, q = self.envs[b], self.q_cmd[i].clone()
+        env, q = self.envs[b], self.q_cmd[i].cpu().clone()
         try:
             o, frame = self._observe_parked(b, self.seeds[b] + 7919 * env.attempt)
             found = self._camera_estimate(b, o, frame)
@@ -1614,12 +1673,11 @@ class GraspEpisodes:
 
     def _hand_points(self, q: torch.Tensor) -> torch.Tensor:
         """World positions `(3, 3)` of the three hand points the lift keeps level, at ``q``."""
-        idx = self.robot.index(*self._LIFT_POINTS)
-        return self.robot.forward(q[None], jacobian=False).pos[0, idx].clone()
+        return self.robot.forward(q[None], jacobian=False).pos[0, self._lift_index].clone()
 
     def _lift_ik(self, start: torch.Tensor, q: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
         """Arm joints `(k, Q)` that put the hand points `(k, 3, 3)` ``dz`` `(k,)` higher."""
-        shift = torch.zeros(dz.shape[0], 3, dtype=q.dtype)
+        shift = torch.zeros(dz.shape[0], 3, dtype=q.dtype, device=q.device)
         shift[:, 2] = dz
         return self._shift_ik(start, q, shift)
 
@@ -1631,13 +1689,13 @@ class GraspEpisodes:
         the others make up for it (a lift from a low grasp runs the wrist into its limit; an
         unclamped target there is not followed and the hand swings sideways).
         """
-        idx = self.robot.index(*self._LIFT_POINTS)
+        idx = self._lift_index
         lo, hi = (b[:7] for b in self.robot.limits(like=q))
         target = start + shift[:, None]
         q = q.clone()
         k = q.shape[0]
-        damp = 1e-4 * torch.eye(3 * len(idx), dtype=q.dtype)
-        free = torch.ones(k, 1, 7, dtype=q.dtype)
+        damp = 1e-4 * torch.eye(3 * len(idx), dtype=q.dtype, device=q.device)
+        free = torch.ones(k, 1, 7, dtype=q.dtype, device=q.device)
         for _ in range(self.config.lift_ik_iterations):
             kin = self.robot.forward(q)
             err = (target - kin.pos[:, idx]).reshape(k, -1, 1)
@@ -1789,19 +1847,20 @@ class GraspEpisodes:
         """Episode ``b``'s camera observations, its GP's prior points and hyperparameters."""
         if not self.config.record_data or self.config.shape_source == "parametric":
             return
-        kw, d = e.kwargs, self.envs[b].data
+        kw, d = {k: v.cpu() for k, v in e.kwargs.items() if torch.is_tensor(v)}, self.envs[b].data
         n = kw["points"].shape[0]
         rows = kw["mask"] if kw.get("mask") is not None else torch.ones(n, dtype=torch.bool)
         for key in ("points", "normals", "point_noise", "normal_noise", "values"):
             d[f"cam_{key}"] = kw[key][rows].numpy()
         d["cam_normal_mask"] = kw["normal_mask"][rows].numpy()
-        d["gp_prior_points"] = e.prior_points.numpy()
+        d["gp_prior_points"] = e.prior_points.cpu().numpy()
         d["gp_hyper"] = np.array([e.length_scale, e.variance, e.normal_scale])
-        d["gp_center"] = e.center.numpy()
+        d["gp_center"] = e.center.cpu().numpy()
         d["gp_radius"] = np.array(e.radius)
 
     def _record(self, env: _Env, key: str, value) -> None:
         if self.config.record_data:
+            value = value.cpu() if torch.is_tensor(value) else value
             env.data[key] = np.array(value, dtype=np.float64)
 
     def _record_touch(self, env: _Env, i: int, pad: int, point, normal) -> None:
@@ -1824,7 +1883,7 @@ class GraspEpisodes:
             env = self.envs[self._alive[i]]
             for key, v in (("free_points", pos[i]), ("free_values", values[i]),
                            ("free_point_noise", noise[i])):  # fmt: skip
-                env.data.setdefault(key, []).extend(v.numpy())
+                env.data.setdefault(key, []).extend(v.cpu().numpy())
             env.data.setdefault("free_tick", []).extend([sum(env.ticks.values())] * len(pos[i]))
 
     def _record_grasp(self, env: _Env, i: int, potential, rd: TactileReading) -> None:
@@ -1835,13 +1894,14 @@ class GraspEpisodes:
         for key in ("points", "normals", "mask", "force", "pressure", "cells"):
             d[f"lift_{key}"] = getattr(rd, key)[0].numpy().copy()
         if self.config.shape_source != "parametric":
-            x = torch.zeros(len(self._alive), *rd.points.shape[1:], dtype=rd.points.dtype)
-            x[i] = rd.points[0]
+            x = torch.zeros(len(self._alive), *rd.points.shape[1:], dtype=rd.points.dtype,
+                            device=self.device)  # fmt: skip
+            x[i] = rd.points[0].to(self.device)
             f, g = potential.mean_and_grad(x)
             var = potential.variance(x)
             off = ~rd.mask[0].numpy()  # no contact: no feature (the point is a placeholder)
             for key, v in (("lift_f", f), ("lift_grad", g), ("lift_var", var)):
-                d[key] = v[i].detach().numpy().copy()
+                d[key] = v[i].detach().cpu().numpy().copy()
                 d[key][off] = np.nan
 
     def _episode_data(self, env: _Env) -> dict[str, np.ndarray]:
