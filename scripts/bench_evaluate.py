@@ -12,9 +12,9 @@
 
 Usage: python scripts/bench_evaluate.py [--episodes 24] [--shape-source parametric] [--device cpu]
 
-``--device`` is the controller's device, as ``torch-gpis evaluate --device``: the PyBullet
-episodes run on the CPU, so like the command it accepts only ``cpu`` for now (it is checked
-with the command's device type and printed in the header).
+``--device`` is the episodes' torch device, as ``torch-gpis evaluate --device`` (``cpu`` or
+``cuda``; PyBullet stays on the CPU): checked with the command's device type and printed in the
+header. On CUDA the controller's share is timed up to a device synchronisation after each call.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import torch
 from torch_gpis.control.controller import ReachGraspController
 from torch_gpis.evaluation import make_specs, run_evaluation
 from torch_gpis.experiments._args import device as device_arg
+from torch_gpis.experiments.grasp import check_device
 from torch_gpis.sim.batch import run_episode_records
 from torch_gpis.sim.scene import REACHABLE_X, REACHABLE_Y
 
@@ -43,11 +44,13 @@ def specs(n: int, source: str):
     return sp[:n]
 
 
-def throughput(sp, batch: int) -> tuple[float, dict[str, bool]]:
+def throughput(sp, batch: int, device: torch.device) -> tuple[float, dict[str, bool]]:
     """Episodes/s of the runner (1 worker, a fresh worker process) and each one's success."""
+    options = {"device": str(device)}
     with tempfile.TemporaryDirectory() as out:
         t = time.perf_counter()
-        recs = run_evaluation(sp, FN, out, batch_size=batch, workers=1, progress=False)
+        recs = run_evaluation(sp, FN, out, batch_size=batch, workers=1, progress=False,
+                              batch_options=options)  # fmt: skip
         dt = time.perf_counter() - t
     return len(recs) / dt, {r["episode_id"]: bool(r["success"]) for r in recs}
 
@@ -55,19 +58,23 @@ def throughput(sp, batch: int) -> tuple[float, dict[str, bool]]:
 class Timers:
     """Wall time spent inside PyBullet's and the controller's calls (wrapped while active)."""
 
-    def __init__(self) -> None:
+    def __init__(self, device: torch.device) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
         self._saved: list = []
+        self.device = device
 
-    def _wrap(self, owner, name: str, key: str) -> None:
+    def _wrap(self, owner, name: str, key: str, sync: bool = False) -> None:
         fn = getattr(owner, name)
         seconds = self.seconds
+        sync = sync and self.device.type == "cuda"
 
         def timed(*args, **kwargs):
             t = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
+                if sync:  # the call's kernels, not only their launches
+                    torch.cuda.synchronize(self.device)
                 seconds[key] += time.perf_counter() - t
 
         self._saved.append((owner, name, fn))
@@ -78,7 +85,7 @@ class Timers:
             if isinstance(getattr(pybullet, name), types.BuiltinFunctionType):
                 key = "stepping" if name == "stepSimulation" else "other PyBullet"
                 self._wrap(pybullet, name, key)
-        self._wrap(ReachGraspController, "step", "controller")
+        self._wrap(ReachGraspController, "step", "controller", sync=True)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -86,13 +93,13 @@ class Timers:
             setattr(owner, name, fn)
 
 
-def split(sp, batch: int) -> dict[str, float]:
+def split(sp, batch: int, device: torch.device) -> dict[str, float]:
     """The episodes in-process on ``batch`` slots: seconds per part."""
     torch.set_num_threads(1)  # as on the workers
     eps = [s.to_dict() for s in sp]
-    with Timers() as tm:
+    with Timers(device) as tm:
         t = time.perf_counter()
-        run_episode_records(eps, slots=batch)
+        run_episode_records(eps, slots=batch, device=str(device))
         total = time.perf_counter() - t
     parts = dict(tm.seconds)
     parts["rest"] = total - sum(parts.values())
@@ -108,22 +115,25 @@ def main() -> None:
         "--device",
         type=device_arg,
         default=torch.device("cpu"),
-        help="controller device (default cpu; the PyBullet episodes run on cpu only)",
+        help="torch device of the episodes (default cpu; cuda; PyBullet stays on the cpu)",
     )
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8, 16],
+                    help="slots of the end-to-end runs (the first is the reference)")  # fmt: skip
     args = ap.parse_args()
-    if args.device.type != "cpu":  # as torch-gpis evaluate
-        ap.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
+    check_device(ap, args)  # as torch-gpis evaluate
     sp = specs(args.episodes, args.shape_source)
-    print(f"device {args.device} (controller and PyBullet)")
+    print(f"device {args.device} (shape estimate, kinematics, controller; PyBullet on cpu)")
     print(f"{len(sp)} episodes ({args.shape_source}), the runner end to end on 1 worker:")
     rates, wins = {}, {}
-    for b in (1, 4, 8, 16):
-        rates[b], wins[b] = throughput(sp, b)
+    first = args.batches[0]
+    for b in args.batches:
+        rates[b], wins[b] = throughput(sp, b, args.device)
         ok = sum(wins[b].values())
-        same = "same successes as B = 1" if wins[b] == wins[1] else "SUCCESSES DIFFER from B = 1"
-        print(f"  B = {b:2d}: {rates[b]:.3f} ep/s, {ok}/{len(sp)} lifted ({same})")
-    print(f"end to end B = 8 / B = 1: {rates[8] / rates[1]:.2f}x")
-    parts = {b: split(sp, b) for b in (1, 8)}
+        same = "same successes" if wins[b] == wins[first] else "SUCCESSES DIFFER"
+        print(f"  B = {b:2d}: {rates[b]:.3f} ep/s, {ok}/{len(sp)} lifted ({same} as B = {first})")
+    if 1 in rates and 8 in rates:
+        print(f"end to end B = 8 / B = 1: {rates[8] / rates[1]:.2f}x")
+    parts = {b: split(sp, b, args.device) for b in (1, 8)}
     print(f"in-process, seconds per episode ({len(sp)} episodes, one thread):")
     names = ("stepping", "other PyBullet", "controller", "rest")
     for b, p in parts.items():

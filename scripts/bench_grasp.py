@@ -7,9 +7,9 @@ One more episode (the first) runs alone to time B = 1. Results are appended to
 
     python scripts/bench_grasp.py --sources parametric camera+touch --out results/bench_grasp
 
-``--device`` is the controller's device, as ``torch-gpis grasp --device``: the PyBullet episodes
-run on the CPU, so like the command it accepts only ``cpu`` for now (checked with the command's
-device type, printed in the header and written to ``summary.json``).
+``--device`` is the episodes' torch device, as ``torch-gpis grasp --device`` (``cpu`` or
+``cuda``; PyBullet stays on the CPU): checked with the command's device type, printed in the
+header and written to ``summary.json``.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import torch
 
 from torch_gpis.control.robot import Robot
 from torch_gpis.experiments._args import device as device_arg
+from torch_gpis.experiments.grasp import check_device
 from torch_gpis.sim.episode import EpisodeConfig, run_episodes
 from torch_gpis.sim.scene import ObjectSpec
 
@@ -56,22 +57,23 @@ def main() -> None:
         "--device",
         type=device_arg,
         default=torch.device("cpu"),
-        help="controller device (default cpu; the PyBullet episodes run on cpu only)",
+        help="torch device of the episodes (default cpu; cuda; PyBullet stays on the cpu)",
     )
     ap.add_argument(
         "--positions", type=int, default=len(POSITIONS), help="first N positions per object"
     )
     args = ap.parse_args()
-    if args.device.type != "cpu":  # as torch-gpis grasp
-        ap.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
+    check_device(ap, args)  # as torch-gpis grasp
     if not 1 <= args.positions <= len(POSITIONS):
         ap.error(f"argument --positions: must be in 1..{len(POSITIONS)}, got {args.positions}")
-    print(f"device {args.device} (controller and PyBullet)", flush=True)
+    print(f"device {args.device} (shape estimate, kinematics, controller; PyBullet on cpu)",
+          flush=True)  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     log = (args.out / "episodes.jsonl").open("a")
     robot = Robot()
     specs = episodes(args.positions)
     settings = {} if args.gp_standoff is None else {"gp_standoff": args.gp_standoff}
+    settings["device"] = str(args.device)
     table = []
     for source in args.sources:
         # B = 1 timing: the first episode alone.

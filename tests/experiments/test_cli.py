@@ -90,12 +90,48 @@ def test_console_script_prints_no_traceback(tmp_path):
     )
 
 
-def test_cuda_device_refused_without_cuda(tmp_path, capsys):
+@pytest.mark.parametrize("argv", [REACH, ["grasp"], ["evaluate"], ["demo"]], ids=lambda a: a[0])
+def test_cuda_device_refused_without_cuda(argv, tmp_path, capsys):
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here")
     with pytest.raises(SystemExit):
-        main([*REACH, "--device", "cuda", "--out", str(tmp_path)])
-    assert "CUDA is not available" in capsys.readouterr().err
+        main([*argv, "--device", "cuda", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.splitlines()[-1]
+    assert "argument --device" in err and "CUDA is not available" in err
+
+
+def test_episode_commands_refuse_a_device_they_cannot_run_on(capsys):
+    # mps (where torch has it) or any type but cpu and cuda: the episodes run on neither
+    from torch_gpis.experiments import grasp
+
+    args = build_parser("grasp").parse_args(["grasp"])
+    args.device = torch.device("meta")
+    with pytest.raises(SystemExit):
+        grasp.check_device(args._subparser, args)
+    assert "argument --device: the episodes run on cpu or cuda, got meta" in capsys.readouterr().err
+
+
+def test_evaluate_passes_the_device_to_its_workers_only_off_the_cpu():
+    from torch_gpis.experiments.evaluate import _device_options
+
+    assert _device_options(parse(["evaluate", "--out", "unused"])) == {}
+    args = parse(["evaluate", "--out", "unused"])
+    args.device = torch.device("cuda:1")  # what --device cuda:1 gives where it exists
+    assert _device_options(args) == {"device": "cuda:1"}
+
+
+def test_evaluate_refuses_a_device_its_batch_function_does_not_take(capsys):
+    from torch_gpis.experiments import evaluate
+
+    args = build_parser("evaluate").parse_args(
+        ["evaluate", "--episode-fn", "tests.evaluation.synthetic:run_batch", "--out", "unused"]
+    )
+    args.device = torch.device("cuda")  # the check needs no GPU: validate reads the type only
+    with pytest.raises(SystemExit):
+        evaluate.validate(args._subparser, args)
+    assert "argument --device: tests.evaluation.synthetic:run_batch takes no `device`" in (
+        capsys.readouterr().err
+    )
 
 
 def test_evaluate_refuses_existing_results_without_resume(tmp_path, capsys):

@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resolution", type=_resolution, default=48,
                         help="grid cells per axis (>= 4)")  # fmt: skip
     parser.add_argument("--skip-grasp", action="store_true", help="only the shape estimation")
-    _args.add_device(parser, "shape estimation (the grasp part runs on cpu)")
+    _args.add_device(parser, "shape estimation and the grasp episodes (PyBullet stays on the cpu)")
 
 
 def _resolution(text: str) -> int:
@@ -58,6 +58,10 @@ def _resolution(text: str) -> int:
 
 def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Checks across options."""
+    if not args.skip_grasp:
+        from torch_gpis.experiments.grasp import check_device
+
+        check_device(parser, args)
     _args.check_out(parser, "--out", args.out)
 
 
@@ -106,10 +110,13 @@ def observe(objects, n_points: int, n_touch: int, gen: torch.Generator):
 GRASP_SOURCES = ("parametric", "camera+touch")
 
 
-def grasp_part(out: Path, seed: int, attempts: int | None = None, touches: int = 0) -> dict:
+def grasp_part(
+    out: Path, seed: int, attempts: int | None = None, touches: int = 0, device: str = "cpu"
+) -> dict:
     """Run ``torch-gpis grasp --object paper`` for each shape source; their summaries.
 
-    ``touches > 0`` adds ``camera+explore`` with that many touches; ``attempts`` is passed on.
+    ``touches > 0`` adds ``camera+explore`` with that many touches; ``attempts`` and ``device``
+    are passed on.
     """
     from torch_gpis.experiments import grasp
 
@@ -119,7 +126,9 @@ def grasp_part(out: Path, seed: int, attempts: int | None = None, touches: int =
         parser = argparse.ArgumentParser()
         grasp.add_arguments(parser)
         folder = out / f"grasp_{src.replace('+', '_')}"
-        extra = ["--attempts", str(attempts)] if attempts is not None else []
+        extra = ["--device", device]
+        if attempts is not None:
+            extra += ["--attempts", str(attempts)]
         if src == "camera+explore":
             extra += ["--touches", str(touches)]
         gargs = parser.parse_args(
@@ -138,7 +147,9 @@ def run(args: argparse.Namespace) -> int:
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
     grasps = (
-        {} if args.skip_grasp else grasp_part(root, args.seed, args.attempts, args.explore_touches)
+        {}
+        if args.skip_grasp
+        else grasp_part(root, args.seed, args.attempts, args.explore_touches, str(args.device))
     )
     out = root / "shapes"
     out.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,7 @@ source), a printed table and plots are written. Load the records for learning wi
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 from pathlib import Path
 
@@ -81,10 +82,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "joints, lift-off contacts) in per-batch sidecars OUT/data/*.npz, for learning",
     )  # fmt: skip
     parser.add_argument("--no-progress", action="store_true")
-    from torch_gpis.experiments.grasp import add_episode_options
+    from torch_gpis.experiments.grasp import EPISODE_DEVICE, add_episode_options
 
     add_episode_options(parser)
-    _args.add_device(parser, "controller (the PyBullet episodes run on cpu only)")
+    _args.add_device(parser, EPISODE_DEVICE + "; the local workers share the device")
 
 
 def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -101,16 +102,18 @@ def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
                                  ("Y0", y0, REACHABLE_Y), ("Y1", y1, REACHABLE_Y)):  # fmt: skip
                 _args.check_in(parser, f"--region {name}", v, lim)
     try:
-        load_function(args.episode_fn)
+        fn = load_function(args.episode_fn)
     except InputDataError as exc:
         parser.error(f"argument --episode-fn: {exc}")
     if args.backend == "ray":
         require("ray", extra="ray")
     elif args.ray_address is not None:
         parser.error("argument --ray-address: needs --backend ray")
-    if args.device.type != "cpu":
-        parser.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
-    from torch_gpis.experiments.grasp import check_scorer
+    from torch_gpis.experiments.grasp import check_device, check_scorer
+
+    check_device(parser, args)
+    if _device_options(args) and "device" not in inspect.signature(fn).parameters:
+        parser.error(f"argument --device: {args.episode_fn} takes no `device` (only cpu)")
     from torch_gpis.sim.batch import SOURCE_ALIASES
 
     check_scorer(parser, args, [SOURCE_ALIASES.get(s, s) for s in args.shape_source])
@@ -119,6 +122,11 @@ def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         parser.error(
             f"argument --out: {args.out / RESULTS_NAME} exists; pass --resume or another --out"
         )
+
+
+def _device_options(args: argparse.Namespace) -> dict:
+    """The batch function's ``device`` option, given only off the cpu (custom ones need none)."""
+    return {} if args.device == torch.device("cpu") else {"device": str(args.device)}
 
 
 def _region(args) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -159,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
         timeout=args.timeout,
         progress=not args.no_progress,
         record_data=args.record_data,
+        batch_options=_device_options(args) or None,
     )
     summary = summarize(records)
     summary["parameters"] = {

@@ -74,7 +74,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gui", action="store_true", help="show the (first) scene in a GUI")
     parser.add_argument("--out", type=Path, default=Path("out/grasp"),
                         help="output folder (default out/grasp)")  # fmt: skip
-    _args.add_device(parser, "controller (the PyBullet episodes run on cpu only)")
+    _args.add_device(parser, EPISODE_DEVICE)
+
+
+#: What ``--device`` sets for the episodes (grasp, evaluate, demo).
+EPISODE_DEVICE = ("episodes (shape estimate, kinematics, controller; cpu or cuda; PyBullet stays "
+                  "on the cpu)")  # fmt: skip
+
+
+def check_device(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """``parser.error`` unless ``--device`` is one the episodes run on (cpu or cuda)."""
+    if args.device.type not in ("cpu", "cuda"):
+        parser.error(f"argument --device: the episodes run on cpu or cuda, got {args.device}")
 
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
@@ -145,8 +156,7 @@ def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         if len(args.size) != want:
             what = f"a {kind}" if kind in PRIMITIVES else "a mesh (its scale)"
             parser.error(f"argument --size: {what} takes {want} number(s), got {len(args.size)}")
-    if args.device.type != "cpu":
-        parser.error(f"argument --device: the PyBullet episodes run on cpu, got {args.device}")
+    check_device(parser, args)
     check_scorer(parser, args, [args.shape_source])
     _args.check_out(parser, "--out", args.out)
 
@@ -211,6 +221,7 @@ def run(args: argparse.Namespace) -> int:
         scene=SceneConfig(table_height=args.table_height),
         **({"record_data": True, "relook": True} if explore else {}),
         **episode_options(args),
+        device=str(args.device),
     )
     result = run_episodes(specs, config, gui=args.gui)
     out: Path = args.out
@@ -236,6 +247,7 @@ def run(args: argparse.Namespace) -> int:
             "control_dt": config.control_dt,
             "time_step": config.scene.time_step,
             "solver_iterations": config.scene.solver_iterations,
+            "device": config.device,
         },
         "episodes": episodes,
         "wall_time_per_tick": float(np.mean(result.tick_wall)) if result.tick_wall else None,

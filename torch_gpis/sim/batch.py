@@ -15,7 +15,9 @@ on ``slots`` (docs/episodes.md#continuous-batching). Per-episode options may be 
 ``scorer`` (:attr:`EpisodeConfig.scorer`, a checkpoint path that every worker loads itself). The
 outcome's
 per-attempt records (:attr:`Outcome.attempts`) are returned as ``grasp_attempts``: the
-evaluation runner's own ``attempts`` field counts its tries of a queue.
+evaluation runner's own ``attempts`` field counts its tries of a queue. ``device``
+(:attr:`EpisodeConfig.device`) is where a worker runs the episodes' torch work; the evaluation
+passes it to every worker as a batch option (several local workers share one GPU).
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ def run_episode_records(
     config: dict | None = None,
     slots: int | None = None,
     on_result: Callable[[int, dict], None] | None = None,
+    device: str | None = None,
 ) -> list[dict]:
     """Run a queue of grasp episodes; returns one outcome dict per episode, in order.
 
@@ -83,6 +86,8 @@ def run_episode_records(
             values, e.g. ``{"hold_time": 0.5}``).
         slots: Environments stepped together (default: every episode at once).
         on_result: Optional ``on_result(k, result)``, called when episode ``k`` ends.
+        device: Torch device of the episodes (:attr:`~torch_gpis.sim.episode.EpisodeConfig.
+            device`; default: ``config``'s, else ``"cpu"``).
     """
     if not episodes:
         return []
@@ -109,6 +114,7 @@ def run_episode_records(
                 "record_trajectory": False,
                 **(config or {}),
                 **_shared_settings(episodes),
+                **({} if device is None else {"device": device}),
                 "shape_source": sources.pop(),
                 "record_data": record_data,
             }
