@@ -46,11 +46,10 @@ def specs(n: int, source: str):
 
 def throughput(sp, batch: int, device: torch.device) -> tuple[float, dict[str, bool]]:
     """Episodes/s of the runner (1 worker, a fresh worker process) and each one's success."""
-    options = {"device": str(device)}
     with tempfile.TemporaryDirectory() as out:
         t = time.perf_counter()
         recs = run_evaluation(sp, FN, out, batch_size=batch, workers=1, progress=False,
-                              batch_options=options)  # fmt: skip
+                              device=str(device))  # fmt: skip
         dt = time.perf_counter() - t
     return len(recs) / dt, {r["episode_id"]: bool(r["success"]) for r in recs}
 

@@ -76,12 +76,17 @@ def run_batch(episodes: list[dict], record_data: bool = False) -> list[dict]:
 
 
 def run_queue(
-    episodes: list[dict], record_data: bool = False, slots: int | None = None, on_result=None
+    episodes: list[dict],
+    record_data: bool = False,
+    slots: int | None = None,
+    on_result=None,
+    device: str | None = None,
 ) -> list[dict]:
     """The same episodes as a queue (the runner's queue mode).
 
     Each result goes to ``on_result`` as its episode ends, after ``extra["seconds"]`` of its
-    own; with ``hang_marker`` the first attempt hangs halfway through its queue.
+    own; with ``hang_marker`` the first attempt hangs halfway through its queue. A ``device``
+    given is echoed in every result.
     """
     extra = episodes[0].get("extra", {}) if episodes else {}
     if extra.get("raise"):
@@ -98,6 +103,8 @@ def run_queue(
         res = {"success": ok, "failure_reason": None if ok else "synthetic miss"}
         if record_data:
             res["_arrays"] = arrays(ep)
+        if device is not None:
+            res["device"] = device
         if on_result is not None:
             on_result(k, res)
         out.append(res)

@@ -243,3 +243,16 @@ def test_ray_queue_killed_halfway_keeps_its_streamed_records(tmp_path):
     # the first queue (6 episodes) was killed after 3 records: only the other 3 ran again
     assert sorted(r["attempts"] for r in recs) == [1] * 9 + [2] * 3
     assert len((tmp_path / "out" / "episodes.jsonl").read_text().splitlines()) == 12
+
+
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_the_device_reaches_every_worker(tmp_path, backend):
+    if backend == "ray":
+        pytest.importorskip("ray")
+    sp = specs(2)
+    recs = run_evaluation(sp, QUEUE_FN, tmp_path, batch_size=4, workers=2, backend=backend,
+                          progress=False, device="cpu")  # fmt: skip
+    assert len(recs) == len(sp) and {r["device"] for r in recs} == {"cpu"}
+    plain = run_evaluation(sp, QUEUE_FN, tmp_path / "plain", batch_size=4, workers=2,
+                           backend=backend, progress=False)  # fmt: skip
+    assert all("device" not in r for r in plain)  # none given: none passed

@@ -111,13 +111,13 @@ def test_episode_commands_refuse_a_device_they_cannot_run_on(capsys):
     assert "argument --device: the episodes run on cpu or cuda, got meta" in capsys.readouterr().err
 
 
-def test_evaluate_passes_the_device_to_its_workers_only_off_the_cpu():
-    from torch_gpis.experiments.evaluate import _device_options
+def test_evaluate_gives_its_workers_a_device_only_off_the_cpu():
+    from torch_gpis.experiments.evaluate import _device
 
-    assert _device_options(parse(["evaluate", "--out", "unused"])) == {}
+    assert _device(parse(["evaluate", "--out", "unused"])) is None
     args = parse(["evaluate", "--out", "unused"])
     args.device = torch.device("cuda:1")  # what --device cuda:1 gives where it exists
-    assert _device_options(args) == {"device": "cuda:1"}
+    assert _device(args) == "cuda:1"
 
 
 def test_evaluate_refuses_a_device_its_batch_function_does_not_take(capsys):

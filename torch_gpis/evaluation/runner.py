@@ -322,11 +322,13 @@ def _ray(
     address: str | None,
     options: dict,
     slots: int | None = None,
+    gpus: float = 0.0,
 ) -> Iterator[list[dict]]:
     """The batches (or with ``slots``, queues) as Ray tasks (a local instance or a cluster).
 
     A queue's records stream back through a Ray queue (an actor) as its episodes end, so a
     queue that dies or times out loses only its unfinished episodes, as on the local backend.
+    Every task asks for ``gpus`` of a GPU (Ray hides the GPUs from a task that asks for none).
     """
     try:
         ray = require("ray", extra="ray")
@@ -338,7 +340,9 @@ def _ray(
     if started_here:
         kw = {"address": address} if address else {"num_cpus": workers}
         ray.init(include_dashboard=False, log_to_driver=False, **kw)
-    task = ray.remote(max_retries=0, num_cpus=1)(run_batch if slots is None else run_queue)
+    task = ray.remote(max_retries=0, num_cpus=1, num_gpus=gpus)(
+        run_batch if slots is None else run_queue
+    )
     work = _Work(batches, retries)
     sink = None
     if slots is not None:
@@ -415,6 +419,7 @@ def run_evaluation(
     group_key: str | None = "shape_source",
     record_data: bool = False,
     batch_options: dict | None = None,
+    device: str | None = None,
 ) -> list[dict]:
     """Run the episodes that are not yet in ``out/episodes.jsonl`` and return all records.
 
@@ -439,6 +444,10 @@ def run_evaluation(
             records' ``data_file`` (:mod:`torch_gpis.evaluation.episode_data`).
         batch_options: Further keyword arguments of the batch function (plain values: they
             travel to the workers).
+        device: Torch device of the batch function (its ``device`` keyword; None: not
+            passed). A CUDA device is shared by the local workers (each has its own CUDA
+            context on it); on Ray every task asks for ``1 / workers`` of a GPU, so that Ray
+            shows it one (``cuda`` is then that GPU, whatever index the driver named).
 
     Returns:
         One record per spec, in spec order.
@@ -463,6 +472,10 @@ def run_evaluation(
     # sidecars of batches whose records never made it to disk (killed run) go before a rerun
     prune(out, done)
     options = {**(batch_options or {}), **({"record_data": True} if record_data else {})}
+    kind = None if device is None else str(device).split(":")[0]  # "cuda:1" -> "cuda"
+    if device is not None:
+        options["device"] = str(device) if backend == "local" else kind
+    gpus = 1.0 / workers if kind == "cuda" else 0.0
     unique = {s.episode_id: s for s in specs}
     todo = [s.to_dict() for i, s in unique.items() if i not in done]
     queued = takes_queues(load_function(batch_fn))
@@ -472,13 +485,13 @@ def run_evaluation(
     elif queued:
         queues = _queues(todo, workers, 4 * batch_size, group_key)
         stream = _ray(batch_fn, queues, workers, timeout, retries, ray_address, options,
-                      slots=batch_size)  # fmt: skip
+                      slots=batch_size, gpus=gpus)  # fmt: skip
     elif backend == "local":
         stream = _local(batch_fn, _batches(todo, batch_size, group_key), workers, timeout,
                         retries, options)  # fmt: skip
     else:
         stream = _ray(batch_fn, _batches(todo, batch_size, group_key), workers, timeout,
-                      retries, ray_address, options)  # fmt: skip
+                      retries, ray_address, options, gpus=gpus)  # fmt: skip
     tqdm = require("tqdm", extra="eval").tqdm
 
     bar = tqdm(total=len(unique), initial=len(unique) - len(todo), disable=not progress, unit="ep")

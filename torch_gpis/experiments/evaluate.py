@@ -112,7 +112,7 @@ def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     from torch_gpis.experiments.grasp import check_device, check_scorer
 
     check_device(parser, args)
-    if _device_options(args) and "device" not in inspect.signature(fn).parameters:
+    if _device(args) is not None and "device" not in inspect.signature(fn).parameters:
         parser.error(f"argument --device: {args.episode_fn} takes no `device` (only cpu)")
     from torch_gpis.sim.batch import SOURCE_ALIASES
 
@@ -124,9 +124,9 @@ def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         )
 
 
-def _device_options(args: argparse.Namespace) -> dict:
-    """The batch function's ``device`` option, given only off the cpu (custom ones need none)."""
-    return {} if args.device == torch.device("cpu") else {"device": str(args.device)}
+def _device(args: argparse.Namespace) -> str | None:
+    """The batch function's ``device``: None on the cpu (a custom batch function needs none)."""
+    return None if args.device == torch.device("cpu") else str(args.device)
 
 
 def _region(args) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         timeout=args.timeout,
         progress=not args.no_progress,
         record_data=args.record_data,
-        batch_options=_device_options(args) or None,
+        device=_device(args),
     )
     summary = summarize(records)
     summary["parameters"] = {
