@@ -11,6 +11,7 @@
   the same at any B, only the rest can be batched away).
 
 Usage: python scripts/bench_evaluate.py [--episodes 24] [--shape-source parametric] [--device cpu]
+       [--batches 1 4 8 16]
 
 ``--device`` is the episodes' torch device, as ``torch-gpis evaluate --device`` (``cpu`` or
 ``cuda``; PyBullet stays on the CPU): checked with the command's device type and printed in the
@@ -117,20 +118,21 @@ def main() -> None:
         help="torch device of the episodes (default cpu; cuda; PyBullet stays on the cpu)",
     )
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8, 16],
-                    help="slots of the end-to-end runs (the first is the reference)")  # fmt: skip
+                    help="slots of the end-to-end runs (with 1, the reference)")  # fmt: skip
     args = ap.parse_args()
     check_device(ap, args)  # as torch-gpis evaluate
+    if 1 not in args.batches:
+        ap.error("argument --batches: needs 1 (the reference)")
     sp = specs(args.episodes, args.shape_source)
     print(f"device {args.device} (shape estimate, kinematics, controller; PyBullet on cpu)")
     print(f"{len(sp)} episodes ({args.shape_source}), the runner end to end on 1 worker:")
     rates, wins = {}, {}
-    first = args.batches[0]
-    for b in args.batches:
+    for b in sorted(set(args.batches)):
         rates[b], wins[b] = throughput(sp, b, args.device)
         ok = sum(wins[b].values())
-        same = "same successes" if wins[b] == wins[first] else "SUCCESSES DIFFER"
-        print(f"  B = {b:2d}: {rates[b]:.3f} ep/s, {ok}/{len(sp)} lifted ({same} as B = {first})")
-    if 1 in rates and 8 in rates:
+        same = "same successes as B = 1" if wins[b] == wins[1] else "SUCCESSES DIFFER from B = 1"
+        print(f"  B = {b:2d}: {rates[b]:.3f} ep/s, {ok}/{len(sp)} lifted ({same})")
+    if 8 in rates:
         print(f"end to end B = 8 / B = 1: {rates[8] / rates[1]:.2f}x")
     parts = {b: split(sp, b, args.device) for b in (1, 8)}
     print(f"in-process, seconds per episode ({len(sp)} episodes, one thread):")

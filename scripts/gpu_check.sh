@@ -2,9 +2,9 @@
 # The GPU measurements of docs/experiments.md in one run: the CUDA-marked tests, bench_gp's
 # batched-versus-loop case (B = 64 x N = 200), bench_control (B = 1 .. 16 384 robots),
 # bench_local's scaling at N = 10 000 and 100 000, and short runs of bench_estimate (one mesh,
-# one count; update vs condition) and bench_poisson (the GP's grid fields, one fit's time);
-# every figure is printed with its device. bench_evaluate and bench_grasp are left out: their
-# PyBullet episodes run on the CPU only (their --device accepts only cpu, as the commands').
+# one count; update vs condition), bench_poisson (the GP's grid fields, one fit's time) and
+# short runs of bench_evaluate and bench_grasp (the episodes' torch work on the GPU, PyBullet on
+# the CPU); every figure is printed with its device.
 # Exits with an error when no CUDA device is visible (the CPU suite is scripts/test.sh).
 # Usage: bash scripts/gpu_check.sh [--skip-tests]   (VENV: the environment, default .venv)
 set -euo pipefail
@@ -37,4 +37,8 @@ trap 'rm -rf "$out"' EXIT
 "$py" scripts/bench_poisson.py --device cuda --tune --meshes bunny --counts 100 --repeats 3 \
   --modes normals --no-old --out "$out"
 "$py" scripts/bench_poisson.py --device cuda --time-fit 400 --threads 1
+stage "bench_evaluate: 6 parametric episodes at B = 1 and 4, the in-process split"
+"$py" scripts/bench_evaluate.py --device cuda --episodes 6 --batches 1 4
+stage "bench_grasp: box, can, ball at one position, parametric and camera+touch"
+"$py" scripts/bench_grasp.py --device cuda --positions 1 --batch 3 --out "$out/bench_grasp"
 stage "done"
