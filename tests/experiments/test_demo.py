@@ -1,5 +1,7 @@
 import json
 
+import torch
+
 from torch_gpis.cli import main
 
 
@@ -24,3 +26,20 @@ def test_cli_help_lists_every_command(capsys):
     text = capsys.readouterr().out
     for name in COMMANDS:
         assert name in text
+
+
+def test_demo_grasp_part_passes_the_device_on(tmp_path, monkeypatch):
+    from torch_gpis.experiments import demo, grasp
+
+    seen = []
+
+    def run(args):  # the grasp command, without its episodes
+        seen.append((args.shape_source, args.device))
+        args.out.mkdir(parents=True)
+        (args.out / "summary.json").write_text(json.dumps({"success": True}))
+        return 0
+
+    monkeypatch.setattr(grasp, "run", run)
+    out = demo.grasp_part(tmp_path, seed=0, device="cpu")
+    assert sorted(out) == ["camera+touch", "parametric"]
+    assert seen == [("parametric", torch.device("cpu")), ("camera+touch", torch.device("cpu"))]
