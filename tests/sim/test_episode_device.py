@@ -10,10 +10,12 @@ contact physics lets through.
 from __future__ import annotations
 
 import dataclasses
+import traceback
 
 import numpy as np
 import pytest
 import torch
+from torch.overrides import TorchFunctionMode
 
 pytest.importorskip("pybullet")
 
@@ -69,6 +71,46 @@ def test_an_explicit_cpu_device_is_the_default_path_bit_for_bit():
     assert [{k: v for k, v in r.items() if k != "wall_time"} for r in a] == [
         {k: v for k, v in r.items() if k != "wall_time"} for r in b
     ]
+
+
+#: The modules of an episode's device path: every tensor they create names its device (the
+#: device, or "cpu" where a value is host data by design: pad readings, grasp quality, records).
+DEVICE_PATH = ("sim/episode.py", "sim/camera_gp.py", "sim/perception.py", "sim/standoff.py",
+               "sim/row_potential.py", "sim/batch.py")  # fmt: skip
+FACTORIES = {"zeros", "ones", "full", "empty", "tensor", "as_tensor", "eye", "arange", "linspace",
+             "rand", "randn", "randint", "randperm", "scalar_tensor"}  # fmt: skip
+
+
+class _Factories(TorchFunctionMode):
+    """Where the device path calls a torch factory without a device (file:line)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sites: set[str] = set()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if getattr(func, "__name__", "") in FACTORIES and kwargs.get("device") is None:
+            frames = [f for f in traceback.extract_stack()[:-1] if "torch_gpis" in f.filename]
+            where = frames[-1].filename.replace("\\", "/") if frames else ""
+            if where.endswith(DEVICE_PATH):
+                self.sites.add(f"{where.rsplit('torch_gpis/', 1)[-1]}:{frames[-1].lineno}")
+        return func(*args, **kwargs)
+
+
+def test_the_device_path_creates_every_tensor_on_a_named_device():
+    # A CUDA run fails at the first CPU tensor that meets a device one; this finds the tensors
+    # such a run would trip over without a GPU: short parametric, camera+touch (with its
+    # records) and camera+explore episodes on an explicit device.
+    runs = [("parametric", PARAMETRIC[:1], {}),
+            ("camera+touch", CAMERA, {"gp_max_points": 40, "attempts": 2, "record_data": True}),
+            ("camera+explore", CAMERA, {"gp_max_points": 40, "touches": 1, "explore_ticks": 30,
+                                        "touch_policy": "random"})]  # fmt: skip
+    with _Factories() as mode:
+        for source, objects, more in runs:
+            GraspEpisodes(objects, EpisodeConfig(**SHORT, **more, shape_source=source,
+                                                 device="cpu")).run()  # fmt: skip
+    assert not mode.sites, sorted(mode.sites)
 
 
 def _agree(cuda, cpu) -> None:

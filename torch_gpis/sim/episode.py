@@ -1132,7 +1132,7 @@ class GraspEpisodes:
                 q_cmd[i, prox] >= hi[prox] - 1e-6
             )
             blocked = blocked.cpu()  # beside the pads' ``passed``, on the host
-            gripped = torch.tensor([k in env.gripped for k in range(3)])
+            gripped = torch.tensor([k in env.gripped for k in range(3)], device="cpu")
             settled = passed | blocked | gripped
             timeout = env.ticks["close"] >= cfg.max_close_ticks
             if bool(settled.all()) or timeout:
@@ -1300,10 +1300,10 @@ class GraspEpisodes:
         kmax = max(len(r) for r in new)
         if kmax == 0:
             return potential
-        pts = torch.zeros(len(alive), kmax, 3, dtype=torch.float64)
+        pts = torch.zeros(len(alive), kmax, 3, dtype=torch.float64, device="cpu")
         nrm = torch.zeros_like(pts)
         nrm[..., 2] = 1.0
-        mask = torch.zeros(len(alive), kmax, dtype=torch.bool)
+        mask = torch.zeros(len(alive), kmax, dtype=torch.bool, device="cpu")
         for i, rows in enumerate(new):
             for k, (p, nv) in enumerate(rows):
                 pts[i, k], nrm[i, k], mask[i, k] = torch.from_numpy(p), torch.from_numpy(nv), True
@@ -1538,7 +1538,7 @@ class GraspEpisodes:
         # the scorer's inputs on the host, with the pad reading (the scorer runs on the CPU)
         f, g, var = f[0].cpu(), g[0].cpu(), var[0].cpu()
         off = ~rd.mask[0]
-        nan = torch.tensor(math.nan, dtype=f.dtype)
+        nan = torch.tensor(math.nan, dtype=f.dtype, device="cpu")
         k = member.kernel
         hyper = [k.length_scale.reshape(-1)[0], k.variance.reshape(-1)[0], self.slopes[i]]
         hyper = [h.cpu() for h in hyper]
@@ -1549,7 +1549,8 @@ class GraspEpisodes:
             "lift_f": torch.where(off, nan, f), "lift_var": torch.where(off, nan, var),
             "lift_grad": torch.where(off[:, None], nan, g), "gp_hyper": torch.stack(hyper),
             "gp_center": self.centers[i].cpu(), "gp_radius": self.radii[i].cpu(),
-            "epsilon": torch.tensor(eps), "touch_observations": torch.tensor(env.touches),
+            "epsilon": torch.tensor(eps, device="cpu"),
+            "touch_observations": torch.tensor(env.touches, device="cpu"),
         }  # fmt: skip
         return {key: v.detach().float()[None] if key != "lift_mask" else v[None]
                 for key, v in out.items()}  # fmt: skip
@@ -1733,7 +1734,8 @@ class GraspEpisodes:
         sensed = epsilon_quality(pts, nrm, cfg.grasp_friction, edges=cfg.quality_edges, mask=mask)
         pts, nrm, mask = grasp_contacts(reading, exact=True)
         true = torch.zeros_like(sensed)
-        mus = torch.tensor([self.envs[b].true_friction for b in lifted], dtype=torch.float64)
+        mus = torch.tensor([self.envs[b].true_friction for b in lifted], dtype=torch.float64,
+                           device="cpu")  # fmt: skip
         for mu in mus.unique().tolist():  # one call per friction (usually one in all)
             rows = mus == mu
             true[rows] = epsilon_quality(pts[rows], nrm[rows], mu, edges=cfg.quality_edges,
@@ -1849,7 +1851,8 @@ class GraspEpisodes:
             return
         kw, d = {k: v.cpu() for k, v in e.kwargs.items() if torch.is_tensor(v)}, self.envs[b].data
         n = kw["points"].shape[0]
-        rows = kw["mask"] if kw.get("mask") is not None else torch.ones(n, dtype=torch.bool)
+        all_rows = torch.ones(n, dtype=torch.bool, device="cpu")
+        rows = kw["mask"] if kw.get("mask") is not None else all_rows
         for key in ("points", "normals", "point_noise", "normal_noise", "values"):
             d[f"cam_{key}"] = kw[key][rows].numpy()
         d["cam_normal_mask"] = kw["normal_mask"][rows].numpy()
@@ -1860,7 +1863,7 @@ class GraspEpisodes:
 
     def _record(self, env: _Env, key: str, value) -> None:
         if self.config.record_data:
-            value = value.cpu() if torch.is_tensor(value) else value
+            value = value.cpu().numpy() if torch.is_tensor(value) else value
             env.data[key] = np.array(value, dtype=np.float64)
 
     def _record_touch(self, env: _Env, i: int, pad: int, point, normal) -> None:
