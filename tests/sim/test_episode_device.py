@@ -103,7 +103,7 @@ def test_the_device_path_creates_every_tensor_on_a_named_device():
     # such a run would trip over without a GPU: short parametric, camera+touch (with its
     # records) and camera+explore episodes on an explicit device.
     runs = [("parametric", PARAMETRIC[:1], {}),
-            ("camera+touch", CAMERA, {"gp_max_points": 40, "attempts": 2, "record_data": True}),
+            ("camera+touch", CAMERA, {"gp_max_points": 40, "record_data": True}),
             ("camera+explore", CAMERA, {"gp_max_points": 40, "touches": 1, "explore_ticks": 30,
                                         "touch_policy": "random"})]  # fmt: skip
     with _Factories() as mode:
