@@ -158,6 +158,59 @@ def test_sigkill_parent_then_resume_equals_uninterrupted(tmp_path):
     assert outcomes(recs) == outcomes(load_episodes(ref_out))
 
 
+def children(pid: int) -> list[int]:
+    """Pids of the live processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] not in "ZX":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] not in "ZX"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+def test_sigkilled_parent_takes_its_worker_processes_along(tmp_path):
+    # Only the parent is killed (not its process group): the queue's worker and the manager
+    # serving its records must notice and end, not run on as orphans. (A batch worker of the
+    # pool already ends when its pipe breaks; a queue worker talks to the manager instead.)
+    fn = "tests.evaluation.synthetic:run_queue"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TORCH_GPIS_SYNTHETIC_SECONDS": "30"}
+    proc = subprocess.Popen(cli(tmp_path / "out", "--workers", "1", "--episode-fn", fn),
+                            env=env, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        kids: list[int] = []
+        for _ in range(1200):  # the tracker, the worker (and the manager) are up
+            kids = children(proc.pid)
+            if len(kids) >= 3:
+                break
+            time.sleep(0.05)
+        time.sleep(2.0)  # the worker is inside its (30 s per episode) batch
+        assert kids and all(alive(k) for k in kids)
+        proc.kill()
+        proc.wait()
+        for _ in range(300):
+            if not any(alive(k) for k in kids):
+                break
+            time.sleep(0.05)
+        assert not [k for k in kids if alive(k)]
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def test_ray_backend_matches_local(tmp_path):
     pytest.importorskip("ray")
     sp = specs(2)

@@ -208,6 +208,33 @@ def _drain(sink, empty: type, wait: float) -> Iterator[tuple[int, dict]]:
         yield item
 
 
+def _exit_with_parent(poll: float = 1.0) -> None:
+    """Initializer of a spawned helper process: it ends when the process that started it is gone.
+
+    A parent killed by a signal (SIGTERM, SIGKILL) never runs the pool's cleanup, and its
+    workers (and the manager serving their record queue) would go on running episodes nobody
+    records. A daemon thread watches the parent pid (a reparented process sees another one)
+    and exits at once.
+    """
+    import os
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _pool(pebble, workers: int, ctx):
+    """A pebble process pool of ``workers`` spawned workers that end with this process."""
+    return pebble.ProcessPool(max_workers=workers, context=ctx, initializer=_exit_with_parent)
+
+
 def _local_queues(
     batch_fn: str,
     queues: list[list[dict]],
@@ -224,7 +251,11 @@ def _local_queues(
     pebble = require("pebble", extra="eval")
     ctx = multiprocessing.get_context("spawn")
     work = _Work(queues, retries)
-    with ctx.Manager() as manager, pebble.ProcessPool(max_workers=workers, context=ctx) as pool:
+    from multiprocessing.managers import SyncManager
+
+    manager = SyncManager(ctx=ctx)
+    manager.start(_exit_with_parent)  # the queue's server process ends with this one too
+    with manager, _pool(pebble, workers, ctx) as pool:
         sink = manager.Queue()
         running: dict = {}  # job -> key
 
@@ -289,7 +320,7 @@ def _local(
     pebble = require("pebble", extra="eval")
     work = _Work(batches, retries)
     ctx = multiprocessing.get_context("spawn")
-    with pebble.ProcessPool(max_workers=workers, context=ctx) as pool:
+    with _pool(pebble, workers, ctx) as pool:
         running = {}
         while work.pending or running:
             while work.pending and len(running) < workers:
