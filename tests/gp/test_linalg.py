@@ -65,6 +65,36 @@ def test_robust_cholesky_jitters_only_failing_members():
     torch.testing.assert_close(rec, bad, atol=1e-3, rtol=0)
 
 
+def test_robust_cholesky_in_place_equals_out_of_place():
+    A = spd(6, 7, (3,))
+    A = 0.5 * (A + A.mT)  # exactly symmetric, as the in-place path requires
+    ref = torch.linalg.cholesky(A)
+    work = A.clone()
+    L = robust_cholesky(work, remake=lambda: pytest.fail("no member needs jitter"))
+    torch.testing.assert_close(L, ref, rtol=0, atol=0)
+    assert L.data_ptr() == work.data_ptr()  # the factor took the matrix's memory
+    # a member that needs jitter: A is built again and the result is the out-of-place one
+    bad = torch.ones(4, 4, dtype=torch.float64)
+    B = torch.stack([spd(4, 6), bad])
+    with pytest.warns(NumericalWarning, match="1 batch member"):
+        want = robust_cholesky(B)
+    calls = []
+
+    def remake():
+        calls.append(1)
+        return B.clone()
+
+    with pytest.warns(NumericalWarning, match="1 batch member"):
+        got = robust_cholesky(B.clone(), remake=remake)
+    assert calls == [1]
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # under autograd the matrix is left alone
+    C = A.clone().requires_grad_(True)
+    L = robust_cholesky(C, remake=lambda: pytest.fail("not factored in place"))
+    torch.testing.assert_close(C.detach(), A, rtol=0, atol=0)
+    torch.testing.assert_close(L.detach(), ref, rtol=0, atol=0)
+
+
 def test_robust_cholesky_gives_up_on_indefinite():
     A = -torch.eye(3, dtype=torch.float64)
     with pytest.warns(NumericalWarning), pytest.raises(NotPSDError, match="not positive definite"):

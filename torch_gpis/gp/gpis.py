@@ -714,6 +714,12 @@ class GPIS(nn.Module):
             normal_scale,
             self.prior_mean,
         )
-        K = blk.add_noise(self.kernel.cov(blk.points, blk.grad_points, blk.points, blk.grad_points))
-        L = robust_cholesky(K, name="Gram matrix")
+
+        def gram() -> torch.Tensor:
+            return blk.add_noise(
+                self.kernel.cov(blk.points, blk.grad_points, blk.points, blk.grad_points)
+            )
+
+        # the Gram matrix is factored in place (built again only if it needs jitter)
+        L = robust_cholesky(gram(), name="Gram matrix", remake=gram)
         return Posterior(self.kernel, self.prior_mean, [blk], BlockCholesky([L]))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 
 import torch
 
@@ -18,8 +19,22 @@ DEFAULT_JITTER = {
 }
 
 
+def _overwritable(A: torch.Tensor) -> bool:
+    """Whether ``A`` may be factored in place: contiguous, not tracked by autograd or torch.func."""
+    return (
+        A.is_contiguous()
+        and A.dim() >= 2
+        and not (torch.is_grad_enabled() and A.requires_grad)
+        and not torch._C._are_functorch_transforms_active()
+    )
+
+
 def robust_cholesky(
-    A: torch.Tensor, jitter: float | None = None, max_tries: int = 6, name: str = "covariance"
+    A: torch.Tensor,
+    jitter: float | None = None,
+    max_tries: int = 6,
+    name: str = "covariance",
+    remake: Callable[[], torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Lower Cholesky factor of a batch of SPD matrices, adding jitter only where needed.
 
@@ -32,6 +47,11 @@ def robust_cholesky(
         jitter: First relative jitter; default from :data:`DEFAULT_JITTER` for ``A.dtype``.
         max_tries: Number of jitter escalations before giving up.
         name: What ``A`` is, for messages.
+        remake: Given, ``A`` is a fresh matrix the caller gives up (exactly symmetric,
+            row-major): it is factored in place, its memory becomes ``L`` (no second
+            `(..., n, n)` buffer, whose fresh pages would fault on every call), and
+            ``remake()`` must build ``A`` again should some member need jitter. Ignored where
+            autograd or a ``torch.func`` transform tracks ``A``.
 
     Returns:
         ``L`` `(..., n, n)` with ``L L^T = A + jitter I``.
@@ -39,10 +59,21 @@ def robust_cholesky(
     Raises:
         NotPSDError: If some member still fails at the largest jitter.
     """
-    L, info = torch.linalg.cholesky_ex(A)
-    failed = info > 0
-    if not bool(failed.any()):
-        return L
+    if remake is not None and _overwritable(A):
+        # A row-major symmetric matrix is its own transpose in column-major order, the layout
+        # LAPACK factors in place; the upper triangle is zeroed as in the out-of-place call
+        At = A.mT
+        info = torch.empty(0, dtype=torch.int32, device=A.device)
+        L, info = torch.linalg.cholesky_ex(At, out=(At, info))
+        failed = info > 0
+        if not bool(failed.any()):
+            return L
+        A = remake()  # the failed members were overwritten
+    else:
+        L, info = torch.linalg.cholesky_ex(A)
+        failed = info > 0
+        if not bool(failed.any()):
+            return L
     base = DEFAULT_JITTER.get(A.dtype, 1e-6) if jitter is None else jitter
     scale = A.diagonal(dim1=-2, dim2=-1).mean(-1).abs().clamp_min(torch.finfo(A.dtype).tiny)
     eye = torch.eye(A.shape[-1], device=A.device, dtype=A.dtype)

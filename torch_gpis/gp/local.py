@@ -79,6 +79,7 @@ COARSE_GROWTH = 2.0
 COARSE_FIRST_CELL_GROWTH = 2.0
 COARSE_FIRST_OVERLAP_GROWTH = 4.0
 COARSE_FIRST_BLEND_GROWTH = 2.0
+COARSE_DEEP_GROWTH = 2.0
 # At the coarse level's own observations the experts take the residual as zero (True) rather
 # than y - coarse mean (False, the earlier form, kept to compare): see docs/model.md.
 ZERO_COARSE_RESIDUALS = True
@@ -278,9 +279,9 @@ class LocalGPIS:
             return post, keep
         g = COARSE_GROWTH
         first = self._level == 0
-        gc = COARSE_FIRST_CELL_GROWTH if first else g
-        go = COARSE_FIRST_OVERLAP_GROWTH if first else g
-        gb = COARSE_FIRST_BLEND_GROWTH if first else g
+        gc = COARSE_FIRST_CELL_GROWTH if first else COARSE_DEEP_GROWTH
+        go = COARSE_FIRST_OVERLAP_GROWTH if first else COARSE_DEEP_GROWTH
+        gb = COARSE_FIRST_BLEND_GROWTH if first else COARSE_DEEP_GROWTH
         model = LocalGPIS(
             self.kernel,
             self.prior_mean,
@@ -573,9 +574,12 @@ class LocalPosterior(Potential):
             outs = [xf.new_empty(P)]
         else:
             outs = [xf.new_empty(P)] + [xf.new_empty((P,) + (d,) * k) for k in range(1, order + 1)]
+        # the pairs sorted by group once (a mask per group would cost groups x pairs)
         grp = self.cell_group[cell]
+        by_group = torch.argsort(grp, stable=True)
+        ends = torch.cumsum(torch.bincount(grp, minlength=len(self.groups)), 0).tolist()
         for gi, group in enumerate(self.groups):
-            sel = (grp == gi).nonzero().squeeze(-1)
+            sel = by_group[(ends[gi - 1] if gi else 0) : ends[gi]]
             if sel.numel() == 0:
                 continue
             cells, nmax = group.cells, group.nmax
