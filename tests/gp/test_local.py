@@ -4,7 +4,7 @@ import torch
 from tests.helpers import BATCH_SHAPES, DTYPES, TOL, autograd_grad_hess, randn, unit
 from torch_gpis import GPIS, SquaredExponential
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
-from torch_gpis.gp.local import LocalGPIS
+from torch_gpis.gp.local import COARSE_DEEP_GROWTH, LocalGPIS
 from torch_gpis.gp.partition import query_cells, smoothstep, thin
 
 F64 = TOL[torch.float64]
@@ -365,6 +365,35 @@ def test_cuda_matches_cpu_and_dense(dtype):
     dense = GPIS(k, prior_mean=1.0).condition(x.cuda(), n.cuda())
     wide = LocalGPIS(k, cell_size=0.5, overlap=10.0, coarse=False).condition(x.cuda(), n.cuda())
     torch.testing.assert_close(wide.mean(xq.cuda()), dense.mean(xq.cuda()), **tol)
+
+
+def test_local_deep_coarse_levels_against_dense():
+    # three local coarse levels over a dense top: the second and third have the deeper levels'
+    # geometry (cells, ramps and overlap COARSE_DEEP_GROWTH times the level above)
+    ls = 0.2
+    th = torch.linspace(0, 6.283185307179586, 801, dtype=torch.float64)[:-1]
+    n = torch.stack([th.cos(), th.sin()], -1)
+    x = 1.5 * n * torch.tensor([1.3, 0.8], dtype=torch.float64)
+    n = unit(n / torch.tensor([1.3, 0.8], dtype=torch.float64))
+    k = SquaredExponential(ls, 1.0)
+    loc = LocalGPIS(k, coarse_dense_max=25).condition(x, n)
+    c1, c2 = loc.coarse, loc.coarse.coarse
+    assert isinstance(c1, type(loc)) and isinstance(c2, type(loc))
+    assert isinstance(c2.coarse, type(loc)) and not isinstance(c2.coarse.coarse, type(loc))
+    assert c2.model.cell_size == pytest.approx(COARSE_DEEP_GROWTH * c1.model.cell_size)
+    assert c2.model.overlap == pytest.approx(COARSE_DEEP_GROWTH * c1.model.overlap)
+    assert c2.num_cells > 1  # cells smaller than the object: the level is really local
+    g0 = torch.Generator().manual_seed(5)
+    u = torch.randint(0, 800, (400,), generator=g0)
+    t = (4 * torch.rand(400, 1, generator=g0, dtype=torch.float64) - 2) * ls
+    xq = x[u] + t * n[u]
+    f, g = loc.mean_and_grad(xq)
+    fd, gd = GPIS(k).condition(x, n).mean_and_grad(xq)
+    assert float((f - fd).abs().max()) < 2e-3
+    rel = (g - gd).norm(dim=-1) / gd.norm(dim=-1)
+    # 1.9e-4 here; keeping the first coarse level's geometry on the deeper levels (growth 1)
+    # misses their far field and gives 7.9e-3
+    assert float(rel.quantile(0.99)) < 2e-3
 
 
 @pytest.mark.cuda

@@ -14,10 +14,11 @@ measured accuracy and scaling.
   each revert to it at their own rate and disagree. All experts therefore share one prior mean:
   a GP on a spatially thinned subset (one point per cube of side ``coarse_spacing``), dense
   when that subset has at most ``coarse_dense_max`` points per object, else itself a
-  :class:`LocalGPIS` (cells, ramps and thinning twice as coarse; overlap four times the
-  experts' at the first coarse level, twice the previous beyond) with its own coarse level.
-  The experts condition on the residuals to it and model only the local detail, whose reach
-  is short.
+  :class:`LocalGPIS` with its own coarse level: at the first coarse level cells and ramps
+  twice the experts', overlap four times; beyond it each level thins twice as coarse and
+  grows cells, ramps and overlap 1.5 times, so that its experts hold ~0.6x the points of the
+  level above and cost ~0.1x its factor work. The experts condition on the residuals to
+  it and model only the local detail, whose reach is short.
 - All cells of all objects are conditioned as batched, padded, masked dense posteriors. Cells
   are sorted by size and grouped so that each group pads to its own largest cell and its Gram
   matrices stay within :data:`BUCKET_ELEMENTS`.
@@ -71,15 +72,21 @@ BUCKET_ELEMENTS = 2**22
 PAD_RATIO = 0.8
 # Pairwise (query, observation) entries evaluated per chunk of a group's queries.
 QUERY_ELEMENTS = 2**21
-# From one level to the next coarser one the thinning spacing, cells and ramps grow by this
-# factor (the data get ~COARSE_GROWTH^2 sparser on a surface); the overlap grows by the second
-# from the model to its first coarse level (whose far field the experts rely on) and by the
-# first beyond it (so every coarse expert holds about the same number of points).
+# From one level to the next coarser one the thinning spacing grows by COARSE_GROWTH (the data
+# get ~COARSE_GROWTH^2 sparser on a surface). From the model to its first coarse level (whose
+# far field the experts rely on) cells, overlap and ramps grow by the COARSE_FIRST_* factors;
+# beyond it all three grow by COARSE_DEEP_GROWTH. At 2 (the earlier chain) every coarse expert
+# held about the same number of points, so a deeper level cost a quarter of the one above and
+# the levels that appear between N = 10 000 and 100 000 added a third to the factor work; at
+# 1.5 each level's experts hold ~0.6x the points of the one above and cost ~0.1x its factor
+# flops (N = 100 000: 1.9 TF for the deep levels instead of 6.8), within the accuracy targets
+# (docs/experiments.md). At 1 (the first coarse level's geometry kept) the deep levels miss the
+# far field: p99 gradient error 6.9e-2 in the chain row.
 COARSE_GROWTH = 2.0
 COARSE_FIRST_CELL_GROWTH = 2.0
 COARSE_FIRST_OVERLAP_GROWTH = 4.0
 COARSE_FIRST_BLEND_GROWTH = 2.0
-COARSE_DEEP_GROWTH = 2.0
+COARSE_DEEP_GROWTH = 1.5
 # At the coarse level's own observations the experts take the residual as zero (True) rather
 # than y - coarse mean (False, the earlier form, kept to compare): see docs/model.md.
 ZERO_COARSE_RESIDUALS = True
