@@ -47,11 +47,12 @@ def robust_cholesky(
         jitter: First relative jitter; default from :data:`DEFAULT_JITTER` for ``A.dtype``.
         max_tries: Number of jitter escalations before giving up.
         name: What ``A`` is, for messages.
-        remake: Given, ``A`` is a fresh matrix the caller gives up (exactly symmetric,
-            row-major): it is factored in place, its memory becomes ``L`` (no second
-            `(..., n, n)` buffer, whose fresh pages would fault on every call), and
-            ``remake()`` must build ``A`` again should some member need jitter. Ignored where
-            autograd or a ``torch.func`` transform tracks ``A``.
+        remake: Given, ``A`` is a fresh matrix the caller gives up: it is factored in place,
+            its memory becomes ``L`` (no second `(..., n, n)` buffer, whose fresh pages would
+            fault on every call; the upper triangle is read instead of the lower, the same up
+            to rounding for a computed symmetric matrix), and ``remake()`` must build ``A``
+            again should some member need jitter. Ignored (``A`` kept) where ``A`` is not
+            contiguous or autograd or a ``torch.func`` transform tracks it.
 
     Returns:
         ``L`` `(..., n, n)` with ``L L^T = A + jitter I``.
