@@ -5,8 +5,8 @@ observations with normals. :class:`LocalGPIS` partitions space into a regular gr
 (:mod:`torch_gpis.gp.partition`); each cell conditions a dense :class:`~torch_gpis.gp.gpis.GPIS`
 on the observations within ``overlap`` of the region it serves, and predictions blend the cells
 with a C2 partition of unity. Cost is linear in the observations (for a fixed density) and in
-the queries (condition + ``mean_and_grad``: 9.1x the CPU time from N = 10 000 with 100 000
-queries to N = 100 000 with a million, float64, one thread). See docs/model.md (Local
+the queries (condition + ``mean_and_grad``: 9.1x-10.6x the CPU time from N = 10 000 with
+100 000 queries to N = 100 000 with a million, float64, one thread). See docs/model.md (Local
 experts) for the model and docs/experiments.md for the measured accuracy and scaling.
 
 - **A shared coarse prior mean.** Off the surface the dense mean's tail towards the prior
@@ -69,7 +69,7 @@ from torch_gpis.potential import Potential
 # 10 000-point fit was system time; at 2^22 / 2^21 a tenth, at the same user time). A cell
 # larger than a group (a coarse level's, up to ~6000 rows) still maps its Gram matrix fresh;
 # that matrix is factored in place (robust_cholesky's ``remake``), so no second buffer of its
-# size faults too: at N = 100 000 the system time is 5 % of the CPU time (was 29 %).
+# size faults too: at N = 100 000 the system time is 4-5 % of the CPU time (was 29 %).
 BUCKET_ELEMENTS = 2**22
 # A group of cells pads to its first (largest) cell; a cell smaller than this fraction of it
 # starts a new group (the padded Cholesky then wastes at most ~1 / PAD_RATIO^3 of its work).
