@@ -5,8 +5,9 @@ observations with normals. :class:`LocalGPIS` partitions space into a regular gr
 (:mod:`torch_gpis.gp.partition`); each cell conditions a dense :class:`~torch_gpis.gp.gpis.GPIS`
 on the observations within ``overlap`` of the region it serves, and predictions blend the cells
 with a C2 partition of unity. Cost is linear in the observations (for a fixed density) and in
-the queries. See docs/model.md (Local experts) for the model and docs/experiments.md for the
-measured accuracy and scaling.
+the queries (condition + ``mean_and_grad``: 9.1x-10.6x the CPU time from N = 10 000 with
+100 000 queries to N = 100 000 with a million, float64, one thread). See docs/model.md (Local
+experts) for the model and docs/experiments.md for the measured accuracy and scaling.
 
 - **A shared coarse prior mean.** Off the surface the dense mean's tail towards the prior
   depends on data many length scales away (an expert that sees every observation within 7 l of
@@ -14,10 +15,11 @@ measured accuracy and scaling.
   each revert to it at their own rate and disagree. All experts therefore share one prior mean:
   a GP on a spatially thinned subset (one point per cube of side ``coarse_spacing``), dense
   when that subset has at most ``coarse_dense_max`` points per object, else itself a
-  :class:`LocalGPIS` (cells, ramps and thinning twice as coarse; overlap four times the
-  experts' at the first coarse level, twice the previous beyond) with its own coarse level.
-  The experts condition on the residuals to it and model only the local detail, whose reach
-  is short.
+  :class:`LocalGPIS` with its own coarse level: at the first coarse level cells and ramps
+  twice the experts', overlap four times; beyond it each level thins twice as coarse and
+  grows cells, ramps and overlap 1.5 times, so that its experts hold ~0.6x the points of the
+  level above and cost ~0.1x its factor work. The experts condition on the residuals to
+  it and model only the local detail, whose reach is short.
 - All cells of all objects are conditioned as batched, padded, masked dense posteriors. Cells
   are sorted by size and grouped so that each group pads to its own largest cell and its Gram
   matrices stay within :data:`BUCKET_ELEMENTS`.
@@ -64,21 +66,31 @@ from torch_gpis.potential import Potential
 # memory of conditioning (Gram matrix and factor) to a few times this many floats. Both chunk
 # sizes keep most temporaries near glibc's largest heap-served block (32 MB): larger ones are
 # fresh mmaps whose pages fault on every use (at 2^25 / 2^24 a quarter of the CPU time of a
-# 10 000-point fit was system time; at 2^22 / 2^21 a tenth, at the same user time).
+# 10 000-point fit was system time; at 2^22 / 2^21 a tenth, at the same user time). A cell
+# larger than a group (a coarse level's, up to ~6000 rows) still maps its Gram matrix fresh;
+# that matrix is factored in place (robust_cholesky's ``remake``), so no second buffer of its
+# size faults too: at N = 100 000 the system time is 4-5 % of the CPU time (was 29 %).
 BUCKET_ELEMENTS = 2**22
 # A group of cells pads to its first (largest) cell; a cell smaller than this fraction of it
 # starts a new group (the padded Cholesky then wastes at most ~1 / PAD_RATIO^3 of its work).
 PAD_RATIO = 0.8
 # Pairwise (query, observation) entries evaluated per chunk of a group's queries.
 QUERY_ELEMENTS = 2**21
-# From one level to the next coarser one the thinning spacing, cells and ramps grow by this
-# factor (the data get ~COARSE_GROWTH^2 sparser on a surface); the overlap grows by the second
-# from the model to its first coarse level (whose far field the experts rely on) and by the
-# first beyond it (so every coarse expert holds about the same number of points).
+# From one level to the next coarser one the thinning spacing grows by COARSE_GROWTH (the data
+# get ~COARSE_GROWTH^2 sparser on a surface). From the model to its first coarse level (whose
+# far field the experts rely on) cells, overlap and ramps grow by the COARSE_FIRST_* factors;
+# beyond it all three grow by COARSE_DEEP_GROWTH. At 2 (the earlier chain) every coarse expert
+# held about the same number of points, so a deeper level cost a quarter of the one above and
+# the levels that appear between N = 10 000 and 100 000 added a third to the factor work; at
+# 1.5 each level's experts hold ~0.6x the points of the one above and cost ~0.1x its factor
+# flops (N = 100 000: 1.9 TF for the deep levels instead of 6.8), within the accuracy targets
+# (docs/experiments.md). At 1 (the first coarse level's geometry kept) the deep levels miss the
+# far field: p99 gradient error 6.9e-2 in the chain row.
 COARSE_GROWTH = 2.0
 COARSE_FIRST_CELL_GROWTH = 2.0
 COARSE_FIRST_OVERLAP_GROWTH = 4.0
 COARSE_FIRST_BLEND_GROWTH = 2.0
+COARSE_DEEP_GROWTH = 1.5
 # At the coarse level's own observations the experts take the residual as zero (True) rather
 # than y - coarse mean (False, the earlier form, kept to compare): see docs/model.md.
 ZERO_COARSE_RESIDUALS = True
@@ -278,9 +290,9 @@ class LocalGPIS:
             return post, keep
         g = COARSE_GROWTH
         first = self._level == 0
-        gc = COARSE_FIRST_CELL_GROWTH if first else g
-        go = COARSE_FIRST_OVERLAP_GROWTH if first else g
-        gb = COARSE_FIRST_BLEND_GROWTH if first else g
+        gc = COARSE_FIRST_CELL_GROWTH if first else COARSE_DEEP_GROWTH
+        go = COARSE_FIRST_OVERLAP_GROWTH if first else COARSE_DEEP_GROWTH
+        gb = COARSE_FIRST_BLEND_GROWTH if first else COARSE_DEEP_GROWTH
         model = LocalGPIS(
             self.kernel,
             self.prior_mean,
@@ -573,9 +585,12 @@ class LocalPosterior(Potential):
             outs = [xf.new_empty(P)]
         else:
             outs = [xf.new_empty(P)] + [xf.new_empty((P,) + (d,) * k) for k in range(1, order + 1)]
+        # the pairs sorted by group once (a mask per group would cost groups x pairs)
         grp = self.cell_group[cell]
+        by_group = torch.argsort(grp, stable=True)
+        ends = torch.cumsum(torch.bincount(grp, minlength=len(self.groups)), 0).tolist()
         for gi, group in enumerate(self.groups):
-            sel = (grp == gi).nonzero().squeeze(-1)
+            sel = by_group[(ends[gi - 1] if gi else 0) : ends[gi]]
             if sel.numel() == 0:
                 continue
             cells, nmax = group.cells, group.nmax
