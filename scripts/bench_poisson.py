@@ -23,8 +23,10 @@ draw (all draws of a count are one batch for the GP), from the same surface poin
 * ``poisson``: Open3D's screened Poisson from the same points and true face normals, its octree
   depth (4-8) picked per draw with the ground truth: the best similarity of the five, an
   *oracle* advantage no real user has; for ``points`` from Open3D's estimated normals (k
-  nearest neighbours, oriented consistently over the tangent-plane graph, the global sign
-  chosen so that most normals point away from the centroid: no ground truth used).
+  nearest neighbours) in two orientations, no ground truth used (:func:`estimated_normals`:
+  consistent over the tangent-plane graph, the global sign chosen so that most point away from
+  the centroid; or each pointing away from the centroid), the better of the two also picked
+  with the ground truth (``orient`` in ``results.json``).
 
 Similarity is the paper's Fig. 6 measure on a ``--resolution``^3 grid over 1.2 times the size.
 For the GP, P(inside) on the same grid is the posterior's own ``Phi(-mean / std)`` ("raw" columns)
@@ -36,11 +38,11 @@ calibrated per draw, calibrated with the draws' cells pooled, raw, and calibrate
 cells of the true surface, "near"), the fraction of wrongly classified cells flagged uncertain
 (P in [0.02, 0.98]; calibrated, raw) and the GP's wrong cells; times are seconds per draw (GP: fit
 and conditioning, then mean and variance on the grid; Poisson: the chosen depth with its normal
-estimation, and all five depths); then the calibrated reliability pooled over meshes and draws
-per mode and count, with the mistakes the GP is sure of (P > 0.98 outside / P < 0.02 inside) and
-the ECE of those pooled cells. Writes ``results.json``, the grid fields ``fields.pt`` (for
---recalibrate and --fit-from) and ``bench_poisson.png`` (similarity, calibration and pooled
-reliability diagrams) into --out.
+estimation, and all candidates: five depths, times two orientations for ``points``); then the
+calibrated reliability pooled over meshes and draws per mode and count, with the mistakes the GP
+is sure of (P > 0.98 outside / P < 0.02 inside) and the ECE of those pooled cells. Writes
+``results.json``, the grid fields ``fields.pt`` (for --recalibrate and --fit-from) and
+``bench_poisson.png`` (similarity, calibration and pooled reliability diagrams) into --out.
 """
 
 from __future__ import annotations
@@ -172,40 +174,61 @@ def one_sided_sample(mesh, repeats: int, n: int, generator: torch.Generator):
     return torch.gather(pts, 1, take), torch.gather(nrm, 1, take)
 
 
-def poisson_oracle(o3d, pts: np.ndarray, nrm: np.ndarray | None, grid32, truth: torch.Tensor):
-    """Best similarity over the octree depths (oracle), its depth and time, all depths' time."""
-    t0 = time.perf_counter()
+def estimated_normals(o3d, pts: np.ndarray) -> dict[str, np.ndarray]:
+    """Open3D's normals of ``pts`` `(N, 3)` in two orientations, no ground truth used.
+
+    ``"tangent"``: oriented consistently over the tangent-plane graph, the global sign chosen so
+    that most normals point away from the centroid; ``"radial"``: each normal flipped to point
+    away from the centroid (right for star-shaped objects, where the graph's propagation can
+    flip whole regions across sharp edges or sparse gaps). Each `(N, 3)`.
+    """
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    if nrm is None:
-        k = min(15, len(pts) - 1)
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k))
-        pcd.orient_normals_consistent_tangent_plane(min(10, k))
-        n = np.asarray(pcd.normals)
-        if float(((pts - pts.mean(0)) * n).sum()) < 0:  # outward on the whole
-            pcd.normals = o3d.utility.Vector3dVector(-n)
-    else:
-        pcd.normals = o3d.utility.Vector3dVector(nrm)
+    k = min(15, len(pts) - 1)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k))
+    radial = np.asarray(pcd.normals).copy()
+    out = pts - pts.mean(0)
+    radial[(out * radial).sum(1) < 0] *= -1
+    pcd.orient_normals_consistent_tangent_plane(min(10, k))
+    tangent = np.asarray(pcd.normals).copy()
+    if 2 * int(((out * tangent).sum(1) > 0).sum()) < len(pts):  # most point outward
+        tangent = -tangent
+    return {"tangent": tangent, "radial": radial}
+
+
+def poisson_oracle(o3d, pts: np.ndarray, nrm: np.ndarray | None, grid32, truth: torch.Tensor):
+    """Oracle screened Poisson of ``pts`` `(N, 3)`: the best similarity over the octree depths.
+
+    With ``nrm`` `(N, 3)` from those normals; without, from both orientations of
+    :func:`estimated_normals` (the better one is part of the oracle's choice). Returns the
+    similarity, its depth, its orientation (``"true"``, ``"tangent"`` or ``"radial"``), its
+    seconds (normal estimation included) and the seconds of all candidates together.
+    """
+    t0 = time.perf_counter()
+    candidates = {"true": nrm} if nrm is not None else estimated_normals(o3d, pts)
     t_prep = time.perf_counter() - t0
-    best = (-math.inf, None, 0.0)
+    best = (-math.inf, None, None, 0.0)
     t_all = t_prep
-    for depth in DEPTHS:
-        t0 = time.perf_counter()
-        with _quiet_stderr():
-            mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-                pcd, depth=depth, n_threads=1
-            )
-        dt = time.perf_counter() - t0 + t_prep
-        t_all += dt - t_prep
-        if len(mesh.triangles) == 0:
-            sim = 0.0  # no surface: an empty estimate
-        else:
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-            occ = scene.compute_occupancy(grid32, nthreads=1, nsamples=3).numpy() > 0.5
-            sim = float(similarity_from_inside(torch.from_numpy(occ).to(truth.device), truth))
-        if sim > best[0]:
-            best = (sim, depth, dt)
-    return best[0], best[1], best[2], t_all
+    for orient, normals in candidates.items():
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        pcd.normals = o3d.utility.Vector3dVector(normals)
+        for depth in DEPTHS:
+            t0 = time.perf_counter()
+            with _quiet_stderr():
+                mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+                    pcd, depth=depth, n_threads=1
+                )
+            dt = time.perf_counter() - t0
+            t_all += dt
+            if len(mesh.triangles) == 0:
+                sim = 0.0  # no surface: an empty estimate
+            else:
+                scene = o3d.t.geometry.RaycastingScene()
+                scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+                occ = scene.compute_occupancy(grid32, nthreads=1, nsamples=3).numpy() > 0.5
+                sim = float(similarity_from_inside(torch.from_numpy(occ).to(truth.device), truth))
+            if sim > best[0]:
+                best = (sim, depth, orient, dt + t_prep)
+    return best[0], best[1], best[2], best[3], t_all
 
 
 def sync(device: torch.device) -> None:
@@ -543,13 +566,14 @@ def main() -> None:
                     "sim_old": None if sim_old is None else sim_old.tolist(),
                     "sim_poisson": sim_p.tolist(),
                     "depth": [p[1] for p in pois],
+                    "orient": [p[2] for p in pois],
                     "ece_raw": expected_calibration_error(raw, truth).tolist(),
                     "flagged_wrong_raw": flagged_wrong_fraction(raw, truth).tolist(),
                     "wrong_cells": ((mean < 0) != truth).sum(-1).tolist(),
                     "t_fit": t_fit,
                     "t_grid": t_grid,
-                    "t_poisson": float(np.median([p[2] for p in pois])) if pois else math.nan,
-                    "t_poisson_all": float(np.median([p[3] for p in pois])) if pois else math.nan,
+                    "t_poisson": float(np.median([p[3] for p in pois])) if pois else math.nan,
+                    "t_poisson_all": float(np.median([p[4] for p in pois])) if pois else math.nan,
                 }
                 cal = cals(mode, n)
                 row.update(calibrated_measures(mean, var, truth, near, cal))
