@@ -692,6 +692,8 @@ def plot(rows, args, path: str) -> None:
         ax.set_ylabel("fraction inside")
         ax.legend(fontsize=7, title="points")
         ax.grid(alpha=0.3)
+    for j in range(2 + len(modes), ncol):  # more meshes than bottom panels
+        axes[1, j].axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     print(f"wrote {path}")
