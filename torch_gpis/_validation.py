@@ -68,6 +68,31 @@ def check_same_device_dtype(name: str, t: torch.Tensor, ref_name: str, ref: torc
         raise DeviceDtypeError(f"`{name}` has dtype {t.dtype} but `{ref_name}` has {ref.dtype}")
 
 
+def check_device(
+    name: str, device, types: tuple[str, ...] = ("cpu", "cuda", "mps")
+) -> torch.device:
+    """``device`` as a torch device of one of ``types`` that exists on this machine."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise InputDataError(
+            f"`{name}` must be a torch device ('cpu', 'cuda', 'cuda:1'), got {device!r}"
+        ) from None
+    if dev.type not in types:
+        raise InputDataError(f"`{name}` {device!r}: device type {dev.type!r} is not supported "
+                             f"(one of {', '.join(types)})")  # fmt: skip
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputDataError(f"`{name}` {device!r} needs CUDA: CUDA is not available")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise InputDataError(
+                f"`{name}` {device!r}: only {torch.cuda.device_count()} CUDA device(s)"
+            )
+    elif dev.type == "mps" and not torch.backends.mps.is_available():
+        raise InputDataError(f"`{name}` {device!r} needs MPS: MPS is not available")
+    return dev
+
+
 def check_positive(name: str, value: float | torch.Tensor) -> None:
     """Raise :class:`InputDataError` unless every entry of ``value`` is finite and > 0."""
     t = torch.as_tensor(value)

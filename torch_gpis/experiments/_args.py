@@ -12,6 +12,9 @@ import math
 
 import torch
 
+from torch_gpis._validation import check_device
+from torch_gpis.errors import InputDataError
+
 
 def finite(text: str) -> float:
     """A finite float."""
@@ -64,22 +67,9 @@ def nonnegative_int(text: str) -> int:
 def device(text: str) -> torch.device:
     """A torch device that exists on this machine (``cpu``, ``cuda``, ``cuda:1``, ``mps``)."""
     try:
-        dev = torch.device(text)
-    except (RuntimeError, ValueError):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a torch device") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise argparse.ArgumentTypeError(
-                f"{text!r}: only {torch.cuda.device_count()} CUDA device(s)"
-            )
-    elif dev.type == "mps":
-        if not torch.backends.mps.is_available():
-            raise argparse.ArgumentTypeError(f"{text!r}: MPS is not available")
-    elif dev.type != "cpu":
-        raise argparse.ArgumentTypeError(f"{text!r}: device type {dev.type!r} is not supported")
-    return dev
+        return check_device("--device", text)
+    except InputDataError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_device(parser: argparse.ArgumentParser, what: str = "tensors") -> None:
@@ -114,7 +104,6 @@ def scorer(text: str) -> str:
     from pathlib import Path
 
     from torch_gpis.control.grasp_scorer import load_grasp_scorer
-    from torch_gpis.errors import InputDataError
 
     try:
         load_grasp_scorer(text)

@@ -81,6 +81,7 @@ import numpy as np
 import pybullet as pb
 import torch
 
+from torch_gpis._validation import check_device
 from torch_gpis.control import ControllerConfig, ReachGraspController
 from torch_gpis.control.grasp_scorer import load_grasp_scorer
 from torch_gpis.control.grasp_site import grasp_sites
@@ -371,7 +372,7 @@ class EpisodeConfig:
             if self.shape_source == "parametric":
                 raise InputDataError("`scorer` needs a GP shape source, got 'parametric'")
             load_grasp_scorer(self.scorer)  # a bad path fails here, not at the first closing
-        self.device = _episode_device(self.device)
+        self.device = str(check_device("device", self.device, types=("cpu", "cuda")))
 
     @property
     def relooks(self) -> bool:
@@ -391,25 +392,6 @@ class EpisodeConfig:
         if self.attempts is not None:
             return self.attempts
         return 1 if self.shape_source == "parametric" else 3
-
-
-def _episode_device(device) -> str:
-    """``device`` checked and written out (``"cpu"``, ``"cuda"``, ``"cuda:1"``)."""
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise InputDataError(f"`device` must be a torch device ('cpu', 'cuda', 'cuda:1'), "
-                             f"got {device!r}") from None  # fmt: skip
-    if dev.type not in ("cpu", "cuda"):
-        raise InputDataError(f"`device` must be 'cpu' or a CUDA device, got {device!r}")
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise InputDataError(f"`device` {device!r} needs CUDA (torch.cuda.is_available() "
-                                 "is False)")  # fmt: skip
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise InputDataError(f"`device` {device!r}: only {torch.cuda.device_count()} CUDA "
-                                 "device(s)")  # fmt: skip
-    return str(dev)
 
 
 @dataclass
