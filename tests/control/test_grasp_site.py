@@ -96,6 +96,23 @@ def test_site_height_is_mid_height_on_a_tall_box(robot):
     assert side > 0
 
 
+def test_a_depth_puts_a_tall_box_sites_near_its_top(robot):
+    c = torch.tensor([[0.55, 0.05, 0.06]], dtype=F64)  # 12 cm tall: mid-height 6 cm
+    box = Box(c, torch.tensor([[0.03, 0.05, 0.06]], dtype=F64))
+    args = (inflate(box, 0.02), c, torch.tensor([0.09], dtype=F64), home_tips(robot, 1), 0.0,
+            torch.tensor([0.02], dtype=F64))  # fmt: skip
+    out = grasp_sites(*args, depth=0.025)
+    assert bool(out.valid[0])
+    torch.testing.assert_close(out.sites[0, :, 2], torch.full((3,), 0.095, dtype=F64), atol=1e-5,
+                               rtol=0)  # fmt: skip
+    # A depth beyond mid-height changes nothing.
+    deep = grasp_sites(*args, depth=0.08)
+    torch.testing.assert_close(deep.sites[0, :, 2], torch.full((3,), 0.06, dtype=F64), atol=1e-5,
+                               rtol=0)  # fmt: skip
+    with pytest.raises(InputDataError, match="depth"):
+        grasp_sites(*args, depth=0.0)
+
+
 def test_no_sites_where_the_estimate_is_empty(robot):
     ball = Sphere(torch.tensor([[0.5, 0.0, 0.3]], dtype=F64), 0.03)  # far from the search cube
     out = grasp_sites(ball, torch.tensor([[0.5, 0.0, 0.05]], dtype=F64),

@@ -69,6 +69,9 @@ def test_a_forced_slip_is_detected_and_regrasped(slipped):
     assert second["attempt"] == first["attempt"] + 1
     assert o.attempts[-1]["reason"] == o.reason
     assert second["ticks"]["reach"] > 0
+    # The 10 cm box is taller than ``site_max_height``: the first reach had no grasp sites,
+    # the regrasp (``site_regrasp``) aims at sites near its top.
+    assert first["sites"] is False and second["sites"] is True
     for phase in ("retreat", "reach"):
         assert o.ticks[phase] == sum(a["ticks"][phase] for a in o.attempts)
     assert o.touch_observations == sum(a["touches"] for a in o.attempts)

@@ -127,6 +127,7 @@ def grasp_sites(
     spacing: float = 0.05,
     grid: int = 20,
     top: torch.Tensor | None = None,
+    depth: float | None = None,
 ) -> GraspSites:
     """Fingertip sites beside the estimate, across its smallest horizontal extent.
 
@@ -144,6 +145,9 @@ def grasp_sites(
         top: Optional object tops `(B,)` (world z) known otherwise (e.g. a camera's highest
             seen points), used instead of the vertical ray's (a one-view GP's zero level can
             bulge centimetres above a flat object).
+        depth: Optional largest depth of the sites below the top (metres): a tall object's
+            sites then sit near its top rather than at mid-height, where a hand coming from
+            above reaches them.
 
     Returns:
         :class:`GraspSites`.
@@ -156,6 +160,8 @@ def grasp_sites(
         raise ShapeError(f"`tips` must have shape (B, 3, 3), got {tuple(tips.shape)}")
     if grid < 4 or not clearance >= 0 or not spacing >= 0:
         raise InputDataError("`grid` must be >= 4, `clearance` and `spacing` >= 0")
+    if depth is not None and not depth > 0:
+        raise InputDataError(f"`depth` must be > 0 or None, got {depth!r}")
     dt, dev = center.dtype, center.device
     reach = radius + standoff.clamp_min(0.0)  # (B,)
     # 1. Inside points on a lattice over the cube around the sphere.
@@ -190,6 +196,8 @@ def grasp_sites(
     mid = 0.5 * (table_height + top)
     h = torch.maximum(mid, torch.minimum(torch.full_like(mid, table_height + clearance),
                                          top - 0.005))  # fmt: skip
+    if depth is not None:
+        h = torch.maximum(h, top - depth)
     h = torch.maximum(h, bottom + 0.002)
     c = torch.cat([start[:, 0, :2], h[:, None]], -1)  # (B, 3)
     # 3. The thumb on the side it faces now; f1 on the side it faces along b.

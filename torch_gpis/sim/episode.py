@@ -258,6 +258,12 @@ class EpisodeConfig:
         site_max_height: Sites only for an estimate whose top is at most this above the table
             (metres; None: any). The plain reach fails on flat objects (the nearest surface of
             a palm above them is the top face); around a tall one its tips find the sides.
+        site_regrasp: With grasp sites on, a regrasp (attempt 2 on) of an estimate taller
+            than ``site_max_height`` gets sites too, at most ``site_top_depth`` below its top:
+            its first attempt, without sites, took the hand's plain reach, whose tips find the
+            top rim, and lost it (measured on the tall paper box, docs/episodes.md).
+        site_top_depth: Largest depth of a tall estimate's regrasp sites below its top
+            (metres): mid-height sites on a tall object are beyond a hand that comes from above.
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         record_data: Keep what each episode perceived and did as arrays
             (:attr:`EpisodeResult.data`, the fields of docs/evaluation.md#episode-data).
@@ -331,6 +337,8 @@ class EpisodeConfig:
     site_spacing: float = 0.05
     site_max_height: float | None = 0.06
     site_gap: float = 0.01
+    site_regrasp: bool = True
+    site_top_depth: float = 0.025
     record_frames: bool = False
     record_data: bool = False
     record_trajectory: bool = True
@@ -428,7 +436,8 @@ class Outcome:
             for the last; None on success), ``touches`` (tactile observations it added),
             ``contacts`` (pad-model contact points ``[x, y, z]`` at the end of its closing),
             ``pressed`` (fingers above ``pressure_threshold`` then), ``epsilon`` (the sensed
-            quality then, None if not computed) and ``ticks`` (per phase).
+            quality then, None if not computed), ``sites`` (its reach aimed at grasp sites) and
+            ``ticks`` (per phase).
         explore: ``camera+explore``: ``targets`` (the touch targets ``[x, y, z]``, in order),
             ``normals`` (their estimated outward normals), ``scores`` (their posterior
             distance variances, m^2, when chosen), ``scores_after`` (the same at the end of
@@ -518,6 +527,7 @@ class _Env:
         # Regrasp bookkeeping: ``ticks`` counts the current attempt, ``ticks_done`` the
         # earlier ones; ``log`` holds one record per finished attempt.
         self.attempt = 1
+        self.sites = False  # the current attempt's reach aims at grasp sites
         self.log: list[dict] = []
         self.ticks_done = {p: 0 for p in TICKED}
         self.touches0 = 0  # touches before this attempt
@@ -772,6 +782,8 @@ class GraspEpisodes:
         """Row ``i``'s grasp sites on its driven estimate (``grasp_site``; else none)."""
         self.site_scale[i] = 0.0
         self.site_depth[i] = 0.0
+        env = self.envs[self.alive[i]]
+        env.sites = False
         if not self.config.uses_grasp_sites:
             return
         if self.config.shape_source == "parametric":
@@ -783,17 +795,21 @@ class GraspEpisodes:
             r = slice(i, i + 1)
             center, radius, top = self.centers[r], self.radii[r], self.tops[r]
         cfg = self.config
+        depth = None
         if cfg.site_max_height is not None:
             if float(top[0]) - cfg.scene.table_height > cfg.site_max_height:
-                return  # tall: no sites (and nothing computed)
+                if not cfg.site_regrasp or env.attempt == 1:
+                    return  # tall: no sites (and nothing computed)
+                depth = cfg.site_top_depth  # a tall estimate's regrasp: sites near its top
         tips = self.robot.forward(q[None], jacobian=False).pos[:, self.tip_index]
         with torch.no_grad():
             found = grasp_sites(driven, center, radius, tips, cfg.scene.table_height,
                                 self.offsets[i : i + 1], clearance=cfg.site_clearance,
-                                spacing=cfg.site_spacing, top=top)  # fmt: skip
+                                spacing=cfg.site_spacing, top=top, depth=depth)  # fmt: skip
         if bool(found.valid[0]):
             self.sites[i], self.site_out[i] = found.sites[0], found.outward[0]
             self.site_scale[i] = 1.0
+            env.sites = True
             # The guarded move squeezes the sites towards each other until they are
             # ``site_gap`` from the grasp centre (the estimate may be too wide by more than
             # ``guard_margin``), not only ``guard_margin`` into the estimate.
@@ -1556,7 +1572,7 @@ class GraspEpisodes:
     def _attempt_record(self, env: _Env, reason: str | None) -> dict:
         """The JSON-ready record of the current attempt (see :attr:`Outcome.attempts`)."""
         rec = {"attempt": env.attempt, "reason": reason, "touches": env.touches - env.touches0}
-        rec.update({"contacts": [], "pressed": 0, "epsilon": None})
+        rec.update({"contacts": [], "pressed": 0, "epsilon": None, "sites": env.sites})
         rec.update(env.close_record)
         rec["ticks"] = dict(env.ticks)
         return rec

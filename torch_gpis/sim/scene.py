@@ -138,6 +138,14 @@ class SceneConfig:
         time_step: Physics time step (s).
         solver_iterations: Constraint solver iterations per step.
         pad_friction: Lateral friction of the tactile pads.
+        pad_spinning_friction: Torsional friction of the pads (metres: the torque about the
+            contact normal a pad resists per newton of normal force, PyBullet's
+            ``spinningFriction``; PyBullet combines it with the object's lateral friction).
+            A rubber pad pressed on a face touches it over a patch, not at a point; a point
+            contact lets a pinched object swing freely about the axis through the pinch.
+            0.003 times the default object's 0.8 is the torsional friction (2/3) mu a of a
+            uniformly pressed disc of radius a = 4.5 mm (docs/episodes.md: measured on the
+            tall box).
         hand_friction: Lateral friction of the other robot links.
         table_friction: Lateral friction of the table.
         position_gain: Position-motor gain (PyBullet's ``positionGain``).
@@ -154,6 +162,7 @@ class SceneConfig:
     time_step: float = 1.0 / 240.0
     solver_iterations: int = 150
     pad_friction: float = 1.0
+    pad_spinning_friction: float = 0.003
     hand_friction: float = 0.5
     table_friction: float = 0.5
     position_gain: float = 0.3
@@ -245,8 +254,11 @@ class Scene:
         for j, v in zip(self.joint_ids, self.max_velocity, strict=True):
             self._call(pb.changeDynamics, self.robot_id, j, maxJointVelocity=v)
         for j in range(-1, self._call(pb.getNumJoints, self.robot_id)):
-            mu = cfg.pad_friction if j in self.pad_links else cfg.hand_friction
-            self._call(pb.changeDynamics, self.robot_id, j, lateralFriction=mu)
+            if j in self.pad_links:
+                self._call(pb.changeDynamics, self.robot_id, j, lateralFriction=cfg.pad_friction,
+                           spinningFriction=cfg.pad_spinning_friction)  # fmt: skip
+            else:
+                self._call(pb.changeDynamics, self.robot_id, j, lateralFriction=cfg.hand_friction)
         self._build_table()
         self.object_id = self._build_object()
         self.reset_robot(self.robot.home(like=torch.zeros((), dtype=torch.float64)))
