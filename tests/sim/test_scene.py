@@ -102,3 +102,21 @@ def test_bad_object_specs_name_the_argument():
         ObjectSpec("box", size=(0.1, 0.1))
     with pytest.raises(InputDataError, match="position"):
         ObjectSpec("ball", position=(0.5, float("nan")))
+
+
+def test_pads_get_torsional_friction_and_the_other_links_none(robot):
+    import pybullet as pb
+
+    s = Scene(ObjectSpec("box"), SceneConfig(pad_spinning_friction=0.004), robot=robot)
+    try:
+        info = {j: pb.getDynamicsInfo(s.robot_id, j, physicsClientId=s.client)
+                for j in range(-1, pb.getNumJoints(s.robot_id, physicsClientId=s.client))}  # fmt: skip
+        assert len(s.pad_links) == 6
+        for j, d in info.items():
+            lateral, spinning = d[1], d[7]
+            if j in s.pad_links:
+                assert (lateral, spinning) == pytest.approx((1.0, 0.004))
+            else:
+                assert (lateral, spinning) == pytest.approx((0.5, 0.0))
+    finally:
+        s.close()

@@ -61,6 +61,8 @@ class GraspSites:
         center: Grasp centres `(B, 3)` (on the inside point's vertical, at the site height).
         axis: Minor horizontal axes `(B, 3)`, pointing from the fingers' side to the thumb's.
         top: Estimated object tops `(B,)` (world z, the driven top less ``standoff``).
+        length: Extents `(B,)` of the estimates along their major horizontal axis through the
+            grasp centre (the driven extent less twice ``standoff``).
     """
 
     sites: torch.Tensor
@@ -69,6 +71,7 @@ class GraspSites:
     center: torch.Tensor
     axis: torch.Tensor
     top: torch.Tensor
+    length: torch.Tensor
 
 
 def ray_to_surface(
@@ -214,4 +217,5 @@ def grasp_sites(
     dist, ok = ray_to_surface(potential, starts, out, 2.0 * reach)
     sites = starts + dist[..., None] * out
     valid = ok.all(-1) & ok_z.all(-1) & ok_b.all(-1) & (count >= 8)
-    return GraspSites(sites, out, valid, c, a, top)
+    length = (wb.sum(-1) - 2.0 * standoff).clamp_min(0.0)
+    return GraspSites(sites, out, valid, c, a, top, length)

@@ -258,10 +258,16 @@ class EpisodeConfig:
         site_max_height: Sites only for an estimate whose top is at most this above the table
             (metres; None: any). The plain reach fails on flat objects (the nearest surface of
             a palm above them is the top face); around a tall one its tips find the sides.
-        site_regrasp: With grasp sites on, a regrasp (attempt 2 on) of an estimate taller
-            than ``site_max_height`` gets sites too, at most ``site_top_depth`` below its top:
-            its first attempt, without sites, took the hand's plain reach, whose tips find the
-            top rim, and lost it (measured on the tall paper box, docs/episodes.md).
+        site_regrasp: With grasp sites on, a regrasp (attempt 2 on) of an upright estimate
+            taller than ``site_max_height`` gets sites too, at most ``site_top_depth`` below
+            its top: its first attempt, without sites, took the hand's plain reach, whose tips
+            find the top rim, and lost it (measured on the tall paper box, docs/episodes.md).
+            Upright: taller than ``site_upright`` times its extent along its major horizontal
+            axis; a can that fell over, pinched above its axis, rolls away.
+        site_upright: A one-view estimate is too long along its major axis (the 6 cm paper
+            box came out 8-14 cm long at its regrasp site height, 1.3-2.3 times), so an
+            estimate counts as upright when its height exceeds 0.75 of that length (the box,
+            10 cm tall, passes; a fallen 12 cm can, 7 cm high, does not).
         site_top_depth: Largest depth of a tall estimate's regrasp sites below its top
             (metres): mid-height sites on a tall object are beyond a hand that comes from above.
         record_frames: Render RGB frames at the phase changes (environment 0 only).
@@ -339,6 +345,7 @@ class EpisodeConfig:
     site_gap: float = 0.01
     site_regrasp: bool = True
     site_top_depth: float = 0.025
+    site_upright: float = 0.75
     record_frames: bool = False
     record_data: bool = False
     record_trajectory: bool = True
@@ -806,6 +813,9 @@ class GraspEpisodes:
             found = grasp_sites(driven, center, radius, tips, cfg.scene.table_height,
                                 self.offsets[i : i + 1], clearance=cfg.site_clearance,
                                 spacing=cfg.site_spacing, top=top, depth=depth)  # fmt: skip
+        height = float(top[0]) - cfg.scene.table_height
+        if depth is not None and height <= cfg.site_upright * float(found.length[0]):
+            return  # not upright (e.g. a can that fell over): pinched near its top, it rolls
         if bool(found.valid[0]):
             self.sites[i], self.site_out[i] = found.sites[0], found.outward[0]
             self.site_scale[i] = 1.0

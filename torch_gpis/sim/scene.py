@@ -27,7 +27,9 @@ Physics settings and why:
 * Friction: pads 1.0 (rubber on the SDH's tactile pads), other hand links 0.5, table 0.5,
   objects their own (``ObjectSpec.friction``, default 0.8). The URDF carries no contact
   parameters, so the scene sets them with ``changeDynamics``. Rolling and spinning friction
-  are set on the ball so that it comes to rest instead of rolling forever.
+  are set on the ball so that it comes to rest instead of rolling forever. The pads also get
+  torsional (spinning) friction, ``pad_spinning_friction``: a rubber pad pressed on a face
+  touches it over a patch, and without it a pinched object swings freely about the pinch axis.
 """
 
 from __future__ import annotations
