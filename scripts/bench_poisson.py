@@ -30,13 +30,15 @@ draw (all draws of a count are one batch for the GP), from the same surface poin
 
 Similarity is the paper's Fig. 6 measure on a ``--resolution``^3 grid over 1.2 times the size.
 For the GP, P(inside) on the same grid is the posterior's own ``Phi(-mean / std)`` ("raw" columns)
-mapped by a monotone calibration (:class:`~torch_gpis.geometry.calibration.InsideCalibration`,
-default ``FIT_SHAPE_CALIBRATION``, fitted with ``--tune`` runs on TUNE_MESHES and ``--fit-from``,
-never on the reported MESHES). Printed: medians over the draws of the similarities, the Poisson
+mapped by a calibration (default ``FIT_SHAPE_CALIBRATION``: a
+:class:`~torch_gpis.geometry.calibration.DistanceCalibration` of P and each cell's distance to
+the nearest observed point, fitted with ``--tune`` runs on TUNE_MESHES and ``--fit-from``, never
+on the reported MESHES). Printed: medians over the draws of the similarities, the Poisson
 depth, the expected calibration error over the non-saturated cells (0.02 <= P <= 0.98, 10 bins;
 calibrated per draw, calibrated with the draws' cells pooled, raw, and calibrated within 2 grid
 cells of the true surface, "near"), the fraction of wrongly classified cells flagged uncertain
-(P in [0.02, 0.98]; calibrated, raw) and the GP's wrong cells; times are seconds per draw (GP: fit
+(P in [0.02, 0.98]; calibrated, calibrated with "wrong" taken from the mean's side as in the
+similarity, raw) and the GP's wrong cells; times are seconds per draw (GP: fit
 and conditioning, then mean and variance on the grid; Poisson: the chosen depth with its normal
 estimation, and all candidates: five depths, times two orientations for ``points``); then the
 calibrated reliability pooled over meshes and draws per mode and count, with the mistakes the GP
@@ -68,10 +70,11 @@ from torch_gpis.geometry.calibration import (
     InsideCalibration,
     calibration_key,
     expected_calibration_error,
-    fit_inside_calibration,
+    fit_distance_calibration,
     flagged_wrong_fraction,
     inside_probability,
     load_calibration_maps,
+    observation_distance,
     reliability,
 )
 from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
@@ -253,7 +256,7 @@ def _key(mode: str, n: int) -> tuple[str, int]:
 
 
 def _load_calibration(path: str | None):
-    """``(mode, n) -> InsideCalibration``: FIT_SHAPE_CALIBRATION's or those of a --fit-from run."""
+    """``(mode, n) -> calibration``: FIT_SHAPE_CALIBRATION's or those of a --fit-from run."""
     if path is None:
         # the identity where no map is fitted yet (a --tune run before the first --fit-from)
         return lambda mode, n: FIT_SHAPE_CALIBRATION.get(_key(mode, n), InsideCalibration())
@@ -263,22 +266,27 @@ def _load_calibration(path: str | None):
 
 
 def _cells(dirs):
-    """``{(mesh, n, mode): (P, truth)}``: the posteriors' own P(inside) `(R, G)` of --out runs."""
+    """``{(mesh, n, mode): (P, truth, distance)}`` `(R, G)` of --out runs (the posterior's P)."""
     cells = {}
     for d in dirs:
         for key, f in torch.load(os.path.join(d, "fields.pt"), map_location="cpu").items():
             mesh, n, mode = key.split("/")
-            cells[(mesh, int(n), mode)] = (inside_probability(f["mean"], f["var"]), f["truth"])
+            if "dist" not in f:
+                raise SystemExit(
+                    f"{d}/fields.pt has no distances ({key}): rerun it with this script"
+                )
+            p = inside_probability(f["mean"], f["var"])
+            cells[(mesh, int(n), mode)] = (p, f["truth"].expand(p.shape), f["dist"])
     return cells
 
 
 def _fit_maps(cells) -> dict:
-    """One :func:`fit_inside_calibration` per calibration key, on all its cells pooled."""
+    """One :func:`fit_distance_calibration` per calibration key, on all its cells pooled."""
     groups = {}
-    for (_, n, mode), (p, t) in cells.items():
-        groups.setdefault(_key(mode, n), []).append((p.reshape(-1), t.expand(p.shape).reshape(-1)))
+    for (_, n, mode), cell in cells.items():
+        groups.setdefault(_key(mode, n), []).append([c.reshape(-1) for c in cell])
     return {
-        k: fit_inside_calibration(torch.cat([p for p, _ in v]), torch.cat([t for _, t in v]))
+        k: fit_distance_calibration(*(torch.cat([c[i] for c in v]) for i in (0, 2, 1)))
         for k, v in sorted(groups.items())
     }
 
@@ -297,9 +305,9 @@ def fit_from(args) -> None:
     lomo = {}
     for m in meshes:
         maps = _fit_maps({k: v for k, v in cells.items() if k[0] != m})
-        for (mesh, n, mode), (p, t) in cells.items():
+        for (mesh, n, mode), (p, t, dist) in cells.items():
             if mesh == m and _key(mode, n) in maps:
-                q = maps[_key(mode, n)].map(p)
+                q = maps[_key(mode, n)].map(p, dist)
                 ece = float(expected_calibration_error(q, t).median())
                 lomo.setdefault((mode, n), []).append(ece)
     print("leave-one-mesh-out ECE (median over draws) per mode and count: max, mean, cells <= 0.05")
@@ -315,9 +323,12 @@ def fit_from(args) -> None:
     print(f"  copied to torch_gpis/geometry/{MAPS_FILE}")
 
 
-def calibrated_measures(mean, var, truth, near, cal: InsideCalibration) -> dict:
-    """The calibration entries of a results row: P(inside) of ``cal`` on the grid `(R, G)`."""
-    prob = cal(mean, var)
+def calibrated_measures(mean, var, truth, near, cal, dist) -> dict:
+    """The calibration entries of a results row: P(inside) of ``cal`` on the grid `(R, G)`.
+
+    ``dist`` `(R, G)` is each cell's :func:`observation_distance` (for a DistanceCalibration).
+    """
+    prob = cal(mean, var, dist)
     rel = reliability(prob, truth)
     return {
         "ece": expected_calibration_error(prob, truth).tolist(),
@@ -327,6 +338,8 @@ def calibrated_measures(mean, var, truth, near, cal: InsideCalibration) -> dict:
         ).tolist(),
         "ece_near": expected_calibration_error(prob, truth, near).tolist(),
         "flagged_wrong": flagged_wrong_fraction(prob, truth).tolist(),
+        # wrong as the similarity counts it (mean < 0 inside), flagged by the calibrated P
+        "flagged_wrong_mean": _flagged_by_mean(prob, mean, truth).tolist(),
         # mistakes the GP is sure of: claimed inside (P > .98) or outside (< .02)
         "sure_false_inside": ((prob > 0.98) & ~truth).sum(-1).tolist(),
         "sure_false_outside": ((prob < 0.02) & truth).sum(-1).tolist(),
@@ -334,6 +347,20 @@ def calibrated_measures(mean, var, truth, near, cal: InsideCalibration) -> dict:
         "rel_conf_sum": (rel.confidence * rel.count).sum(0).tolist(),
         "rel_freq_sum": (rel.frequency * rel.count).sum(0).tolist(),
     }
+
+
+def _flagged_by_mean(prob, mean, truth) -> torch.Tensor:
+    """Of the cells the *mean* classifies wrongly, the fraction whose ``prob`` is in [.02, .98].
+
+    A calibration with a second feature can move a sure cell across 1/2; this keeps the wrong
+    cells those of the similarity.
+    """
+    wrong = (mean < 0) != truth
+    flagged = wrong & (prob >= 0.02) & (prob <= 0.98)
+    n = wrong.sum(-1)
+    return torch.where(
+        n > 0, flagged.sum(-1) / n.clamp_min(1), torch.ones_like(n, dtype=prob.dtype)
+    )
 
 
 def recalibrate(args, cals) -> None:
@@ -345,7 +372,9 @@ def recalibrate(args, cals) -> None:
     for row in rows:
         f = fields[f"{row['mesh']}/{row['n']}/{row['mode']}"]
         cal = cals(row["mode"], row["n"])
-        row.update(calibrated_measures(f["mean"], f["var"], f["truth"], f["near"], cal))
+        if "dist" not in f:
+            raise SystemExit(f"{args.out}/fields.pt has no distances: rerun it with this script")
+        row.update(calibrated_measures(f["mean"], f["var"], f["truth"], f["near"], cal, f["dist"]))
     args.counts = sorted({r["n"] for r in rows})
     print_rows(rows)
     print_reliability(rows, args.counts)
@@ -357,7 +386,8 @@ def recalibrate(args, cals) -> None:
 
 HEAD = (
     f"{'mesh':8} {'N':>4} {'mode':9} {'sim GP':>6} {'old':>6} {'sim P':>6} {'depth':>5} "
-    f"{'ECE':>5} {'pool':>5} {'raw':>5} {'near':>5} {'flag':>5} {'raw':>5} {'wrong':>6}  "
+    f"{'ECE':>5} {'pool':>5} {'raw':>5} {'near':>5} {'flag':>5} {'mean':>5} {'raw':>5} "
+    f"{'wrong':>6}  "
     f"{'t fit':>6} {'t grid':>6} {'t P':>5} {'t P all':>7}"
 )
 
@@ -374,7 +404,8 @@ def print_row(r) -> None:
         f"{med('sim_gp'):6.3f} {med('sim_old'):6.3f} {med('sim_poisson'):6.3f} "
         f"{med('depth'):5.0f} {med('ece'):5.3f} {med('ece_pooled'):5.3f} "
         f"{med('ece_raw'):5.3f} {med('ece_near'):5.3f} "
-        f"{med('flagged_wrong'):5.2f} {med('flagged_wrong_raw'):5.2f} "
+        f"{med('flagged_wrong'):5.2f} {med('flagged_wrong_mean'):5.2f} "
+        f"{med('flagged_wrong_raw'):5.2f} "
         f"{int(med('wrong_cells')):6d}  {r['t_fit']:6.2f} {r['t_grid']:6.2f} "
         f"{r['t_poisson']:5.2f} {r['t_poisson_all']:7.2f}",
         flush=True,
@@ -536,7 +567,8 @@ def main() -> None:
                 sync(dev)
                 t_grid = (time.perf_counter() - t0) / args.repeats
                 key = f"{short}/{n}/{mode}"
-                field = {"mean": mean, "var": var, "truth": truth, "near": near}
+                dist = observation_distance(pts, grid)
+                field = {"mean": mean, "var": var, "truth": truth, "near": near, "dist": dist}
                 fields[key] = {k: v.cpu() for k, v in field.items()}
                 raw = inside_probability(mean, var)
                 sim_gp = similarity_from_inside(mean < 0, truth)
@@ -576,7 +608,7 @@ def main() -> None:
                     "t_poisson_all": float(np.median([p[4] for p in pois])) if pois else math.nan,
                 }
                 cal = cals(mode, n)
-                row.update(calibrated_measures(mean, var, truth, near, cal))
+                row.update(calibrated_measures(mean, var, truth, near, cal, dist))
                 rows.append(row)
                 print_row(row)
         # after every mesh, so that an interrupted run keeps what it has

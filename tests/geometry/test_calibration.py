@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -13,13 +14,17 @@ from torch_gpis.geometry.calibration import (
     BUCKETS,
     FIT_SHAPE_CALIBRATION,
     VIEWS,
+    DistanceCalibration,
     InsideCalibration,
     calibration_key,
     expected_calibration_error,
+    fit_distance_calibration,
     fit_inside_calibration,
     fit_shape_calibration,
     flagged_wrong_fraction,
     inside_probability,
+    load_calibration_maps,
+    observation_distance,
     posterior_inside_probability,
     reliability,
 )
@@ -288,10 +293,16 @@ def test_fit_shape_calibration_keys_and_maps():
     for (view, fewest), cal in FIT_SHAPE_CALIBRATION.items():
         normals, one_sided = view != "points", view == "one-sided"
         assert fit_shape_calibration(normals, fewest, one_sided) is cal
+        doubted = (p >= cal.low) & (p <= cal.high)
+        if isinstance(cal, DistanceCalibration):
+            for d in (0.0, 0.12, 0.5, 3.0):  # monotone in P in every band, doubted stays doubted
+                q = cal.map(p, torch.full_like(p, d))
+                assert bool((q[1:] >= q[:-1]).all())
+                assert bool(((q >= cal.low) & (q <= cal.high))[doubted].all())
+            continue
         q = cal.map(p)
         assert bool((q[1:] >= q[:-1]).all())
-        sat = (p < cal.low) | (p > cal.high)
-        torch.testing.assert_close(q[sat], p[sat])
+        torch.testing.assert_close(q[~doubted], p[~doubted])
     assert calibration_key(True, 400) == ("normals", 283)
     assert calibration_key(True, 282, one_sided=True) == ("one-sided", 141)
     assert calibration_key(False, 25) == ("points", 0)
@@ -300,3 +311,134 @@ def test_fit_shape_calibration_keys_and_maps():
     for bad in (-1, 2.5, True):
         with pytest.raises(InputDataError, match="points"):
             fit_shape_calibration(True, bad)
+
+
+def test_observation_distance_against_brute_force_mask_and_scale():
+    g = torch.Generator().manual_seed(3)
+    pts = torch.randn(2, 7, 3, generator=g, dtype=torch.float64)
+    query = torch.randn(11, 3, generator=g, dtype=torch.float64)
+    mask = torch.ones(2, 7, dtype=torch.bool)
+    mask[1, 5:] = False
+    d = observation_distance(pts, query, mask, chunk=4)
+    assert d.shape == (2, 11) and d.dtype == torch.float64
+    for b in range(2):
+        real = pts[b][mask[b]]
+        rms = (real - real.mean(0)).square().sum(-1).mean().sqrt()
+        want = torch.cdist(query, real).min(-1).values / rms
+        torch.testing.assert_close(d[b], want)
+    # in RMS radii: the same for the object 10 times larger; per-member queries work too
+    torch.testing.assert_close(observation_distance(10 * pts, 10 * query, mask), d)
+    torch.testing.assert_close(observation_distance(pts, query.expand(2, 11, 3), mask), d)
+    with pytest.raises(ShapeError, match="query"):
+        observation_distance(pts, query[:, :2])
+    with pytest.raises(InputDataError, match="2 real points"):
+        observation_distance(pts, query, torch.zeros(2, 7, dtype=torch.bool))
+    with pytest.raises(TypeError, match="mask"):
+        observation_distance(pts, query, torch.ones(2, 7))
+    with pytest.raises(InputDataError, match="coincide"):
+        observation_distance(torch.zeros(1, 3, 3, dtype=torch.float64), query)
+
+
+def test_distance_calibration_map_values_bands_and_doubt():
+    cal = DistanceCalibration(
+        edges=(0.0, 0.5),
+        knots=((0.3, 0.6), (0.01, 0.5, 0.999)),
+        values=((0.1, 0.9), (0.0, 0.4, 0.8)),
+    )
+    p = torch.tensor([0.0, 0.3, 0.45, 0.99, 0.0, 0.005, 0.25, 0.5, 0.99, 1.0], dtype=torch.float64)
+    d = torch.tensor([0.1, 0.2, 0.49, 0.0, 0.5, 0.7, 2.0, 0.5, 9.0, 0.6], dtype=torch.float64)
+    # band 0: 0.1 below 0.3 (a doubted cell stays >= low); band 1: linear between its knots
+    want = [0.1, 0.1, 0.5, 0.9, 0.0, 0.0, 0.4 * 0.24 / 0.49, 0.4, 0.4 + 0.4 * 0.49 / 0.499, 0.8]
+    torch.testing.assert_close(cal.map(p, d), torch.tensor(want, dtype=torch.float64))
+    mean = torch.tensor([-1.0, 0.5], dtype=torch.float64)
+    var = torch.tensor([0.25, 1.0], dtype=torch.float64)
+    dist = torch.tensor([0.7, 0.1], dtype=torch.float64)
+    torch.testing.assert_close(cal(mean, var, dist), cal.map(inside_probability(mean, var), dist))
+    # a doubted cell whose band maps it near 0 stays at low
+    low = DistanceCalibration((0.0,), ((0.5,),), ((0.0,),))
+    torch.testing.assert_close(
+        low.map(torch.tensor([0.3, 0.01]).double(), torch.zeros(2).double()),
+        torch.tensor([0.02, 0.0]).double(),
+    )
+    with pytest.raises(InputDataError, match="distance"):
+        cal.map(p, -d)
+    for bad in (
+        {"edges": (0.1,), "knots": ((0.5,),), "values": ((0.5,),)},
+        {"edges": (0.0, 0.0), "knots": ((0.5,),) * 2, "values": ((0.5,),) * 2},
+        {"edges": (0.0,), "knots": ((0.5,),) * 2, "values": ((0.5,),)},
+        {"edges": (0.0,), "knots": ((),), "values": ((),)},
+        {"edges": (0.0,), "knots": ((0.5, 0.4),), "values": ((0.1, 0.2),)},
+        {"edges": (0.0,), "knots": ((0.4, 0.5),), "values": ((0.3, 0.2),)},
+        {"edges": (0.0,), "knots": ((1.5,),), "values": ((0.3,),)},
+    ):
+        with pytest.raises(InputDataError):
+            DistanceCalibration(**bad)
+
+
+def _far_wrong_cells(seed: int, n: int = 40000):
+    """Near cells (distance < 0.2) calibrated; far ones (0.4-1) saturated at P = 1 or 0 but
+    inside only 80 % / 10 % of the time: the saturated mistakes a P-only map cannot doubt."""
+    g = torch.Generator().manual_seed(seed)
+    dist = torch.where(
+        torch.rand(n, generator=g, dtype=torch.float64) < 0.5,
+        0.2 * torch.rand(n, generator=g, dtype=torch.float64),
+        0.4 + 0.6 * torch.rand(n, generator=g, dtype=torch.float64),
+    )
+    far = dist >= 0.4
+    u = torch.rand(n, generator=g, dtype=torch.float64)
+    side = torch.rand(n, generator=g, dtype=torch.float64) < 0.5
+    p = torch.where(far, side.double(), u)
+    chance = torch.where(far, torch.where(side, 0.8, 0.1).double(), u)
+    truth = torch.rand(n, generator=g, dtype=torch.float64) < chance
+    return p, dist, truth
+
+
+def test_fit_distance_calibration_doubts_sure_far_mistakes_on_held_out_cells():
+    p, dist, truth = _far_wrong_cells(0)
+    cal = fit_distance_calibration(p, dist, truth, edges=(0.0, 0.2, 0.4))
+    assert cal.edges == (0.0, 0.2, 0.4)
+    # the empty middle band takes the first band's map
+    assert cal.knots[1] == cal.knots[0] and cal.values[1] == cal.values[0]
+    p2, d2, t2 = _far_wrong_cells(1)
+    q = cal.map(p2, d2)
+    far = d2 >= 0.4
+    torch.testing.assert_close(
+        q[far & (p2 == 1)], torch.full_like(q[far & (p2 == 1)], 0.8), atol=0.01, rtol=0
+    )
+    torch.testing.assert_close(
+        q[far & (p2 == 0)], torch.full_like(q[far & (p2 == 0)], 0.1), atol=0.01, rtol=0
+    )
+    # the P-only map keeps the far mistakes saturated; this one flags them and stays calibrated
+    far_wrong = far & ((p2 > 0.5) != t2)
+    assert int(far_wrong.sum()) > 1000
+    assert float(flagged_wrong_fraction(p2, t2, far)) == 0.0
+    assert float(flagged_wrong_fraction(q, t2, far)) == 1.0
+    assert float(flagged_wrong_fraction(q, t2)) > float(flagged_wrong_fraction(p2, t2)) + 0.2
+    assert float(expected_calibration_error(q, t2)) < 0.02
+    assert float(expected_calibration_error(fit_inside_calibration(p, truth).map(p2), t2)) < 0.02
+    # doubted cells stay doubted; the near band is close to the identity (it was calibrated)
+    doubted = (p2 >= 0.02) & (p2 <= 0.98)
+    assert bool(((q >= 0.02) & (q <= 0.98))[doubted].all())
+    assert float((q - p2)[~far & doubted].abs().max()) < 0.06
+
+
+def test_load_calibration_maps_reads_both_kinds():
+    text = json.dumps(
+        {
+            "calibration": {
+                "normals/0": {"knots": [0.3], "values": [0.2], "low": 0.02, "high": 0.98},
+                "one-sided/35": {
+                    "edges": [0.0, 0.5],
+                    "knots": [[0.5], [0.2, 0.9]],
+                    "values": [[0.5], [0.1, 0.7]],
+                    "low": 0.02,
+                    "high": 0.98,
+                },
+            }
+        }
+    )
+    maps = load_calibration_maps(text)
+    assert maps[("normals", 0)] == InsideCalibration((0.3,), (0.2,))
+    assert maps[("one-sided", 35)] == DistanceCalibration(
+        (0.0, 0.5), ((0.5,), (0.2, 0.9)), ((0.5,), (0.1, 0.7))
+    )

@@ -47,16 +47,19 @@ from torch_gpis.geometry.grid import CHUNK
 
 __all__ = [
     "BUCKETS",
+    "DistanceCalibration",
     "FIT_SHAPE_CALIBRATION",
     "VIEWS",
     "calibration_key",
     "InsideCalibration",
     "Reliability",
     "expected_calibration_error",
+    "fit_distance_calibration",
     "fit_inside_calibration",
     "fit_shape_calibration",
     "flagged_wrong_fraction",
     "inside_probability",
+    "observation_distance",
     "posterior_inside_probability",
     "reliability",
 ]
@@ -328,8 +331,13 @@ class InsideCalibration:
         ):
             raise InputDataError(f"`values` must be non-decreasing in [low, high], got {v!r}")
 
-    def __call__(self, mean: torch.Tensor, variance: torch.Tensor) -> torch.Tensor:
-        """Calibrated ``P(inside)`` `(..., G)` from the posterior's mean and variance `(..., G)`."""
+    def __call__(
+        self, mean: torch.Tensor, variance: torch.Tensor, distance: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Calibrated ``P(inside)`` `(..., G)` from the posterior's mean and variance `(..., G)`.
+
+        ``distance`` is ignored (the call signature of :class:`DistanceCalibration`).
+        """
         return self.map(inside_probability(mean, variance))
 
     def map(self, prob: torch.Tensor) -> torch.Tensor:
@@ -376,18 +384,9 @@ def fit_inside_calibration(
     keep = m & (p >= low) & (p <= high)
     p, t = p[keep].double(), t[keep].double()
     idx = ((p - low) / (high - low) * bins).floor().long().clamp(0, bins - 1)
-    cnt = torch.zeros(bins, dtype=torch.float64).scatter_add(0, idx.cpu(), torch.ones_like(p).cpu())
-    sp = torch.zeros(bins, dtype=torch.float64).scatter_add(0, idx.cpu(), p.cpu())
-    st = torch.zeros(bins, dtype=torch.float64).scatter_add(0, idx.cpu(), t.cpu())
-    blocks = [[float(c), float(a), float(b)] for c, a, b in zip(cnt, sp, st, strict=True) if c > 0]
-    pooled: list[list[float]] = []  # pool adjacent violators on the fractions inside
-    for blk in blocks:
-        pooled.append(list(blk))
-        while len(pooled) > 1 and pooled[-2][2] / pooled[-2][0] > pooled[-1][2] / pooled[-1][0]:
-            c, a, b = pooled.pop()
-            pooled[-1] = [pooled[-1][0] + c, pooled[-1][1] + a, pooled[-1][2] + b]
+    cnt, sp, st = _binned(p, t, idx, bins)
     knots, values = [], []
-    for c, a, b in pooled:
+    for c, a, b in _pool_violators(cnt, sp, st):
         k = a / c
         if low < k < high and (not knots or k > knots[-1]):
             knots.append(k)
@@ -395,6 +394,243 @@ def fit_inside_calibration(
     for i in range(1, len(values)):  # clipping can only restore the order, never break it
         values[i] = max(values[i], values[i - 1])
     return InsideCalibration(tuple(knots), tuple(values), low, high)
+
+
+def _pool_violators(cnt, sp, st) -> list[list[float]]:
+    """Pool adjacent bins (count, sum of P, number inside) until the fractions inside increase.
+
+    Empty bins are dropped. Returns the pooled ``[count, sum of P, number inside]`` blocks in
+    order: the isotonic regression of the fractions inside on the bins.
+    """
+    blocks = [[float(c), float(a), float(b)] for c, a, b in zip(cnt, sp, st, strict=True) if c > 0]
+    pooled: list[list[float]] = []
+    for blk in blocks:
+        pooled.append(list(blk))
+        while len(pooled) > 1 and pooled[-2][2] / pooled[-2][0] > pooled[-1][2] / pooled[-1][0]:
+            c, a, b = pooled.pop()
+            pooled[-1] = [pooled[-1][0] + c, pooled[-1][1] + a, pooled[-1][2] + b]
+    return pooled
+
+
+def _binned(p: torch.Tensor, t: torch.Tensor, idx: torch.Tensor, bins: int):
+    """Per bin ``idx`` in ``[0, bins)``: cells, sum of ``p``, cells inside (float64, CPU)."""
+    idx, p, t = idx.cpu(), p.double().cpu(), t.double().cpu()
+    z = torch.zeros(bins, dtype=torch.float64)
+    return (
+        z.scatter_add(0, idx, torch.ones_like(p)),
+        z.scatter_add(0, idx, p),
+        z.scatter_add(0, idx, t),
+    )
+
+
+def observation_distance(
+    points: torch.Tensor,
+    query: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    chunk: int = CHUNK,
+) -> torch.Tensor:
+    """Distance of each query point to the nearest observed point, in RMS radii of the points.
+
+    The RMS radius is that of the real points about their centroid (the unit
+    :func:`~torch_gpis.gp.estimator.fit_shape` fits in), so the feature does not depend on the
+    object's size. It is the second feature of :class:`DistanceCalibration`.
+
+    Args:
+        points: Observed surface points `(..., N, d)`.
+        query: Query points `(G, d)` (shared) or `(..., G, d)`.
+        mask: Optional bool `(..., N)`, True for real points (padding False); >= 2 real ones.
+        chunk: Query points per distance block (bounds the memory of the `(..., chunk, N)` block).
+
+    Returns:
+        `(..., G)` distances in units of the RMS radius, ``points``' dtype and device.
+    """
+    check_floating("points", points)
+    check_min_dim("points", points, 2, "(..., N, d)")
+    check_floating("query", query)
+    check_min_dim("query", query, 2, "(..., G, d)")
+    _same_place("query", query, "points", points)
+    if query.shape[-1] != points.shape[-1]:
+        raise ShapeError(f"`query` has d={query.shape[-1]} but `points` d={points.shape[-1]}")
+    if not isinstance(chunk, int) or chunk < 1:
+        raise InputDataError(f"`chunk` must be a positive int, got {chunk!r}")
+    if mask is None:
+        mask = torch.ones(points.shape[:-1], dtype=torch.bool, device=points.device)
+    elif not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
+        raise TypeError(f"`mask` must be a bool tensor of shape (..., N), got {_desc(mask)}")
+    elif mask.shape != points.shape[:-1]:
+        raise ShapeError(
+            f"`mask` must have shape {tuple(points.shape[:-1])}, got {tuple(mask.shape)}"
+        )
+    if bool((mask.sum(-1) < 2).any()):
+        raise InputDataError("`points`: every batch member needs at least 2 real points")
+    if not bool(torch.isfinite(points[mask]).all()) or not bool(torch.isfinite(query).all()):
+        raise InputDataError("`points` and `query` must be finite (at real points)")
+    w = mask.to(points.dtype).unsqueeze(-1)
+    center = (points * w).sum(-2, keepdim=True) / w.sum(-2, keepdim=True)
+    rms = (((points - center).square().sum(-1, keepdim=True) * w).sum(-2) / w.sum(-2)).sqrt()
+    if bool((rms <= 0).any()):
+        raise InputDataError("`points`: all real points of some batch member coincide")
+    batch = points.shape[:-2]
+    q = query.expand(batch + query.shape[-2:])
+    far = torch.finfo(points.dtype).max
+    out = []
+    for i in range(0, q.shape[-2], chunk):
+        dist = torch.cdist(q[..., i : i + chunk, :], points)  # (..., chunk, N)
+        out.append(dist.masked_fill(~mask.unsqueeze(-2), far).amin(-1))
+    return torch.cat(out, -1) / rms
+
+
+@dataclass(frozen=True)
+class DistanceCalibration:
+    """A calibration of ``P(inside)`` on two features: the posterior's ``P`` and distance.
+
+    The distance is that of the cell to the nearest observed point in RMS radii of the points
+    (:func:`observation_distance`). Band ``i`` holds the cells with
+    ``edges[i] <= distance < edges[i + 1]`` (the last band is open above); in each band the map
+    is piecewise linear through ``(knots[i][j], values[i][j])`` and constant beyond its first
+    and last knot. Unlike :class:`InsideCalibration` nothing is fixed at ``low`` and ``high``:
+    a band whose saturated cells are often wrong (e.g. behind the visible half of a one-sided
+    view) maps them into ``[low, high]``, so they count as doubted.
+
+    Attributes:
+        edges: Lower edges of the bands, increasing, the first 0.
+        knots: Per band its knots, increasing in ``[0, 1]`` (at least one).
+        values: Per band the calibrated probabilities at its knots, non-decreasing in ``[0, 1]``.
+    """
+
+    edges: tuple[float, ...]
+    knots: tuple[tuple[float, ...], ...]
+    values: tuple[tuple[float, ...], ...]
+    low: float = 0.02
+    high: float = 0.98
+
+    def __post_init__(self) -> None:
+        _bins_range(1, self.low, self.high)
+        e = tuple(self.edges)
+        if not e or e[0] != 0 or any(b <= a for a, b in zip(e, e[1:], strict=False)):
+            raise InputDataError(f"`edges` must increase from 0, got {e!r}")
+        if len(self.knots) != len(e) or len(self.values) != len(e):
+            raise InputDataError(
+                f"`knots` and `values` need one entry per band ({len(e)}), got "
+                f"{len(self.knots)} and {len(self.values)}"
+            )
+        for k, v in zip(self.knots, self.values, strict=True):
+            if len(k) != len(v) or not k:
+                raise InputDataError(
+                    f"a band's knots and values differ in length or are empty: {k!r}, {v!r}"
+                )
+            if any(not (isinstance(x, (int, float)) and 0 <= x <= 1) for x in (*k, *v)):
+                raise InputDataError(
+                    f"knots and values must be numbers in [0, 1], got {k!r}, {v!r}"
+                )
+            if any(b <= a for a, b in zip(k, k[1:], strict=False)) or any(
+                b < a for a, b in zip(v, v[1:], strict=False)
+            ):
+                raise InputDataError(
+                    f"a band's knots must increase and its values not decrease: {k!r}, {v!r}"
+                )
+
+    def __call__(
+        self, mean: torch.Tensor, variance: torch.Tensor, distance: torch.Tensor
+    ) -> torch.Tensor:
+        """Calibrated ``P(inside)`` `(..., G)` from mean, variance and distance `(..., G)`."""
+        return self.map(inside_probability(mean, variance), distance)
+
+    def map(self, prob: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
+        """The calibrated probability of the posterior's own ``prob`` at ``distance`` `(..., G)`."""
+        check_floating("distance", distance)
+        _same_place("distance", distance, "prob", prob)
+        shape = _shape("distance", distance, prob.shape)
+        p, dist = prob.expand(shape), distance.expand(shape)
+        if bool((~(dist >= 0)).any()):
+            raise InputDataError("`distance` must be >= 0 (no NaN)")
+        edges = torch.tensor(self.edges, dtype=dist.dtype, device=dist.device)
+        band = torch.searchsorted(edges, dist.detach().contiguous(), right=True) - 1
+        out = torch.empty_like(p)
+        for i, (k, v) in enumerate(zip(self.knots, self.values, strict=True)):
+            sel = band == i
+            if bool(sel.any()):
+                out[sel] = _interp(p[sel], k, v)
+        doubted = (p >= self.low) & (p <= self.high)  # stay doubted
+        return torch.where(doubted, out.clamp(self.low, self.high), out)
+
+
+def _interp(p: torch.Tensor, knots, values) -> torch.Tensor:
+    """Piecewise linear through ``(knots, values)``, constant beyond the end knots."""
+    x = torch.tensor(knots, dtype=p.dtype, device=p.device)
+    y = torch.tensor(values, dtype=p.dtype, device=p.device)
+    if len(knots) == 1:
+        return y.expand(p.shape).clone()
+    i = torch.searchsorted(x, p.detach().contiguous(), right=True).clamp(1, len(knots) - 1)
+    x0, x1, y0, y1 = x[i - 1], x[i], y[i - 1], y[i]
+    return y0 + (y1 - y0) * ((p - x0) / (x1 - x0)).clamp(0.0, 1.0)
+
+
+def fit_distance_calibration(
+    prob: torch.Tensor,
+    distance: torch.Tensor,
+    truth: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    edges: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.6, 1.0),
+    bins: int = 20,
+    low: float = 0.02,
+    high: float = 0.98,
+    min_cells: int = 200,
+) -> DistanceCalibration:
+    """Fit a :class:`DistanceCalibration` on shapes with known insides.
+
+    In each distance band, isotonic regression on ``bins`` equal bins of ``prob`` over
+    ``[low, high]`` plus one bin below ``low`` and one above ``high`` (the saturated cells, whose
+    fraction inside is what lets the map doubt them); as :func:`fit_inside_calibration`
+    otherwise. A band with fewer than ``min_cells`` cells takes the map of the band below it
+    (the identity for the first band). Report it on other shapes than it was fitted on.
+
+    Args:
+        prob: ``P(inside)`` `(..., G)` of posteriors, pooled over ``...``.
+        distance: :func:`observation_distance` of the cells `(..., G)`.
+        truth: Bool `(..., G)` true inside masks.
+        mask: Optional bool `(..., G)` of the cells that count.
+        edges: Lower edges of the distance bands, increasing from 0.
+        bins: Bins of ``prob`` in ``[low, high]``.
+        low: Upper end of the lower saturated bin.
+        high: Lower end of the upper saturated bin.
+        min_cells: Fewest cells a band needs for a map of its own.
+
+    Returns:
+        The fitted calibration.
+    """
+    p, t, m = _inputs(prob, truth, mask)
+    _bins_range(bins, low, high)
+    check_floating("distance", distance)
+    dist = distance.expand(_shape("distance", distance, p.shape))
+    keep = m & (dist >= 0)
+    p, t, dist = p[keep], t[keep], dist[keep]
+    inner = ((p - low) / (high - low) * bins).floor().long().clamp(0, bins - 1) + 1
+    idx = torch.where(p < low, 0, torch.where(p > high, bins + 1, inner))
+    e = torch.tensor(tuple(edges), dtype=dist.dtype, device=dist.device)
+    band = torch.searchsorted(e, dist.contiguous(), right=True) - 1
+    knots, values = [], []
+    for i in range(len(edges)):
+        sel = band == i
+        if int(sel.sum()) < min_cells:
+            knots.append(knots[-1] if knots else (0.0, 1.0))
+            values.append(values[-1] if values else (0.0, 1.0))
+            continue
+        cnt, sp, st = _binned(p[sel], t[sel], idx[sel], bins + 2)
+        k, v = [], []
+        for c, a, b in _pool_violators(cnt, sp, st):
+            if not k or a / c > k[-1]:
+                k.append(min(max(a / c, 0.0), 1.0))
+                y = min(max(b / c, 0.0), 1.0)
+                v.append(min(max(y, low), high) if low <= k[-1] <= high else y)
+        for j in range(1, len(v)):  # clipping the doubted knots can only keep the order
+            v[j] = max(v[j], v[j - 1])
+        knots.append(tuple(k))
+        values.append(tuple(v))
+    return DistanceCalibration(
+        tuple(float(x) for x in edges), tuple(knots), tuple(values), low, high
+    )
 
 
 #: What a fit observed, the first part of a :data:`FIT_SHAPE_CALIBRATION` key: points and normals
@@ -430,18 +666,31 @@ def calibration_key(normals: bool, points: int, one_sided: bool = False) -> tupl
 MAPS_FILE = "calibration_maps.json"
 
 
-def load_calibration_maps(text: str) -> dict[tuple[str, int], InsideCalibration]:
+def load_calibration_maps(
+    text: str,
+) -> dict[tuple[str, int], InsideCalibration | DistanceCalibration]:
     """Maps keyed by :func:`calibration_key` from a ``calibration.json`` text.
 
     The file holds ``{"calibration": {"view/bucket": {"knots": [...], "values": [...], "low": .,
-    "high": .}}}`` (and, for the record, the meshes the maps were fitted on).
+    "high": .}}}`` (and, for the record, the meshes the maps were fitted on); an entry with
+    ``"edges"`` (and a list of knots and one of values per band) is a
+    :class:`DistanceCalibration`.
     """
     maps = {}
     for key, v in json.loads(text)["calibration"].items():
         view, bucket = key.split("/")
-        maps[(view, int(bucket))] = InsideCalibration(
-            tuple(v["knots"]), tuple(v["values"]), float(v["low"]), float(v["high"])
-        )
+        lo, hi = float(v["low"]), float(v["high"])
+        if "edges" in v:
+            cal = DistanceCalibration(
+                tuple(v["edges"]),
+                tuple(tuple(k) for k in v["knots"]),
+                tuple(tuple(x) for x in v["values"]),
+                lo,
+                hi,
+            )
+        else:
+            cal = InsideCalibration(tuple(v["knots"]), tuple(v["values"]), lo, hi)
+        maps[(view, int(bucket))] = cal
     return maps
 
 
