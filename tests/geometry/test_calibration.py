@@ -354,11 +354,17 @@ def test_distance_calibration_map_values_bands_and_doubt():
     var = torch.tensor([0.25, 1.0], dtype=torch.float64)
     dist = torch.tensor([0.7, 0.1], dtype=torch.float64)
     torch.testing.assert_close(cal(mean, var, dist), cal.map(inside_probability(mean, var), dist))
-    # a doubted cell whose band maps it near 0 stays at low
+    # a band that maps everything to 0: a doubted cell stays at low, a sure-inside one becomes
+    # doubted (low), never sure of the outside
     low = DistanceCalibration((0.0,), ((0.5,),), ((0.0,),))
     torch.testing.assert_close(
-        low.map(torch.tensor([0.3, 0.01]).double(), torch.zeros(2).double()),
-        torch.tensor([0.02, 0.0]).double(),
+        low.map(torch.tensor([0.3, 0.01, 0.99]).double(), torch.zeros(3).double()),
+        torch.tensor([0.02, 0.0, 0.02]).double(),
+    )
+    high = DistanceCalibration((0.0,), ((0.5,),), ((1.0,),))
+    torch.testing.assert_close(
+        high.map(torch.tensor([0.3, 0.01, 0.99]).double(), torch.zeros(3).double()),
+        torch.tensor([0.98, 0.98, 1.0]).double(),
     )
     with pytest.raises(InputDataError, match="distance"):
         cal.map(p, -d)

@@ -18,7 +18,12 @@ cannot follow the detail, a prior mean that is too fat) its ``P`` is off in a wa
 from shape to shape (docs/experiments.md). :class:`InsideCalibration` is a monotone map of the
 posterior's ``P`` to a calibrated one that keeps ``low`` and ``high`` fixed, so it changes
 neither the saturated cells nor the flagged-wrong fraction; :func:`fit_inside_calibration` fits
-it by isotonic regression on shapes with known insides. Report it on other shapes.
+it by isotonic regression on shapes with known insides. Report it on other shapes. A map of
+``P`` alone cannot doubt a cell the posterior is sure of; :class:`DistanceCalibration` adds a
+second feature, the cell's distance to the nearest observed point
+(:func:`observation_distance`), and maps ``P`` per distance band, saturated cells included
+(:func:`fit_distance_calibration`): behind the visible half of a one-sided view the posterior
+is sure of volume that is not there, and those cells are far from every observation.
 
 Only *non-saturated* cells, ``low <= P <= high`` (default 0.02 and 0.98), enter the ECE and the
 reliability data: far from the surface nearly every cell has ``P`` at 0 or 1 and is right, which
@@ -488,9 +493,11 @@ class DistanceCalibration:
     (:func:`observation_distance`). Band ``i`` holds the cells with
     ``edges[i] <= distance < edges[i + 1]`` (the last band is open above); in each band the map
     is piecewise linear through ``(knots[i][j], values[i][j])`` and constant beyond its first
-    and last knot. Unlike :class:`InsideCalibration` nothing is fixed at ``low`` and ``high``:
-    a band whose saturated cells are often wrong (e.g. behind the visible half of a one-sided
-    view) maps them into ``[low, high]``, so they count as doubted.
+    and last knot. Unlike :class:`InsideCalibration` the saturated cells are not fixed: a band
+    whose saturated cells are often wrong (e.g. behind the visible half of a one-sided view)
+    maps them into ``[low, high]``, so they count as doubted. Doubted cells stay in
+    ``[low, high]``, and a sure cell never becomes sure of the other side (``P > high`` maps to
+    at least ``low``, ``P < low`` to at most ``high``), so the map stays non-decreasing in ``P``.
 
     Attributes:
         edges: Lower edges of the bands, increasing, the first 0.
@@ -551,8 +558,12 @@ class DistanceCalibration:
             sel = band == i
             if bool(sel.any()):
                 out[sel] = _interp(p[sel], k, v)
-        doubted = (p >= self.low) & (p <= self.high)  # stay doubted
-        return torch.where(doubted, out.clamp(self.low, self.high), out)
+        # doubted cells stay doubted, and a sure cell may become doubted but never sure of the
+        # other side: with the band's map non-decreasing, so is the result
+        lo, hi = out.clamp_min(self.low), out.clamp_max(self.high)
+        return torch.where(
+            p > self.high, lo, torch.where(p < self.low, hi, lo.clamp_max(self.high))
+        )
 
 
 def _interp(p: torch.Tensor, knots, values) -> torch.Tensor:
@@ -695,18 +706,21 @@ def load_calibration_maps(
 
 
 #: The calibrations of :func:`~torch_gpis.gp.estimator.fit_shape`'s posteriors, keyed by
-#: :func:`calibration_key`, each the isotonic fit of :func:`fit_inside_calibration` on
-#: pybullet_data meshes (0.1 m, 3 draws per count) that the benchmark does not report: the
-#: "normals" and "points" maps on random_urdfs 006, 008 and 010 (one map for 25-100 and one for
-#: 200-400 points, repeated over the buckets), the "one-sided" maps on random_urdfs 000, 006 and
-#: 008 (``python scripts/bench_poisson.py --tune``, then ``--fit-from``; its ``calibration.json``
-#: is :data:`MAPS_FILE`). Reported on other meshes in docs/experiments.md. Read them through
-#: :func:`fit_shape_calibration`.
-FIT_SHAPE_CALIBRATION: dict[tuple[str, int], InsideCalibration] = load_calibration_maps(
-    resources.files(__package__).joinpath(MAPS_FILE).read_text()
+#: :func:`calibration_key`: one :class:`DistanceCalibration` per view and bucket (each cell's
+#: :func:`observation_distance` is its second feature), fitted by
+#: :func:`fit_distance_calibration` on pybullet_data meshes that the benchmark does not report,
+#: random_urdfs 000, 006, 008 and 010 at 0.1 m (3 draws per count, the bucket's count:
+#: ``python scripts/bench_poisson.py --tune``, then ``--fit-from``; its ``calibration.json`` is
+#: :data:`MAPS_FILE`). Reported on other meshes in docs/experiments.md. Read them through
+#: :func:`fit_shape_calibration`; call them with the distances,
+#: ``cal(mean, var, observation_distance(points, grid))``.
+FIT_SHAPE_CALIBRATION: dict[tuple[str, int], InsideCalibration | DistanceCalibration] = (
+    load_calibration_maps(resources.files(__package__).joinpath(MAPS_FILE).read_text())
 )
 
 
-def fit_shape_calibration(normals: bool, points: int, one_sided: bool = False) -> InsideCalibration:
+def fit_shape_calibration(
+    normals: bool, points: int, one_sided: bool = False
+) -> InsideCalibration | DistanceCalibration:
     """The :data:`FIT_SHAPE_CALIBRATION` map of a fit (arguments as :func:`calibration_key`)."""
     return FIT_SHAPE_CALIBRATION[calibration_key(normals, points, one_sided)]
