@@ -432,7 +432,7 @@ def observation_distance(
     points: torch.Tensor,
     query: torch.Tensor,
     mask: torch.Tensor | None = None,
-    chunk: int = CHUNK,
+    chunk: int = 1024,
 ) -> torch.Tensor:
     """Distance of each query point to the nearest observed point, in RMS radii of the points.
 
@@ -444,7 +444,8 @@ def observation_distance(
         points: Observed surface points `(..., N, d)`.
         query: Query points `(G, d)` (shared) or `(..., G, d)`.
         mask: Optional bool `(..., N)`, True for real points (padding False); >= 2 real ones.
-        chunk: Query points per distance block (bounds the memory of the `(..., chunk, N)` block).
+        chunk: Query points per distance block (bounds the `(..., chunk, N)` block; small blocks
+            stay in cache: 1024 took a fifth of the time of 65536 for 400 points on a CPU).
 
     Returns:
         `(..., G)` distances in units of the RMS radius, ``points``' dtype and device.
@@ -476,12 +477,16 @@ def observation_distance(
     if bool((rms <= 0).any()):
         raise InputDataError("`points`: all real points of some batch member coincide")
     batch = points.shape[:-2]
-    q = query.expand(batch + query.shape[-2:])
-    far = torch.finfo(points.dtype).max
+    # squared distances expanded into a matmul about the centroid (cdist is far slower on the
+    # CPU); the rounding, eps times the squared spread, is far below any band edge
+    x = points - center
+    q = query.expand(batch + query.shape[-2:]) - center
+    xx = x.square().sum(-1).masked_fill(~mask, torch.finfo(points.dtype).max).unsqueeze(-2)
     out = []
     for i in range(0, q.shape[-2], chunk):
-        dist = torch.cdist(q[..., i : i + chunk, :], points)  # (..., chunk, N)
-        out.append(dist.masked_fill(~mask.unsqueeze(-2), far).amin(-1))
+        qi = q[..., i : i + chunk, :]
+        s = (qi.square().sum(-1, keepdim=True) - 2.0 * qi @ x.mT) + xx  # (..., chunk, N)
+        out.append(s.amin(-1).clamp_min(0.0).sqrt())
     return torch.cat(out, -1) / rms
 
 
