@@ -8,10 +8,11 @@ import pytest
 import torch
 
 from tests.helpers import gen
-from torch_gpis.control import ControllerConfig, ReachGraspController
+from torch_gpis.control import ControllerConfig, ReachGraspController, default_tasks
 from torch_gpis.control.robot import TIPS, Robot
+from torch_gpis.control.rollout import rollout
 from torch_gpis.control.tasks import Field
-from torch_gpis.errors import ShapeError
+from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
 from torch_gpis.gp.gpis import GPIS
 from torch_gpis.gp.kernels import SquaredExponential
 from torch_gpis.potential import Potential
@@ -244,3 +245,46 @@ def test_bad_inputs(robot):
         ctl.step(two, q)
     with pytest.raises(ShapeError, match="q"):
         ctl.step(pot, q[:, :5])
+
+
+def test_tip_scale_bad_inputs(robot):
+    q = configurations(robot, seed=12)
+    pot = objects_near_hand(robot, q, 0.05)["sphere"]
+    ones = torch.ones(B, 3, dtype=torch.float64)
+    fast = ReachGraspController(robot)
+    ref = ReachGraspController(robot, tasks=default_tasks(robot, ControllerConfig()))
+    for ctl in (fast, ref):  # the fused and the task-list path check alike
+        with pytest.raises(ShapeError, match="tip_scale"):
+            ctl.step(pot, q, tip_scale=ones[:, :2])
+        with pytest.raises(ShapeError, match="tip_scale"):
+            ctl.step(pot, q, tip_scale=ones[:2])
+        with pytest.raises(DeviceDtypeError, match="tip_scale"):
+            ctl.step(pot, q, tip_scale=ones.float())
+        bad = ones.clone()
+        bad[2, 1] = -0.5
+        with pytest.raises(InputDataError, match="tip_scale"):
+            ctl.step(pot, q, tip_scale=bad)
+        bad[2, 1] = float("nan")
+        with pytest.raises(InputDataError, match="tip_scale"):
+            ctl.step(pot, q, tip_scale=bad)
+
+
+def test_a_tip_with_a_small_tip_scale_stays_off_the_surface(robot):
+    # From home onto a ball below the hand: with factor 1 every tip ends within a millimetre
+    # of the surface; with 0.05 on the first tip (its pull 20 times weaker) that tip stays
+    # more than 5 mm off while the other two arrive as before.
+    q = robot.home(B)
+    ball = objects_near_hand(robot, q, 0.03)["sphere"]
+    tips = robot.index(*TIPS)
+    start = ball.signed_distance(robot.forward(q, jacobian=False).pos[:, tips])
+    assert float(start.min()) > 0.05
+    ctl = ReachGraspController(robot)
+    end = {}
+    for s0 in (1.0, 0.05):
+        scale = torch.ones(B, 3, dtype=torch.float64)
+        scale[:, 0] = s0
+        traj = rollout(ctl, ball, q, steps=15, stop_early=False, tip_scale=scale)
+        end[s0] = ball.signed_distance(robot.forward(traj.final, jacobian=False).pos[:, tips])
+    assert float(end[1.0].abs().max()) < 1e-3
+    assert float(end[0.05][:, 0].min()) > 5e-3
+    assert float(end[0.05][:, 1:].abs().max()) < 1e-3

@@ -24,9 +24,9 @@ def pair(robot: Robot, cfg: ControllerConfig):
     return fast, ref
 
 
-def assert_same_system(fast, ref, pot, q, approach, sites=None, site_scale=None):
+def assert_same_system(fast, ref, pot, q, approach, sites=None, site_scale=None, tip_scale=None):
     """The fused normal equations equal ``sum J^T rho J`` and ``sum J^T rho (y* - y)``."""
-    evals = ref.evaluate(ref.context(pot, q, approach, sites, site_scale))
+    evals = ref.evaluate(ref.context(pot, q, approach, sites, site_scale, tip_scale))
     jac = torch.cat([e.jac for e in evals.values()], 1)
     rho = torch.cat([e.precision for e in evals.values()], 1)
     err = torch.cat([e.target - e.value for e in evals.values()], 1)
@@ -34,7 +34,7 @@ def assert_same_system(fast, ref, pot, q, approach, sites=None, site_scale=None)
     b_ref = (jac.mT @ (rho * err).unsqueeze(-1)).squeeze(-1)
     kin = fast.robot.kinematics(q)
     fgh = pot.mean_grad_hess(kin.pos[:, fast.field_points])
-    a, b, *_ = fast.fused.normal_equations(q, kin, fgh, approach, sites, site_scale)
+    a, b, *_ = fast.fused.normal_equations(q, kin, fgh, approach, sites, site_scale, tip_scale)
     scale = a_ref.abs().amax((-1, -2), keepdim=True)
     torch.testing.assert_close(a / scale, a_ref / scale, atol=1e-14, rtol=0)
     torch.testing.assert_close(b / scale[..., 0], b_ref / scale[..., 0], atol=1e-14, rtol=0)
@@ -46,7 +46,8 @@ def assert_same_step(fast, ref, pot, q, atol=1e-11, **kw):
     (1e-11 rad: MKL's reproducible mode, which tests/conftest.py sets, rounds differently from
     its default paths, and one joint of a sphere step differed by 1.07e-12.)
     """
-    assert_same_system(fast, ref, pot, q, kw.get("approach"))
+    assert_same_system(fast, ref, pot, q, kw.get("approach"), kw.get("sites"),
+                       kw.get("site_scale"), kw.get("tip_scale"))  # fmt: skip
     a, b = fast.step(pot, q, **kw), ref.step(pot, q, **kw)
     tol = {"atol": 1e-12, "rtol": 1e-9}
     for name in ("q", "dq"):
@@ -181,3 +182,54 @@ def test_fused_system_with_sites(robot):
     pot = objects_near_hand(robot, q, 0.01)["sphere"]
     fast, ref = pair(robot, ControllerConfig())
     assert_same_system(fast, ref, pot, q, None, *tip_sites(robot, q, 35))
+
+
+def tip_scales(q: torch.Tensor, seed: int) -> torch.Tensor:
+    """Per-tip precision factors in [0, 1] `(B, 3)`: robot 0 all ones, robot 1 one tip off."""
+    scale = torch.rand(q.shape[0], 3, generator=gen(seed), dtype=torch.float64)
+    scale[0] = 1.0
+    scale[1, 0] = 0.0
+    return scale
+
+
+@pytest.mark.parametrize("source", ["parametric", "gp"])
+def test_fused_step_equals_task_variables_with_tip_scale(robot, source):
+    q = configurations(robot, seed=36)
+    if source == "gp":
+        pot, atol = gp_near_hand(robot, q), 1e-7
+    else:
+        pot, atol = objects_near_hand(robot, q, 0.02)["sphere"], 1e-12
+    fast, ref = pair(robot, ControllerConfig())
+    v = 0.01 * torch.randn(q.shape, generator=gen(37), dtype=torch.float64)
+    tip = tip_scales(q, 38)
+    res = assert_same_step(fast, ref, pot, q, atol=atol, velocity=v, tip_scale=tip)
+    # With sites as well (the site rows keep their own scale: tip_scale leaves them alone).
+    sites, site_scale = tip_sites(robot, q, 39)
+    both = assert_same_step(fast, ref, pot, q, atol=atol, velocity=v, tip_scale=tip,
+                            sites=sites, site_scale=site_scale)  # fmt: skip
+    plain_sites = fast.step(pot, q, velocity=v, sites=sites, site_scale=site_scale)
+    assert torch.equal(both.costs["tip_site"], plain_sites.costs["tip_site"])
+    # The factor acts: the step changes where it is below 1, and robot 0 (all ones) steps as
+    # without it, to the last bit, in both paths.
+    for ctl in (fast, ref):
+        plain = ctl.step(pot, q, velocity=v)
+        scaled = ctl.step(pot, q, velocity=v, tip_scale=tip)
+        assert float((scaled.dq[1:] - plain.dq[1:]).abs().amax(-1).min()) > 1e-6
+        assert torch.equal(scaled.dq[0], plain.dq[0])
+        assert torch.equal(ctl.step(pot, q, velocity=v, tip_scale=torch.ones_like(tip)).dq,
+                           plain.dq)  # fmt: skip
+    # The costs are the plain ones times the factor, tip by tip (robot 1's tip 0 is off).
+    plain = fast.step(pot, q, velocity=v)
+    kin = robot.kinematics(q)
+    f = pot.mean_grad_hess(kin.pos[:, fast.field_points])[0][:, 1:4]
+    per_tip = 30.0 * (1.0 - f).clamp_min(0.0) * res.tip_distance.square()
+    torch.testing.assert_close(per_tip.sum(-1), plain.costs["tip_potential"], atol=1e-14, rtol=1e-9)
+    torch.testing.assert_close((per_tip * tip).sum(-1), res.costs["tip_potential"], atol=1e-14,
+                               rtol=1e-9)  # fmt: skip
+
+
+def test_fused_system_with_tip_scale(robot):
+    q = configurations(robot, seed=40)
+    pot = objects_near_hand(robot, q, 0.01)["box"]
+    fast, ref = pair(robot, ControllerConfig())
+    assert_same_system(fast, ref, pot, q, None, tip_scale=tip_scales(q, 41))

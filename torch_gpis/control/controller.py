@@ -78,8 +78,9 @@ class ControllerConfig:
         palm: Palm position weight (times ``f(y_h)``).
         palm_step: Length of the palm attractor's step, metres.
         palm_axis: Palm axis weight (times ``f(y_h)``).
-        tip: Fingertip potential weight (times ``1 - f(tip)``).
-        align: Fingertip alignment weight (times ``1 - f(tip)``).
+        tip: Fingertip potential weight (times ``1 - f(tip)``, and the per-tip ``tip_scale``
+            passed to :meth:`ReachGraspController.step`, if any).
+        align: Fingertip alignment weight (times ``1 - f(tip)``, and ``tip_scale`` likewise).
         opposition: Finger opposition weight (times ``f(y_h)``).
         site: Grasp-site weight (times ``1 - f(tip)`` and the per-robot scale the caller passes
             with the sites to :meth:`ReachGraspController.step`; without sites it is unused).
@@ -264,11 +265,12 @@ class ReachGraspController:
         approach: torch.Tensor | None = None,
         sites: torch.Tensor | None = None,
         site_scale: torch.Tensor | None = None,
+        tip_scale: torch.Tensor | None = None,
     ) -> StepContext:
         """Kinematics and potential at ``q`` `(B, Q)`: the input of every task variable."""
         kin = self.robot.forward(q)
         f, g, h = potential.mean_grad_hess(kin.pos[:, self.field_points])
-        return self._context(q, kin, (f, g, h), approach, sites, site_scale)
+        return self._context(q, kin, (f, g, h), approach, sites, site_scale, tip_scale)
 
     def _check_sites(self, q, sites, site_scale) -> None:
         if (sites is None) != (site_scale is None):
@@ -282,6 +284,18 @@ class ReachGraspController:
                 f"`sites` must have shape (B, 3, 3) and `site_scale` (B,) with B = {q.shape[0]}, "
                 f"got {tuple(sites.shape)} and {tuple(site_scale.shape)}"
             )
+
+    def _check_tip_scale(self, q, tip_scale) -> None:
+        if tip_scale is None:
+            return
+        check_same_device_dtype("tip_scale", tip_scale, "q", q)
+        if tip_scale.shape != (q.shape[0], 3):
+            raise ShapeError(
+                f"`tip_scale` must have shape (B, 3) = {(q.shape[0], 3)}, got "
+                f"{tuple(tip_scale.shape)}"
+            )
+        if not bool((torch.isfinite(tip_scale) & (tip_scale >= 0)).all()):
+            raise InputDataError("`tip_scale` must be finite and >= 0 (a precision factor)")
 
     def _check_inputs(self, q, fgh, approach, velocity) -> None:
         if approach is not None:
@@ -306,9 +320,12 @@ class ReachGraspController:
                 "batch shape (B,) or ()?)"
             )
 
-    def _context(self, q, kin, fgh, approach, sites=None, site_scale=None) -> StepContext:
+    def _context(
+        self, q, kin, fgh, approach, sites=None, site_scale=None, tip_scale=None
+    ) -> StepContext:
         self._check_inputs(q, fgh, approach, None)
         self._check_sites(q, sites, site_scale)
+        self._check_tip_scale(q, tip_scale)
         f, g, h = fgh
         lo, hi = self.robot.limits(q)
         return StepContext(
@@ -323,6 +340,7 @@ class ReachGraspController:
             config=self.config,
             sites=sites,
             site_scale=site_scale,
+            tip_scale=tip_scale,
         )
 
     def evaluate(self, ctx: StepContext) -> dict[str, TaskEval]:
@@ -378,6 +396,7 @@ class ReachGraspController:
         damping_scale: torch.Tensor | None = None,
         sites: torch.Tensor | None = None,
         site_scale: torch.Tensor | None = None,
+        tip_scale: torch.Tensor | None = None,
     ) -> StepResult:
         """One control step for ``B`` robots.
 
@@ -397,13 +416,20 @@ class ReachGraspController:
                 TipSite`; tips in ``robot_tips`` order).
             site_scale: With ``sites``, the per-robot scale `(B,)` of
                 ``ControllerConfig.site`` (0 turns a robot's sites off).
+            tip_scale: Optional per-robot, per-tip factors `(B, 3)` (>= 0, tips in
+                ``robot_tips`` order) of the precisions of the tip-potential and
+                tip-alignment variables (``ControllerConfig.tip`` and ``align`` times
+                ``1 - f(tip)`` times the factor): an uncertainty-aware grasp passes a
+                factor that falls with the posterior variance at the tip
+                (docs/episodes.md#uncertainty-aware-tips). None: no factor, the step is
+                bit-identical to one without the argument (so is a factor of exactly 1).
 
         Returns:
             A :class:`StepResult` with the new joints and per-task diagnostics.
         """
         if self.fused is None:
             return self._step_tasks(potential, q, velocity, approach, damping_scale, sites,
-                                    site_scale)  # fmt: skip
+                                    site_scale, tip_scale)  # fmt: skip
         kin = self.robot.kinematics(q)
         dev = q.device
         if dev not in self._field_index_t:
@@ -411,17 +437,26 @@ class ReachGraspController:
         fgh = potential.mean_grad_hess(kin.pos[:, self._field_index_t[dev]])
         self._check_inputs(q, fgh, approach, velocity)
         self._check_sites(q, sites, site_scale)
+        self._check_tip_scale(q, tip_scale)
         a, b, res, rho, tips = self.fused.normal_equations(q, kin, fgh, approach, sites,
-                                                           site_scale)  # fmt: skip
+                                                           site_scale, tip_scale)  # fmt: skip
         dq = self._regularised_solve(a, b, q, velocity, damping_scale)
         errors, costs = self.fused.diagnostics(res, rho)
         return self._finish(q, dq, velocity, damping_scale, errors, costs, tips)
 
     def _step_tasks(
-        self, potential, q, velocity, approach, damping_scale, sites=None, site_scale=None
+        self,
+        potential,
+        q,
+        velocity,
+        approach,
+        damping_scale,
+        sites=None,
+        site_scale=None,
+        tip_scale=None,
     ) -> StepResult:
         """:meth:`step` through the individual task variables."""
-        ctx = self.context(potential, q, approach, sites, site_scale)
+        ctx = self.context(potential, q, approach, sites, site_scale, tip_scale)
         evals = self.evaluate(ctx)
         self._check_inputs(q, (ctx.field.f,), approach, velocity)
         dq = self.solve(evals, q, velocity, damping_scale)

@@ -206,6 +206,7 @@ class FusedTasks:
         approach: torch.Tensor | None,
         sites: torch.Tensor | None = None,
         site_scale: torch.Tensor | None = None,
+        tip_scale: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Normal equations of all task variables and their residuals.
 
@@ -218,6 +219,9 @@ class FusedTasks:
             sites: Optional fingertip sites `(B, 3, 3)` (:class:`~torch_gpis.control.tasks.
                 TipSite`).
             site_scale: Their per-robot scales `(B,)` (with ``sites``).
+            tip_scale: Optional per-tip factors `(B, 3)` of the tip-potential and alignment
+                precisions (they multiply the tips' factors ``1 - f(tip)``, which only those
+                rows use); None leaves the system exactly as without.
 
         Returns:
             ``A`` `(B, Q, Q)` (``sum rho J^T J``), ``b`` `(B, Q)` (``sum J^T rho (y* - y)``),
@@ -268,9 +272,10 @@ class FusedTasks:
         res = torch.cat(
             [cfg.palm_step * v, y_c, y_afs + k["target_off"], opp, q - k["posture"], y_lim], 1
         )
-        fac = torch.cat(
-            [f.new_ones(n_b, 1), f_p.clamp(0.0, 1.0)[:, None], (1.0 - f[:, 1:4]).clamp_min(0.0)], 1
-        )
+        fac_tip = (1.0 - f[:, 1:4]).clamp_min(0.0)
+        if tip_scale is not None:
+            fac_tip = fac_tip * tip_scale  # the tip potential and alignment rows of each tip
+        fac = torch.cat([f.new_ones(n_b, 1), f_p.clamp(0.0, 1.0)[:, None], fac_tip], 1)
         rho = fac @ self._selection(k)  # (B, R + 2Q)
         ones = k["ones"]
         s = torch.cat(

@@ -65,6 +65,7 @@ def rollout(
     differentiable: bool = False,
     sites: torch.Tensor | None = None,
     site_scale: torch.Tensor | None = None,
+    tip_scale: torch.Tensor | None = None,
 ) -> Trajectory:
     """Run the controller from ``q0`` until the fingertips rest on the surface.
 
@@ -89,6 +90,8 @@ def rollout(
         sites: Optional fingertip sites `(B, 3, 3)` (see :meth:`ReachGraspController.step`),
             fixed over the rollout.
         site_scale: Their per-robot scales `(B,)` (with ``sites``).
+        tip_scale: Optional per-tip precision factors `(B, 3)` of the tip-potential and
+            alignment variables (see :meth:`ReachGraspController.step`), fixed over the rollout.
 
     Returns:
         A :class:`Trajectory`.
@@ -110,7 +113,8 @@ def rollout(
     costs: dict[str, list[torch.Tensor]] = {}
     for t in range(steps):
         res = controller.step(potential, q, velocity, approach=approach, damping_scale=scale,
-                              sites=sites, site_scale=site_scale)  # fmt: skip
+                              sites=sites, site_scale=site_scale,
+                              tip_scale=tip_scale)  # fmt: skip
         # Freezing a converged robot makes the trajectory jump where convergence happens, so the
         # differentiable rollout does not freeze.
         dq = res.dq if differentiable else torch.where(done[:, None], 0.0, res.dq)

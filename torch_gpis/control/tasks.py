@@ -28,6 +28,13 @@ potential ``1 - exp(-s/decay)``, whose slope is ``1/decay``, e.g. 10):
 * Grasp sites (optional, :class:`TipSite`): each fingertip is attracted to a site point the
   caller chose from the estimate (:mod:`torch_gpis.control.grasp_site`), with the tip
   potential's factor ``1 - f(tip)`` times a per-robot scale; without sites its precision is 0.
+* Uncertainty (optional, ``tip_scale``): a per-robot, per-tip factor `(B, 3)` in ``[0, 1]``
+  multiplies the precisions of a tip's two surface variables, :class:`TipPotential` and
+  :class:`TipAlignment` (Algorithm 1 gives both the same factor ``1 - f(tip)``; the surface's
+  normal is as unsure as its position where the posterior is), so that a tip is attracted
+  only where the estimate is confident (the uncertainty-aware grasp of Dragiev, Toussaint and
+  Gienger's 2013 follow-up). The caller derives it from the posterior variance at the tips
+  (docs/episodes.md#uncertainty-aware-tips); without it the factor is absent (not 1).
 """
 
 from __future__ import annotations
@@ -120,6 +127,8 @@ class StepContext:
         config: The controller configuration (weights, margins).
         sites: Optional fingertip site points `(B, 3, 3)` (tips in ``robot_tips`` order).
         site_scale: Their per-robot precision scales `(B,)` (with ``sites``).
+        tip_scale: Optional per-tip factors `(B, 3)` of the tip-potential and tip-alignment
+            precisions (tips in ``robot_tips`` order), or None.
     """
 
     q: torch.Tensor
@@ -133,6 +142,7 @@ class StepContext:
     config: object
     sites: torch.Tensor | None = None
     site_scale: torch.Tensor | None = None
+    tip_scale: torch.Tensor | None = None
 
     def at(self, *points: int) -> Field:
         """Field at tracked points (by tracked-point index)."""
@@ -234,13 +244,19 @@ class PalmAxis(TaskVariable):
         return TaskEval(y, torch.full_like(y, -1.0), rho, jac)
 
 
-def _tip_weight(w: float, f: torch.Tensor) -> torch.Tensor:
+def _tip_weight(w: float, f: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
     # Algorithm 1: rho proportional to 1 - f(tip); clipped at 0 where a GP overshoots above 1.
-    return w * (1.0 - f).clamp_min(0.0)
+    # The optional per-tip scale (B, 3) multiplies the factor before the weight, as the fused
+    # path does (its factors meet the weights in one product).
+    fac = (1.0 - f).clamp_min(0.0)
+    return w * (fac if scale is None else fac * scale)
 
 
 class TipPotential(TaskVariable):
-    """``y_s = f(tip) / sigma`` per fingertip (metres), target 0, precision ``w (1 - f(tip))``."""
+    """``y_s = f(tip) / sigma`` per fingertip (metres), target 0, precision ``w (1 - f(tip))``.
+
+    With ``ctx.tip_scale`` `(B, 3)` the precision is ``w (1 - f(tip)) s_tip``.
+    """
 
     name = "tip_potential"
 
@@ -249,11 +265,15 @@ class TipPotential(TaskVariable):
         idx = robot.index(*robot_tips(robot))
         ft = ctx.at(*idx)
         jac = (ft.ddist.unsqueeze(-1) * ctx.kin.jac_pos[:, idx]).sum(-2)  # (B, 3, Q)
-        return TaskEval(ft.dist, torch.zeros_like(ft.dist), _tip_weight(self.weight, ft.f), jac)
+        rho = _tip_weight(self.weight, ft.f, ctx.tip_scale)
+        return TaskEval(ft.dist, torch.zeros_like(ft.dist), rho, jac)
 
 
 class TipAlignment(TaskVariable):
-    """``y_f = <n(tip), z_tip>`` per fingertip, target -1, precision ``w (1 - f(tip))``."""
+    """``y_f = <n(tip), z_tip>`` per fingertip, target -1, precision ``w (1 - f(tip))``.
+
+    With ``ctx.tip_scale`` `(B, 3)` the precision is ``w (1 - f(tip)) s_tip``.
+    """
 
     name = "tip_alignment"
 
@@ -265,7 +285,8 @@ class TipAlignment(TaskVariable):
         y = (ft.n * z).sum(-1)
         dz = (ft.n.unsqueeze(-1) * ctx.kin.jac_z[:, idx]).sum(-2)
         dx = ((ft.dn.transpose(-1, -2) @ z.unsqueeze(-1)) * ctx.kin.jac_pos[:, idx]).sum(-2)
-        return TaskEval(y, torch.full_like(y, -1.0), _tip_weight(self.weight, ft.f), dz + dx)
+        rho = _tip_weight(self.weight, ft.f, ctx.tip_scale)
+        return TaskEval(y, torch.full_like(y, -1.0), rho, dz + dx)
 
 
 class TipSite(TaskVariable):
