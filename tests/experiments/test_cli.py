@@ -257,3 +257,15 @@ def test_grasp_site_option_passes_through_only_when_given():
     assert episode_options(parse(["evaluate", "--grasp-site"]))["grasp_site"] is True
     assert episode_options(parse(["evaluate", "--no-grasp-site"]))["grasp_site"] is False
     assert episode_options(parse(["grasp", "--no-grasp-site"]))["grasp_site"] is False
+
+
+def test_tip_variance_option_passes_through_only_when_given():
+    from torch_gpis.experiments.grasp import episode_options
+    from torch_gpis.sim.batch import _shared_settings
+
+    assert "tip_variance" not in episode_options(parse(["evaluate"]))  # the config's default
+    assert episode_options(parse(["evaluate", "--tip-variance"]))["tip_variance"] is True
+    assert episode_options(parse(["grasp", "--no-tip-variance"]))["tip_variance"] is False
+    # ... and reaches the episodes' config as a shared setting of the batch
+    eps = [{"extra": {"tip_variance": True}}, {"extra": {"tip_variance": True}}]
+    assert _shared_settings(eps) == {"tip_variance": True}

@@ -89,7 +89,7 @@ def check_device(parser: argparse.ArgumentParser, args: argparse.Namespace) -> N
 
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
-    """The episode options shared with evaluate: attempts, touches, policy, scorer, sites."""
+    """The episode options shared with evaluate: attempts, touches, policy, scorer, sites, tips."""
     parser.add_argument(
         "--attempts", type=_args.positive_int, default=None,
         help="grasp attempts: a failed closing or a lost lift opens the hand and regrasps from "
@@ -116,11 +116,16 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         "across its smallest horizontal extent, at mid-height (EpisodeConfig.grasp_site; "
         "default on for camera+touch, off for the other sources)",
     )  # fmt: skip
+    parser.add_argument(
+        "--tip-variance", action=argparse.BooleanOptionalAction, default=None,
+        help="uncertainty-aware tips: the posterior variance at each fingertip scales down "
+        "its pull to the estimate (EpisodeConfig.tip_variance; GP sources; default off)",
+    )  # fmt: skip
 
 
 def episode_options(args: argparse.Namespace) -> dict:
-    """The given ``--attempts``/``--touches``/``--touch-policy``/``--scorer``/``--grasp-site``."""
-    keys = ("attempts", "touches", "touch_policy", "scorer", "grasp_site")
+    """The given episode options (``--attempts`` ... ``--grasp-site``, ``--tip-variance``)."""
+    keys = ("attempts", "touches", "touch_policy", "scorer", "grasp_site", "tip_variance")
     return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
 
 

@@ -11,9 +11,9 @@ groups them so); each keeps its own seed, and its outcome does not depend on its
 on ``slots`` (docs/episodes.md#continuous-batching). Per-episode options may be given in
 ``extra``: ``size``, ``mass``, ``friction``; episode settings shared by the call: ``attempts``
 (:attr:`EpisodeConfig.attempts`), ``touches`` (:attr:`EpisodeConfig.touches`), ``touch_policy``
-(:attr:`EpisodeConfig.touch_policy`), ``grasp_site`` (:attr:`EpisodeConfig.grasp_site`) and
-``scorer`` (:attr:`EpisodeConfig.scorer`, a checkpoint path that every worker loads itself). The
-outcome's
+(:attr:`EpisodeConfig.touch_policy`), ``grasp_site`` (:attr:`EpisodeConfig.grasp_site`),
+``tip_variance`` (:attr:`EpisodeConfig.tip_variance`) and ``scorer``
+(:attr:`EpisodeConfig.scorer`, a checkpoint path that every worker loads itself). The outcome's
 per-attempt records (:attr:`Outcome.attempts`) are returned as ``grasp_attempts``: the
 evaluation runner's own ``attempts`` field counts its tries of a queue. ``device``
 (:attr:`EpisodeConfig.device`) is where a worker runs the episodes' torch work; the evaluation
@@ -37,10 +37,10 @@ ARRAYS_KEY = "_arrays"
 
 
 #: ``extra`` keys that set EpisodeConfig fields (the same for every episode of a batch).
-SHARED_SETTINGS = ("attempts", "touches", "scorer", "touch_policy", "grasp_site")
+SHARED_SETTINGS = ("attempts", "touches", "scorer", "touch_policy", "grasp_site", "tip_variance")
 #: Their types (JSON gives them back as plain values).
 _SETTING_TYPES = {"attempts": int, "touches": int, "scorer": str, "touch_policy": str,
-                  "grasp_site": bool}  # fmt: skip
+                  "grasp_site": bool, "tip_variance": bool}  # fmt: skip
 
 
 def _shared_settings(episodes: list[dict]) -> dict:

@@ -258,6 +258,18 @@ class EpisodeConfig:
         site_max_height: Sites only for an estimate whose top is at most this above the table
             (metres; None: any). The plain reach fails on flat objects (the nearest surface of
             a palm above them is the top face); around a tall one its tips find the sides.
+        tip_variance: GP sources: the uncertainty-aware grasp (docs/episodes.md#uncertainty-aware-
+            tips). Every reaching tick the posterior variance of ``f`` at the three fingertips,
+            over the slope squared (a distance variance ``var_d``, m^2, as the touch targets'
+            scores), scales the precisions of each tip's potential and alignment variables by
+            ``1 / (1 + var_d / tip_variance_scale^2)`` (``tip_scale`` of
+            :meth:`~torch_gpis.control.controller.ReachGraspController.step`): a tip is drawn
+            to the estimate where it is confident and held by the other tasks (sites, palm,
+            opposition) where it is not. Off: the reach is bit-identical to one without it.
+            Ignored by ``parametric`` (a fitted shape has no variance).
+        tip_variance_scale: The posterior standard deviation of the distance (metres) at which
+            a tip's precision halves: ``guard_margin``'s 1.5 cm, the one-view estimate's typical
+            error, so a tip where the estimate is surer than that keeps most of its pull.
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         record_data: Keep what each episode perceived and did as arrays
             (:attr:`EpisodeResult.data`, the fields of docs/evaluation.md#episode-data).
@@ -331,6 +343,8 @@ class EpisodeConfig:
     site_spacing: float = 0.05
     site_max_height: float | None = 0.06
     site_gap: float = 0.01
+    tip_variance: bool = False
+    tip_variance_scale: float = 0.015
     record_frames: bool = False
     record_data: bool = False
     record_trajectory: bool = True
@@ -367,6 +381,10 @@ class EpisodeConfig:
         if self.slip_ticks < 1 or not self.retreat_time > 0 or self.retreat_distance < 0:
             raise InputDataError(
                 "`slip_ticks` must be >= 1, `retreat_time` > 0 and `retreat_distance` >= 0"
+            )
+        if not (math.isfinite(self.tip_variance_scale) and self.tip_variance_scale > 0):
+            raise InputDataError(
+                f"`tip_variance_scale` must be > 0 (metres), got {self.tip_variance_scale!r}"
             )
         if self.scorer is not None:
             if self.shape_source == "parametric":
@@ -1000,6 +1018,8 @@ class GraspEpisodes:
             shift = (self.base_offsets - self.offsets)[rows, None, None]
             site = {"sites": self.sites[rows] - shift * self.site_out[rows],
                     "site_scale": self.site_scale[rows]}  # fmt: skip
+        if self.config.tip_variance and self.config.shape_source != "parametric":
+            site["tip_scale"] = self._tip_scale(potential, t.q_meas[rows], rows)
         res = self.controller.step(self._drive(potential, rows), t.q_meas[rows],
                                    self.velocity[rows], approach=self.approach[rows],
                                    damping_scale=self.damping[rows], **site)  # fmt: skip
@@ -1026,6 +1046,18 @@ class GraspEpisodes:
             t.at_table = [False] * n
             for i, stop in zip(guarded, self._tips_at_table(q[guarded]).tolist(), strict=True):
                 t.at_table[i] = stop
+
+    def _tip_scale(self, potential, q: torch.Tensor, rows: list[int]) -> torch.Tensor:
+        """``tip_variance``: the tips' precision factors `(R, 3)` of ``rows`` at joints ``q``.
+
+        ``1 / (1 + var_d / s0^2)`` with ``var_d`` the posterior variance of the (undriven)
+        estimate at each fingertip over its slope squared (m^2) and ``s0`` =
+        ``tip_variance_scale``: one forward kinematics and one variance call for the rows.
+        """
+        with torch.no_grad():
+            tips = self.robot.forward(q, jacobian=False).pos[:, self.tip_index]  # (R, 3, 3)
+            var = potential.take(rows).variance(tips) / self.slopes[rows, None].square()
+        return 1.0 / (1.0 + var / self.config.tip_variance_scale**2)
 
     def _row_tick(self, t: _Tick, i: int, potential) -> None:
         """Row ``i``'s phase logic for this tick (it adds the row to the tick's batched moves)."""
