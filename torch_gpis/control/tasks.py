@@ -32,8 +32,8 @@ potential ``1 - exp(-s/decay)``, whose slope is ``1/decay``, e.g. 10):
   multiplies the precisions of a tip's two surface variables, :class:`TipPotential` and
   :class:`TipAlignment` (Algorithm 1 gives both the same factor ``1 - f(tip)``; the surface's
   normal is as unsure as its position where the posterior is), so that a tip is attracted
-  only where the estimate is confident (the uncertainty-aware grasp of Dragiev, Toussaint and
-  Gienger's 2013 follow-up). The caller derives it from the posterior variance at the tips
+  only where the estimate is confident (the idea of Dragiev, Toussaint and Gienger's 2013
+  follow-up, uncertainty-aware grasping; the factor's form is the caller's). The caller derives it from the posterior variance at the tips
   (docs/episodes.md#uncertainty-aware-tips); without it the factor is absent (not 1).
 """
 
