@@ -28,13 +28,14 @@ potential ``1 - exp(-s/decay)``, whose slope is ``1/decay``, e.g. 10):
 * Grasp sites (optional, :class:`TipSite`): each fingertip is attracted to a site point the
   caller chose from the estimate (:mod:`torch_gpis.control.grasp_site`), with the tip
   potential's factor ``1 - f(tip)`` times a per-robot scale; without sites its precision is 0.
-* Uncertainty (optional, ``tip_scale``): a per-robot, per-tip factor `(B, 3)` in ``[0, 1]``
-  multiplies the precisions of a tip's two surface variables, :class:`TipPotential` and
+* Uncertainty (optional, ``tip_scale``): a per-robot, per-tip factor `(B, 3)` (>= 0) multiplies
+  the precisions of a tip's two surface variables, :class:`TipPotential` and
   :class:`TipAlignment` (Algorithm 1 gives both the same factor ``1 - f(tip)``; the surface's
   normal is as unsure as its position where the posterior is), so that a tip is attracted
   only where the estimate is confident (the idea of Dragiev, Toussaint and Gienger's 2013
-  follow-up, uncertainty-aware grasping; the factor's form is the caller's). The caller derives it from the posterior variance at the tips
-  (docs/episodes.md#uncertainty-aware-tips); without it the factor is absent (not 1).
+  follow-up, uncertainty-aware grasping; the factor's form is the caller's). The episodes
+  derive it from the posterior variance at the tips (docs/episodes.md); without it the factor
+  is absent (not 1).
 """
 
 from __future__ import annotations

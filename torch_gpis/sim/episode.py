@@ -258,15 +258,16 @@ class EpisodeConfig:
         site_max_height: Sites only for an estimate whose top is at most this above the table
             (metres; None: any). The plain reach fails on flat objects (the nearest surface of
             a palm above them is the top face); around a tall one its tips find the sides.
-        tip_variance: GP sources: the uncertainty-aware grasp (docs/episodes.md#uncertainty-aware-
-            tips). Every reaching tick the posterior variance of ``f`` at the three fingertips,
-            over the slope squared (a distance variance ``var_d``, m^2, as the touch targets'
-            scores), scales the precisions of each tip's potential and alignment variables by
-            ``1 / (1 + var_d / tip_variance_scale^2)`` (``tip_scale`` of
-            :meth:`~torch_gpis.control.controller.ReachGraspController.step`): a tip is drawn
-            to the estimate where it is confident and held by the other tasks (sites, palm,
-            opposition) where it is not. Off: the reach is bit-identical to one without it.
-            Ignored by ``parametric`` (a fitted shape has no variance).
+        tip_variance: GP sources: uncertainty-aware fingertips (docs/episodes.md, section
+            *Uncertainty-aware tips*). Every reaching tick the posterior variance of ``f`` at
+            the three fingertips, over the slope squared (a distance variance ``var_d``, m^2,
+            as the touch targets' scores), scales the precisions of each tip's potential and
+            alignment variables by ``1 / (1 + var_d / tip_variance_scale^2)`` (``tip_scale``
+            of :meth:`~torch_gpis.control.controller.ReachGraspController.step`): a tip is
+            drawn to the estimate where it is confident and held by the other tasks (sites,
+            palm, opposition) where it is not. Off: the reach is bit-identical to one without
+            it. Ignored by ``parametric`` (a fitted shape has no variance). Off by default:
+            on 60 meshes it won as many episodes as it lost (docs/episodes.md).
         tip_variance_scale: The posterior standard deviation of the distance (metres) at which
             a tip's precision halves: ``guard_margin``'s 1.5 cm, the one-view estimate's typical
             error, so a tip where the estimate is surer than that keeps most of its pull.
@@ -1011,18 +1012,19 @@ class GraspEpisodes:
         rows = [i for i, b in enumerate(self.alive) if self.envs[b].phase in (REACH, GUARD)]
         if not rows:
             return
-        site = {}
+        extra = {}
         if self.config.uses_grasp_sites and bool((self.site_scale[rows] > 0).any()):
             # The guarded move's shrinking standoff moves the sites inward with it (rows
             # without sites get precision 0: their rows add exact zeros).
             shift = (self.base_offsets - self.offsets)[rows, None, None]
-            site = {"sites": self.sites[rows] - shift * self.site_out[rows],
-                    "site_scale": self.site_scale[rows]}  # fmt: skip
+            extra = {"sites": self.sites[rows] - shift * self.site_out[rows],
+                     "site_scale": self.site_scale[rows]}  # fmt: skip
         if self.config.tip_variance and self.config.shape_source != "parametric":
-            site["tip_scale"] = self._tip_scale(potential, t.q_meas[rows], rows)
+            # uncertainty-aware tips: their pull falls with the posterior variance there
+            extra["tip_scale"] = self._tip_scale(potential, t.q_meas[rows], rows)
         res = self.controller.step(self._drive(potential, rows), t.q_meas[rows],
                                    self.velocity[rows], approach=self.approach[rows],
-                                   damping_scale=self.damping[rows], **site)  # fmt: skip
+                                   damping_scale=self.damping[rows], **extra)  # fmt: skip
         self.velocity[rows] = res.dq
         self.damping[rows] = res.damping_scale
         n = len(self.alive)
