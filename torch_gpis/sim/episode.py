@@ -270,6 +270,19 @@ class EpisodeConfig:
             10 cm tall, passes; a fallen 12 cm can, 7 cm high, does not).
         site_top_depth: Largest depth of a tall estimate's regrasp sites below its top
             (metres): mid-height sites on a tall object are beyond a hand that comes from above.
+        tip_variance: GP sources: uncertainty-aware fingertips (docs/episodes.md, section
+            *Uncertainty-aware tips*). Every reaching tick the posterior variance of ``f`` at
+            the three fingertips, over the slope squared (a distance variance ``var_d``, m^2,
+            as the touch targets' scores), scales the precisions of each tip's potential and
+            alignment variables by ``1 / (1 + var_d / tip_variance_scale^2)`` (``tip_scale``
+            of :meth:`~torch_gpis.control.controller.ReachGraspController.step`): a tip is
+            drawn to the estimate where it is confident and held by the other tasks (sites,
+            palm, opposition) where it is not. Off: the reach is bit-identical to one without
+            it. Ignored by ``parametric`` (a fitted shape has no variance). Off by default:
+            on 60 meshes it won as many episodes as it lost (docs/episodes.md).
+        tip_variance_scale: The posterior standard deviation of the distance (metres) at which
+            a tip's precision halves: ``guard_margin``'s 1.5 cm, the one-view estimate's typical
+            error, so a tip where the estimate is surer than that keeps most of its pull.
         record_frames: Render RGB frames at the phase changes (environment 0 only).
         record_data: Keep what each episode perceived and did as arrays
             (:attr:`EpisodeResult.data`, the fields of docs/evaluation.md#episode-data).
@@ -346,6 +359,8 @@ class EpisodeConfig:
     site_regrasp: bool = True
     site_top_depth: float = 0.025
     site_upright: float = 0.75
+    tip_variance: bool = False
+    tip_variance_scale: float = 0.015
     record_frames: bool = False
     record_data: bool = False
     record_trajectory: bool = True
@@ -382,6 +397,10 @@ class EpisodeConfig:
         if self.slip_ticks < 1 or not self.retreat_time > 0 or self.retreat_distance < 0:
             raise InputDataError(
                 "`slip_ticks` must be >= 1, `retreat_time` > 0 and `retreat_distance` >= 0"
+            )
+        if not (math.isfinite(self.tip_variance_scale) and self.tip_variance_scale > 0):
+            raise InputDataError(
+                f"`tip_variance_scale` must be > 0 (metres), got {self.tip_variance_scale!r}"
             )
         if self.scorer is not None:
             if self.shape_source == "parametric":
@@ -1019,16 +1038,19 @@ class GraspEpisodes:
         rows = [i for i, b in enumerate(self.alive) if self.envs[b].phase in (REACH, GUARD)]
         if not rows:
             return
-        site = {}
+        extra = {}
         if self.config.uses_grasp_sites and bool((self.site_scale[rows] > 0).any()):
             # The guarded move's shrinking standoff moves the sites inward with it (rows
             # without sites get precision 0: their rows add exact zeros).
             shift = (self.base_offsets - self.offsets)[rows, None, None]
-            site = {"sites": self.sites[rows] - shift * self.site_out[rows],
-                    "site_scale": self.site_scale[rows]}  # fmt: skip
+            extra = {"sites": self.sites[rows] - shift * self.site_out[rows],
+                     "site_scale": self.site_scale[rows]}  # fmt: skip
+        if self.config.tip_variance and self.config.shape_source != "parametric":
+            # uncertainty-aware tips: their pull falls with the posterior variance there
+            extra["tip_scale"] = self._tip_scale(potential, t.q_meas[rows], rows)
         res = self.controller.step(self._drive(potential, rows), t.q_meas[rows],
                                    self.velocity[rows], approach=self.approach[rows],
-                                   damping_scale=self.damping[rows], **site)  # fmt: skip
+                                   damping_scale=self.damping[rows], **extra)  # fmt: skip
         self.velocity[rows] = res.dq
         self.damping[rows] = res.damping_scale
         n = len(self.alive)
@@ -1052,6 +1074,18 @@ class GraspEpisodes:
             t.at_table = [False] * n
             for i, stop in zip(guarded, self._tips_at_table(q[guarded]).tolist(), strict=True):
                 t.at_table[i] = stop
+
+    def _tip_scale(self, potential, q: torch.Tensor, rows: list[int]) -> torch.Tensor:
+        """``tip_variance``: the tips' precision factors `(R, 3)` of ``rows`` at joints ``q``.
+
+        ``1 / (1 + var_d / s0^2)`` with ``var_d`` the posterior variance of the (undriven)
+        estimate at each fingertip over its slope squared (m^2) and ``s0`` =
+        ``tip_variance_scale``: one forward kinematics and one variance call for the rows.
+        """
+        with torch.no_grad():
+            tips = self.robot.forward(q, jacobian=False).pos[:, self.tip_index]  # (R, 3, 3)
+            var = potential.take(rows).variance(tips) / self.slopes[rows, None].square()
+        return 1.0 / (1.0 + var / self.config.tip_variance_scale**2)
 
     def _row_tick(self, t: _Tick, i: int, potential) -> None:
         """Row ``i``'s phase logic for this tick (it adds the row to the tick's batched moves)."""
