@@ -109,8 +109,8 @@ def test_pads_get_torsional_friction_and_the_other_links_none(robot):
 
     s = Scene(ObjectSpec("box"), SceneConfig(pad_spinning_friction=0.004), robot=robot)
     try:
-        info = {j: pb.getDynamicsInfo(s.robot_id, j, physicsClientId=s.client)
-                for j in range(-1, pb.getNumJoints(s.robot_id, physicsClientId=s.client))}  # fmt: skip
+        links = range(-1, pb.getNumJoints(s.robot_id, physicsClientId=s.client))
+        info = {j: pb.getDynamicsInfo(s.robot_id, j, physicsClientId=s.client) for j in links}
         assert len(s.pad_links) == 6
         for j, d in info.items():
             lateral, spinning = d[1], d[7]
