@@ -156,13 +156,17 @@ def tip_sites(robot: Robot, q: torch.Tensor, seed: int) -> tuple[torch.Tensor, t
     return sites, scale
 
 
+def potential_near_hand(robot: Robot, q: torch.Tensor, source: str, shape: str):
+    """A GP (``source`` "gp") or a parametric ``shape`` near the hand, and the step tolerance."""
+    if source == "gp":
+        return gp_near_hand(robot, q), 1e-7
+    return objects_near_hand(robot, q, 0.02)[shape], 1e-12
+
+
 @pytest.mark.parametrize("source", ["parametric", "gp"])
 def test_fused_step_equals_task_variables_with_sites(robot, source):
     q = configurations(robot, seed=31)
-    if source == "gp":
-        pot, atol = gp_near_hand(robot, q), 1e-7
-    else:
-        pot, atol = objects_near_hand(robot, q, 0.02)["box"], 1e-12
+    pot, atol = potential_near_hand(robot, q, source, "box")
     fast, ref = pair(robot, ControllerConfig())
     sites, scale = tip_sites(robot, q, 32)
     v = 0.01 * torch.randn(q.shape, generator=gen(33), dtype=torch.float64)
@@ -195,10 +199,7 @@ def tip_scales(q: torch.Tensor, seed: int) -> torch.Tensor:
 @pytest.mark.parametrize("source", ["parametric", "gp"])
 def test_fused_step_equals_task_variables_with_tip_scale(robot, source):
     q = configurations(robot, seed=36)
-    if source == "gp":
-        pot, atol = gp_near_hand(robot, q), 1e-7
-    else:
-        pot, atol = objects_near_hand(robot, q, 0.02)["sphere"], 1e-12
+    pot, atol = potential_near_hand(robot, q, source, "sphere")
     fast, ref = pair(robot, ControllerConfig())
     v = 0.01 * torch.randn(q.shape, generator=gen(37), dtype=torch.float64)
     tip = tip_scales(q, 38)
