@@ -46,7 +46,7 @@ class ForcedSlip:
 @pytest.fixture(scope="module")
 def slipped():
     fault = ForcedSlip(ticks=15)
-    cfg = EpisodeConfig(shape_source="camera+touch", attempts=3, **SHORT)
+    cfg = EpisodeConfig(shape_source="camera+touch", attempts=3, site_regrasp=True, **SHORT)
     res = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(),
                         fault=fault).run()  # fmt: skip
     return fault, res

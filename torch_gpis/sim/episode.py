@@ -263,7 +263,9 @@ class EpisodeConfig:
             its top: its first attempt, without sites, took the hand's plain reach, whose tips
             find the top rim, and lost it (measured on the tall paper box, docs/episodes.md).
             Upright: taller than ``site_upright`` times its extent along its major horizontal
-            axis; a can that fell over, pinched above its axis, rolls away.
+            axis; a can that fell over, pinched above its axis, rolls away. Off by default: on
+            the fresh paper seed 91 it lifted 2 more boxes and 4 fewer cans than without
+            (docs/episodes.md).
         site_upright: A one-view estimate is too long along its major axis (the 6 cm paper
             box came out 8-14 cm long at its regrasp site height, 1.3-2.3 times), so an
             estimate counts as upright when its height exceeds 0.75 of that length (the box,
@@ -356,7 +358,7 @@ class EpisodeConfig:
     site_spacing: float = 0.05
     site_max_height: float | None = 0.06
     site_gap: float = 0.01
-    site_regrasp: bool = True
+    site_regrasp: bool = False
     site_top_depth: float = 0.025
     site_upright: float = 0.75
     tip_variance: bool = False
