@@ -823,18 +823,17 @@ class GraspEpisodes:
             r = slice(i, i + 1)
             center, radius, top = self.centers[r], self.radii[r], self.tops[r]
         cfg = self.config
+        height = float(top[0]) - cfg.scene.table_height
         depth = None
-        if cfg.site_max_height is not None:
-            if float(top[0]) - cfg.scene.table_height > cfg.site_max_height:
-                if not cfg.site_regrasp or env.attempt == 1:
-                    return  # tall: no sites (and nothing computed)
-                depth = cfg.site_top_depth  # a tall estimate's regrasp: sites near its top
+        if cfg.site_max_height is not None and height > cfg.site_max_height:
+            if not cfg.site_regrasp or env.attempt == 1:
+                return  # tall: no sites (and nothing computed)
+            depth = cfg.site_top_depth  # a tall estimate's regrasp: sites near its top
         tips = self.robot.forward(q[None], jacobian=False).pos[:, self.tip_index]
         with torch.no_grad():
             found = grasp_sites(driven, center, radius, tips, cfg.scene.table_height,
                                 self.offsets[i : i + 1], clearance=cfg.site_clearance,
                                 spacing=cfg.site_spacing, top=top, depth=depth)  # fmt: skip
-        height = float(top[0]) - cfg.scene.table_height
         if depth is not None and height <= cfg.site_upright * float(found.length[0]):
             return  # not upright (e.g. a can that fell over): pinched near its top, it rolls
         if bool(found.valid[0]):
