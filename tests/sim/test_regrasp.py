@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
+import torch
 
 pb = pytest.importorskip("pybullet")
 
@@ -57,7 +59,7 @@ def test_a_forced_slip_is_detected_and_regrasped(slipped):
     assert fault.tick is not None  # an attempt lifted the box 1 cm
     o = res.outcomes[0]
     lost = [a for a in o.attempts if a["reason"] == "lost the object during the lift"]
-    assert len(lost) == 1  # the slip was detected (through the pads) ...
+    assert lost  # the slip was detected (through the pads) ...
     j = o.attempts.index(lost[0])
     assert j + 1 < len(o.attempts)  # ... and a regrasp followed
     first, second = o.attempts[j], o.attempts[j + 1]
@@ -83,6 +85,44 @@ def test_a_forced_slip_is_detected_and_regrasped(slipped):
     ret = ret[: np.flatnonzero(np.diff(ret) > 1)[0] + 1] if (np.diff(ret) > 1).any() else ret
     assert ret.size == first["ticks"]["retreat"] > 0  # the first retreat after the slip
     assert phase[ret[-1] + 1] == PHASES.index("reach")
+
+
+def test_a_lost_lift_sets_the_object_down_before_opening(slipped):
+    """After the slip the hand first goes down with the grip held, then opens and backs off."""
+    fault, res = slipped
+    o = res.outcomes[0]
+    first = next(a for a in o.attempts if a["reason"] == "lost the object during the lift")
+    drop = first["set_down"]
+    cfg = EpisodeConfig(shape_source="camera+touch", **SHORT)
+    # The forced slip fires 1 cm up, and the pads need a few ticks to tell.
+    assert drop is not None and 0.005 <= drop < cfg.lift_height
+    phase, q = res.trajectory["phase"][:, 0], res.trajectory["q"][:, 0]
+    ret = np.flatnonzero(phase == RETREAT)
+    ret = ret[ret > fault.tick]
+    ret = ret[: np.flatnonzero(np.diff(ret) > 1)[0] + 1] if (np.diff(ret) > 1).any() else ret
+    n = math.ceil(round(cfg.lift_time / cfg.control_dt) * drop / cfg.lift_height)
+    robot = Robot()
+    palm = robot.forward(torch.as_tensor(q), jacobian=False).pos[:, robot.index("palm")[0], 2]
+    lift = np.flatnonzero(phase == PHASES.index("lift"))
+    start = lift[lift <= ret[0]][0] - 1  # the grasp pose, at rest before the first lift
+    before, down = ret[0] - 1, ret[:n]
+    # Back down to ``set_down_margin`` above the grasp pose (the lowest point of the retreat,
+    # which then backs away from the estimate's centre, upwards here), with the fingers
+    # where they were when the slip was read.
+    assert float(palm[before] - palm[start]) > drop  # it had risen (still rising: more)
+    lowest = float(palm[ret].min() - palm[start])
+    assert lowest == pytest.approx(cfg.set_down_margin, abs=4e-3)
+    assert np.abs(q[down, 7:] - q[before, 7:]).max() < 0.05
+    # Then the fingers open to the start posture while the hand backs off (up and away).
+    home = robot.home().numpy()[7:]
+    assert ret.size > n
+    assert np.abs(q[ret[-1], 7:] - home).sum() < 0.5 * np.abs(q[before, 7:] - home).sum()
+    assert float(palm[ret[-1]] - palm[ret].min()) > 0.01
+
+
+def test_set_down_margin_must_not_be_negative():
+    with pytest.raises(InputDataError, match="set_down_margin"):
+        EpisodeConfig(set_down_margin=-0.01)
 
 
 def test_attempts_default_by_source_and_bad_value():

@@ -52,7 +52,10 @@ Phases per environment:
 
 Regrasp: a closing without a pressed finger, or a lift or hold that loses the object (read from
 the pads), opens the hand, backs it off (*retreat*) and reaches again from the refined estimate,
-up to ``attempts`` attempts; ``Outcome.attempts`` records each.
+up to ``attempts`` attempts; ``Outcome.attempts`` records each. A lift that lost the object
+first *sets it down*: the hand goes back down by the height it rose (less ``set_down_margin``)
+with the grip held, and only then opens, so a slipping object is put back on the table rather
+than dropped or flung from mid-air.
 
 Grasp quality: the pad reading at the start of the lift (the end of closing) gives the
 Ferrari-Canny ``epsilon`` of the sensed grasp (:mod:`torch_gpis.geometry.grasp_quality`; the
@@ -232,6 +235,12 @@ class EpisodeConfig:
         retreat_distance: A regrasp backs the hand off this far (metres), away from the
             estimate's centre, while the fingers open.
         retreat_time: Duration of that retreat (s; a cosine profile).
+        set_down: After a lift or hold that lost the object, lower the hand with the grip held
+            by the height it rose (from the commanded joints) less ``set_down_margin``, at the
+            lift's speed, before it opens and retreats; a fingertip at ``guard_table`` above
+            the table ends the lowering early. Off: the hand opens where it lost the object.
+        set_down_margin: Height (m) above its grasp pose at which the lowering stops (an
+            object that slipped down in the hand is not pushed into the table).
         relook: GP sources: after a lift that lost the object, the camera looks again and
             the next attempt reaches on that fresh estimate (the object may have moved). None:
             on, except with ``record_data`` (its arrays describe the one GP an episode built
@@ -351,6 +360,8 @@ class EpisodeConfig:
     slip_ticks: int = 3
     retreat_distance: float = 0.06
     retreat_time: float = 1.0
+    set_down: bool = True
+    set_down_margin: float = 0.01
     relook: bool | None = None
     scorer: str | None = None
     grasp_site: bool | None = None
@@ -396,6 +407,8 @@ class EpisodeConfig:
         if self.touch_policy not in ("variance", "random"):
             raise InputDataError(f"`touch_policy` must be 'variance' or 'random', got "
                                  f"{self.touch_policy!r}")  # fmt: skip
+        if not self.set_down_margin >= 0:
+            raise InputDataError(f"`set_down_margin` must be >= 0, got {self.set_down_margin}")
         if self.slip_ticks < 1 or not self.retreat_time > 0 or self.retreat_distance < 0:
             raise InputDataError(
                 "`slip_ticks` must be >= 1, `retreat_time` > 0 and `retreat_distance` >= 0"
@@ -565,6 +578,9 @@ class _Env:
         self.slip_count = 0
         self.pending: list[tuple[np.ndarray, np.ndarray]] = []  # ``camera``: for a regrasp
         self.retreat: tuple | None = None  # (hand points, unit direction) of a retreat
+        self.set_down: tuple | None = None  # (hand points, drop, ticks) before a retreat
+        self.set_down_drop: float | None = None  # the attempt's set-down (m), for its record
+        self.retreat_tick0 = 0  # retreat ticks spent setting the object down
         self.given_up: str | None = None  # why the attempt being retreated from failed
         # Exploration: the record, the current touch (target, normal, waypoints, stage) and
         # the touches left.
@@ -653,6 +669,7 @@ class _Tick:
         self.guarding: list[int] = []  # rows of a guarded move: one batched IK
         self.regrasp: list[tuple[int, str]] = []  # (row, why): attempts given up this tick
         self.retreating: list[tuple[int, float]] = []  # (row, share of the retreat done)
+        self.lowering: list[tuple[int, float]] = []  # (row, height): setting an object down
         self.restarted: list[int] = []  # rows whose retreat ends: reach again
         self.exploring: list[int] = []  # rows touching the estimate: one batched IK
 
@@ -1193,10 +1210,15 @@ class GraspEpisodes:
                 self._frame(b, "grasp")
         elif env.phase in (LIFT, HOLD) and self._lost_grasp(env, rd):
             t.regrasp.append((i, f"lost the object during the {PHASES[env.phase]}"))
+        elif env.phase == RETREAT and env.set_down is not None:
+            _, drop, n = env.set_down
+            s = min(1.0, env.ticks["retreat"] / n)
+            t.lowering.append((i, -drop * 0.5 * (1 - math.cos(math.pi * s))))
         elif env.phase == RETREAT:
-            s = min(1.0, env.ticks["retreat"] / self._retreat_ticks)
+            k = env.ticks["retreat"] - env.retreat_tick0
+            s = min(1.0, k / self._retreat_ticks)
             t.retreating.append((i, 0.5 * (1 - math.cos(math.pi * s))))
-            if env.ticks["retreat"] >= self._retreat_ticks:
+            if k >= self._retreat_ticks:
                 t.restarted.append(i)
         elif env.phase == LIFT:
             s = min(1.0, env.ticks["lift"] / self._lift_ticks)
@@ -1224,7 +1246,9 @@ class GraspEpisodes:
                                                   q_meas, t.readings)  # fmt: skip
             self.velocity[ended] = 0.0  # the reach starts from rest
         if t.regrasp:
-            potential = self._begin_regrasp(potential, t.regrasp, alive, q_cmd, q_meas)
+            potential = self._begin_regrasp(potential, t, alive, q_cmd, q_meas)
+        if t.lowering:
+            self._set_down_ik(t.lowering, alive, q_cmd)
         if t.retreating:
             self._retreat_ik(t.retreating, alive, q_cmd)
         for i in t.restarted:
@@ -1618,33 +1642,37 @@ class GraspEpisodes:
         """The JSON-ready record of the current attempt (see :attr:`Outcome.attempts`)."""
         rec = {"attempt": env.attempt, "reason": reason, "touches": env.touches - env.touches0}
         rec.update({"contacts": [], "pressed": 0, "epsilon": None, "sites": env.sites})
+        rec["set_down"] = env.set_down_drop
         rec.update(env.close_record)
         rec["ticks"] = dict(env.ticks)
         return rec
 
-    def _begin_regrasp(self, potential, rows: list[tuple[int, str]], alive, q_cmd, q_meas):
+    def _begin_regrasp(self, potential, t: _Tick, alive, q_cmd, q_meas):
         """Give up the attempts of ``rows``: log them, add their contacts, open and back off.
 
         ``camera+touch`` has added its contacts online; a ``camera`` estimate takes the
         contacts of the failed attempt now (one batched update). A closing without a pressed
         finger adds its fingertips' end positions as free space. The hand then retreats
         ``retreat_distance`` away from the approach point (the estimate's centre) while the
-        fingers open to the start posture.
+        fingers open to the start posture; a lift that lost the object first sets it down
+        (:meth:`_set_down_drop`).
         """
-        home = self.robot.home(like=q_cmd)
-        hand = slice(7, None)
+        rows = t.regrasp
         pending = [[] for _ in alive]
         for i, why in rows:
             env = self.envs[alive[i]]
             env.given_up = why  # logged when the retreat ends (with its ticks)
             pending[i], env.pending = env.pending, []
-            points = self._hand_points(q_meas[i])
-            away = points[0] - self.approach[i].to(points)
-            away = away / away.norm().clamp_min(1e-9)
-            env.retreat = (points, away)
-            q_cmd[i] = q_meas[i]
-            q_cmd[i, hand] = home[hand]
             env.phase = RETREAT
+            env.retreat_tick0 = 0
+            drop = self._set_down_drop(env, q_cmd[i], why)
+            if drop > 0.0:
+                # Grip held (the hand joints keep their targets); the retreat starts below.
+                n = max(2, math.ceil(self._lift_ticks * drop / self.config.lift_height))
+                env.set_down = (self._hand_points(q_cmd[i]), drop, n)
+                env.set_down_drop = drop
+            else:
+                self._open_and_back_off(i, q_cmd, q_meas)
         if any(pending):
             potential = self._rows_update(potential, pending, alive)
         # A closing that pressed nothing swept free space: where its fingertips ended, the
@@ -1653,6 +1681,51 @@ class GraspEpisodes:
         if empty:
             potential = self._miss_update(potential, empty, q_meas)
         return potential
+
+    def _set_down_drop(self, env: _Env, q: torch.Tensor, why: str) -> float:
+        """How far (m) a hand that lost its object while lifting lowers it first (0: not at all).
+
+        Only after a lift or hold that lost the object: the height the hand points rose since
+        the lift started, at the commanded joints ``q`` `(Q,)` (what the robot knows), less
+        ``set_down_margin``; below 5 mm it is not worth it. The pads cannot tell whether the
+        object is still in the hand (it may hang on a finger's link, which has no pad), so
+        the hand always goes down.
+        """
+        cfg = self.config
+        if not cfg.set_down or env.lift_start is None or not why.startswith("lost the object"):
+            return 0.0
+        rose = float((self._hand_points(q)[:, 2] - env.lift_start[0][:, 2]).mean())
+        drop = rose - cfg.set_down_margin
+        return drop if drop >= 0.005 else 0.0
+
+    def _open_and_back_off(self, i: int, q_cmd: torch.Tensor, q_meas: torch.Tensor) -> None:
+        """Row ``i`` starts its retreat from where it is: arm held, fingers open to home."""
+        env = self.envs[self.alive[i]]
+        points = self._hand_points(q_meas[i])
+        away = points[0] - self.approach[i].to(points)
+        env.retreat = (points, away / away.norm().clamp_min(1e-9))
+        env.set_down = None
+        env.retreat_tick0 = env.ticks["retreat"]
+        hand = slice(7, None)
+        q_cmd[i] = q_meas[i]
+        q_cmd[i, hand] = self.robot.home(like=q_cmd)[hand]
+
+    def _set_down_ik(self, rows: list[tuple[int, float]], alive, q_cmd):
+        """Arm joints for the rows setting an object down ``(row, height)``: one batched IK.
+
+        A row whose lowering is done, or whose fingertips come within ``guard_table`` of the
+        table, opens and starts its retreat on the next tick.
+        """
+        idx = [i for i, _ in rows]
+        envs = [self.envs[alive[i]] for i in idx]
+        start = torch.stack([e.set_down[0] for e in envs])
+        dz = torch.tensor([h for _, h in rows], dtype=q_cmd.dtype, device=q_cmd.device)
+        q_cmd[idx] = self._lift_ik(start, q_cmd[idx], dz)
+        low = self._tips_at_table(q_cmd[idx]).tolist()
+        for i, e, at_table in zip(idx, envs, low, strict=True):
+            if at_table or e.ticks["retreat"] >= e.set_down[2]:
+                self._open_and_back_off(i, q_cmd, q_cmd)
+        return q_cmd
 
     def _retreat_ik(self, rows: list[tuple[int, float]], alive, q_cmd):
         """Arm joints for the retreating rows ``(row, share done)``: one batched IK."""
@@ -1686,7 +1759,8 @@ class GraspEpisodes:
         env.gripped = set()
         env.last_touch = {}
         env.closing_timed_out = False
-        env.lift_start = env.grasp = env.retreat = None
+        env.lift_start = env.grasp = env.retreat = env.set_down = env.set_down_drop = None
+        env.retreat_tick0 = 0
         env.close_record = {}
         env.slip_count = 0
         self.offsets[i] = self.base_offsets[i]
