@@ -127,7 +127,8 @@ def test_set_down_margin_must_not_be_negative():
 
 def test_attempts_default_by_source_and_bad_value():
     assert EpisodeConfig(shape_source="camera+touch").max_attempts == 3
-    assert EpisodeConfig(shape_source="parametric").max_attempts == 1
+    assert EpisodeConfig(shape_source="parametric").max_attempts == 3
+    assert EpisodeConfig(shape_source="parametric", attempts=1).max_attempts == 1
     assert EpisodeConfig(shape_source="parametric", attempts=2).max_attempts == 2
     with pytest.raises(InputDataError, match="attempts"):
         EpisodeConfig(attempts=0)
@@ -197,3 +198,23 @@ def test_a_lost_lift_looks_again_and_reaches_on_the_fresh_estimate():
     assert not EpisodeConfig(shape_source="camera+touch", record_data=True).relooks
     assert not EpisodeConfig(shape_source="camera+touch", relook=False).relooks
     assert EpisodeConfig(shape_source="camera+touch").relooks
+
+
+def test_parametric_regrasps_a_lost_lift_on_a_fresh_fit():
+    """The baseline retries too: after the forced slip it fits its class to a fresh look."""
+    fault = ForcedSlip(ticks=15)
+    cfg = EpisodeConfig(shape_source="parametric", attempts=2, **SHORT)
+    ep = _Looks([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(), fault=fault)
+    ep.looks = []
+    o = ep.run().outcomes[0]
+    assert fault.tick is not None
+    assert [a["reason"] for a in o.attempts][:1] == ["lost the object during the lift"]
+    assert len(o.attempts) == 2 and o.attempts[1]["ticks"]["reach"] > 0
+    assert len(ep.looks) == 1
+    found, pos = ep.looks[0]
+    # a box fitted where the box lies now; the second reach aimed at it
+    assert np.linalg.norm(found.center.numpy()[0, :2] - pos[:2]) < 0.02
+    assert np.allclose(ep.approach[0].numpy(), found.center.numpy()[0])
+    # the object moved since the first look: the second reach does not take that for a
+    # touch (the baseline's motion check is relative to the latest look)
+    assert o.attempts[1]["ticks"]["reach"] > 1

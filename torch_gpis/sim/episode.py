@@ -194,8 +194,9 @@ class EpisodeConfig:
             with no finger pressed or without force closure (``closure_check``), or a lift
             that loses the object (``slip_*``, from the pads only), opens the hand, backs it
             off and reaches again from the estimate refined by the contacts, at most this many
-            attempts in all. None: 3 for the GP sources, 1 for ``parametric`` (its fitted
-            shape learns nothing from a contact).
+            attempts in all. None: 3. ``parametric`` retries too: its fitted shape learns
+            nothing from a contact, but after a lost lift it is fitted again to a fresh look
+            (``relook``), and a set-down object is often grasped the second time.
         touches: ``camera+explore``: exploratory touches before the reach (the explore
             phase of docs/episodes.md; 0 skips it).
         explore_approach: A touch starts this far off the estimated surface (metres) and moves
@@ -437,10 +438,10 @@ class EpisodeConfig:
 
     @property
     def max_attempts(self) -> int:
-        """``attempts`` resolved: 3 for a GP source, 1 for ``parametric`` when None."""
+        """``attempts`` resolved: 3 when None."""
         if self.attempts is not None:
             return self.attempts
-        return 1 if self.shape_source == "parametric" else 3
+        return 3
 
 
 @dataclass
@@ -558,6 +559,7 @@ class _Env:
         self.last_touch: dict[int, np.ndarray] = {}
         self.lift_start: tuple | None = None
         self.object_z0 = 0.0
+        self.object_ref = np.zeros(3)  # parametric: where the object was at the last look
         self.wall = 0.0
         self.success = False
         self.lifted: float | None = None
@@ -752,20 +754,13 @@ class GraspEpisodes:
             env.fail(f"simulator failed to build the scene: {exc}")
             return None
         home = robot.home()
-        gp = cfg.shape_source != "parametric"
         try:
             o, frame = self._observe_parked(b, self.seeds[b])
             if b == 0 and cfg.record_frames:
                 self.frames.append(("camera", frame))
             env.scene.reset_robot(home)
             env.scene.command(home)
-            if gp:
-                found = self._camera_estimate(b, o, frame)
-            else:
-                th = cfg.scene.table_height
-                kind = env.spec.kind if env.spec.is_primitive else "box"
-                o = self._on_device(o)
-                found = fit_parametric(kind, o.points, o.normals, th)
+            found = self._estimate(b, o, frame)
         except (pb.error, InputDataError) as exc:
             env.fail(f"perception failed: {exc}")
             return None
@@ -792,9 +787,18 @@ class GraspEpisodes:
         """A camera observation (drawn on the CPU, its noise from a CPU generator) on the device."""
         return replace(o, **{k: getattr(o, k).to(self.device) for k in o.__dataclass_fields__})
 
-    def _camera_estimate(self, b: int, o, frame):
-        """The class-free camera GP estimate of episode ``b`` from its observation."""
+    def _estimate(self, b: int, o, frame):
+        """Episode ``b``'s shape from its camera observation.
+
+        The GP sources' class-free camera GP, or ``parametric``'s fit of the object's true
+        class (a mesh as a box).
+        """
         cfg = self.config
+        if cfg.shape_source == "parametric":
+            spec = self.envs[b].spec
+            o = self._on_device(o)
+            return fit_parametric(spec.kind if spec.is_primitive else "box", o.points, o.normals,
+                                  cfg.scene.table_height)  # fmt: skip
         return camera_estimate(self._on_device(o), frame, self.envs[b].scene.object_id,
                                self._camera(), cfg.scene.table_height,
                                max_points=cfg.gp_max_points)  # fmt: skip
@@ -948,6 +952,7 @@ class GraspEpisodes:
             member = self._potential(i, found)
             env = self.envs[b]
             env.object_z0 = float(env.scene.object_start[0][2])
+            env.object_ref = np.asarray(env.scene.object_start[0], dtype=np.float64)
             env.traj = {"q": [], "phase": [], "pressure": [], "tip_f": [], "object": [],
                         "costs": []} if self.config.record_trajectory else None  # fmt: skip
             self.q_cmd[i] = self.robot.home(like=self.q_cmd)
@@ -1124,7 +1129,7 @@ class GraspEpisodes:
             touched = float(rd.force[0].max()) >= cfg.contact_force
             if cfg.shape_source == "parametric":
                 # The baseline may read the simulator: any link's force, object motion.
-                moved = np.linalg.norm(t.pos_now[i] - env.scene.object_start[0]) > cfg.moved_limit
+                moved = np.linalg.norm(t.pos_now[i] - env.object_ref) > cfg.moved_limit
                 touched = touched or float(rd.hand_force[0]) >= cfg.contact_force or moved
             timeout = env.ticks["reach"] >= cfg.max_reach_ticks
             if touched:
@@ -1678,7 +1683,7 @@ class GraspEpisodes:
         # A closing that pressed nothing swept free space: where its fingertips ended, the
         # estimate has no object (else the next attempt repeats the same miss).
         empty = [i for i, why in rows if why == "no finger pressed"]
-        if empty:
+        if empty and self.config.shape_source != "parametric":  # a fitted shape has no data
             potential = self._miss_update(potential, empty, q_meas)
         return potential
 
@@ -1739,12 +1744,12 @@ class GraspEpisodes:
         """The next attempt of environment ``b`` (row ``i``) reaches from where the hand is.
 
         After a lift that lost the object (it may have dropped, slid or tipped over, so the
-        contacts describe a pose it left), a GP source looks again (:meth:`_look_again`) and
-        the row's estimate is the fresh camera estimate. Returns the potential.
+        contacts describe a pose it left), the camera looks again (:meth:`_look_again`) and
+        the row's estimate is the fresh camera estimate (``parametric``: its class fitted
+        to the fresh view). Returns the potential.
         """
         env = self.envs[b]
-        if (self.config.shape_source != "parametric" and self.config.relooks
-                and str(env.given_up).startswith("lost the object")):  # fmt: skip
+        if self.config.relooks and str(env.given_up).startswith("lost the object"):
             found = self._look_again(b, i)
             if found is not None:
                 potential = potential.replaced(i, self._potential(i, found))
@@ -1777,7 +1782,8 @@ class GraspEpisodes:
         env, q = self.envs[b], self.q_cmd[i].cpu().clone()
         try:
             o, frame = self._observe_parked(b, self.seeds[b] + 7919 * env.attempt)
-            found = self._camera_estimate(b, o, frame)
+            found = self._estimate(b, o, frame)
+            env.object_ref = np.asarray(env.scene.object_pose()[0], dtype=np.float64)
         except (pb.error, InputDataError):
             found = None  # keep the refined estimate
         try:
