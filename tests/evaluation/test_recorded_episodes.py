@@ -74,8 +74,13 @@ def test_recorded_arrays_are_what_the_episode_used(run):
         k = item["touch_points"].shape[0]
         assert k == out["touch_observations"] > 0
         assert ((item["touch_pad"] >= 0) & (item["touch_pad"] < 6)).all()
-        pre_lift = sum(out["ticks"][p] for p in ("reach", "guard", "close"))
+        # (a regrasp's earlier attempts also lifted or retreated; the last one's lift and
+        # hold end the episode, and nothing is touched in them)
+        last = out["grasp_attempts"][-1]["ticks"]
+        pre_lift = sum(out["ticks"].values()) - last["lift"] - last["hold"]
         assert (item["touch_tick"] >= 1).all() and (item["touch_tick"] < pre_lift).all()
+        if len(out["grasp_attempts"]) == 1:
+            assert pre_lift == sum(out["ticks"][p] for p in ("reach", "guard", "close"))
         assert (item["touch_tick"].diff() >= 0).all()
         assert torch.allclose(item["touch_normals"].norm(dim=-1), torch.ones(k), atol=1e-5)
         assert item["q_close"].shape == item["q_hold"].shape == (q,)

@@ -41,8 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="touches (point+normal) per object")  # fmt: skip
     parser.add_argument("--seed", type=_args.nonnegative_int, default=0)
     parser.add_argument("--attempts", type=_args.positive_int, default=None,
-                        help="grasp attempts (regrasps) per episode; default 3 for the GP "
-                        "sources, 1 for parametric")  # fmt: skip
+                        help="grasp attempts (regrasps) per episode (default 3)")  # fmt: skip
     parser.add_argument("--explore-touches", type=_args.nonnegative_int, default=0,
                         help="also grasp with camera+explore after this many touches "
                         "(default 0: not)")  # fmt: skip

@@ -93,7 +93,7 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--attempts", type=_args.positive_int, default=None,
         help="grasp attempts: a failed closing or a lost lift opens the hand and regrasps from "
-        "the refined estimate (default 3 for the GP sources, 1 for parametric)",
+        "the refined estimate, after a lost lift from a fresh look (default 3)",
     )  # fmt: skip
     parser.add_argument(
         "--touches", type=_args.nonnegative_int, default=None,
