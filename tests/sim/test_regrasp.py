@@ -59,7 +59,7 @@ def test_a_forced_slip_is_detected_and_regrasped(slipped):
     assert fault.tick is not None  # an attempt lifted the box 1 cm
     o = res.outcomes[0]
     lost = [a for a in o.attempts if a["reason"] == "lost the object during the lift"]
-    assert lost  # the slip was detected (through the pads) ...
+    assert len(lost) == 1  # the slip was detected (through the pads) ...
     j = o.attempts.index(lost[0])
     assert j + 1 < len(o.attempts)  # ... and a regrasp followed
     first, second = o.attempts[j], o.attempts[j + 1]
@@ -87,13 +87,16 @@ def test_a_forced_slip_is_detected_and_regrasped(slipped):
     assert phase[ret[-1] + 1] == PHASES.index("reach")
 
 
-def test_a_lost_lift_sets_the_object_down_before_opening(slipped):
-    """After the slip the hand first goes down with the grip held, then opens and backs off."""
-    fault, res = slipped
+def test_a_lost_lift_sets_the_object_down_before_opening():
+    """``set_down``: after the slip the hand first goes down with the grip held, then opens."""
+    fault = ForcedSlip(ticks=15)
+    cfg = EpisodeConfig(shape_source="camera+touch", attempts=2, set_down=True, **SHORT)
+    res = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(),
+                        fault=fault).run()  # fmt: skip
     o = res.outcomes[0]
+    assert fault.tick is not None
     first = next(a for a in o.attempts if a["reason"] == "lost the object during the lift")
     drop = first["set_down"]
-    cfg = EpisodeConfig(shape_source="camera+touch", **SHORT)
     # The forced slip fires 1 cm up, and the pads need a few ticks to tell.
     assert drop is not None and 0.005 <= drop < cfg.lift_height
     phase, q = res.trajectory["phase"][:, 0], res.trajectory["q"][:, 0]
@@ -209,6 +212,7 @@ def test_parametric_regrasps_a_lost_lift_on_a_fresh_fit():
     o = ep.run().outcomes[0]
     assert fault.tick is not None
     assert [a["reason"] for a in o.attempts][:1] == ["lost the object during the lift"]
+    assert o.attempts[0]["set_down"] is None  # off by default
     assert len(o.attempts) == 2 and o.attempts[1]["ticks"]["reach"] > 0
     assert len(ep.looks) == 1
     found, pos = ep.looks[0]

@@ -52,10 +52,9 @@ Phases per environment:
 
 Regrasp: a closing without a pressed finger, or a lift or hold that loses the object (read from
 the pads), opens the hand, backs it off (*retreat*) and reaches again from the refined estimate,
-up to ``attempts`` attempts; ``Outcome.attempts`` records each. A lift that lost the object
-first *sets it down*: the hand goes back down by the height it rose (less ``set_down_margin``)
-with the grip held, and only then opens, so a slipping object is put back on the table rather
-than dropped or flung from mid-air.
+up to ``attempts`` attempts; ``Outcome.attempts`` records each. With ``set_down``, a lift
+that lost the object first *sets it down*: the hand goes back down by the height it rose (less
+``set_down_margin``) with the grip held, and only then opens.
 
 Grasp quality: the pad reading at the start of the lift (the end of closing) gives the
 Ferrari-Canny ``epsilon`` of the sensed grasp (:mod:`torch_gpis.geometry.grasp_quality`; the
@@ -239,7 +238,8 @@ class EpisodeConfig:
         set_down: After a lift or hold that lost the object, lower the hand with the grip held
             by the height it rose (from the commanded joints) less ``set_down_margin``, at the
             lift's speed, before it opens and retreats; a fingertip at ``guard_table`` above
-            the table ends the lowering early. Off: the hand opens where it lost the object.
+            the table ends the lowering early. Off (the default): the hand opens where it lost
+            the object. On the fresh paper seeds it tied (docs/episodes.md#a-lost-lift).
         set_down_margin: Height (m) above its grasp pose at which the lowering stops (an
             object that slipped down in the hand is not pushed into the table).
         relook: GP sources: after a lift that lost the object, the camera looks again and
@@ -361,7 +361,7 @@ class EpisodeConfig:
     slip_ticks: int = 3
     retreat_distance: float = 0.06
     retreat_time: float = 1.0
-    set_down: bool = True
+    set_down: bool = False
     set_down_margin: float = 0.01
     relook: bool | None = None
     scorer: str | None = None
@@ -1659,8 +1659,8 @@ class GraspEpisodes:
         contacts of the failed attempt now (one batched update). A closing without a pressed
         finger adds its fingertips' end positions as free space. The hand then retreats
         ``retreat_distance`` away from the approach point (the estimate's centre) while the
-        fingers open to the start posture; a lift that lost the object first sets it down
-        (:meth:`_set_down_drop`).
+        fingers open to the start posture; with ``set_down``, a lift that lost the object
+        first sets it down (:meth:`_set_down_drop`).
         """
         rows = t.regrasp
         pending = [[] for _ in alive]
