@@ -183,12 +183,17 @@ class _Looks(GraspEpisodes):
         return found
 
 
-def test_a_lost_lift_looks_again_and_reaches_on_the_fresh_estimate():
+def _slip_and_look(source: str):
+    """A forced slip of the box with two attempts; the episodes keep their second looks."""
     fault = ForcedSlip(ticks=15)
-    cfg = EpisodeConfig(shape_source="camera+touch", attempts=2, **SHORT)
+    cfg = EpisodeConfig(shape_source=source, attempts=2, **SHORT)
     ep = _Looks([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(), fault=fault)
     ep.looks = []
-    o = ep.run().outcomes[0]
+    return fault, ep, ep.run().outcomes[0]
+
+
+def test_a_lost_lift_looks_again_and_reaches_on_the_fresh_estimate():
+    _, ep, o = _slip_and_look("camera+touch")
     assert o.attempts[0]["reason"] == "lost the object during the lift"
     assert len(ep.looks) == 1  # one lost lift, one second look
     found, pos = ep.looks[0]
@@ -205,11 +210,7 @@ def test_a_lost_lift_looks_again_and_reaches_on_the_fresh_estimate():
 
 def test_parametric_regrasps_a_lost_lift_on_a_fresh_fit():
     """The baseline retries too: after the forced slip it fits its class to a fresh look."""
-    fault = ForcedSlip(ticks=15)
-    cfg = EpisodeConfig(shape_source="parametric", attempts=2, **SHORT)
-    ep = _Looks([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(), fault=fault)
-    ep.looks = []
-    o = ep.run().outcomes[0]
+    fault, ep, o = _slip_and_look("parametric")
     assert fault.tick is not None
     assert [a["reason"] for a in o.attempts][:1] == ["lost the object during the lift"]
     assert o.attempts[0]["set_down"] is None  # off by default
