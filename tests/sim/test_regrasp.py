@@ -223,3 +223,30 @@ def test_parametric_regrasps_a_lost_lift_on_a_fresh_fit():
     # the object moved since the first look: the second reach does not take that for a
     # touch (the baseline's motion check is relative to the latest look)
     assert o.attempts[1]["ticks"]["reach"] > 1
+
+
+class _Whisked(_Looks):
+    """The first closing finds nothing: the box is moved 8 cm aside as the closing starts."""
+
+    def _start_close(self, i, b, q_cmd, q_meas):
+        env = self.envs[b]
+        if env.attempt == 1 and not self.looks:
+            s = env.scene
+            pos, orn = s.object_pose()
+            pb.resetBasePositionAndOrientation(s.object_id, pos + np.array([0.0, 0.08, 0.0]), orn,
+                                               physicsClientId=s.client)  # fmt: skip
+        super()._start_close(i, b, q_cmd, q_meas)
+
+
+def test_parametric_looks_again_after_a_closing_that_pressed_nothing():
+    """A fitted shape learns nothing from a failed closing: the baseline refits to a new look."""
+    cfg = EpisodeConfig(shape_source="parametric", attempts=2, **SHORT)
+    ep = _Whisked([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot())
+    ep.looks = []
+    o = ep.run().outcomes[0]
+    assert o.attempts[0]["reason"] == "no finger pressed"
+    assert len(ep.looks) == 1
+    found, pos = ep.looks[0]
+    assert pos[1] > 0.05  # far from the first look (moved, and maybe pushed on)
+    assert np.linalg.norm(found.center.numpy()[0, :2] - pos[:2]) < 0.02
+    assert np.allclose(ep.approach[0].numpy(), found.center.numpy()[0])

@@ -242,8 +242,10 @@ class EpisodeConfig:
             the object. On the fresh paper seeds it tied (docs/episodes.md#a-lost-lift).
         set_down_margin: Height (m) above its grasp pose at which the lowering stops (an
             object that slipped down in the hand is not pushed into the table).
-        relook: GP sources: after a lift that lost the object, the camera looks again and
-            the next attempt reaches on that fresh estimate (the object may have moved). None:
+        relook: After a lift that lost the object, the camera looks again and the next
+            attempt reaches on that fresh estimate (the object may have moved);
+            ``parametric``, whose fit learns nothing from a contact, looks again after any
+            failed attempt (a closing that pressed nothing may have pushed the object). None:
             on, except with ``record_data`` (its arrays describe the one GP an episode built
             from its first look and its touches; a second look is not recorded yet).
         scorer: Path of a learned grasp scorer's checkpoint
@@ -1745,11 +1747,14 @@ class GraspEpisodes:
 
         After a lift that lost the object (it may have dropped, slid or tipped over, so the
         contacts describe a pose it left), the camera looks again (:meth:`_look_again`) and
-        the row's estimate is the fresh camera estimate (``parametric``: its class fitted
-        to the fresh view). Returns the potential.
+        the row's estimate is the fresh camera estimate; ``parametric`` looks again after any
+        failed attempt and fits its class to the fresh view. Returns the potential.
         """
         env = self.envs[b]
-        if self.config.relooks and str(env.given_up).startswith("lost the object"):
+        lost = str(env.given_up).startswith("lost the object")
+        # A fitted shape learns nothing from a failed closing; the object may have been
+        # pushed or tipped by it, so the baseline looks again after any failed attempt.
+        if self.config.relooks and (lost or self.config.shape_source == "parametric"):
             found = self._look_again(b, i)
             if found is not None:
                 potential = potential.replaced(i, self._potential(i, found))
