@@ -250,3 +250,51 @@ def test_parametric_looks_again_after_a_closing_that_pressed_nothing():
     assert pos[1] > 0.05  # far from the first look (moved, and maybe pushed on)
     assert np.linalg.norm(found.center.numpy()[0, :2] - pos[:2]) < 0.02
     assert np.allclose(ep.approach[0].numpy(), found.center.numpy()[0])
+
+
+def test_a_gp_source_takes_a_fresh_look_only_when_the_object_moved():
+    """After a closing that pressed nothing the camera looks again; a moved object's fresh
+    estimate replaces the refined one, an unmoved one's does not (``relook_moved``)."""
+    cfg = EpisodeConfig(shape_source="camera+touch", attempts=2, **SHORT)
+    ep = _Whisked([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot())
+    ep.looks = []
+    o = ep.run().outcomes[0]
+    assert o.attempts[0]["reason"] == "no finger pressed"
+    assert len(ep.looks) == 1
+    found, pos = ep.looks[0]
+    assert pos[1] > 0.05 and np.linalg.norm(found.center.numpy()[:2] - pos[:2]) < 0.02
+    assert np.allclose(ep.centers[0].numpy(), found.center.numpy())  # the fresh estimate
+    with pytest.raises(InputDataError, match="relook_moved"):
+        EpisodeConfig(relook_moved=-0.01)
+
+
+class _Unmoved(_Looks):
+    """A first closing that presses nothing on a box that stays put: every finger's pressure
+    is hidden from the episode during its first closing."""
+
+    def _closing_failed(self, env, rd, passed, potential=None, i=0):
+        if env.attempt == 1:
+            passed = torch.zeros_like(passed)
+        return super()._closing_failed(env, rd, passed, potential, i)
+
+
+def test_a_gp_source_keeps_its_refined_estimate_when_the_object_stayed():
+    cfg = EpisodeConfig(shape_source="camera+touch", attempts=2, **SHORT)
+    ep = _Unmoved([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot())
+    ep.looks = []
+    first = []
+    orig = ep._restart
+
+    def restart(b, i, potential):
+        first.append(ep.centers[i].clone())
+        return orig(b, i, potential)
+
+    ep._restart = restart
+    o = ep.run().outcomes[0]
+    assert o.attempts[0]["reason"] == "no finger pressed"
+    assert len(ep.looks) == 1
+    found, pos = ep.looks[0]
+    assert found is not None
+    moved = float((found.center - first[0]).norm())
+    assert moved <= cfg.relook_moved  # the camera saw the box where it was ...
+    assert torch.equal(ep.centers[0], first[0])  # ... so the refined estimate was kept

@@ -248,6 +248,11 @@ class EpisodeConfig:
             failed attempt (a closing that pressed nothing may have pushed the object). None:
             on, except with ``record_data`` (its arrays describe the one GP an episode built
             from its first look and its touches; a second look is not recorded yet).
+        relook_moved: GP sources, with ``relook``: after a failed closing (not a lost lift)
+            the camera looks again too, and the fresh estimate replaces the refined one only
+            if its centre is more than this (m) from the current estimate's (the closing
+            pushed the object, so its contacts and free space describe a pose it left).
+            None: no look after a failed closing.
         scorer: Path of a learned grasp scorer's checkpoint
             (:class:`~torch_gpis.control.grasp_scorer.GraspScorer`; GP sources only): a
             closing whose grasp scores below the checkpoint's threshold counts as failed and
@@ -366,6 +371,7 @@ class EpisodeConfig:
     set_down: bool = False
     set_down_margin: float = 0.01
     relook: bool | None = None
+    relook_moved: float | None = 0.01
     scorer: str | None = None
     grasp_site: bool | None = None
     site_clearance: float = 0.025
@@ -410,6 +416,8 @@ class EpisodeConfig:
         if self.touch_policy not in ("variance", "random"):
             raise InputDataError(f"`touch_policy` must be 'variance' or 'random', got "
                                  f"{self.touch_policy!r}")  # fmt: skip
+        if self.relook_moved is not None and not self.relook_moved >= 0:
+            raise InputDataError(f"`relook_moved` must be >= 0 or None, got {self.relook_moved}")
         if not self.set_down_margin >= 0:
             raise InputDataError(f"`set_down_margin` must be >= 0, got {self.set_down_margin}")
         if self.slip_ticks < 1 or not self.retreat_time > 0 or self.retreat_distance < 0:
@@ -1754,8 +1762,17 @@ class GraspEpisodes:
         lost = str(env.given_up).startswith("lost the object")
         # A fitted shape learns nothing from a failed closing; the object may have been
         # pushed or tipped by it, so the baseline looks again after any failed attempt.
-        if self.config.relooks and (lost or self.config.shape_source == "parametric"):
+        cfg = self.config
+        fitted = cfg.shape_source == "parametric"
+        moved = cfg.relook_moved is not None and not fitted
+        if cfg.relooks and (lost or fitted or moved):
             found = self._look_again(b, i)
+            # After a failed closing a GP source keeps its refined estimate (the contacts and
+            # free space it learned) unless the fresh look saw the object move.
+            if found is not None and not (lost or fitted) and float(
+                    (found.center.to(self.centers[i]) - self.centers[i]).norm()
+            ) <= cfg.relook_moved:  # fmt: skip
+                found = None
             if found is not None:
                 potential = potential.replaced(i, self._potential(i, found))
         env.log.append(self._attempt_record(env, env.given_up))
