@@ -238,9 +238,9 @@ class _Whisked(_Looks):
         super()._start_close(i, b, q_cmd, q_meas)
 
 
-def test_parametric_looks_again_after_a_closing_that_pressed_nothing():
-    """A fitted shape learns nothing from a failed closing: the baseline refits to a new look."""
-    cfg = EpisodeConfig(shape_source="parametric", attempts=2, **SHORT)
+def _whisked(source: str):
+    """The box moved aside as the first closing starts; returns the episode and its look."""
+    cfg = EpisodeConfig(shape_source=source, attempts=2, **SHORT)
     ep = _Whisked([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot())
     ep.looks = []
     o = ep.run().outcomes[0]
@@ -248,6 +248,12 @@ def test_parametric_looks_again_after_a_closing_that_pressed_nothing():
     assert len(ep.looks) == 1
     found, pos = ep.looks[0]
     assert pos[1] > 0.05  # far from the first look (moved, and maybe pushed on)
+    return ep, found, pos
+
+
+def test_parametric_looks_again_after_a_closing_that_pressed_nothing():
+    """A fitted shape learns nothing from a failed closing: the baseline refits to a new look."""
+    ep, found, pos = _whisked("parametric")
     assert np.linalg.norm(found.center.numpy()[0, :2] - pos[:2]) < 0.02
     assert np.allclose(ep.approach[0].numpy(), found.center.numpy()[0])
 
@@ -255,14 +261,8 @@ def test_parametric_looks_again_after_a_closing_that_pressed_nothing():
 def test_a_gp_source_takes_a_fresh_look_only_when_the_object_moved():
     """After a closing that pressed nothing the camera looks again; a moved object's fresh
     estimate replaces the refined one, an unmoved one's does not (``relook_moved``)."""
-    cfg = EpisodeConfig(shape_source="camera+touch", attempts=2, **SHORT)
-    ep = _Whisked([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot())
-    ep.looks = []
-    o = ep.run().outcomes[0]
-    assert o.attempts[0]["reason"] == "no finger pressed"
-    assert len(ep.looks) == 1
-    found, pos = ep.looks[0]
-    assert pos[1] > 0.05 and np.linalg.norm(found.center.numpy()[:2] - pos[:2]) < 0.02
+    ep, found, pos = _whisked("camera+touch")
+    assert np.linalg.norm(found.center.numpy()[:2] - pos[:2]) < 0.02
     assert np.allclose(ep.centers[0].numpy(), found.center.numpy())  # the fresh estimate
     with pytest.raises(InputDataError, match="relook_moved"):
         EpisodeConfig(relook_moved=-0.01)
