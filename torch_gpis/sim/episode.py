@@ -1261,7 +1261,7 @@ class GraspEpisodes:
                                                   q_meas, t.readings)  # fmt: skip
             self.velocity[ended] = 0.0  # the reach starts from rest
         if t.regrasp:
-            potential = self._begin_regrasp(potential, t, alive, q_cmd, q_meas)
+            potential = self._begin_regrasp(potential, t.regrasp, alive, q_cmd, q_meas)
         if t.lowering:
             self._set_down_ik(t.lowering, alive, q_cmd)
         if t.retreating:
@@ -1662,7 +1662,7 @@ class GraspEpisodes:
         rec["ticks"] = dict(env.ticks)
         return rec
 
-    def _begin_regrasp(self, potential, t: _Tick, alive, q_cmd, q_meas):
+    def _begin_regrasp(self, potential, rows: list[tuple[int, str]], alive, q_cmd, q_meas):
         """Give up the attempts of ``rows``: log them, add their contacts, open and back off.
 
         ``camera+touch`` has added its contacts online; a ``camera`` estimate takes the
@@ -1672,7 +1672,6 @@ class GraspEpisodes:
         fingers open to the start posture; with ``set_down``, a lift that lost the object
         first sets it down (:meth:`_set_down_drop`).
         """
-        rows = t.regrasp
         pending = [[] for _ in alive]
         for i, why in rows:
             env = self.envs[alive[i]]
@@ -1758,21 +1757,17 @@ class GraspEpisodes:
         the row's estimate is the fresh camera estimate; ``parametric`` looks again after any
         failed attempt and fits its class to the fresh view. Returns the potential.
         """
-        env = self.envs[b]
-        lost = str(env.given_up).startswith("lost the object")
-        # A fitted shape learns nothing from a failed closing; the object may have been
-        # pushed or tipped by it, so the baseline looks again after any failed attempt.
-        cfg = self.config
-        fitted = cfg.shape_source == "parametric"
-        moved = cfg.relook_moved is not None and not fitted
-        if cfg.relooks and (lost or fitted or moved):
+        env, cfg = self.envs[b], self.config
+        # After a lost lift the contacts describe a pose the object left, and a fitted shape
+        # learns nothing from a failed closing (which may have pushed or tipped the object):
+        # both take the fresh look. A GP source's failed closing keeps its refined estimate
+        # (the contacts and free space it learned) unless the fresh look saw the object move.
+        fresh = str(env.given_up).startswith("lost the object") or cfg.shape_source == "parametric"
+        if cfg.relooks and (fresh or cfg.relook_moved is not None):
             found = self._look_again(b, i)
-            # After a failed closing a GP source keeps its refined estimate (the contacts and
-            # free space it learned) unless the fresh look saw the object move.
-            if found is not None and not (lost or fitted) and float(
-                    (found.center.to(self.centers[i]) - self.centers[i]).norm()
-            ) <= cfg.relook_moved:  # fmt: skip
-                found = None
+            if found is not None and not fresh:
+                shift = float((found.center.to(self.centers[i]) - self.centers[i]).norm())
+                found = found if shift > cfg.relook_moved else None
             if found is not None:
                 potential = potential.replaced(i, self._potential(i, found))
         env.log.append(self._attempt_record(env, env.given_up))
@@ -1805,7 +1800,8 @@ class GraspEpisodes:
         try:
             o, frame = self._observe_parked(b, self.seeds[b] + 7919 * env.attempt)
             found = self._estimate(b, o, frame)
-            env.object_ref = np.asarray(env.scene.object_pose()[0], dtype=np.float64)
+            if self.config.shape_source == "parametric":  # its motion check reads the pose
+                env.object_ref = np.asarray(env.scene.object_pose()[0], dtype=np.float64)
         except (pb.error, InputDataError):
             found = None  # keep the refined estimate
         try:
