@@ -85,6 +85,14 @@ def test_a_forced_slip_is_detected_and_regrasped(slipped):
     ret = ret[: np.flatnonzero(np.diff(ret) > 1)[0] + 1] if (np.diff(ret) > 1).any() else ret
     assert ret.size == first["ticks"]["retreat"] > 0  # the first retreat after the slip
     assert phase[ret[-1] + 1] == PHASES.index("reach")
+    # ``retreat_up``: the hand went straight up by ``retreat_distance`` (the recorded joints
+    # are the measured ones, a tick behind the command: the first reach tick closes the gap).
+    robot = Robot()
+    q = torch.as_tensor(res.trajectory["q"][:, 0])
+    palm = robot.forward(q[ret[0] : ret[-1] + 2], jacobian=False).pos[:, robot.index("palm")[0]]
+    move = palm - palm[0]
+    assert float(move[-1, 2]) == pytest.approx(EpisodeConfig().retreat_distance, abs=5e-3)
+    assert float(move[:, :2].norm(dim=-1).max()) < 5e-3
 
 
 def test_a_lost_lift_sets_the_object_down_before_opening():
@@ -298,3 +306,20 @@ def test_a_gp_source_keeps_its_refined_estimate_when_the_object_stayed():
     moved = float((found.center - first[0]).norm())
     assert moved <= cfg.relook_moved  # the camera saw the box where it was ...
     assert torch.equal(ep.centers[0], first[0])  # ... so the refined estimate was kept
+
+
+@pytest.mark.parametrize("up", [True, False])
+def test_the_retreat_goes_straight_up_or_away_from_the_centre(up):
+    """``retreat_up``: the back-off direction is vertical, whatever side the hand came from."""
+    cfg = EpisodeConfig(shape_source="camera+touch", retreat_up=up, **SHORT)
+    ge = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot())
+    ge._open()
+    try:
+        q = ge.q_cmd.clone()
+        ge.approach[0] = ge._hand_points(q[0])[0] - torch.tensor([0.1, 0.05, 0.05]).to(q)
+        ge._open_and_back_off(0, ge.q_cmd, q)
+        direction = ge.envs[0].retreat[1]
+        want = torch.tensor([0.0, 0.0, 1.0]) if up else torch.tensor([0.1, 0.05, 0.05])
+        torch.testing.assert_close(direction, (want / want.norm()).to(direction))
+    finally:
+        ge.envs[0].scene.close()

@@ -232,8 +232,11 @@ class EpisodeConfig:
             force falls below this share of the force at the start of the lift, or fewer
             fingers press than ``min(2, pressing at the start)``.
         slip_ticks: ... for this many consecutive ticks (a single noisy reading is no slip).
-        retreat_distance: A regrasp backs the hand off this far (metres), away from the
-            estimate's centre, while the fingers open.
+        retreat_distance: A regrasp backs the hand off this far (metres) while the fingers
+            open: straight up (``retreat_up``) or away from the estimate's centre.
+        retreat_up: The retreat goes straight up, so the next reach comes down onto the object
+            from above; away from the estimate's centre, the hand backs off along the slant it
+            came in on and the next reach repeats the pinch that lost the object.
         retreat_time: Duration of that retreat (s; a cosine profile).
         set_down: After a lift or hold that lost the object, lower the hand with the grip held
             by the height it rose (from the commanded joints) less ``set_down_margin``, at the
@@ -367,6 +370,7 @@ class EpisodeConfig:
     slip_fraction: float = 0.2
     slip_ticks: int = 3
     retreat_distance: float = 0.06
+    retreat_up: bool = True
     retreat_time: float = 1.0
     set_down: bool = False
     set_down_margin: float = 0.01
@@ -1668,9 +1672,9 @@ class GraspEpisodes:
         ``camera+touch`` has added its contacts online; a ``camera`` estimate takes the
         contacts of the failed attempt now (one batched update). A closing without a pressed
         finger adds its fingertips' end positions as free space. The hand then retreats
-        ``retreat_distance`` away from the approach point (the estimate's centre) while the
-        fingers open to the start posture; with ``set_down``, a lift that lost the object
-        first sets it down (:meth:`_set_down_drop`).
+        ``retreat_distance`` (straight up; with ``retreat_up`` off, away from the approach
+        point, the estimate's centre) while the fingers open to the start posture; with
+        ``set_down``, a lift that lost the object first sets it down (:meth:`_set_down_drop`).
         """
         pending = [[] for _ in alive]
         for i, why in rows:
@@ -1716,7 +1720,11 @@ class GraspEpisodes:
         """Row ``i`` starts its retreat from where it is: arm held, fingers open to home."""
         env = self.envs[self.alive[i]]
         points = self._hand_points(q_meas[i])
-        away = points[0] - self.approach[i].to(points)
+        if self.config.retreat_up:
+            away = torch.zeros_like(points[0])
+            away[2] = 1.0
+        else:
+            away = points[0] - self.approach[i].to(points)
         env.retreat = (points, away / away.norm().clamp_min(1e-9))
         env.set_down = None
         env.retreat_tick0 = env.ticks["retreat"]
