@@ -129,3 +129,26 @@ def test_camera_gp_source_runs_batched(robot):
     torch.testing.assert_close(
         torch.tensor(res.trajectory["time"][:3]), torch.tensor([0.0, 0.05, 0.1]).double()
     )
+
+
+@pytest.mark.parametrize("source", ["camera+touch", "parametric"])
+def test_a_gp_reach_starts_over_the_estimate_and_parametric_from_home(robot, source):
+    """``start_over``: the fingertips' centroid above the estimate's centre, clear of its top."""
+    cfg = EpisodeConfig(shape_source=source, gp_max_points=60, **SHORT)
+    ge = GraspEpisodes([ObjectSpec("box", position=(0.5, 0.13), yaw=0.4)], cfg, robot=robot)
+    ge._open()
+    try:
+        q = ge.q_cmd[0]
+        tips = robot.forward(q[None], jacobian=False).pos[0, ge.tip_index]
+        home = robot.forward(robot.home()[None], jacobian=False).pos[0, ge.tip_index]
+        measured = torch.as_tensor(ge.envs[0].scene.joint_positions())
+        torch.testing.assert_close(measured, q.to(measured), atol=1e-6, rtol=0)  # put there
+        if source == "parametric":
+            torch.testing.assert_close(q, robot.home().to(q))
+            return
+        centre = ge.centers[0]
+        assert float((tips[:, :2].mean(0) - centre[:2]).norm()) < 0.005
+        assert float((home[:, :2].mean(0) - centre[:2]).norm()) > 0.1  # it did move
+        assert float(tips[:, 2].min()) >= float(ge.tops[0]) + cfg.start_clearance - 0.005
+    finally:
+        ge.envs[0].scene.close()

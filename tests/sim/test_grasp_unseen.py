@@ -24,14 +24,10 @@ PLACEMENTS = [
     ("random_urdfs/017/017.urdf", (0.56, 0.03), 1.1),
 ]
 # Known failures (strict: a fix makes them pass and the marker must then go). Outcomes are
-# deterministic for a thread count but sensitive to round-off; with the two guarded moves
-# (standoff first, then along the approach), the regrasp and every row's GP its own (no padding
-# from batch mates), the cans, the blob and the first box lift, and (the box of row 1 lifts with
-# ``site_regrasp`` on, and with ``set_down`` on, both off by default):
-KNOWN = {
-    1: "the box: the pads keep pressure through the lift while the box stays on the table "
-    "(rose 0.0 cm), so no regrasp starts",
-}
+# deterministic for a thread count but sensitive to round-off. None now: the box of row 1 (the
+# pads kept pressure through the lift while it stayed on the table) lifts since the reach
+# starts over the object (``start_over``).
+KNOWN: dict[int, str] = {}
 
 
 @pytest.fixture(scope="module")

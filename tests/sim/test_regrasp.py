@@ -118,14 +118,16 @@ def test_a_lost_lift_sets_the_object_down_before_opening():
     start = lift[lift <= ret[0]][0] - 1  # the grasp pose, at rest before the first lift
     before, down = ret[0] - 1, ret[:n]
     # Back down to ``set_down_margin`` above the grasp pose (the lowest point of the retreat,
-    # which then backs away from the estimate's centre, upwards here), with the fingers
-    # where they were when the slip was read.
+    # which then backs off upwards), with the grip held: the fingers do not open while the
+    # hand goes down (their measured joints may give a little where the object they hold
+    # meets the table).
     assert float(palm[before] - palm[start]) > drop  # it had risen (still rising: more)
     lowest = float(palm[ret].min() - palm[start])
     assert lowest == pytest.approx(cfg.set_down_margin, abs=4e-3)
-    assert np.abs(q[down, 7:] - q[before, 7:]).max() < 0.05
-    # Then the fingers open to the start posture while the hand backs off (up and away).
     home = robot.home().numpy()[7:]
+    closed = np.abs(q[before, 7:] - home).sum()
+    assert np.abs(q[down, 7:] - home).sum(-1).min() > 0.8 * closed
+    # Then the fingers open to the start posture while the hand backs off.
     assert ret.size > n
     assert np.abs(q[ret[-1], 7:] - home).sum() < 0.5 * np.abs(q[before, 7:] - home).sum()
     assert float(palm[ret[-1]] - palm[ret].min()) > 0.01

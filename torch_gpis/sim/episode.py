@@ -12,7 +12,8 @@ Phases per environment:
    shape source builds the estimate. ``parametric`` (the paper's baseline) is told the true
    class (:mod:`torch_gpis.sim.perception`); the GP sources see only the depth and
    segmentation images, the camera pose and the table (:mod:`torch_gpis.sim.camera_gp`), and
-   the approach point is the estimate's centre.
+   the approach point is the estimate's centre. With ``start_over`` (GP sources) the start
+   posture is the home pose moved over the estimate, so the reach comes down from above.
 1b. *explore* (``camera+explore``): ``touches`` guarded fingertip touches of the next-best
    targets (:func:`~torch_gpis.control.touch_targets.touch_targets`); each contact enters the
    GP through the pad model, each miss as free space (docs/episodes.md).
@@ -232,6 +233,13 @@ class EpisodeConfig:
             force falls below this share of the force at the start of the lift, or fewer
             fingers press than ``min(2, pressing at the start)``.
         slip_ticks: ... for this many consecutive ticks (a single noisy reading is no slip).
+        start_over: GP sources: the first reach starts from the home pose moved over the
+            estimate (fingertips' centroid above its centre), so that it comes down onto the
+            object from above; from the home pose itself (above the middle of the region) a
+            reach for an object off to the side arrives at a slant, and one finger lands on a
+            tall object's top rim. ``parametric`` keeps the home start.
+        start_clearance: ... with the fingertips at least this far (metres) above the camera's
+            top of the object.
         retreat_distance: A regrasp backs the hand off this far (metres) while the fingers
             open: straight up (``retreat_up``) or away from the estimate's centre.
         retreat_up: The retreat goes straight up, so the next reach comes down onto the object
@@ -369,6 +377,8 @@ class EpisodeConfig:
     slip_pressure: float = 500.0
     slip_fraction: float = 0.2
     slip_ticks: int = 3
+    start_over: bool = True
+    start_clearance: float = 0.04
     retreat_distance: float = 0.06
     retreat_up: bool = True
     retreat_time: float = 1.0
@@ -969,7 +979,7 @@ class GraspEpisodes:
             env.object_ref = np.asarray(env.scene.object_start[0], dtype=np.float64)
             env.traj = {"q": [], "phase": [], "pressure": [], "tip_f": [], "object": [],
                         "costs": []} if self.config.record_trajectory else None  # fmt: skip
-            self.q_cmd[i] = self.robot.home(like=self.q_cmd)
+            self.q_cmd[i] = self._start_pose(b, found)
             self.velocity[i] = 0.0
             self.damping[i] = 1.0
             self._choose_sites(i, self._driven(member, slice(i, i + 1)), self.q_cmd[i])
@@ -977,6 +987,32 @@ class GraspEpisodes:
                 self._start_explore([i], self.q_cmd)
             return member
         return None
+
+    def _start_pose(self, b: int, found) -> torch.Tensor:
+        """Episode ``b``'s joints `(Q,)` at the start of its first reach.
+
+        The home pose; with ``start_over`` (GP sources) the home pose translated, by the lift's
+        damped least squares on three hand points, so that the fingertips' centroid is above the
+        estimate's centre, at least ``start_clearance`` above the camera's top of the object.
+        The simulator puts the arm there, as it puts it back after the camera's look (no
+        simulated time passes: a free-space move above the table).
+        """
+        cfg = self.config
+        home = self.robot.home(like=self.q_cmd)
+        if not cfg.start_over or cfg.shape_source == "parametric":
+            return home
+        tips = self.robot.forward(home[None], jacobian=False).pos[0, self.tip_index]
+        centre = found.center.reshape(-1).to(home)
+        shift = torch.zeros(3, dtype=home.dtype, device=home.device)
+        shift[:2] = centre[:2] - tips[:, :2].mean(0)
+        shift[2] = max(0.0, float(found.top) + cfg.start_clearance - float(tips[:, 2].min()))
+        q = self._shift_ik(self._hand_points(home)[None], home[None].clone(), shift[None])[0]
+        try:
+            self.envs[b].scene.reset_robot(q.cpu())
+            self.envs[b].scene.command(q.cpu())
+        except pb.error as exc:
+            self.envs[b].fail(f"lost connection to the simulator: {exc}")
+        return q
 
     def _refill(self) -> None:
         """Every row whose episode ended takes the next one of the queue."""
