@@ -108,6 +108,9 @@ def test_nan_state_is_a_recorded_failure(robot):
 def test_bad_config_names_the_argument():
     with pytest.raises(InputDataError, match="shape_source"):
         EpisodeConfig(shape_source="lidar")
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(InputDataError, match="start_clearance"):
+            EpisodeConfig(start_clearance=bad)
     with pytest.raises(InputDataError, match="objects"):
         GraspEpisodes([])
 

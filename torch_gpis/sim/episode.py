@@ -434,6 +434,8 @@ class EpisodeConfig:
             raise InputDataError(f"`relook_moved` must be >= 0 or None, got {self.relook_moved}")
         if not self.set_down_margin >= 0:
             raise InputDataError(f"`set_down_margin` must be >= 0, got {self.set_down_margin}")
+        if not (math.isfinite(self.start_clearance) and self.start_clearance >= 0):
+            raise InputDataError(f"`start_clearance` must be >= 0, got {self.start_clearance}")
         if self.slip_ticks < 1 or not self.retreat_time > 0 or self.retreat_distance < 0:
             raise InputDataError(
                 "`slip_ticks` must be >= 1, `retreat_time` > 0 and `retreat_distance` >= 0"
