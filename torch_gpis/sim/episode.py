@@ -1003,12 +1003,13 @@ class GraspEpisodes:
         home = self.robot.home(like=self.q_cmd)
         if not cfg.start_over or cfg.shape_source == "parametric":
             return home
-        tips = self.robot.forward(home[None], jacobian=False).pos[0, self.tip_index]
+        pos = self.robot.forward(home[None], jacobian=False).pos[0]  # one FK: tips and hand
+        tips, hand = pos[self.tip_index], pos[self._lift_index]
         centre = found.center.reshape(-1).to(home)
         shift = torch.zeros(3, dtype=home.dtype, device=home.device)
         shift[:2] = centre[:2] - tips[:, :2].mean(0)
         shift[2] = max(0.0, float(found.top) + cfg.start_clearance - float(tips[:, 2].min()))
-        q = self._shift_ik(self._hand_points(home)[None], home[None].clone(), shift[None])[0]
+        q = self._shift_ik(hand[None], home[None].clone(), shift[None])[0]
         try:
             self.envs[b].scene.reset_robot(q.cpu())
             self.envs[b].scene.command(q.cpu())
