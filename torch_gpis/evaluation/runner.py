@@ -230,6 +230,24 @@ def _exit_with_parent(poll: float = 1.0) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
+def _manager_context(multiprocessing):
+    """The start method of the record queue's server: fork where that is safe, else spawn.
+
+    The server only relays records (no torch, no simulator). A spawned one imports the
+    caller's modules again, torch included: about 2 s of every run's start-up, paid before the
+    first worker starts. A fork costs milliseconds, but it is safe only from a process with
+    one thread (a fork copies the calling thread alone, and locks held by others stay held),
+    and only on Linux (macOS's system libraries do not survive a fork).
+    """
+    import sys
+    import threading
+
+    methods = multiprocessing.get_all_start_methods()
+    if sys.platform.startswith("linux") and "fork" in methods and threading.active_count() == 1:
+        return multiprocessing.get_context("fork")
+    return multiprocessing.get_context("spawn")
+
+
 def _pool(pebble, workers: int, ctx):
     """A pebble process pool of ``workers`` spawned workers that end with this process."""
     return pebble.ProcessPool(max_workers=workers, context=ctx, initializer=_exit_with_parent)
@@ -244,17 +262,36 @@ def _local_queues(
     retries: int,
     options: dict,
 ) -> Iterator[list[dict]]:
-    """Queues on a pebble process pool; records stream back through a managed queue."""
+    """Queues on a pebble process pool; records stream back through a managed queue.
+
+    The queue's server starts here, before the caller draws the first record (and starts a
+    progress bar's thread), so that it can be forked (:func:`_manager_context`).
+    """
+    import multiprocessing
+    from multiprocessing.managers import SyncManager
+
+    manager = SyncManager(ctx=_manager_context(multiprocessing))
+    manager.start(_exit_with_parent)  # the queue's server process ends with this one too
+    return _serve_queues(manager, batch_fn, queues, workers, slots, timeout, retries, options)
+
+
+def _serve_queues(
+    manager,
+    batch_fn: str,
+    queues: list[list[dict]],
+    workers: int,
+    slots: int,
+    timeout: float,
+    retries: int,
+    options: dict,
+) -> Iterator[list[dict]]:
+    """:func:`_local_queues`' records, on spawned workers that put them in ``manager``'s queue."""
     import multiprocessing
     import queue as queue_mod
 
     pebble = require("pebble", extra="eval")
     ctx = multiprocessing.get_context("spawn")
     work = _Work(queues, retries)
-    from multiprocessing.managers import SyncManager
-
-    manager = SyncManager(ctx=ctx)
-    manager.start(_exit_with_parent)  # the queue's server process ends with this one too
     with manager, _pool(pebble, workers, ctx) as pool:
         sink = manager.Queue()
         running: dict = {}  # job -> key
