@@ -108,6 +108,25 @@ def test_stack_batches_readings(loaded_pad):
     torch.testing.assert_close(both.pressure[1], r.pressure[0])
 
 
+def test_reading_fields_have_their_shapes_and_are_fresh_per_read(loaded_pad):
+    _, s, _ = loaded_pad
+    r, again = read_tactile(s), read_tactile(s, cells=(4, 2))
+    shapes = {"pressure": (1, 6), "force": (1, 6), "cells": (1, 6, 5, 3), "points": (1, 6, 3),
+              "normals": (1, 6, 3), "mask": (1, 6), "contacts": (1,), "hand_force": (1,),
+              "contact_points": (1, 6, 3), "contact_normals": (1, 6, 3)}  # fmt: skip
+    for k, shape in shapes.items():
+        v = getattr(r, k)
+        assert tuple(v.shape) == shape, k
+        want = {"mask": torch.bool, "contacts": torch.int64}.get(k, torch.float64)
+        assert v.dtype == want, k
+    assert again.cells.shape == (1, 6, 4, 2)
+    assert r.mask.any() and r.contacts.item() > 0 and r.hand_force.item() > 0
+    before = again.pressure.clone()
+    r.pressure.zero_()  # a reading owns its memory: changing one leaves the next alone
+    torch.testing.assert_close(again.pressure, before)
+    torch.testing.assert_close(read_tactile(s).pressure, before)
+
+
 def _ring_reading(radius: float = 0.03) -> TactileReading:
     """Hand-made reading: pads 0, 2, 4 touch a ball's equator 120 degrees apart, 1, 3, 5 not."""
     ang = torch.tensor([0.0, 2 * math.pi / 3, 4 * math.pi / 3], dtype=torch.float64)

@@ -98,11 +98,23 @@ class TactileReading:
 def pad_geometry(scene: Scene) -> list[tuple[float, float]]:
     """Pad sizes ``(length, width)`` (metres) from PyBullet's collision shapes, pad order."""
     sizes = []
-    for link in scene.pad_links:
-        data = pb.getCollisionShapeData(scene.robot_id, link, physicsClientId=scene.client)
-        dims = sorted(data[0][3], reverse=True)
+    for dims in _pad_boxes(scene):
+        dims = sorted(dims, reverse=True)
         sizes.append((float(dims[0]), float(dims[1])))
     return sizes
+
+
+def _pad_boxes(scene: Scene) -> list[tuple[float, float, float]]:
+    """The pads' collision box extents `(x, y, z)` in their link frames, pad order."""
+    return [
+        pb.getCollisionShapeData(scene.robot_id, link, physicsClientId=scene.client)[0][3]
+        for link in scene.pad_links
+    ]
+
+
+#: The float64 fields of a reading and their shapes after ``(B, 6)`` (``cells`` added per call).
+_FIELDS = {"pressure": (), "force": (), "points": (3,), "normals": (3,),
+           "contact_points": (3,), "contact_normals": (3,)}  # fmt: skip
 
 
 def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReading:
@@ -117,12 +129,17 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
     """
     if not hasattr(scene, "_pad_sizes"):
         scene._pad_sizes = pad_geometry(scene)
+        scene._pad_boxes = _pad_boxes(scene)
     rows, cols = cells
     n = len(scene.pad_links)
-    pressure, force = np.zeros(n), np.zeros(n)
-    cell = np.zeros((n, rows, cols))
-    points, normals, mask = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, dtype=bool)
-    exact_p, exact_n = np.zeros((n, 3)), np.zeros((n, 3))
+    # Built with the batch dimension and handed to torch without a copy: a reading is taken
+    # every tick of every world, and ten tensor conversions were most of its cost.
+    out = {k: np.zeros((1, n, *shape)) for k, shape in _FIELDS.items()}
+    out["cells"] = np.zeros((1, n, rows, cols))
+    mask_b = np.zeros((1, n), dtype=bool)
+    pressure, force, cell = out["pressure"][0], out["force"][0], out["cells"][0]
+    points, normals, mask = out["points"][0], out["normals"][0], mask_b[0]
+    exact_p, exact_n = out["contact_points"][0], out["contact_normals"][0]
     if not hasattr(scene, "_pad_parent"):
         scene._pad_parent = [
             pb.getJointInfo(scene.robot_id, link, physicsClientId=scene.client)[16]
@@ -159,12 +176,13 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
         mask[i] = True
         # Cell map: contact points in the pad frame; the pad's longer side is its x axis.
         local = (np.array([c[5] for c in cps]) - origin) @ rot
-        dims = pb.getCollisionShapeData(scene.robot_id, link, physicsClientId=scene.client)[0][3]
+        dims = scene._pad_boxes[i]
         long_axis = int(np.argmax(dims[:2]))
         u = local[:, long_axis] / length + 0.5
         v = local[:, 1 - long_axis] / width + 0.5
-        r = np.clip((u * rows).astype(int), 0, rows - 1)
-        k = np.clip((v * cols).astype(int), 0, cols - 1)
+        # np.minimum/np.maximum, not np.clip: the same integers, without clip's dtype checks
+        r = np.minimum(np.maximum((u * rows).astype(int), 0), rows - 1)
+        k = np.minimum(np.maximum((v * cols).astype(int), 0), cols - 1)
         np.add.at(cell[i], (r, k), fn / (length * width / (rows * cols)))
         # The pad model: pressure-weighted centroid of the cell centres, on the pad surface.
         w = cell[i] / cell[i].sum()
@@ -177,20 +195,11 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
         points[i] = origin + rot @ loc
         normals[i] = -rot[:, 2]
 
-    def t(a, dtype=torch.float64):
-        return torch.as_tensor(a, dtype=dtype).unsqueeze(0)
-
     return TactileReading(
-        pressure=t(pressure),
-        force=t(force),
-        cells=t(cell),
-        points=t(points),
-        normals=t(normals),
-        mask=t(mask, torch.bool),
-        contacts=torch.tensor([len(hand)]),
-        hand_force=torch.tensor([sum(c[9] for c in hand)], dtype=torch.float64),
-        contact_points=t(exact_p),
-        contact_normals=t(exact_n),
+        **{k: torch.from_numpy(a) for k, a in out.items()},
+        mask=torch.from_numpy(mask_b),
+        contacts=torch.from_numpy(np.array([len(hand)], dtype=np.int64)),
+        hand_force=torch.from_numpy(np.array([sum(c[9] for c in hand)], dtype=np.float64)),
     )
 
 
