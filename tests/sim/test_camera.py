@@ -74,3 +74,44 @@ def test_observe_builds_stereo_observations(scene):
 def test_unseen_body_is_an_error(scene):
     with pytest.raises(InputDataError, match="pixel"):
         object_points(render(scene), body=999)
+
+
+def _whole_image_points(frame, body, cfg, generator):
+    """The plain reference: triangulate every pixel, then keep the object's (as object_points)."""
+    cam, (h, w), k = cfg.stereo_camera(), frame.depth.shape, 2
+    ii, jj = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    uv = torch.stack([jj + 0.5 - w / 2, ii + 0.5 - h / 2], -1).to(torch.float64)
+    disparity = cfg.focal_length * cfg.baseline / torch.tensor(frame.depth)
+    uv = uv + cfg.pixel_std * torch.randn(uv.shape, generator=generator, dtype=torch.float64)
+    disparity = disparity + cfg.disparity_std * torch.randn(
+        disparity.shape, generator=generator, dtype=torch.float64
+    )
+    pts = cam.triangulate(uv.reshape(1, -1, 2), disparity.clamp_min(1e-3).reshape(1, -1))
+    pts = pts[0].reshape(h, w, 3)
+    du, dv = torch.zeros_like(pts), torch.zeros_like(pts)
+    du[:, k:-k] = pts[:, 2 * k :] - pts[:, : -2 * k]
+    dv[k:-k] = pts[2 * k :] - pts[: -2 * k]
+    nrm = torch.linalg.cross(dv, du)
+    nrm = torch.where((nrm * (torch.tensor(cfg.eye) - pts)).sum(-1, keepdim=True) < 0, -nrm, nrm)
+    m = torch.tensor(frame.segmentation == body)
+    inner = m.clone()
+    inner[:k] = inner[-k:] = inner[:, :k] = inner[:, -k:] = False
+    inner[k:-k] &= m[2 * k :] & m[: -2 * k]
+    inner[:, k:-k] &= m[:, 2 * k :] & m[:, : -2 * k]
+    good = inner & (nrm.norm(dim=-1) > 1e-9)
+    p, n = pts[good], nrm[good]
+    idx = torch.randperm(p.shape[0], generator=generator)[: cfg.max_points].sort().values
+    return p[idx], (n / n.norm(dim=-1, keepdim=True))[idx]
+
+
+@pytest.mark.parametrize("zoom", [1.0, 6.0])  # 6: the box fills the view, cut by its borders
+def test_points_of_the_object_crop_equal_the_whole_images(scene, zoom):
+    cfg = CameraConfig(focal_length=400.0 * zoom, target=(0.52, -0.08, 0.05))
+    frame = render(scene, cfg)
+    seg = frame.segmentation == scene.object_id
+    touches_border = bool(seg[0].any() or seg[-1].any() or seg[:, 0].any() or seg[:, -1].any())
+    assert touches_border == (zoom > 1)
+    p, n = object_points(frame, scene.object_id, cfg, generator=gen(3))
+    p_ref, n_ref = _whole_image_points(frame, scene.object_id, cfg, gen(3))
+    torch.testing.assert_close(p, p_ref, rtol=0, atol=0)
+    torch.testing.assert_close(n, n_ref, rtol=0, atol=0)

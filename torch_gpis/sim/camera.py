@@ -138,22 +138,30 @@ def object_points(
     mask = frame.segmentation == body
     if int(mask.sum()) < 10:
         raise InputDataError(f"the camera sees only {int(mask.sum())} pixel(s) of body {body}")
-    jj, ii = np.meshgrid(np.arange(w), np.arange(h))
-    uv = torch.tensor(
-        np.stack([jj + 0.5 - w / 2, ii + 0.5 - h / 2], -1), dtype=torch.float64
-    )  # (H, W, 2)
-    z = torch.tensor(frame.depth, dtype=torch.float64)
-    disparity = cfg.focal_length * cfg.baseline / z
-    if noise:
-        uv = uv + cfg.pixel_std * torch.randn(uv.shape, generator=generator, dtype=uv.dtype)
-        disparity = disparity + cfg.disparity_std * torch.randn(
-            disparity.shape, generator=generator, dtype=disparity.dtype
-        )
-    disparity = disparity.clamp_min(1e-3)
-    pts = cam.triangulate(uv.reshape(1, -1, 2), disparity.reshape(1, -1))[0].reshape(h, w, 3)
     # Normals from central differences of the noisy points over +-k pixels; k = 2 averages
     # enough noise for a usable normal, and the fit adds back the k-pixel rim it loses.
     k = 2
+    # Only the object's bounding box, k pixels wider, is triangulated: every stencil of an
+    # object pixel lies in it, so the points and normals are those of the whole image (the
+    # noise is still drawn for the whole image: the same draws for every crop).
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    r0, r1 = max(int(rows[0]) - k, 0), min(int(rows[-1]) + k + 1, h)
+    c0, c1 = max(int(cols[0]) - k, 0), min(int(cols[-1]) + k + 1, w)
+    jj, ii = np.meshgrid(np.arange(c0, c1), np.arange(r0, r1))
+    uv = torch.tensor(
+        np.stack([jj + 0.5 - w / 2, ii + 0.5 - h / 2], -1), dtype=torch.float64
+    )  # (h', w', 2)
+    z = torch.tensor(frame.depth[r0:r1, c0:c1], dtype=torch.float64)
+    disparity = cfg.focal_length * cfg.baseline / z
+    if noise:
+        duv = torch.randn((h, w, 2), generator=generator, dtype=uv.dtype)[r0:r1, c0:c1]
+        uv = uv + cfg.pixel_std * duv
+        dd = torch.randn((h, w), generator=generator, dtype=disparity.dtype)[r0:r1, c0:c1]
+        disparity = disparity + cfg.disparity_std * dd
+    disparity = disparity.clamp_min(1e-3)
+    mask = mask[r0:r1, c0:c1]
+    h, w = mask.shape
+    pts = cam.triangulate(uv.reshape(1, -1, 2), disparity.reshape(1, -1))[0].reshape(h, w, 3)
     du = torch.zeros_like(pts)
     dv = torch.zeros_like(pts)
     du[:, k:-k] = pts[:, 2 * k :] - pts[:, : -2 * k]
