@@ -1321,11 +1321,15 @@ class GraspEpisodes:
 
     def _actuate(self, rows: list[int]) -> None:
         """Send the rows' joint targets and advance their worlds by ``control_dt``."""
-        q_cmd = self.q_cmd.cpu() if rows else None  # one copy to PyBullet's side
-        for i in rows:
+        if not rows:
+            return
+        # One copy to PyBullet's side and one coupling map for every row (the scenes share
+        # self.robot).
+        angles = self.robot.to_urdf(self.q_cmd[rows].cpu().to(torch.float64)).tolist()
+        for i, theta in zip(rows, angles, strict=True):
             env = self.envs[self.alive[i]]
             try:
-                env.scene.command(q_cmd[i])
+                env.scene.command_urdf(theta)
                 env.scene.step(self._substeps)
             except pb.error as exc:
                 env.fail(f"lost connection to the simulator: {exc}")

@@ -253,6 +253,7 @@ class Scene:
         info = [self._call(pb.getJointInfo, self.robot_id, j) for j in self.joint_ids]
         self.max_force = [float(i[10]) for i in info]
         self.max_velocity = [float(i[11]) for i in info]
+        self._gains = [cfg.position_gain] * len(self.joint_ids)
         for j, v in zip(self.joint_ids, self.max_velocity, strict=True):
             self._call(pb.changeDynamics, self.robot_id, j, maxJointVelocity=v)
         for j in range(-1, self._call(pb.getNumJoints, self.robot_id)):
@@ -363,10 +364,16 @@ class Scene:
 
     def command(self, q: torch.Tensor) -> None:
         """Position targets: independent joints ``q`` `(Q,)`, coupled joints filled in."""
+        self.command_urdf(self._urdf_angles(q))
+
+    def command_urdf(self, angles: list[float]) -> None:
+        """Position targets of every URDF joint `(15,)`, ``robot.urdf_joint_names`` order.
+
+        One row of a batch's :meth:`Robot.to_urdf <torch_gpis.control.robot.Robot.to_urdf>`.
+        """
         self._call(
             pb.setJointMotorControlArray, self.robot_id, self.joint_ids, pb.POSITION_CONTROL,
-            targetPositions=self._urdf_angles(q), forces=self.max_force,
-            positionGains=[self.config.position_gain] * len(self.joint_ids),
+            targetPositions=angles, forces=self.max_force, positionGains=self._gains,
         )  # fmt: skip
 
     def joint_positions(self) -> torch.Tensor:
