@@ -113,6 +113,37 @@ def test_bad_config_names_the_argument():
             EpisodeConfig(start_clearance=bad)
     with pytest.raises(InputDataError, match="objects"):
         GraspEpisodes([])
+    for bad in ({"lift_ik_tolerance": -1e-6}, {"lift_ik_tolerance": float("nan")},
+                {"lift_ik_iterations": 0}):  # fmt: skip
+        with pytest.raises(InputDataError, match="lift_ik"):
+            EpisodeConfig(**bad)
+
+
+def test_lift_ik_stops_each_world_at_its_tolerance_whatever_its_batch_mates(robot):
+    ge = GraspEpisodes([ObjectSpec("box")], EpisodeConfig(**SHORT), robot=robot)
+    q = robot.home(batch=3)
+    q[1, :7] += 0.05
+    q[2, 0] += 0.1
+    start = robot.forward(q, jacobian=False).pos[:, ge._lift_index]
+    # a lift tick's 4 mm, a world already there, a sideways and upward 6 mm
+    shift = torch.tensor([[0.0, 0.0, 0.004], [0.0, 0.0, 0.0], [0.004, 0.0, 0.0045]]).double()
+    together = ge._shift_ik(start, q, shift)
+    for i in range(3):  # alone, each world stops where it does in the batch
+        assert torch.equal(ge._shift_ik(start[i : i + 1], q[i : i + 1], shift[i : i + 1]),
+                           together[i : i + 1])  # fmt: skip
+    assert torch.equal(together[1], q[1])
+
+    def error(qs):
+        reached = robot.forward(qs, jacobian=False).pos[:, ge._lift_index]
+        return (start + shift[:, None] - reached).abs().amax((1, 2))
+
+    err = error(together)
+    assert bool((err < ge.config.lift_ik_tolerance).all())
+    every = GraspEpisodes(
+        [ObjectSpec("box")], EpisodeConfig(lift_ik_tolerance=0.0, **SHORT), robot=robot
+    )
+    tight = error(every._shift_ik(start, q, shift))
+    assert float(tight.max()) < 1e-7 and bool((tight[[0, 2]] < err[[0, 2]] / 10).all())
 
 
 def test_camera_gp_source_runs_batched(robot):

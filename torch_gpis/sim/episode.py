@@ -176,8 +176,13 @@ class EpisodeConfig:
             and the reach resumes, at most this many times; then the hand closes.
         free_value: Distance (metres) credited to a fingertip's free-space observation after
             a miss (a lower bound: the tip saw no contact there).
-        lift_ik_iterations: Damped least-squares iterations per lift tick (joint limits
+        lift_ik_iterations: Most damped least-squares iterations per lift tick (joint limits
             need a few to hand the motion to the other joints).
+        lift_ik_tolerance: ... which stop early once every hand point is within this
+            distance (metres) of its target, far below the motors' millimetres of tracking
+            error. A tick moves the points about 4 mm from the last command; the iterations
+            leave 37, 4.6 and 0.8 um (medians), so two do, not six, and each costs a forward
+            kinematics with Jacobians.
         blocked_lead: A closing finger whose target leads its joint by this fraction of
             ``max_lead`` is blocked (its motor cannot follow: a link touches something).
         moved_limit: ``parametric`` only: object motion (metres, simulator ground truth) that
@@ -355,6 +360,7 @@ class EpisodeConfig:
     guard_retries: int = 1
     free_value: float = 0.005
     lift_ik_iterations: int = 6
+    lift_ik_tolerance: float = 1e-5
     blocked_lead: float = 0.9
     moved_limit: float = 0.01
     success_fraction: float = 0.8
@@ -415,6 +421,13 @@ class EpisodeConfig:
                 raise InputDataError(f"`{name}` must be > 0, got {getattr(self, name)!r}")
         if self.hold_time < 0 or self.lift_height < 0:
             raise InputDataError("`hold_time` and `lift_height` must be >= 0")
+        if self.lift_ik_iterations < 1 or not (
+            math.isfinite(self.lift_ik_tolerance) and self.lift_ik_tolerance >= 0
+        ):
+            raise InputDataError(
+                "`lift_ik_iterations` must be >= 1 and `lift_ik_tolerance` finite and >= 0, got "
+                f"{self.lift_ik_iterations!r} and {self.lift_ik_tolerance!r}"
+            )
         if not (math.isfinite(self.grasp_friction) and self.grasp_friction >= 0):
             raise InputDataError(f"`grasp_friction` must be >= 0, got {self.grasp_friction!r}")
         if self.quality_edges < 3:
@@ -1892,8 +1905,15 @@ class GraspEpisodes:
         for _ in range(self.config.lift_ik_iterations):
             kin = self.robot.forward(q)
             err = (target - kin.pos[:, idx]).reshape(k, -1, 1)
+            # A world whose points are all within the tolerance stops there, as it would
+            # alone (its outcome must not depend on its batch mates); a clamped joint leaves
+            # a larger error and another iteration.
+            moving = err.abs().amax((1, 2)) >= self.config.lift_ik_tolerance  # (k,)
+            if not bool(moving.any()):
+                break
             jac = kin.jac_pos[:, idx][..., :7].reshape(k, -1, 7) * free
             dq = jac.mT @ torch.linalg.solve(jac @ jac.mT + damp, err)
+            dq = torch.where(moving[:, None, None], dq, torch.zeros_like(dq))
             arm = torch.minimum(torch.maximum(q[:, :7] + dq.squeeze(-1), lo), hi)
             q[:, :7] = arm
             free = ((arm > lo + 1e-4) & (arm < hi - 1e-4)).to(q.dtype)[:, None]
