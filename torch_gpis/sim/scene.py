@@ -162,7 +162,7 @@ class SceneConfig:
 
     table_height: float = 0.0
     time_step: float = 1.0 / 240.0
-    solver_iterations: int = 150
+    solver_iterations: int = 50
     pad_friction: float = 1.0
     pad_spinning_friction: float = 0.003
     hand_friction: float = 0.5
