@@ -11,11 +11,14 @@ physical hand also has to clear the object while it closes.
 
 Physics settings and why:
 
-* time step ``1/240`` s (PyBullet's default) with 150 solver iterations: the phalanges are 2 cm
-  thick and move at most 1 rad/s, i.e. under 0.5 mm per step, so nothing tunnels; 150 iterations
-  (the default 50 lets a 5 N·m finger motor sink a few millimetres into a held object and
-  jitter) keep the contact forces of a three-finger grasp converged. ``numSubSteps`` stays 0:
-  a smaller step would not change the outcome and cost time.
+* time step ``1/240`` s (PyBullet's default) with 50 solver iterations (PyBullet's default):
+  the phalanges are 2 cm thick and move at most 1 rad/s, i.e. under 0.5 mm per step, so
+  nothing tunnels. The solver's iterations are most of a step's cost (a step with the hand
+  moving: 0.43 ms at 150, about a third of that at 50). 150 were used first, against a finger
+  motor sinking into a held object; measured on grasp outcomes, 50 lift as many
+  (docs/evaluation.md#throughput: the paper objects and the development set, the same
+  episodes at 150 and 50). ``numSubSteps`` stays 0: a smaller step would not change the
+  outcome and cost time.
 * ``deterministicOverlappingPairs=1`` so that a seeded episode repeats bit for bit.
 * Joints are driven by PyBullet's position motors with the URDF's force limits (arm 100 N·m,
   fingers 5 N·m) and velocity limits (1.5 and 1 rad/s). The URDF's knuckle coupling
