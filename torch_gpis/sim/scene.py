@@ -16,7 +16,7 @@ Physics settings and why:
   nothing tunnels. The solver's iterations are most of a step's cost (a step with the hand
   moving: 0.43 ms at 150, about a third of that at 50). 150 were used first, against a finger
   motor sinking into a held object; measured on grasp outcomes, 50 lift as many
-  (docs/evaluation.md#throughput: the paper objects and the development set, the same
+  (docs/episodes.md#throughput: the paper objects and the development set, the same
   episodes at 150 and 50). ``numSubSteps`` stays 0: a smaller step would not change the
   outcome and cost time.
 * ``deterministicOverlappingPairs=1`` so that a seeded episode repeats bit for bit.
