@@ -197,7 +197,7 @@ class _Looks(GraspEpisodes):
 
 def _slip_and_look(source: str):
     """A forced slip of the box with two attempts; the episodes keep their second looks."""
-    fault = ForcedSlip(ticks=15)
+    fault = ForcedSlip(ticks=10)  # as `slipped`: the box lands upright on the table
     cfg = EpisodeConfig(shape_source=source, attempts=2, **SHORT)
     ep = _Looks([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(), fault=fault)
     ep.looks = []

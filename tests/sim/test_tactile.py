@@ -81,8 +81,9 @@ def test_contacts_become_tactile_observations(loaded_pad):
     # Pad model: the object's outward normal is the negated pad normal (the pad faces up, the
     # cube's bottom face points down), the location lies on the pad's outer face (1 mm above
     # its link frame) under the cube.
+    # (1e-4: the loaded phalanx's motor gives a little, 1.2e-5 rad at 50 solver iterations)
     torch.testing.assert_close(r.normals[0, k], torch.tensor([0.0, 0.0, -1.0],
-                               dtype=torch.float64), atol=1e-5, rtol=0)  # fmt: skip
+                               dtype=torch.float64), atol=1e-4, rtol=0)  # fmt: skip
     pos, _ = s.link_frame("f3_distal_pad")
     torch.testing.assert_close(r.points[0, k, 2], torch.tensor(pos[2] + 0.001, dtype=torch.float64),
                                atol=1e-9, rtol=0)  # fmt: skip
