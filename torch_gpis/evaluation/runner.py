@@ -253,18 +253,10 @@ def _pool(pebble, workers: int, ctx):
     return pebble.ProcessPool(max_workers=workers, context=ctx, initializer=_exit_with_parent)
 
 
-def _local_queues(
-    batch_fn: str,
-    queues: list[list[dict]],
-    workers: int,
-    slots: int,
-    timeout: float,
-    retries: int,
-    options: dict,
-) -> Iterator[list[dict]]:
-    """Queues on a pebble process pool; records stream back through a managed queue.
+def _record_server():
+    """A started manager to serve the workers' record queue, ending with this process.
 
-    The queue's server starts here, before the caller draws the first record (and starts a
+    Started when the caller builds its stream, before it draws the first record (and starts a
     progress bar's thread), so that it can be forked (:func:`_manager_context`).
     """
     import multiprocessing
@@ -272,10 +264,10 @@ def _local_queues(
 
     manager = SyncManager(ctx=_manager_context(multiprocessing))
     manager.start(_exit_with_parent)  # the queue's server process ends with this one too
-    return _serve_queues(manager, batch_fn, queues, workers, slots, timeout, retries, options)
+    return manager
 
 
-def _serve_queues(
+def _local_queues(
     manager,
     batch_fn: str,
     queues: list[list[dict]],
@@ -285,7 +277,7 @@ def _serve_queues(
     retries: int,
     options: dict,
 ) -> Iterator[list[dict]]:
-    """:func:`_local_queues`' records, on spawned workers that put them in ``manager``'s queue."""
+    """Queues on a pebble process pool; records stream back through ``manager``'s queue."""
     import multiprocessing
     import queue as queue_mod
 
@@ -549,7 +541,8 @@ def run_evaluation(
     queued = takes_queues(load_function(batch_fn))
     if queued and backend == "local":
         queues = _queues(todo, workers, None, group_key)
-        stream = _local_queues(batch_fn, queues, workers, batch_size, timeout, retries, options)
+        stream = _local_queues(_record_server(), batch_fn, queues, workers, batch_size, timeout,
+                               retries, options)  # fmt: skip
     elif queued:
         queues = _queues(todo, workers, 4 * batch_size, group_key)
         stream = _ray(batch_fn, queues, workers, timeout, retries, ray_address, options,
