@@ -181,8 +181,8 @@ class EpisodeConfig:
         lift_ik_tolerance: ... which stop early once every hand point is within this
             distance (metres) of its target, far below the motors' millimetres of tracking
             error. A tick moves the points about 4 mm from the last command; the iterations
-            leave 37, 4.6 and 0.8 um (medians), so two do, not six, and each costs a forward
-            kinematics with Jacobians.
+            leave 37, 4.6 and 0.8 um (medians), so two do (three forward kinematics with
+            Jacobians, the last to check), not six.
         blocked_lead: A closing finger whose target leads its joint by this fraction of
             ``max_lead`` is blocked (its motor cannot follow: a link touches something).
         moved_limit: ``parametric`` only: object motion (metres, simulator ground truth) that

@@ -14,10 +14,10 @@ Physics settings and why:
 * time step ``1/240`` s (PyBullet's default) with 50 solver iterations (PyBullet's default):
   the phalanges are 2 cm thick and move at most 1 rad/s, i.e. under 0.5 mm per step, so
   nothing tunnels. The solver's iterations are most of a step's cost (a step with the hand
-  moving: 0.43 ms at 150, about a third of that at 50). 150 were used first, against a finger
-  motor sinking into a held object; measured on grasp outcomes, 50 lift as many
-  (docs/episodes.md#throughput: the paper objects and the development set, the same
-  episodes at 150 and 50). ``numSubSteps`` stays 0: a smaller step would not change the
+  moving: 0.43 ms at 150; an episode's stepping costs half as much at 50). 150 were used
+  first, against a finger motor sinking into a held object; measured on grasp outcomes, 50
+  lift as many (docs/episodes.md#throughput: the paper objects and the development set, the
+  same episodes at 150 and 50). ``numSubSteps`` stays 0: a smaller step would not change the
   outcome and cost time.
 * ``deterministicOverlappingPairs=1`` so that a seeded episode repeats bit for bit.
 * Joints are driven by PyBullet's position motors with the URDF's force limits (arm 100 N·m,
