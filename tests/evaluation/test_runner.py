@@ -313,11 +313,9 @@ def test_the_device_reaches_every_worker(tmp_path, backend):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork is used on Linux only")
 def test_record_server_is_forked_only_from_a_single_threaded_process(monkeypatch):
-    import multiprocessing
-
     from torch_gpis.evaluation.runner import _manager_context
 
     monkeypatch.setattr(threading, "active_count", lambda: 1)
-    assert _manager_context(multiprocessing).get_start_method() == "fork"
+    assert _manager_context().get_start_method() == "fork"
     monkeypatch.setattr(threading, "active_count", lambda: 2)  # e.g. a progress bar's thread
-    assert _manager_context(multiprocessing).get_start_method() == "spawn"
+    assert _manager_context().get_start_method() == "spawn"

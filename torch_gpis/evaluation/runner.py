@@ -230,7 +230,7 @@ def _exit_with_parent(poll: float = 1.0) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def _manager_context(multiprocessing):
+def _manager_context():
     """The start method of the record queue's server: fork where that is safe, else spawn.
 
     The server only relays records (no torch, no simulator). A spawned one imports the
@@ -239,6 +239,7 @@ def _manager_context(multiprocessing):
     one thread (a fork copies the calling thread alone, and locks held by others stay held),
     and only on Linux (macOS's system libraries do not survive a fork).
     """
+    import multiprocessing
     import sys
     import threading
 
@@ -259,10 +260,9 @@ def _record_server():
     Started when the caller builds its stream, before it draws the first record (and starts a
     progress bar's thread), so that it can be forked (:func:`_manager_context`).
     """
-    import multiprocessing
     from multiprocessing.managers import SyncManager
 
-    manager = SyncManager(ctx=_manager_context(multiprocessing))
+    manager = SyncManager(ctx=_manager_context())
     manager.start(_exit_with_parent)  # the queue's server process ends with this one too
     return manager
 

@@ -797,8 +797,7 @@ class GraspEpisodes:
             o, frame = self._observe_parked(b, self.seeds[b])
             if b == 0 and cfg.record_frames:
                 self.frames.append(("camera", frame))
-            env.scene.reset_robot(home)
-            env.scene.command(home)
+            env.scene.place_robot(home)
             found = self._estimate(b, o, frame)
         except (pb.error, InputDataError) as exc:
             env.fail(f"perception failed: {exc}")
@@ -1024,8 +1023,7 @@ class GraspEpisodes:
         shift[2] = max(0.0, float(found.top) + cfg.start_clearance - float(tips[:, 2].min()))
         q = self._shift_ik(hand[None], home[None].clone(), shift[None])[0]
         try:
-            self.envs[b].scene.reset_robot(q.cpu())
-            self.envs[b].scene.command(q.cpu())
+            self.envs[b].scene.place_robot(q.cpu())
         except pb.error as exc:
             self.envs[b].fail(f"lost connection to the simulator: {exc}")
         return q
@@ -1869,8 +1867,7 @@ class GraspEpisodes:
         except (pb.error, InputDataError):
             found = None  # keep the refined estimate
         try:
-            env.scene.reset_robot(q)
-            env.scene.command(q)
+            env.scene.place_robot(q)
         except pb.error as exc:
             env.fail(f"lost connection to the simulator: {exc}")
         return found

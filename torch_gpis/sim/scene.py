@@ -267,8 +267,7 @@ class Scene:
                 self._call(pb.changeDynamics, self.robot_id, j, lateralFriction=cfg.hand_friction)
         self._build_table()
         self.object_id = self._build_object()
-        self.reset_robot(self.robot.home(like=torch.zeros((), dtype=torch.float64)))
-        self.command(self.robot.home(like=torch.zeros((), dtype=torch.float64)))
+        self.place_robot(self.robot.home(like=torch.zeros((), dtype=torch.float64)))
         self._settle()
         self.object_start = self.object_pose()
 
@@ -364,6 +363,11 @@ class Scene:
         """Teleport the robot to independent joints ``q`` `(Q,)` (zero velocity)."""
         for j, a in zip(self.joint_ids, self._urdf_angles(q), strict=True):
             self._call(pb.resetJointState, self.robot_id, j, a, 0.0)
+
+    def place_robot(self, q: torch.Tensor) -> None:
+        """Teleport the robot to ``q`` `(Q,)` and hold it there (its position targets)."""
+        self.reset_robot(q)
+        self.command(q)
 
     def command(self, q: torch.Tensor) -> None:
         """Position targets: independent joints ``q`` `(Q,)`, coupled joints filled in."""

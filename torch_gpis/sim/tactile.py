@@ -97,8 +97,13 @@ class TactileReading:
 
 def pad_geometry(scene: Scene) -> list[tuple[float, float]]:
     """Pad sizes ``(length, width)`` (metres) from PyBullet's collision shapes, pad order."""
+    return _pad_sizes(_pad_boxes(scene))
+
+
+def _pad_sizes(boxes: list[tuple[float, float, float]]) -> list[tuple[float, float]]:
+    """``(length, width)`` of each pad box: its two larger extents."""
     sizes = []
-    for dims in _pad_boxes(scene):
+    for dims in boxes:
         dims = sorted(dims, reverse=True)
         sizes.append((float(dims[0]), float(dims[1])))
     return sizes
@@ -127,9 +132,9 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
     Returns:
         A :class:`TactileReading` with batch size 1 (float64).
     """
-    if not hasattr(scene, "_pad_sizes"):
-        scene._pad_sizes = pad_geometry(scene)
+    if not hasattr(scene, "_pad_boxes"):
         scene._pad_boxes = _pad_boxes(scene)
+        scene._pad_sizes = _pad_sizes(scene._pad_boxes)
     rows, cols = cells
     n = len(scene.pad_links)
     # Built with the batch dimension and handed to torch without a copy: a reading is taken
