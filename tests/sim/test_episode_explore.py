@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("pybullet")
 
@@ -54,6 +55,21 @@ def test_exploring_comes_first_and_does_not_push_the_object(explored):
     assert explored.outcomes[0].ticks["explore"] == ex.size + 1
     obj = tr["object"][: ex[-1] + 1, 0]
     assert np.linalg.norm(obj - obj[0], axis=-1).max() < 0.005  # gentle touches
+
+
+def test_the_reach_starts_back_over_the_object_with_the_hand_open(explored):
+    # After the last touch the hand opens and goes back to where exploring began (the start
+    # pose over the object), so the reach comes from above as it does without exploring.
+    tr, robot = explored.trajectory, Robot()
+    phase = tr["phase"][:, 0]
+    first_reach = np.flatnonzero(phase == PHASES.index("reach"))[0]
+    q = torch.as_tensor(tr["q"][[0, first_reach], 0], dtype=torch.float64)
+    palm = robot.forward(q, jacobian=False).pos[:, robot.index("palm")[0]]
+    assert float((palm[1] - palm[0]).norm()) < 0.01
+    touched = tr["q"][:first_reach, 0, 7:]
+    home = robot.home(like=q)[7:].numpy()
+    assert np.abs(touched - home).max() > 0.5  # it explored with the hand in explore_hand
+    assert np.abs(tr["q"][first_reach, 0, 7:] - home).max() < 0.06  # and reaches open
 
 
 def test_bad_touches():

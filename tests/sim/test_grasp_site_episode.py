@@ -37,9 +37,10 @@ def test_camera_touch_reach_ends_beside_a_flat_box_across_its_width():
     assert np.abs(across).min() > size[1] / 2
 
 
-def test_grasp_sites_default_on_for_camera_touch_only():
-    assert EpisodeConfig(shape_source="camera+touch").uses_grasp_sites
-    assert not EpisodeConfig(shape_source="camera+touch", grasp_site=False).uses_grasp_sites
-    for source in ("parametric", "camera", "camera+explore"):
+def test_grasp_sites_default_on_for_the_touch_sources_only():
+    for source in ("camera+touch", "camera+explore"):
+        assert EpisodeConfig(shape_source=source).uses_grasp_sites
+        assert not EpisodeConfig(shape_source=source, grasp_site=False).uses_grasp_sites
+    for source in ("parametric", "camera"):
         assert not EpisodeConfig(shape_source=source).uses_grasp_sites
         assert EpisodeConfig(shape_source=source, grasp_site=True).uses_grasp_sites

@@ -225,6 +225,10 @@ class EpisodeConfig:
         explore_choices: Best targets asked of
             :func:`~torch_gpis.control.touch_targets.touch_targets` per touch; the first one
             the pad faces is touched.
+        explore_return: After the last touch the fingertip goes back (up over the estimate,
+            across, down) to where exploring began, the start pose over the object, so the
+            reach comes from above as without exploring; off, the reach starts where the last
+            touch left the hand.
         touch_policy: How those targets are ordered: ``"variance"`` (the next-best touch) or
             ``"random"`` (the baseline: reachable candidates in a random order drawn from a
             generator seeded with the episode's seed plus 104729).
@@ -280,8 +284,8 @@ class EpisodeConfig:
             smallest horizontal extent, thumb opposite the two fingers, at mid-height) with the
             controller's :class:`~torch_gpis.control.tasks.TipSite` variable; the guarded move
             shifts them inward with the standoff. Off: the reach is bit-identical to one
-            without the variable. None: on for ``camera+touch`` (measured, docs/episodes.md),
-            off for the other sources (not measured).
+            without the variable. None: on for ``camera+touch`` and ``camera+explore``
+            (measured, docs/episodes.md), off for the other sources (not measured).
         site_clearance: Lowest site height above the table (metres): a finger pointing down
             has its end face below its tip point (``f*_end``, 1.1 cm radius, 8 mm further).
         site_spacing: Distance between the two fingers' sites (metres).
@@ -378,6 +382,7 @@ class EpisodeConfig:
     explore_hand: tuple[float, ...] = (0.785, -1.5, 0.0, 0.0, 0.0, -1.5, 0.0)
     explore_finger: str = "f2"
     explore_choices: int = 8
+    explore_return: bool = True
     touch_policy: str = "variance"
     closure_check: bool = False
     slip_pressure: float = 500.0
@@ -470,9 +475,9 @@ class EpisodeConfig:
 
     @property
     def uses_grasp_sites(self) -> bool:
-        """``grasp_site`` resolved: on for ``camera+touch`` when None."""
+        """``grasp_site`` resolved: on for the touch sources when None."""
         if self.grasp_site is None:
-            return self.shape_source == "camera+touch"
+            return self.shape_source in TOUCH_SOURCES
         return bool(self.grasp_site)
 
     @property
@@ -1508,7 +1513,7 @@ class GraspEpisodes:
             # The best-scoring target whose surface the pad faces (within 60 degrees).
             faces = tt.valid[i] & (tt.normals[i] @ pad < -0.5)
             if env.touches_left == 0 or not bool(faces.any()):
-                self._end_explore(potential, i, env, q_cmd)
+                self._return_from_explore(potential, i, env, q_cmd, kin.pos[i, tip])
                 continue
             j = int(torch.nonzero(faces)[0, 0])
             env.touches_left -= 1
@@ -1530,6 +1535,28 @@ class GraspEpisodes:
             rec["scores"].append(float(tt.scores[i, j]))
             rec["contacts"].append(False)
             rec["ticks"].append(sum(env.ticks.values()) + sum(env.ticks_done.values()))
+
+    def _return_from_explore(
+        self, potential, i: int, env: _Env, q_cmd: torch.Tensor, tip: torch.Tensor
+    ) -> None:
+        """Row ``i`` has touched enough: the hand opens and goes back to where exploring began.
+
+        That is the start pose over the object, reached up over the estimate's top and across
+        (a touch's transit), so the reach comes from above with an open hand, as without
+        exploring. With ``explore_return`` off the reach starts where the hand is.
+        """
+        cfg = self.config
+        if not cfg.explore_return:
+            self._end_explore(potential, i, env, q_cmd)
+            return
+        q_cmd[i, 7:] = self.robot.home(like=q_cmd)[7:]
+        home = env.explore_frame[1]
+        safe = max(float(self.centers[i, 2] + self.radii[i]) + cfg.explore_lift, float(home[2]))
+        up, over = tip.clone(), home.clone()
+        up[2] = max(safe, float(up[2]))
+        over[2] = safe
+        way = [up, over, home] if env.explore["targets"] else []
+        env.touch = {"cmd": tip.clone(), "way": way, "stage": "return", "ticks": 0}
 
     def _end_explore(self, potential, i: int, env: _Env, q_cmd: torch.Tensor) -> None:
         env.phase, env.touch = REACH, None
@@ -1574,7 +1601,17 @@ class GraspEpisodes:
             # The tip lags its command: something the pads do not feel blocks the hand.
             speed = cfg.guard_step if t["stage"] == "approach" else cfg.explore_speed
             lag = float((tips[i] - told[i]).norm()) > cfg.explore_lag + speed
-            if t["stage"] == "transit":
+            if t["stage"] == "return":
+                open_ = bool(settled[i]) or t["ticks"] >= 2 * cfg.explore_ticks
+                if not t["way"] and open_:  # back and open: the reach starts
+                    self._end_explore(potential, i, env, q_cmd)
+                    continue
+                # A contact or a blocked hand on the way back ends the return there.
+                if pressed or (lag and t["ticks"] > 1) or t["ticks"] >= cfg.explore_ticks:
+                    t["cmd"], t["way"] = tips[i].clone(), []
+                elif t["way"] and _towards(t, t["way"][0], cfg.explore_speed):
+                    t["way"].pop(0)
+            elif t["stage"] == "transit":
                 if pressed or (lag and t["ticks"] > 1):
                     # Stopped on the way (a pad contact is a touch too): back off upwards.
                     env.explore["contacts"][-1] = pressed
@@ -1595,7 +1632,7 @@ class GraspEpisodes:
                         t["stage"] = "retract"
             elif _towards(t, t["back"], cfg.explore_speed):
                 env.touch = None  # backed off: the next target
-            if env.touch is not None and t["ticks"] >= cfg.explore_ticks:
+            if env.touch is not None and t["stage"] != "return" and t["ticks"] >= cfg.explore_ticks:
                 t["stage"] = "retract"
             moving.append(i)
             frame = env.explore_frame
