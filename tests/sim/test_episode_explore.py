@@ -72,6 +72,21 @@ def test_the_reach_starts_back_over_the_object_with_the_hand_open(explored):
     assert np.abs(tr["q"][first_reach, 0, 7:] - home).max() < 0.06  # and reaches open
 
 
+def test_nothing_to_touch_is_a_camera_touch_episode():
+    # No candidate lies 1 m above the table, so nothing qualifies: the episode does not explore
+    # (the hand never takes explore_hand) and is the camera+touch episode, tick for tick.
+    spec, robot = ObjectSpec("box", position=(0.55, 0.03), yaw=0.4), Robot()
+    runs = {}
+    for source in ("camera+touch", "camera+explore"):
+        cfg = EpisodeConfig(shape_source=source, touches=2, explore_clearance=1.0, **SHORT)
+        runs[source] = GraspEpisodes([spec], cfg, robot=robot).run()
+    explore = runs["camera+explore"].outcomes[0].explore
+    assert explore["targets"] == [] and explore["end_tick"] == 0
+    assert runs["camera+explore"].outcomes[0].ticks["explore"] == 0
+    np.testing.assert_array_equal(runs["camera+explore"].trajectory["q"],
+                                  runs["camera+touch"].trajectory["q"])  # fmt: skip
+
+
 def test_bad_touches():
     with pytest.raises(InputDataError, match="touches"):
         EpisodeConfig(shape_source="camera+explore", touches=-1)

@@ -1003,7 +1003,11 @@ class GraspEpisodes:
             self.damping[i] = 1.0
             self._choose_sites(i, self._driven(member, slice(i, i + 1)), self.q_cmd[i])
             if self.config.shape_source == "camera+explore" and self.config.touches > 0:
-                self._start_explore([i], self.q_cmd)
+                if self._can_touch(i, member):
+                    self._start_explore([i], self.q_cmd)
+                else:  # nothing to touch: the hand does not move, a camera+touch episode
+                    env.explore = {"targets": [], "normals": [], "scores": [], "contacts": [],
+                                   "touches": 0, "ticks": [], "end_tick": 0}  # fmt: skip
             return member
         return None
 
@@ -1480,6 +1484,26 @@ class GraspEpisodes:
             env.explore = {"targets": [], "normals": [], "scores": [], "contacts": [],
                            "touches": 0, "ticks": []}  # fmt: skip
             env.touch_gen = torch.Generator().manual_seed(self.seeds[self.alive[i]] + 104729)
+
+    def _can_touch(self, i: int, member) -> bool:
+        """Whether row ``i``'s first look leaves any target the exploring pad faces.
+
+        All reachable candidates count (not only the ``explore_choices`` best), ordered by
+        score whatever the policy (no generator draws), with the hand in ``explore_hand`` at
+        the start pose. Without one, the episode does not explore.
+        """
+        from torch_gpis.control.touch_targets import touch_targets
+
+        cfg, r = self.config, slice(i, i + 1)
+        q = self.q_cmd[r].clone()
+        q[:, 7:] = torch.tensor(cfg.explore_hand, dtype=q.dtype, device=q.device)
+        tt = touch_targets(member, self.robot, q, self.centers[r], self.radii[r], k=256,
+                           slope=self.slopes[r], table_height=cfg.scene.table_height,
+                           approach=cfg.explore_approach,
+                           table_clearance=cfg.explore_clearance)  # fmt: skip
+        tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
+        pad = self.robot.forward(q, jacobian=False).z[0, tip]
+        return bool((tt.valid[0] & (tt.normals[0] @ pad < -0.5)).any())
 
     def _next_touches(self, potential, rows: list[int], alive, q_meas, q_cmd) -> None:
         """New touch targets for ``rows`` (one batched call), or the end of their exploring."""
