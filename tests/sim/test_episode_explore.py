@@ -72,6 +72,26 @@ def test_the_reach_starts_back_over_the_object_with_the_hand_open(explored):
     assert np.abs(tr["q"][first_reach, 0, 7:] - home).max() < 0.06  # and reaches open
 
 
+def test_the_camera_looks_again_after_exploring(explored, monkeypatch):
+    # The gentle touch leaves the box where it was: the fresh look's centre is within
+    # relook_moved of the estimate's, so the touched estimate is kept.
+    moved = explored.outcomes[0].explore["moved"]
+    assert 0.0 <= moved < 0.01
+    # With relook_moved 0 any shift counts as a move: the row takes the fresh estimate (a
+    # second estimate of the row, after the first look's).
+    built = []
+    original = GraspEpisodes._potential
+    monkeypatch.setattr(
+        GraspEpisodes,
+        "_potential",
+        lambda self, i, found: built.append(i) or original(self, i, found),
+    )
+    cfg = EpisodeConfig(shape_source="camera+explore", touches=1, relook_moved=0.0, **SHORT)
+    spec = ObjectSpec("box", position=(0.55, 0.03), yaw=0.4)
+    out = GraspEpisodes([spec], cfg, robot=Robot()).run().outcomes[0]
+    assert out.explore["moved"] > 0 and built == [0, 0]
+
+
 def test_nothing_to_touch_is_a_camera_touch_episode():
     # No candidate lies 1 m above the table, so nothing qualifies: the episode does not explore
     # (the hand never takes explore_hand) and is the camera+touch episode, tick for tick.

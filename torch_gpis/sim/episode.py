@@ -229,6 +229,11 @@ class EpisodeConfig:
             across, down) to where exploring began, the start pose over the object, so the
             reach comes from above as without exploring; off, the reach starts where the last
             touch left the hand.
+        explore_relook: After exploring (at least one touch made) the camera looks again;
+            when the object moved (the fresh estimate's centre ``relook_moved`` or more from
+            the estimate's) the reach takes the fresh camera estimate instead of the touched
+            one. A touch can push the object: a finger or the hand meets it where no pad
+            feels it.
         touch_policy: How those targets are ordered: ``"variance"`` (the next-best touch) or
             ``"random"`` (the baseline: reachable candidates in a random order drawn from a
             generator seeded with the episode's seed plus 104729).
@@ -383,6 +388,7 @@ class EpisodeConfig:
     explore_finger: str = "f2"
     explore_choices: int = 8
     explore_return: bool = True
+    explore_relook: bool = True
     touch_policy: str = "variance"
     closure_check: bool = False
     slip_pressure: float = 500.0
@@ -527,8 +533,10 @@ class Outcome:
         explore: ``camera+explore``: ``targets`` (the touch targets ``[x, y, z]``, in order),
             ``normals`` (their estimated outward normals), ``scores`` (their posterior
             distance variances, m^2, when chosen), ``scores_after`` (the same at the end of
-            the exploration), ``contacts`` (per target: a pad felt it) and ``touches``
-            (tactile observations the exploration added); else None.
+            the exploration), ``contacts`` (per target: a pad felt it), ``touches``
+            (tactile observations the exploration added) and ``moved`` (``explore_relook``:
+            how far the fresh look's centre is from the estimate's, metres; None without a
+            look); else None.
     """
 
     success: bool
@@ -1505,8 +1513,11 @@ class GraspEpisodes:
         pad = self.robot.forward(q, jacobian=False).z[0, tip]
         return bool((tt.valid[0] & (tt.normals[0] @ pad < -0.5)).any())
 
-    def _next_touches(self, potential, rows: list[int], alive, q_meas, q_cmd) -> None:
-        """New touch targets for ``rows`` (one batched call), or the end of their exploring."""
+    def _next_touches(self, potential, rows: list[int], alive, q_meas, q_cmd):
+        """New touch targets for ``rows`` (one batched call), or the end of their exploring.
+
+        Returns the potential (a row that ends may take a fresh look, :meth:`_end_explore`).
+        """
         from torch_gpis.control.touch_targets import touch_targets
 
         cfg = self.config
@@ -1537,7 +1548,7 @@ class GraspEpisodes:
             # The best-scoring target whose surface the pad faces (within 60 degrees).
             faces = tt.valid[i] & (tt.normals[i] @ pad < -0.5)
             if env.touches_left == 0 or not bool(faces.any()):
-                self._return_from_explore(potential, i, env, q_cmd, kin.pos[i, tip])
+                potential = self._return_from_explore(potential, i, env, q_cmd, kin.pos[i, tip])
                 continue
             j = int(torch.nonzero(faces)[0, 0])
             env.touches_left -= 1
@@ -1559,10 +1570,11 @@ class GraspEpisodes:
             rec["scores"].append(float(tt.scores[i, j]))
             rec["contacts"].append(False)
             rec["ticks"].append(sum(env.ticks.values()) + sum(env.ticks_done.values()))
+        return potential
 
     def _return_from_explore(
         self, potential, i: int, env: _Env, q_cmd: torch.Tensor, tip: torch.Tensor
-    ) -> None:
+    ):
         """Row ``i`` has touched enough: the hand opens and goes back to where exploring began.
 
         That is the start pose over the object, reached up over the estimate's top and across
@@ -1571,8 +1583,7 @@ class GraspEpisodes:
         """
         cfg = self.config
         if not cfg.explore_return:
-            self._end_explore(potential, i, env, q_cmd)
-            return
+            return self._end_explore(potential, i, env, q_cmd)
         q_cmd[i, 7:] = self.robot.home(like=q_cmd)[7:]
         home = env.explore_frame[1]
         safe = max(float(self.centers[i, 2] + self.radii[i]) + cfg.explore_lift, float(home[2]))
@@ -1581,8 +1592,16 @@ class GraspEpisodes:
         over[2] = safe
         way = [up, over, home] if env.explore["targets"] else []
         env.touch = {"cmd": tip.clone(), "way": way, "stage": "return", "ticks": 0}
+        return potential
 
-    def _end_explore(self, potential, i: int, env: _Env, q_cmd: torch.Tensor) -> None:
+    def _end_explore(self, potential, i: int, env: _Env, q_cmd: torch.Tensor):
+        """Row ``i`` reaches next; returns the potential.
+
+        With ``explore_relook`` and at least one touch made, the camera looks again: a touch
+        can push the object (a finger or the hand meets it where no pad feels it), and when
+        the fresh look's centre is ``relook_moved`` or more from the estimate's, the row takes
+        the fresh camera estimate (the touches describe a pose the object left).
+        """
         env.phase, env.touch = REACH, None
         rec = env.explore
         rec["touches"] = env.touches
@@ -1594,7 +1613,16 @@ class GraspEpisodes:
             var = potential.variance(x)[i] / self.slopes[i].square()
             rec["scores_after"] = var.tolist()
         q_cmd[i, 7:] = self.robot.home(like=q_cmd)[7:]
+        b, moved = self.alive[i], None
+        if rec["targets"] and self.config.explore_relook and self.config.relook_moved is not None:
+            found = self._look_again(b, i, seed=self.seeds[b] + 3571)
+            if found is not None:
+                moved = float((found.center.to(self.centers[i]) - self.centers[i]).norm())
+                if moved > self.config.relook_moved:
+                    potential = potential.replaced(i, self._potential(i, found))
+        rec["moved"] = moved
         self._choose_sites(i, self._drive(potential, [i]), q_cmd[i])
+        return potential
 
     def _explore_tick(self, potential, rows, alive, q_cmd, q_meas, readings):
         """One tick of the touches of ``rows``: targets, guarded moves, one batched IK.
@@ -1607,7 +1635,7 @@ class GraspEpisodes:
         settled = (q_meas[:, 7:] - q_cmd[:, 7:]).abs().amax(-1) < 0.05
         need = [i for i in rows if self.envs[alive[i]].touch is None and bool(settled[i])]
         if need:
-            self._next_touches(potential, need, alive, q_meas, q_cmd)
+            potential = self._next_touches(potential, need, alive, q_meas, q_cmd)
         tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
         tips = self.robot.forward(q_meas, jacobian=False).pos[:, tip]
         # Where the last arm command puts the tip with the hand as measured (the hand's own
@@ -1628,7 +1656,7 @@ class GraspEpisodes:
             if t["stage"] == "return":
                 open_ = bool(settled[i]) or t["ticks"] >= 2 * cfg.explore_ticks
                 if not t["way"] and open_:  # back and open: the reach starts
-                    self._end_explore(potential, i, env, q_cmd)
+                    potential = self._end_explore(potential, i, env, q_cmd)
                     continue
                 # A contact or a blocked hand on the way back ends the return there.
                 if pressed or (lag and t["ticks"] > 1) or t["ticks"] >= cfg.explore_ticks:
@@ -1912,16 +1940,17 @@ class GraspEpisodes:
         self._choose_sites(i, self._drive(potential, [i]), self.q_cmd[i])
         return potential
 
-    def _look_again(self, b: int, i: int):
+    def _look_again(self, b: int, i: int, seed: int | None = None):
         """A fresh camera estimate of episode ``b`` (row ``i``), or None if perception fails.
 
         The arm moves out of the camera's view and back (the simulator sets its joints, as the
         first look does; no simulated time passes), the camera renders with a seed of its own
-        per attempt, and the estimate is built as at the start.
+        per attempt (or ``seed``), and the estimate is built as at the start.
         """
         env, q = self.envs[b], self.q_cmd[i].cpu().clone()
+        seed = self.seeds[b] + 7919 * env.attempt if seed is None else seed
         try:
-            o, frame = self._observe_parked(b, self.seeds[b] + 7919 * env.attempt)
+            o, frame = self._observe_parked(b, seed)
             found = self._estimate(b, o, frame)
             if self.config.shape_source == "parametric":  # its motion check reads the pose
                 env.object_ref = np.asarray(env.scene.object_pose()[0], dtype=np.float64)
