@@ -229,11 +229,11 @@ class EpisodeConfig:
             across, down) to where exploring began, the start pose over the object, so the
             reach comes from above as without exploring; off, the reach starts where the last
             touch left the hand.
-        explore_relook: After exploring (at least one touch made) the camera looks again;
-            when the object moved (the fresh estimate's centre ``relook_moved`` or more from
-            the estimate's) the reach takes the fresh camera estimate instead of the touched
-            one. A touch can push the object: a finger or the hand meets it where no pad
-            feels it.
+        explore_relook: With ``relook`` (and ``relook_moved``), after exploring (at least one
+            touch made) the camera looks again; when the object moved (the fresh estimate's
+            centre more than ``relook_moved`` from the estimate's) the reach takes the fresh
+            camera estimate instead of the touched one. A touch can push the object: a finger
+            or the hand meets it where no pad feels it.
         touch_policy: How those targets are ordered: ``"variance"`` (the next-best touch) or
             ``"random"`` (the baseline: reachable candidates in a random order drawn from a
             generator seeded with the episode's seed plus 104729).
@@ -1597,10 +1597,11 @@ class GraspEpisodes:
     def _end_explore(self, potential, i: int, env: _Env, q_cmd: torch.Tensor):
         """Row ``i`` reaches next; returns the potential.
 
-        With ``explore_relook`` and at least one touch made, the camera looks again: a touch
-        can push the object (a finger or the hand meets it where no pad feels it), and when
-        the fresh look's centre is ``relook_moved`` or more from the estimate's, the row takes
-        the fresh camera estimate (the touches describe a pose the object left).
+        With ``explore_relook`` (and ``relook``) and at least one touch made, the camera looks
+        again: a touch can push the object (a finger or the hand meets it where no pad feels
+        it), and when the fresh look's centre is more than ``relook_moved`` from the
+        estimate's, the row takes the fresh camera estimate (the touches describe a pose the
+        object left).
         """
         env.phase, env.touch = REACH, None
         rec = env.explore
@@ -1614,11 +1615,12 @@ class GraspEpisodes:
             rec["scores_after"] = var.tolist()
         q_cmd[i, 7:] = self.robot.home(like=q_cmd)[7:]
         b, moved = self.alive[i], None
-        if rec["targets"] and self.config.explore_relook and self.config.relook_moved is not None:
+        cfg = self.config
+        if rec["targets"] and cfg.explore_relook and cfg.relooks and cfg.relook_moved is not None:
             found = self._look_again(b, i, seed=self.seeds[b] + 3571)
             if found is not None:
                 moved = float((found.center.to(self.centers[i]) - self.centers[i]).norm())
-                if moved > self.config.relook_moved:
+                if moved > cfg.relook_moved:
                     potential = potential.replaced(i, self._potential(i, found))
         rec["moved"] = moved
         self._choose_sites(i, self._drive(potential, [i]), q_cmd[i])
