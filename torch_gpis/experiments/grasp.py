@@ -114,7 +114,7 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         "--grasp-site", action=argparse.BooleanOptionalAction, default=None,
         help="aim the fingertips at grasp sites chosen from the estimate: beside a flat object "
         "across its smallest horizontal extent, at mid-height (EpisodeConfig.grasp_site; "
-        "default on for camera+touch, off for the other sources)",
+        "default on for camera+touch and camera+explore, off for the other sources)",
     )  # fmt: skip
     parser.add_argument(
         "--tip-variance", action=argparse.BooleanOptionalAction, default=None,
