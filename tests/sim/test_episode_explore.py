@@ -127,3 +127,21 @@ def test_random_touches_are_drawn_per_episode(explored):
     assert np.linalg.norm(np.array(alone["targets"][0]) - variance) > 0.01
     with pytest.raises(InputDataError, match="touch_policy"):
         EpisodeConfig(shape_source="camera+explore", touch_policy="greedy")
+
+
+@pytest.mark.parametrize("sample", [True, False])
+def test_pads_sampled_every_physics_step_feel_a_light_ball(sample):
+    # A 0.1 kg ball rolls away from a touch's impulse within one control tick. Pads read every
+    # physics step feel it and stop the arm there; read at the tick's end only, they felt
+    # nothing while the tip pushed the ball centimetres on (then recorded a miss).
+    cfg = EpisodeConfig(shape_source="camera+explore", touches=1, explore_sample=sample, **SHORT)
+    spec = ObjectSpec("ball", position=(0.508169, 0.118875), yaw=3.109641)
+    res = GraspEpisodes([spec], cfg, robot=Robot(), seeds=[149000]).run()
+    phase, obj = res.trajectory["phase"][:, 0], res.trajectory["object"][:, 0]
+    ex = np.flatnonzero(phase == EXPLORE)
+    moved = np.linalg.norm(obj[ex] - obj[0], axis=-1).max()
+    contacts = res.outcomes[0].explore["contacts"]
+    if sample:
+        assert contacts == [True] and moved < 0.005
+    else:
+        assert contacts == [False] and moved > 0.02

@@ -232,8 +232,16 @@ class EpisodeConfig:
         explore_relook: With ``relook`` (and ``relook_moved``), after exploring (at least one
             touch made) the camera looks again; when the object moved (the fresh estimate's
             centre more than ``relook_moved`` from the estimate's) the reach takes the fresh
-            camera estimate instead of the touched one. A touch can push the object: a finger
-            or the hand meets it where no pad feels it.
+            camera estimate instead of the touched one. A touch can still push the object (a
+            light one rolls on after the contact; a link without a pad meets it).
+        explore_sample: While exploring, the joint targets move in equal parts over the tick's
+            physics steps (not all at its first step, which the position servo follows at
+            full speed) and the pads are read after every step (a tactile sensor samples
+            faster than the control loop), not only at the tick's end: the first step whose
+            pads feel ``contact_force`` holds the arm where it is (the guarded move's stop)
+            and its reading is the tick's. Read only at the tick's end, a touch whose impulse
+            sent a light object rolling within the tick felt nothing, and the tip went on
+            pushing it, then recorded free space where it had been.
         touch_policy: How those targets are ordered: ``"variance"`` (the next-best touch) or
             ``"random"`` (the baseline: reachable candidates in a random order drawn from a
             generator seeded with the episode's seed plus 104729).
@@ -389,6 +397,7 @@ class EpisodeConfig:
     explore_choices: int = 8
     explore_return: bool = True
     explore_relook: bool = True
+    explore_sample: bool = True
     touch_policy: str = "variance"
     closure_check: bool = False
     slip_pressure: float = 500.0
@@ -643,6 +652,8 @@ class _Env:
         self.touches_left = 0
         self.explore_frame: tuple | None = None  # hand points, tip, pad normal at the start
         self.touch_gen: torch.Generator | None = None  # touch_policy "random"
+        self.felt: TactileReading | None = None  # explore_sample: the step that felt contact
+        self.sent: list[float] | None = None  # the last joint targets sent (URDF joints)
         self.data: dict[str, list] = {}  # record_data: what the episode perceived and did
         self.tick = 0  # control ticks this episode has run
         self.traj: dict | None = None  # record_trajectory: per-tick lists
@@ -1106,7 +1117,8 @@ class GraspEpisodes:
                 continue
             try:
                 q_i = env.scene.joint_positions()
-                readings[i] = read_tactile(env.scene)
+                readings[i] = read_tactile(env.scene) if env.felt is None else env.felt
+                env.felt = None
                 pos, _ = env.scene.object_pose()
                 pos_now[i] = pos
                 if not (torch.isfinite(q_i).all() and np.isfinite(pos).all()):
@@ -1357,12 +1369,41 @@ class GraspEpisodes:
         for i, theta in zip(rows, angles, strict=True):
             env = self.envs[self.alive[i]]
             try:
-                env.scene.command_urdf(theta)
-                env.scene.step(self._substeps)
+                if env.phase == EXPLORE and self.config.explore_sample:
+                    self._step_sampled(env, theta)
+                else:
+                    env.scene.command_urdf(theta)
+                    env.scene.step(self._substeps)
+                env.sent = theta
             except pb.error as exc:
                 env.fail(f"lost connection to the simulator: {exc}")
             except Exception as exc:  # noqa: BLE001 - one bad world must not end the batch
                 env.fail(f"simulator error: {type(exc).__name__}: {exc}")
+
+    def _step_sampled(self, env: _Env, theta: list[float]) -> None:
+        """``control_dt`` of an exploring world towards URDF joint targets ``theta`` `(15,)`.
+
+        The targets go from the last ones sent to ``theta`` in equal parts, one per physics
+        step, and the pads are read after each step. The first step whose pads feel
+        ``contact_force`` holds the arm and hand where they are (the guarded move stops there,
+        not a tick later) and becomes the tick's reading (``env.felt``); the rest of the tick
+        steps on at that hold.
+        """
+        scene, force, n = env.scene, self.config.contact_force, self._substeps
+        start = np.asarray(env.sent if env.sent is not None else theta)
+        step = (np.asarray(theta) - start) / n
+        for k in range(n):
+            if env.felt is None:
+                scene.command_urdf((start + (k + 1) * step).tolist())
+            scene.step(1)
+            if env.felt is not None or not pb.getContactPoints(
+                scene.robot_id, scene.object_id, physicsClientId=scene.client
+            ):
+                continue  # felt already, or no contact at all (the cheap test)
+            rd = read_tactile(scene)
+            if float(rd.force[0].max()) >= force:
+                env.felt = rd
+                scene.command(scene.joint_positions())
 
     def _record_tick(self, t: _Tick, rows: list[int]) -> None:
         """The trajectory of the rows that ran this tick (``record_trajectory``)."""
@@ -1598,10 +1639,9 @@ class GraspEpisodes:
         """Row ``i`` reaches next; returns the potential.
 
         With ``explore_relook`` (and ``relook``) and at least one touch made, the camera looks
-        again: a touch can push the object (a finger or the hand meets it where no pad feels
-        it), and when the fresh look's centre is more than ``relook_moved`` from the
-        estimate's, the row takes the fresh camera estimate (the touches describe a pose the
-        object left).
+        again: a touch can push the object (see ``explore_relook``), and when the fresh look's
+        centre is more than ``relook_moved`` from the estimate's, the row takes the fresh
+        camera estimate (the touches describe a pose the object left).
         """
         env.phase, env.touch = REACH, None
         rec = env.explore
