@@ -76,7 +76,7 @@ def test_the_camera_looks_again_after_exploring(explored, monkeypatch):
     # The gentle touch leaves the box where it was: the fresh look's centre is within
     # relook_moved of the estimate's, so the touched estimate is kept.
     moved = explored.outcomes[0].explore["moved"]
-    assert 0.0 <= moved < 0.01
+    assert 0.0 <= moved < 0.01 and explored.outcomes[0].explore["replaced"] is False
     # With relook_moved 0 any shift counts as a move: the row takes the fresh estimate (a
     # second estimate of the row, after the first look's).
     built = []
@@ -89,7 +89,7 @@ def test_the_camera_looks_again_after_exploring(explored, monkeypatch):
     cfg = EpisodeConfig(shape_source="camera+explore", touches=1, relook_moved=0.0, **SHORT)
     spec = ObjectSpec("box", position=(0.55, 0.03), yaw=0.4)
     out = GraspEpisodes([spec], cfg, robot=Robot()).run().outcomes[0]
-    assert out.explore["moved"] > 0 and built == [0, 0]
+    assert out.explore["moved"] > 0 and out.explore["replaced"] is True and built == [0, 0]
 
 
 def test_nothing_to_touch_is_a_camera_touch_episode():

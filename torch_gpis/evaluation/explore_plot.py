@@ -6,7 +6,9 @@ drawn as two slices through the estimate's centre, horizontal (``z`` at the cent
 vertical (``y`` at the centre): the posterior standard deviation of ``f`` as a colour map and
 the posterior mean's zero contour (the estimated surface) as a line. The touch targets are
 marked before (circles); after, the contacts as dots and the misses (free space) as crosses,
-projected onto the slice.
+projected onto the slice. When the look after exploring found the object moved and the reach
+took that look's estimate instead (``explore["replaced"]``), the picture says so in its title:
+the estimate drawn "after" is then not the one the robot grasped with.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import torch
 from torch_gpis._optional import pyplot
 from torch_gpis.evaluation.episode_gp import episode_posterior, explore_prefix
 
-__all__ = ["plot_exploration"]
+__all__ = ["caption", "plot_exploration"]
 
 
 def _slice(post, center: np.ndarray, half: float, axes: tuple[int, int], n: int):
@@ -33,6 +35,15 @@ def _slice(post, center: np.ndarray, half: float, axes: tuple[int, int], n: int)
         mean = post.mean(x)[0].reshape(n, n).numpy()
         std = post.variance(x)[0].clamp_min(0).sqrt().reshape(n, n).numpy()
     return (a, b), mean, std
+
+
+def caption(explore: dict) -> str | None:
+    """The picture's title: None, or why the estimate after the touches was not grasped with."""
+    if not explore.get("replaced"):
+        return None
+    moved = explore.get("moved") or 0.0
+    return (f"the look after exploring found the object {100 * moved:.1f} cm away: the reach "
+            "took that look's estimate, not the one after the touches")  # fmt: skip
 
 
 def plot_exploration(data: dict, explore: dict, path: str | Path, resolution: int = 60) -> Path:
@@ -82,6 +93,9 @@ def plot_exploration(data: dict, explore: dict, path: str | Path, resolution: in
             fig.colorbar(im, ax=ax, label="posterior std of f")
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=7, loc="upper right")
+    title = caption(explore)
+    if title is not None:
+        fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=100)

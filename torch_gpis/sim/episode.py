@@ -1654,15 +1654,16 @@ class GraspEpisodes:
             var = potential.variance(x)[i] / self.slopes[i].square()
             rec["scores_after"] = var.tolist()
         q_cmd[i, 7:] = self.robot.home(like=q_cmd)[7:]
-        b, moved = self.alive[i], None
+        b, moved, replaced = self.alive[i], None, False
         cfg = self.config
         if rec["targets"] and cfg.explore_relook and cfg.relooks and cfg.relook_moved is not None:
             found = self._look_again(b, i, seed=self.seeds[b] + 3571)
             if found is not None:
                 moved = float((found.center.to(self.centers[i]) - self.centers[i]).norm())
-                if moved > cfg.relook_moved:
+                replaced = moved > cfg.relook_moved
+                if replaced:
                     potential = potential.replaced(i, self._potential(i, found))
-        rec["moved"] = moved
+        rec["moved"], rec["replaced"] = moved, replaced
         self._choose_sites(i, self._drive(potential, [i]), q_cmd[i])
         return potential
 
