@@ -73,3 +73,53 @@ def test_continuous_batching_with_grasp_sites():
     one = run_episode_records(eps, config=config, slots=1)
     more = run_episode_records(eps, config=config, slots=2)
     assert [_record_without_wall(r) for r in more] == [_record_without_wall(r) for r in one]
+
+
+_LIFT_ROWS = """
+import torch
+from torch_gpis.sim.episode import EpisodeConfig, GraspEpisodes
+from torch_gpis.sim.scene import ObjectSpec
+torch.set_num_threads(1)
+ep = GraspEpisodes([ObjectSpec("box")], EpisodeConfig(shape_source="camera+touch"))
+home = ep.robot.home(like=torch.zeros(14, dtype=torch.float64))
+differ, lifted = 0, 0.0
+for k, seed in ((6, 0), (7, 1), (7, 2)):
+    gen = torch.Generator().manual_seed(seed)
+    q = home + 0.3 * torch.randn(k, 14, dtype=torch.float64, generator=gen)
+    start = torch.stack([ep._hand_points(q[i]) for i in range(k)])
+    shift = torch.zeros(k, 3, dtype=torch.float64)
+    shift[:, 2] = 0.004 * torch.rand(k, dtype=torch.float64, generator=gen)
+    together = ep._shift_ik(start, q, shift)
+    moved = ep.robot.forward(together, jacobian=False).pos[:, ep._lift_index] - start
+    lifted = max(lifted, float((moved[..., 2] - shift[:, None, 2]).abs().max()))
+    for i in range(k):
+        alone = ep._shift_ik(start[i : i + 1], q[i : i + 1], shift[i : i + 1])
+        differ += not torch.equal(alone, together[i : i + 1])
+print(differ, lifted)
+"""
+
+
+def test_the_lift_ik_gives_every_row_what_it_gives_alone_to_the_bit():
+    # MKL picks its kernels by the operands' alignment, so a batched matmul's result for a
+    # row depended on the row's place in the batch: the lift's IK differed in the last bit
+    # for odd rows, and the physics turned that into another outcome (a development object
+    # lifted alone and not in slot 2 of 4). Run without this test process's MKL_CBWR, as
+    # `evaluate` runs.
+    import os
+    import subprocess
+    import sys
+
+    import torch
+
+    from torch_gpis.sim.episode import _rows_gram, _rows_mT
+
+    a = torch.randn(5, 9, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    b = torch.randn(5, 9, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    assert torch.allclose(_rows_gram(a), a @ a.mT, rtol=1e-13, atol=1e-13)
+    assert torch.allclose(_rows_mT(a, b), a.mT @ b, rtol=1e-13, atol=1e-13)
+    env = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"}
+    out = subprocess.run([sys.executable, "-c", _LIFT_ROWS], env=env, check=True,
+                         capture_output=True, text=True).stdout.split()  # fmt: skip
+    differ, lifted = int(out[-2]), float(out[-1])
+    assert lifted < 1e-4  # the IK lifts the hand points by the shift
+    assert differ == 0

@@ -697,6 +697,29 @@ def _towards(touch: dict, goal: torch.Tensor, speed: float) -> bool:
     return n <= speed
 
 
+def _rows_gram(a: torch.Tensor) -> torch.Tensor:
+    """``a @ a.mT`` `(k, m, m)` of ``a`` `(k, m, n)`, each row's sums in a fixed order.
+
+    A batched matmul's result for one row depends on where the row lies in memory (the BLAS
+    kernels differ for aligned and unaligned rows): a world's lift then differed in the last
+    bit with its batch mates, which the physics amplified into a different outcome. Sums of
+    elementwise products over ``n`` do not.
+    """
+    out = a[..., :, None, 0] * a[..., None, :, 0]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., :, None, j] * a[..., None, :, j]
+    return out
+
+
+def _rows_mT(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a.mT @ b`` `(k, n, 1)` of ``a`` `(k, m, n)`, ``b`` `(k, m, 1)`, as :func:`_rows_gram`."""
+    prod = a * b
+    out = prod[..., :1, :]
+    for i in range(1, a.shape[-2]):
+        out = out + prod[..., i : i + 1, :]
+    return out.mT
+
+
 def _finger_joints(robot: Robot) -> list[list[int]]:
     return [[robot.joint_index(f"{f}_proximal_joint"), robot.joint_index(f"{f}_distal_joint")]
             for f in FINGERS]  # fmt: skip
@@ -2042,7 +2065,7 @@ class GraspEpisodes:
             if not bool(moving.any()):
                 break
             jac = kin.jac_pos[:, idx][..., :7].reshape(k, -1, 7) * free
-            dq = jac.mT @ torch.linalg.solve(jac @ jac.mT + damp, err)
+            dq = _rows_mT(jac, torch.linalg.solve(_rows_gram(jac) + damp, err))
             dq = torch.where(moving[:, None, None], dq, torch.zeros_like(dq))
             arm = torch.minimum(torch.maximum(q[:, :7] + dq.squeeze(-1), lo), hi)
             q[:, :7] = arm
