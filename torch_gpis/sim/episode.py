@@ -543,9 +543,9 @@ class Outcome:
             ``normals`` (their estimated outward normals), ``scores`` (their posterior
             distance variances, m^2, when chosen), ``scores_after`` (the same at the end of
             the exploration), ``contacts`` (per target: a pad felt it), ``touches``
-            (tactile observations the exploration added) and ``moved`` (``explore_relook``:
+            (tactile observations the exploration added), ``moved`` (``explore_relook``:
             how far the fresh look's centre is from the estimate's, metres; None without a
-            look); else None.
+            look) and ``replaced`` (the reach took that look's estimate); else None.
     """
 
     success: bool
@@ -718,6 +718,14 @@ def _rows_mT(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     for i in range(1, a.shape[-2]):
         out = out + prod[..., i : i + 1, :]
     return out.mT
+
+
+def _faced(tt, i: int, pad: torch.Tensor) -> torch.Tensor:
+    """`(K,)` bool: row ``i``'s valid touch targets the pad faces within 60 degrees.
+
+    ``pad`` `(3,)` is the pad's normal; the target's outward normal must point against it.
+    """
+    return tt.valid[i] & (tt.normals[i] @ pad < -0.5)
 
 
 def _finger_joints(robot: Robot) -> list[list[int]]:
@@ -1557,6 +1565,10 @@ class GraspEpisodes:
                            "touches": 0, "ticks": []}  # fmt: skip
             env.touch_gen = torch.Generator().manual_seed(self.seeds[self.alive[i]] + 104729)
 
+    def _explore_tip(self) -> int:
+        """Hand-point index of the exploring finger's tip."""
+        return self.robot.index(f"{self.config.explore_finger}_tip")[0]
+
     def _can_touch(self, i: int, member) -> bool:
         """Whether row ``i``'s first look leaves any target the exploring pad faces.
 
@@ -1573,9 +1585,8 @@ class GraspEpisodes:
                            slope=self.slopes[r], table_height=cfg.scene.table_height,
                            approach=cfg.explore_approach,
                            table_clearance=cfg.explore_clearance)  # fmt: skip
-        tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
-        pad = self.robot.forward(q, jacobian=False).z[0, tip]
-        return bool((tt.valid[0] & (tt.normals[0] @ pad < -0.5)).any())
+        pad = self.robot.forward(q, jacobian=False).z[0, self._explore_tip()]
+        return bool(_faced(tt, 0, pad).any())
 
     def _next_touches(self, potential, rows: list[int], alive, q_meas, q_cmd):
         """New touch targets for ``rows`` (one batched call), or the end of their exploring.
@@ -1599,7 +1610,7 @@ class GraspEpisodes:
                            table_height=cfg.scene.table_height, approach=cfg.explore_approach,
                            exclude=exclude, table_clearance=cfg.explore_clearance,
                            policy=cfg.touch_policy, generator=gens)  # fmt: skip
-        tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
+        tip = self._explore_tip()
         kin = self.robot.forward(q_meas, jacobian=False)
         for i in rows:
             env = self.envs[alive[i]]
@@ -1609,8 +1620,7 @@ class GraspEpisodes:
                 env.explore_frame = (self._hand_points(q_meas[i]), kin.pos[i, tip].clone(),
                                      kin.z[i, tip].clone())  # fmt: skip
             pad = env.explore_frame[2]
-            # The best-scoring target whose surface the pad faces (within 60 degrees).
-            faces = tt.valid[i] & (tt.normals[i] @ pad < -0.5)
+            faces = _faced(tt, i, pad)  # the first is the best-scoring one
             if env.touches_left == 0 or not bool(faces.any()):
                 potential = self._return_from_explore(potential, i, env, q_cmd, kin.pos[i, tip])
                 continue
@@ -1702,7 +1712,7 @@ class GraspEpisodes:
         need = [i for i in rows if self.envs[alive[i]].touch is None and bool(settled[i])]
         if need:
             potential = self._next_touches(potential, need, alive, q_meas, q_cmd)
-        tip = self.robot.index(f"{cfg.explore_finger}_tip")[0]
+        tip = self._explore_tip()
         tips = self.robot.forward(q_meas, jacobian=False).pos[:, tip]
         # Where the last arm command puts the tip with the hand as measured (the hand's own
         # joints move the tip while they settle into ``explore_hand``).
