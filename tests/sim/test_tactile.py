@@ -73,6 +73,18 @@ def test_pressure_of_a_resting_weight_is_weight_over_area(loaded_pad):
     assert r.finger_pressure()[0, 2] == r.pressure[0, k]
 
 
+def test_contacts_given_by_the_caller_read_the_same(loaded_pad):
+    """``hand``: contacts the caller queried already give the reading the scene's own do."""
+    _, s, _ = loaded_pad
+    hand = pb.getContactPoints(s.robot_id, s.object_id, physicsClientId=s.client)
+    assert hand  # the cube rests on the pad
+    own, given = read_tactile(s), read_tactile(s, hand=hand)
+    for k, v in own.__dict__.items():
+        assert torch.equal(v, getattr(given, k)), k
+    empty = read_tactile(s, hand=())  # no contacts given: nothing felt
+    assert not bool(empty.mask.any()) and float(empty.force.sum()) == 0.0
+
+
 def test_contacts_become_tactile_observations(loaded_pad):
     _, s, _ = loaded_pad
     r = read_tactile(s)

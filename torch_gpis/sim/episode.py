@@ -1427,11 +1427,13 @@ class GraspEpisodes:
             if env.felt is None:
                 scene.command_urdf((start + (k + 1) * step).tolist())
             scene.step(1)
-            if env.felt is not None or not pb.getContactPoints(
-                scene.robot_id, scene.object_id, physicsClientId=scene.client
-            ):
-                continue  # felt already, or no contact at all (the cheap test)
-            rd = read_tactile(scene)
+            if env.felt is not None:
+                continue
+            hand = pb.getContactPoints(scene.robot_id, scene.object_id,
+                                       physicsClientId=scene.client)  # fmt: skip
+            if not hand:
+                continue  # no contact at all (the cheap test)
+            rd = read_tactile(scene, hand=hand)
             if float(rd.force[0].max()) >= force:
                 env.felt = rd
                 scene.command(scene.joint_positions())

@@ -122,12 +122,16 @@ _FIELDS = {"pressure": (), "force": (), "points": (3,), "normals": (3,),
            "contact_points": (3,), "contact_normals": (3,)}  # fmt: skip
 
 
-def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReading:
+def read_tactile(
+    scene: Scene, cells: tuple[int, int] = (5, 3), hand: tuple | None = None
+) -> TactileReading:
     """Read the six pads of one scene.
 
     Args:
         scene: The scene.
         cells: ``(rows, cols)`` of each pad's cell map (rows along the pad's longer side).
+        hand: PyBullet's robot-object contact points of this instant, if the caller has
+            queried them already (``getContactPoints(robot, object)``); else queried here.
 
     Returns:
         A :class:`TactileReading` with batch size 1 (float64).
@@ -150,7 +154,9 @@ def read_tactile(scene: Scene, cells: tuple[int, int] = (5, 3)) -> TactileReadin
             pb.getJointInfo(scene.robot_id, link, physicsClientId=scene.client)[16]
             for link in scene.pad_links
         ]
-    hand = pb.getContactPoints(scene.robot_id, scene.object_id, physicsClientId=scene.client)
+    if hand is None:
+        hand = pb.getContactPoints(scene.robot_id, scene.object_id,
+                                   physicsClientId=scene.client)  # fmt: skip
     for i, link in enumerate(scene.pad_links):
         if not any(c[3] in (link, scene._pad_parent[i]) for c in hand):
             continue  # no contact on this pad or its phalanx: skip the link-state query
