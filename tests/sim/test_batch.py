@@ -1,10 +1,16 @@
+import os
+import subprocess
+import sys
+
 import pytest
+import torch
 
 pytest.importorskip("pybullet")
 
 from torch_gpis.errors import InputDataError  # noqa: E402
 from torch_gpis.evaluation import EpisodeSpec  # noqa: E402
 from torch_gpis.sim.batch import run_episode_records  # noqa: E402
+from torch_gpis.sim.episode import _rows_gram, _rows_mT  # noqa: E402
 
 
 def test_outcome_does_not_depend_on_batch_mates():
@@ -105,14 +111,6 @@ def test_the_lift_ik_gives_every_row_what_it_gives_alone_to_the_bit():
     # for odd rows, and the physics turned that into another outcome (a development object
     # lifted alone and not in slot 2 of 4). Run without this test process's MKL_CBWR, as
     # `evaluate` runs.
-    import os
-    import subprocess
-    import sys
-
-    import torch
-
-    from torch_gpis.sim.episode import _rows_gram, _rows_mT
-
     a = torch.randn(5, 9, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     b = torch.randn(5, 9, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     assert torch.allclose(_rows_gram(a), a @ a.mT, rtol=1e-13, atol=1e-13)
