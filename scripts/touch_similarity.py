@@ -1,9 +1,10 @@
-"""Shape similarity after 0..K exploratory touches, active (variance) against random touches.
+"""Shape similarity after 0..K exploratory touches, active (variance, integrated) against random.
 
 The simulator's version of the paper's Fig. 6. For every object (one placement each, drawn as
 ``torch-gpis evaluate --placements 1 --base-seed S`` draws it) one ``camera+explore`` episode
 with ``--touches K`` and ``record_data`` runs per touch policy (``variance``: the next-best
-touch; ``random``: reachable points of the estimated surface in a random order). The grasp after
+touch; ``integrated``: the touch that lowers the variance of the estimated surface most;
+``random``: reachable points of the estimated surface in a random order). The grasp after
 exploring is cut short (a few ticks per phase: this measures the exploration only). From each
 episode's arrays the GP is rebuilt from the first look plus its first ``k`` touches
 (:func:`~torch_gpis.evaluation.episode_gp.explore_prefix`, contacts and misses in the order
@@ -16,8 +17,8 @@ reachable targets before K keeps its last estimate for the larger k.
 
 Outputs in ``--out``: ``objects.jsonl`` (one line per object and policy, written as each
 finishes; a rerun skips the lines there), ``data/*.npz`` (the episodes' arrays and explore
-records), ``touch_similarity.json`` (the table, and the paired per-object differences variance minus
-random with how often each policy is ahead) and ``touch_similarity.png`` (median and
+records), ``touch_similarity.json`` (the table, and per active policy the paired per-object
+differences to random with how often each is ahead) and ``touch_similarity.png`` (median and
 interquartile range per k and policy). ``--runs DIR ...`` adds a panel of the success rate
 against ``--touches`` per policy from ``torch-gpis evaluate`` output folders (one touches value
 and policy per run, so evaluate itself has nothing to plot over; they are read from the
@@ -40,7 +41,7 @@ import torch
 
 from torch_gpis.errors import InputDataError
 
-POLICIES = ("variance", "random")
+POLICIES = ("variance", "integrated", "random")
 #: The grasp after exploring, cut short (the measurement needs only the exploration).
 SHORT = {"hold_time": 0.1, "max_reach_ticks": 5, "max_close_ticks": 5, "lift_time": 0.1,
          "lift_height": 0.01, "attempts": 1, "guard_retries": 0}  # fmt: skip
@@ -156,20 +157,30 @@ def run_one(spec_dict: dict, policy: str, touches: int, resolution: int, out: Pa
             "contacts": o.explore["contacts"], "episode_s": round(wall, 1)}  # fmt: skip
 
 
-def paired(rows: list[dict], touches: int) -> dict | None:
-    """Per object (both policies measured): variance minus random per k, its median and wins."""
-    by = {}
+def paired(rows: list[dict], touches: int) -> dict:
+    """Per active policy: its similarity minus random's per k, on the objects both measured.
+
+    Returns ``{policy: {"n", "median_difference", "mean_difference", "policy_better",
+    "random_better"}}`` (lists over k), for each policy other than random that has objects.
+    """
+    by: dict = {}
     for r in rows:
         if r["similarity"] is not None:
             by.setdefault(r["object"], {})[r["policy"]] = r["similarity"]
-    d = np.array([v["variance"] for v in by.values() if len(v) == 2]) - np.array(
-        [v["random"] for v in by.values() if len(v) == 2]
-    ).reshape(-1, touches + 1)
-    if d.size == 0:
-        return None
-    return {"n": int(d.shape[0]), "median_difference": np.median(d, 0).tolist(),
-            "mean_difference": d.mean(0).tolist(), "variance_better": (d > 1e-9).sum(0).tolist(),
-            "random_better": (d < -1e-9).sum(0).tolist()}  # fmt: skip
+    out = {}
+    for policy in POLICIES:
+        if policy == "random":
+            continue
+        both = [v for v in by.values() if policy in v and "random" in v]
+        if not both:
+            continue
+        d = np.array([v[policy] for v in both]) - np.array([v["random"] for v in both])
+        d = d.reshape(-1, touches + 1)
+        out[policy] = {"n": int(d.shape[0]), "median_difference": np.median(d, 0).tolist(),
+                       "mean_difference": d.mean(0).tolist(),
+                       "policy_better": (d > 1e-9).sum(0).tolist(),
+                       "random_better": (d < -1e-9).sum(0).tolist()}  # fmt: skip
+    return out
 
 
 def table(rows: list[dict], touches: int) -> dict:
@@ -299,14 +310,16 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "touch_similarity.json").write_text(json.dumps(result, indent=2))
     plot(summary, success, args.out / "touch_similarity.png")
     head = " ".join(f"{p + ' median [IQR]':>28}" for p in summary)
-    print(f"{'k':>3} {head}" + ("  paired v-r: median, mean, ahead v/r" if pairs else ""))
+    head += "".join(f"  {p[:3]}-ran: median mean ahead" for p in pairs)
+    print(f"{'k':>3} {head}")
     for k in range(args.touches + 1):
         cells = [f"{s['median'][k]:8.3f} [{s['q25'][k]:.3f}, {s['q75'][k]:.3f}]" for s in
                  summary.values()]  # fmt: skip
-        extra = ""
-        if pairs:
-            extra = (f"  {pairs['median_difference'][k]:+.3f} {pairs['mean_difference'][k]:+.3f} "
-                     f"{pairs['variance_better'][k]:>3}/{pairs['random_better'][k]}")  # fmt: skip
+        extra = "".join(
+            f"  {d['median_difference'][k]:+.3f} {d['mean_difference'][k]:+.3f} "
+            f"{d['policy_better'][k]:>3}/{d['random_better'][k]:<3}"
+            for d in pairs.values()
+        )
         print(f"{k:>3} " + " ".join(f"{c:>28}" for c in cells) + extra)
     print("objects: " + ", ".join(f"{p} {s['n']}" for p, s in summary.items()))
     return 0

@@ -167,3 +167,72 @@ def test_the_random_policy_draws_reachable_surface_targets(robot):
         touch_targets(post, robot, q, c, rad, policy="greedy")
     with pytest.raises(InputDataError, match="`generator`"):
         touch_targets(post, robot, q, c, rad, policy="random", generator=[g, g])
+
+
+def _surface_variance_after(post, x, on, target, noise):
+    """Mean variance at ``x[on]`` `(1, M, 3)` after a value-zero observation at ``target``."""
+    after = post.update(target.reshape(1, 1, 3), point_noise=noise)
+    return after.variance(x)[on]
+
+
+def test_the_integrated_policy_scores_the_variance_a_touch_removes(robot):
+    post, c = _gp([(0.55, 0.0, 0.1)], side=0.2)
+    rad = torch.tensor([0.08], dtype=torch.float64)
+    slope = torch.tensor([SLOPE], dtype=torch.float64)
+    q, std = robot.home(1), 0.004
+    tt = touch_targets(post, robot, q, c, rad, k=3, slope=slope, policy="integrated",
+                       point_std=std)  # fmt: skip
+    best = touch_targets(post, robot, q, c, rad, k=3, slope=slope)
+    assert tt.valid.all() and bool((tt.scores[:, :-1] >= tt.scores[:, 1:]).all())
+    # same candidates and filters as the variance policy
+    torch.testing.assert_close(tt.candidates, best.candidates, rtol=0, atol=0)
+    assert torch.equal(tt.reachable, best.reachable)
+    # the converged candidates the reduction is averaged over
+    x = tt.candidates
+    _, dist, _ = project_to_surface(post, x, steps=0)
+    on = (dist <= 1e-3) & ((x - c[:, None]).norm(dim=-1) <= 2 * rad[:, None])
+    before = post.variance(x)[on]
+    noise = (SLOPE * std) ** 2
+    for j in range(3):  # the score is the mean reduction a real update gives
+        after = _surface_variance_after(post, x, on, tt.points[0, j], noise)
+        torch.testing.assert_close(tt.scores[0, j], (before - after).mean() / SLOPE**2,
+                                   rtol=1e-6, atol=1e-12)  # fmt: skip
+    # it removes more of the surface's variance than the most uncertain point does
+    by_var = _surface_variance_after(post, x, on, best.points[0, 0], noise).mean()
+    by_int = _surface_variance_after(post, x, on, tt.points[0, 0], noise).mean()
+    assert by_int <= by_var
+    with pytest.raises(InputDataError, match="`point_std`"):
+        touch_targets(post, robot, q, c, rad, policy="integrated", point_std=0.0)
+
+
+def test_the_integrated_policy_needs_a_covariance(robot):
+    from torch_gpis.shapes import Sphere
+
+    c = torch.tensor([[0.55, 0.0, 0.1]], dtype=torch.float64)
+    ball = Sphere(c, torch.tensor([R], dtype=torch.float64))
+    with pytest.raises(InputDataError, match="covariance"):
+        touch_targets(ball, robot, robot.home(1), c, torch.tensor([0.08], dtype=torch.float64),
+                      policy="integrated")  # fmt: skip
+
+
+def test_facing_keeps_only_what_the_pad_can_touch_before_the_choice(robot):
+    # A fully seen ball: its top has the highest variance, which a pad facing +x cannot touch.
+    post, c = _gp([(0.55, 0.0, 0.1)], side=0.2)
+    rad = torch.tensor([0.08], dtype=torch.float64)
+    slope = torch.tensor([SLOPE], dtype=torch.float64)
+    q = robot.home(1)
+    pad = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+    free = touch_targets(post, robot, q, c, rad, k=8, slope=slope)
+    faced = touch_targets(post, robot, q, c, rad, k=8, slope=slope, facing=pad)
+    kept = faced.candidates[0][faced.reachable[0]]
+    n = project_to_surface(post, kept[None], steps=0)[2][0]
+    assert kept.shape[0] > 0 and bool((n @ pad[0] <= -0.5).all())
+    # the candidates the pad faces, a subset of the unfiltered ones
+    assert bool((faced.reachable <= free.reachable).all())
+    assert faced.reachable.sum() < free.reachable.sum()
+    # the best of them is chosen
+    ok = faced.valid[0]
+    assert ok.all() and bool((faced.normals[0] @ pad[0] <= -0.5).all())
+    assert faced.scores[0, 0] == faced.candidate_scores[faced.reachable].max()
+    with pytest.raises(ShapeError, match="`facing`"):
+        touch_targets(post, robot, q, c, rad, facing=pad[0])

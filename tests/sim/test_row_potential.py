@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from torch_gpis import GPIS, Sphere, SquaredExponential
-from torch_gpis.errors import ShapeError
+from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.shapes import Box
 from torch_gpis.sim.row_potential import RowPotential
 
@@ -89,3 +89,20 @@ def test_bad_members_and_queries_name_the_problem():
         RowPotential([_posterior(10, 0)]).mean(torch.zeros(2, 4, 3, dtype=D))
     with pytest.raises(ShapeError, match="mask"):
         RowPotential([_posterior(10, 0)]).update(torch.zeros(1, 2, 3, dtype=D))
+
+
+def test_covariance_is_each_members_own_with_the_variance_on_its_diagonal():
+    a, b = _posterior(30, 0), _posterior(45, 1)
+    rows = RowPotential([a, b])
+    x = torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(5), dtype=D) * 0.06
+    cov = rows.covariance(x)
+    assert cov.shape == (2, 6, 6)
+    for i, m in enumerate((a, b)):
+        assert torch.equal(cov[i : i + 1], m.covariance(x[i : i + 1]))
+    torch.testing.assert_close(cov.diagonal(dim1=-2, dim2=-1), rows.variance(x), atol=1e-12,
+                               rtol=1e-9)  # fmt: skip
+    with pytest.raises(ShapeError, match="`x`"):
+        rows.covariance(x[:1])
+    ball = Sphere(torch.zeros(1, 3, dtype=D), torch.tensor([0.05], dtype=D))
+    with pytest.raises(InputDataError, match="covariance"):
+        RowPotential([ball, ball]).covariance(x)

@@ -11,7 +11,18 @@ targets per object, with their outward normals and scores (docs/episodes.md, *ex
    counts when it converged (``|f| / |g| <= tolerance``) and stayed within twice the radius.
 2. *Scores.* The posterior variance of ``f`` there, divided by ``slope^2`` when the members'
    slopes are given (then a distance variance, m^2, comparable across members): the touch
-   removes the most uncertainty where the estimate is least sure.
+   removes the most uncertainty where the estimate is least sure. ``policy="integrated"``
+   scores a candidate instead by how much a touch there would lower the variance of the whole
+   estimated surface (integrated variance reduction, Cohn's active-learning criterion; the
+   expected information gain of the issue's wording, for a Gaussian): with ``C`` the joint
+   posterior covariance of ``f`` at the ``S`` converged candidates and ``s^2`` a touch's value
+   noise, a value observation at candidate ``i`` lowers the variance at ``j`` by
+   ``C_ij^2 / (C_ii + s^2)``, and the score is the mean of that over ``j`` (over
+   ``slope^2``). A touch at the most uncertain point of a small, isolated patch then ranks
+   below one whose neighbourhood on the surface is uncertain as a whole. It needs the
+   potential's ``covariance`` (dense GP posteriors; a member without one, such as local
+   experts, is scored by its own term ``C_ii^2 / (C_ii + s^2)``, which orders it as
+   ``"variance"`` does).
 3. *Reachability* (a batched kinematic check, no planning): a fingertip touches by moving along
    the inward normal from a start ``approach`` off the surface; the hand follows behind it along
    the outward normal. A candidate is kept when
@@ -23,7 +34,12 @@ targets per object, with their outward normals and scores (docs/episodes.md, *ex
      and above the table, so the finger and the hand do not have to pass through the object;
    * the *workspace*: the candidate and the start point lie within ``reach * R`` of the arm's
      shoulder (``shoulder`` frame at the current joints; ``R`` the shoulder-to-fingertip length
-     of the stretched arm, from the kinematics) and at least ``min_reach`` from it.
+     of the stretched arm, from the kinematics) and at least ``min_reach`` from it;
+   * the *pad* (with ``facing``, the touching pad's normal of a hand that keeps its
+     orientation): the candidate's outward normal points against it within
+     ``acos(facing_cos)``. Applied before the choice, so the ``k`` chosen are the best the pad
+     can touch: filtered after it, the few best-scoring candidates (often on a top the pad
+     cannot face) and the ``separation`` they claim hid every candidate it could.
 
 The ``k`` targets are the best-scoring kept candidates, greedily at least ``separation`` apart
 (two touches at one spot teach little more than one). Members with fewer than ``k`` kept
@@ -49,8 +65,9 @@ from torch_gpis.potential import Potential
 
 __all__ = ["POLICIES", "TouchTargets", "fibonacci_sphere", "project_to_surface", "touch_targets"]
 
-#: How :func:`touch_targets` orders the kept candidates: by score, or uniformly at random.
-POLICIES = ("variance", "random")
+#: How :func:`touch_targets` orders the kept candidates: by the variance there, by the variance
+#: a touch there would remove from the whole estimated surface, or uniformly at random.
+POLICIES = ("variance", "integrated", "random")
 
 
 @dataclass
@@ -61,8 +78,9 @@ class TouchTargets:
         points: Targets on the estimated surface `(B, k, 3)`.
         normals: Outward unit normals of the estimate there `(B, k, 3)` (the fingertip moves
             along ``-normals``).
-        scores: Their scores `(B, k)` (posterior variance, over ``slope^2`` when given),
-            descending per member (in the drawn order with ``policy="random"``).
+        scores: Their scores `(B, k)` (posterior variance, or with ``policy="integrated"`` the
+            mean variance reduction on the surface; over ``slope^2`` when given), descending
+            per member (in the drawn order with ``policy="random"``).
         valid: `(B, k)` bool: False for rows without a reachable candidate left.
         candidates: All projected candidates `(B, M, 3)` (for inspection).
         candidate_scores: Their scores `(B, M)`.
@@ -128,6 +146,34 @@ def _arm_reach(robot: Robot, shoulder: str, like: torch.Tensor) -> tuple[torch.T
     return at, length
 
 
+def _variance_reduction(
+    posterior: Potential,
+    x: torch.Tensor,
+    on: torch.Tensor,
+    slope: torch.Tensor | None,
+    point_std: float,
+) -> torch.Tensor:
+    """Mean variance reduction `(B, M)` over the candidates ``on`` `(B, M)` of a touch at each.
+
+    ``C_ij^2 / (C_ii + s^2)`` averaged over the ``j`` marked ``on`` (the converged candidates),
+    over ``slope^2`` when given; ``C`` is the joint posterior covariance at ``x`` `(B, M, 3)`.
+    """
+    c2 = (slope.to(x)[:, None] * point_std) ** 2 if slope is not None else point_std**2
+    c2 = torch.as_tensor(c2, dtype=x.dtype, device=x.device).reshape(-1, 1)
+    cov = getattr(posterior, "covariance", None)
+    if cov is None:
+        raise InputDataError(
+            f"policy 'integrated' needs a potential with `covariance`, got "
+            f"{type(posterior).__name__}"
+        )
+    c = cov(x)  # (B, M, M)
+    var = c.diagonal(dim1=-2, dim2=-1).clamp_min(0.0)
+    w = on.to(x.dtype)
+    score = (c.square() * w[:, None, :]).sum(-1) / (var + c2)
+    score = score / w.sum(-1, keepdim=True).clamp_min(1.0)
+    return score / slope.to(x)[:, None].square() if slope is not None else score
+
+
 def touch_targets(
     posterior: Potential,
     robot: Robot,
@@ -154,6 +200,9 @@ def touch_targets(
     exclude: torch.Tensor | None = None,
     policy: str = "variance",
     generator: torch.Generator | Sequence[torch.Generator | None] | None = None,
+    point_std: float = 0.004,
+    facing: torch.Tensor | None = None,
+    facing_cos: float = 0.5,
 ) -> TouchTargets:
     """The ``k`` best reachable touch targets per object (see the module docstring).
 
@@ -182,11 +231,17 @@ def touch_targets(
         ray_samples: Samples of the free-side ray.
         exclude: Optional points `(B, E, 3)` (earlier touches): candidates within
             ``separation`` of them are dropped (pad with far-away points).
-        policy: ``"variance"`` (the best scores first) or ``"random"`` (the kept candidates
-            in a uniformly random order: the baseline).
+        policy: ``"variance"`` (the best scores first), ``"integrated"`` (the largest mean
+            variance reduction on the surface first) or ``"random"`` (the kept candidates in a
+            uniformly random order: the baseline).
         generator: ``"random"``: one generator for the whole batch, or one per member (a
             member's draws then do not depend on its batch mates; a None entry draws nothing
             and orders that member by score). Default: torch's global generator.
+        point_std: ``"integrated"``: a touch's location noise (metres, > 0); its value noise
+            is ``(slope * point_std)^2`` (``point_std^2`` without ``slope``).
+        facing: Optional pad normals `(B, 3)` (unit): keep only candidates whose outward
+            normal ``n`` has ``n . facing <= -facing_cos``.
+        facing_cos: Cosine of the largest angle between ``-n`` and ``facing``.
 
     Returns:
         :class:`TouchTargets`.
@@ -213,6 +268,8 @@ def touch_targets(
         raise InputDataError(f"`candidates` must be >= k = {k}, got {candidates}")
     if policy not in POLICIES:
         raise InputDataError(f"`policy` must be one of {POLICIES}, got {policy!r}")
+    if not point_std > 0:
+        raise InputDataError(f"`point_std` must be > 0, got {point_std!r}")
     gens = None
     if policy == "random" and isinstance(generator, Sequence):
         gens = list(generator)
@@ -228,8 +285,11 @@ def touch_targets(
     ok = (dist <= tolerance) & ((x - center[:, None]).norm(dim=-1) <= 2.0 * radius[:, None])
 
     # 2. scores
-    var = posterior.variance(x)
-    score = var / slope.to(**opts)[:, None].square() if slope is not None else var
+    if policy == "integrated":
+        score = _variance_reduction(posterior, x, ok, slope, point_std)
+    else:
+        var = posterior.variance(x)
+        score = var / slope.to(**opts)[:, None].square() if slope is not None else var
 
     # 3. reachability: table, free side, workspace
     above = table_height + table_clearance
@@ -244,6 +304,10 @@ def touch_targets(
         d = (p - base[:, None]).norm(dim=-1)
         ok &= (d <= reach * length) & (d >= min_reach)
 
+    if facing is not None:
+        if facing.shape != (b, 3):
+            raise ShapeError(f"`facing` must be (B, 3) with B = {b}, got {tuple(facing.shape)}")
+        ok &= (n * facing.to(**opts)[:, None]).sum(-1) <= -facing_cos
     if exclude is not None:
         if exclude.dim() != 3 or exclude.shape[0] != b or exclude.shape[-1] != 3:
             raise ShapeError(f"`exclude` must be (B, E, 3), got {tuple(exclude.shape)}")

@@ -34,6 +34,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from torch_gpis._optional import pyplot, require
+from torch_gpis.control.touch_targets import POLICIES as TOUCH_POLICIES
 from torch_gpis.errors import InputDataError
 from torch_gpis.experiments import _args
 
@@ -100,8 +101,9 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         help="exploratory touches before the reach (shape source camera+explore; default 4)",
     )  # fmt: skip
     parser.add_argument(
-        "--touch-policy", choices=("variance", "random"), default=None,
-        help="camera+explore: touch where the estimate is least sure (variance, the default) "
+        "--touch-policy", choices=TOUCH_POLICIES, default=None,
+        help="camera+explore: touch where the estimate is least sure (variance, the default), "
+        "where a touch lowers the variance of the whole estimated surface most (integrated) "
         "or at random reachable points of the estimated surface (the baseline)",
     )  # fmt: skip
     parser.add_argument(

@@ -89,6 +89,7 @@ from torch_gpis.control import ControllerConfig, ReachGraspController
 from torch_gpis.control.grasp_scorer import load_grasp_scorer
 from torch_gpis.control.grasp_site import grasp_sites
 from torch_gpis.control.robot import FINGERS, PADS, Robot
+from torch_gpis.control.touch_targets import POLICIES as TOUCH_POLICIES
 from torch_gpis.errors import InputDataError
 from torch_gpis.geometry.grasp_quality import epsilon_quality
 from torch_gpis.sensing import Observations
@@ -118,6 +119,8 @@ PHASES = ("reach", "guard", "close", "lift", "hold", "done", "retreat", "explore
 TICKED = tuple(p for p in PHASES if p != "done")
 #: Rows and columns of a pad's cell map (:func:`~torch_gpis.sim.tactile.read_tactile`).
 CELLS = (5, 3)
+#: A touch target qualifies when the exploring pad faces its surface within 60 degrees.
+FACING_COS = 0.5
 
 
 @dataclass
@@ -242,7 +245,9 @@ class EpisodeConfig:
             and its reading is the tick's. Read only at the tick's end, a touch whose impulse
             sent a light object rolling within the tick felt nothing, and the tip went on
             pushing it, then recorded free space where it had been.
-        touch_policy: How those targets are ordered: ``"variance"`` (the next-best touch) or
+        touch_policy: How those targets are ordered: ``"variance"`` (the next-best touch),
+            ``"integrated"`` (the touch that lowers the variance of the whole estimated
+            surface most, :func:`~torch_gpis.control.touch_targets.touch_targets`) or
             ``"random"`` (the baseline: reachable candidates in a random order drawn from a
             generator seeded with the episode's seed plus 104729).
         closure_check: A closing whose sensed grasp (the pad model's contacts, as
@@ -460,8 +465,8 @@ class EpisodeConfig:
             raise InputDataError(
                 "`touches` must be >= 0, `explore_ticks` >= 1 and `explore_speed` > 0"
             )
-        if self.touch_policy not in ("variance", "random"):
-            raise InputDataError(f"`touch_policy` must be 'variance' or 'random', got "
+        if self.touch_policy not in TOUCH_POLICIES:
+            raise InputDataError(f"`touch_policy` must be one of {TOUCH_POLICIES}, got "
                                  f"{self.touch_policy!r}")  # fmt: skip
         if self.relook_moved is not None and not self.relook_moved >= 0:
             raise InputDataError(f"`relook_moved` must be >= 0 or None, got {self.relook_moved}")
@@ -718,14 +723,6 @@ def _rows_mT(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     for i in range(1, a.shape[-2]):
         out = out + prod[..., i : i + 1, :]
     return out.mT
-
-
-def _faced(tt, i: int, pad: torch.Tensor) -> torch.Tensor:
-    """`(K,)` bool: row ``i``'s valid touch targets the pad faces within 60 degrees.
-
-    ``pad`` `(3,)` is the pad's normal; the target's outward normal must point against it.
-    """
-    return tt.valid[i] & (tt.normals[i] @ pad < -0.5)
 
 
 def _finger_joints(robot: Robot) -> list[list[int]]:
@@ -1574,21 +1571,21 @@ class GraspEpisodes:
     def _can_touch(self, i: int, member) -> bool:
         """Whether row ``i``'s first look leaves any target the exploring pad faces.
 
-        All reachable candidates count (not only the ``explore_choices`` best), ordered by
-        score whatever the policy (no generator draws), with the hand in ``explore_hand`` at
-        the start pose. Without one, the episode does not explore.
+        Any reachable candidate the pad faces counts, whatever the policy (no generator
+        draws), with the hand in ``explore_hand`` at the start pose. Without one, the episode
+        does not explore.
         """
         from torch_gpis.control.touch_targets import touch_targets
 
         cfg, r = self.config, slice(i, i + 1)
         q = self.q_cmd[r].clone()
         q[:, 7:] = torch.tensor(cfg.explore_hand, dtype=q.dtype, device=q.device)
-        tt = touch_targets(member, self.robot, q, self.centers[r], self.radii[r], k=256,
+        pad = self.robot.forward(q, jacobian=False).z[:, self._explore_tip()]
+        tt = touch_targets(member, self.robot, q, self.centers[r], self.radii[r], k=1,
                            slope=self.slopes[r], table_height=cfg.scene.table_height,
-                           approach=cfg.explore_approach,
-                           table_clearance=cfg.explore_clearance)  # fmt: skip
-        pad = self.robot.forward(q, jacobian=False).z[0, self._explore_tip()]
-        return bool(_faced(tt, 0, pad).any())
+                           approach=cfg.explore_approach, table_clearance=cfg.explore_clearance,
+                           facing=pad, facing_cos=FACING_COS)  # fmt: skip
+        return bool(tt.valid[0, 0])
 
     def _next_touches(self, potential, rows: list[int], alive, q_meas, q_cmd):
         """New touch targets for ``rows`` (one batched call), or the end of their exploring.
@@ -1607,13 +1604,9 @@ class GraspEpisodes:
             exclude[i, len(pts) :] = math.inf  # padding: far from every candidate
         # only the rows that choose now draw (a row's draws do not depend on its batch mates)
         gens = [self.envs[b].touch_gen if i in rows else None for i, b in enumerate(alive)]
-        tt = touch_targets(potential, self.robot, q_meas, self.centers, self.radii,
-                           k=cfg.explore_choices, slope=self.slopes,
-                           table_height=cfg.scene.table_height, approach=cfg.explore_approach,
-                           exclude=exclude, table_clearance=cfg.explore_clearance,
-                           policy=cfg.touch_policy, generator=gens)  # fmt: skip
         tip = self._explore_tip()
         kin = self.robot.forward(q_meas, jacobian=False)
+        facing = kin.z[:, tip].clone()  # rows that do not choose now: ignored
         for i in rows:
             env = self.envs[alive[i]]
             if env.explore_frame is None:
@@ -1621,8 +1614,17 @@ class GraspEpisodes:
                 # its hand points, the touching tip and that tip's pad normal.
                 env.explore_frame = (self._hand_points(q_meas[i]), kin.pos[i, tip].clone(),
                                      kin.z[i, tip].clone())  # fmt: skip
-            pad = env.explore_frame[2]
-            faces = _faced(tt, i, pad)  # the first is the best-scoring one
+            facing[i] = env.explore_frame[2]
+        # Only targets the pad faces compete (the best-scoring first).
+        tt = touch_targets(potential, self.robot, q_meas, self.centers, self.radii,
+                           k=cfg.explore_choices, slope=self.slopes,
+                           table_height=cfg.scene.table_height, approach=cfg.explore_approach,
+                           exclude=exclude, table_clearance=cfg.explore_clearance,
+                           policy=cfg.touch_policy, generator=gens, point_std=PAD_POINT_STD,
+                           facing=facing, facing_cos=FACING_COS)  # fmt: skip
+        for i in rows:
+            env = self.envs[alive[i]]
+            faces = tt.valid[i]
             if env.touches_left == 0 or not bool(faces.any()):
                 potential = self._return_from_explore(potential, i, env, q_cmd, kin.pos[i, tip])
                 continue

@@ -113,6 +113,25 @@ class RowPotential(Potential):
         """Posterior variance `(B, M)` at `(B, M, d)` (GP members)."""
         return self._rows("variance", x)
 
+    def covariance(self, x: torch.Tensor) -> torch.Tensor:
+        """Joint posterior covariance `(B, M, M)` of each row's queries `(B, M, d)`.
+
+        A member without ``covariance`` (local experts) gives its variances on the diagonal
+        and zeros off it.
+        """
+        if self._parametric() is not None:
+            raise InputDataError("parametric members have no posterior covariance")
+        if x.dim() != 3 or x.shape[0] != len(self.members):
+            raise ShapeError(
+                f"`x` must have shape ({len(self.members)}, M, {self.dim}), got {tuple(x.shape)}"
+            )
+        outs = []
+        for i, m in enumerate(self.members):
+            xi = x[i : i + 1]
+            cov = getattr(m, "covariance", None)
+            outs.append(cov(xi) if cov is not None else torch.diag_embed(m.variance(xi)))
+        return torch.cat(outs)
+
     def update(self, points: torch.Tensor, normals: torch.Tensor | None = None, **kwargs):
         """:meth:`Posterior.update` of each row with its own observations.
 
