@@ -226,8 +226,8 @@ class EpisodeConfig:
             translates, by the lift's IK), so a target qualifies when this finger's pad faces
             its surface within 60 degrees.
         explore_choices: Best targets asked of
-            :func:`~torch_gpis.control.touch_targets.touch_targets` per touch; the first one
-            the pad faces is touched.
+            :func:`~torch_gpis.control.touch_targets.touch_targets` per touch, among those
+            the pad faces (its ``facing`` filter); the first one is touched.
         explore_return: After the last touch the fingertip goes back (up over the estimate,
             across, down) to where exploring began, the start pose over the object, so the
             reach comes from above as without exploring; off, the reach starts where the last
