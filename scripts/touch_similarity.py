@@ -16,7 +16,9 @@ camera saw; evaluation may read ground truth, the episodes do not); the grid spa
 reachable targets before K keeps its last estimate for the larger k.
 
 Outputs in ``--out``: ``objects.jsonl`` (one line per object and policy, written as each
-finishes; a rerun skips the lines there), ``data/*.npz`` (the episodes' arrays and explore
+finishes; a rerun skips the lines there; an episode that failed before it finished exploring
+has ``similarity`` None and its ``reason``, and its object leaves the paired comparison),
+``data/*.npz`` (the episodes' arrays and explore
 records), ``touch_similarity.json`` (the table, and per active policy the paired per-object
 differences to random with how often each is ahead) and ``touch_similarity.png`` (median and
 interquartile range per k and policy). ``--runs DIR ...`` adds a panel of the success rate
@@ -141,6 +143,10 @@ def run_one(spec_dict: dict, policy: str, touches: int, resolution: int, out: Pa
     data = result.data[0]
     if o.explore is None or data is None or data["cam_points"].shape[0] == 0:
         return {**spec_dict, "policy": policy, "similarity": None, "reason": o.reason}
+    if "end_tick" not in o.explore:  # the episode failed while it explored
+        ex = o.explore
+        return {**spec_dict, "policy": policy, "similarity": None, "reason": o.reason,
+                "targets": len(ex["targets"]), "contacts": ex["contacts"]}  # fmt: skip
     parts = true_shape(spec)
     lo = np.min([p.bounds[0] for p in parts], 0) - 0.02
     lo[2] = cfg.scene.table_height  # the table is known: no estimate below its top counts
@@ -300,9 +306,10 @@ def main(argv: list[str] | None = None) -> int:
             with log.open("a") as fh:
                 fh.write(json.dumps(row) + "\n")
             sims = row["similarity"] or [float("nan")]
+            why = f" ({row['reason']})" if row["similarity"] is None else ""
             print(f"{Path(s.object).stem} {policy:8} targets {row.get('targets')} similarity "
                   f"k=0 {sims[0]:.3f} k={args.touches} {sims[-1]:.3f} "
-                  f"({row.get('episode_s')} s)", flush=True)  # fmt: skip
+                  f"({row.get('episode_s')} s){why}", flush=True)  # fmt: skip
     summary = table(rows, args.touches)
     pairs = paired(rows, args.touches)
     success = success_by_touches(args.runs) if args.runs else None
