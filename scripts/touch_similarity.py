@@ -26,9 +26,11 @@ against ``--touches`` per policy from ``torch-gpis evaluate`` output folders (on
 and policy per run, so evaluate itself has nothing to plot over; they are read from the
 records' ``extra``). Prints the table.
 
-Example (the development set's first 20 objects)::
+Example (the development set's first 20 objects; ``--explore-pad-filter before`` lets only
+targets the pad faces compete, so exploring spends its budget, as docs/experiments.md measures
+it)::
 
-    python scripts/touch_similarity.py --objects random_urdfs:000-019 --base-seed 21
+    python scripts/touch_similarity.py --objects random_urdfs:000-019 --explore-pad-filter before
 """
 
 from __future__ import annotations
@@ -275,6 +277,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="EpisodeConfig.explore_choices (default the episodes' own)",
     )
+    parser.add_argument(
+        "--explore-pad-filter",
+        choices=("after", "before"),
+        default=None,
+        help="EpisodeConfig.explore_pad_filter (default the episodes' own, 'after')",
+    )
     parser.add_argument("--runs", type=Path, nargs="*", default=[],
                         help="torch-gpis evaluate folders for the success panel")  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("results/touch_similarity"))
@@ -293,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         for k, v in (
             ("explore_clearance", args.explore_clearance),
             ("explore_choices", args.explore_choices),
+            ("explore_pad_filter", args.explore_pad_filter),
         )
         if v is not None
     }

@@ -107,6 +107,28 @@ def test_nothing_to_touch_is_a_camera_touch_episode():
                                   runs["camera+touch"].trajectory["q"])  # fmt: skip
 
 
+def test_the_pad_filter_before_the_choice_explores_what_the_first_one_gave_up():
+    # Mesh 000 (a flat, 7 cm object): the best few targets of the first look lie on its top,
+    # which the exploring pad cannot face, and with their 2 cm separation they hide the sides
+    # it could touch. Filtered after the choice (the default) nothing is touched; filtered
+    # before it, the pad's targets compete and are touched (here with the integrated policy).
+    spec = ObjectSpec("random_urdfs/000/000.urdf", position=(0.606224, 0.031754), yaw=1.31822)
+    robot, got = Robot(), {}
+    short = {k: v for k, v in SHORT.items() if k != "gp_max_points"}  # the episodes' own view
+    for where, policy in (("after", "variance"), ("before", "integrated")):
+        cfg = EpisodeConfig(shape_source="camera+explore", touches=2, touch_policy=policy,
+                            explore_pad_filter=where, **short)  # fmt: skip
+        got[where] = GraspEpisodes([spec], cfg, robot=robot, seeds=[21000]).run().outcomes[0]
+    assert got["after"].explore["targets"] == [] and got["after"].ticks["explore"] == 0
+    rec = got["before"].explore
+    assert 1 <= len(rec["targets"]) <= 2 and got["before"].ticks["explore"] > 0
+    n = np.array(rec["normals"])  # the pad faces (+x, +y): the targets face against it
+    assert ((n[:, 0] + n[:, 1]) / np.sqrt(2) < -0.5).all()
+    assert all(s > 0 for s in rec["scores"])  # mean variance reductions (m^2)
+    with pytest.raises(InputDataError, match="explore_pad_filter"):
+        EpisodeConfig(shape_source="camera+explore", explore_pad_filter="never")
+
+
 def test_bad_touches():
     with pytest.raises(InputDataError, match="touches"):
         EpisodeConfig(shape_source="camera+explore", touches=-1)

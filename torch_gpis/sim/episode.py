@@ -226,8 +226,18 @@ class EpisodeConfig:
             translates, by the lift's IK), so a target qualifies when this finger's pad faces
             its surface within 60 degrees.
         explore_choices: Best targets asked of
-            :func:`~torch_gpis.control.touch_targets.touch_targets` per touch, among those
-            the pad faces (its ``facing`` filter); the first one is touched.
+            :func:`~torch_gpis.control.touch_targets.touch_targets` per touch (see
+            ``explore_pad_filter``).
+        explore_pad_filter: Where the pad's facing enters the choice. ``"after"`` (the
+            default): the ``explore_choices`` best targets are chosen (greedily 2 cm apart),
+            the first of them the pad faces is touched, and exploring ends when it faces none
+            of them: the most uncertain places have moved where the pad cannot go (often a
+            top). ``"before"``: only the targets the pad faces compete (``touch_targets``'s
+            ``facing``), so exploring spends its budget on what the pad can reach. Measured
+            (docs/episodes.md#exploring-with-grasp-sites): ``"before"`` makes more touches but
+            lifts no more often (development set 249 against 256, fresh meshes 162 against
+            162, paper objects fewer), so it is the choice for exploring the shape, not the
+            default.
         explore_return: After the last touch the fingertip goes back (up over the estimate,
             across, down) to where exploring began, the start pose over the object, so the
             reach comes from above as without exploring; off, the reach starts where the last
@@ -403,6 +413,7 @@ class EpisodeConfig:
     explore_return: bool = True
     explore_relook: bool = True
     explore_sample: bool = True
+    explore_pad_filter: str = "after"
     touch_policy: str = "variance"
     closure_check: bool = False
     slip_pressure: float = 500.0
@@ -465,6 +476,9 @@ class EpisodeConfig:
             raise InputDataError(
                 "`touches` must be >= 0, `explore_ticks` >= 1 and `explore_speed` > 0"
             )
+        if self.explore_pad_filter not in ("after", "before"):
+            raise InputDataError(f"`explore_pad_filter` must be 'after' or 'before', got "
+                                 f"{self.explore_pad_filter!r}")  # fmt: skip
         if self.touch_policy not in TOUCH_POLICIES:
             raise InputDataError(f"`touch_policy` must be one of {TOUCH_POLICIES}, got "
                                  f"{self.touch_policy!r}")  # fmt: skip
@@ -723,6 +737,14 @@ def _rows_mT(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     for i in range(1, a.shape[-2]):
         out = out + prod[..., i : i + 1, :]
     return out.mT
+
+
+def _faced(tt, i: int, pad: torch.Tensor) -> torch.Tensor:
+    """`(K,)` bool: row ``i``'s valid touch targets the pad faces within 60 degrees.
+
+    ``pad`` `(3,)` is the pad's normal; the target's outward normal must point against it.
+    """
+    return tt.valid[i] & (tt.normals[i] @ pad < -FACING_COS)
 
 
 def _finger_joints(robot: Robot) -> list[list[int]]:
@@ -1581,11 +1603,13 @@ class GraspEpisodes:
         q = self.q_cmd[r].clone()
         q[:, 7:] = torch.tensor(cfg.explore_hand, dtype=q.dtype, device=q.device)
         pad = self.robot.forward(q, jacobian=False).z[:, self._explore_tip()]
-        tt = touch_targets(member, self.robot, q, self.centers[r], self.radii[r], k=1,
-                           slope=self.slopes[r], table_height=cfg.scene.table_height,
-                           approach=cfg.explore_approach, table_clearance=cfg.explore_clearance,
-                           facing=pad, facing_cos=FACING_COS)  # fmt: skip
-        return bool(tt.valid[0, 0])
+        before = cfg.explore_pad_filter == "before"
+        tt = touch_targets(member, self.robot, q, self.centers[r], self.radii[r],
+                           k=1 if before else 256, slope=self.slopes[r],
+                           table_height=cfg.scene.table_height, approach=cfg.explore_approach,
+                           table_clearance=cfg.explore_clearance,
+                           facing=pad if before else None, facing_cos=FACING_COS)  # fmt: skip
+        return bool(_faced(tt, 0, pad[0]).any())
 
     def _next_touches(self, potential, rows: list[int], alive, q_meas, q_cmd):
         """New touch targets for ``rows`` (one batched call), or the end of their exploring.
@@ -1615,16 +1639,17 @@ class GraspEpisodes:
                 env.explore_frame = (self._hand_points(q_meas[i]), kin.pos[i, tip].clone(),
                                      kin.z[i, tip].clone())  # fmt: skip
             facing[i] = env.explore_frame[2]
-        # Only targets the pad faces compete (the best-scoring first).
+        before = cfg.explore_pad_filter == "before"  # only targets the pad faces compete
         tt = touch_targets(potential, self.robot, q_meas, self.centers, self.radii,
                            k=cfg.explore_choices, slope=self.slopes,
                            table_height=cfg.scene.table_height, approach=cfg.explore_approach,
                            exclude=exclude, table_clearance=cfg.explore_clearance,
                            policy=cfg.touch_policy, generator=gens, point_std=PAD_POINT_STD,
-                           facing=facing, facing_cos=FACING_COS)  # fmt: skip
+                           facing=facing if before else None,
+                           facing_cos=FACING_COS)  # fmt: skip
         for i in rows:
             env = self.envs[alive[i]]
-            faces = tt.valid[i]
+            faces = _faced(tt, i, facing[i])  # the first is the best-scoring one
             if env.touches_left == 0 or not bool(faces.any()):
                 potential = self._return_from_explore(potential, i, env, q_cmd, kin.pos[i, tip])
                 continue
