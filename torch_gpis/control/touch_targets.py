@@ -158,8 +158,7 @@ def _variance_reduction(
     ``C_ij^2 / (C_ii + s^2)`` averaged over the ``j`` marked ``on`` (the converged candidates),
     over ``slope^2`` when given; ``C`` is the joint posterior covariance at ``x`` `(B, M, 3)`.
     """
-    c2 = (slope.to(x)[:, None] * point_std) ** 2 if slope is not None else point_std**2
-    c2 = torch.as_tensor(c2, dtype=x.dtype, device=x.device).reshape(-1, 1)
+    s2 = (slope.to(x) * point_std).square()[:, None] if slope is not None else point_std**2
     cov = getattr(posterior, "covariance", None)
     if cov is None:
         raise InputDataError(
@@ -169,7 +168,7 @@ def _variance_reduction(
     c = cov(x)  # (B, M, M)
     var = c.diagonal(dim1=-2, dim2=-1).clamp_min(0.0)
     w = on.to(x.dtype)
-    score = (c.square() * w[:, None, :]).sum(-1) / (var + c2)
+    score = (c.square() * w[:, None, :]).sum(-1) / (var + s2)
     score = score / w.sum(-1, keepdim=True).clamp_min(1.0)
     return score / slope.to(x)[:, None].square() if slope is not None else score
 
@@ -270,6 +269,8 @@ def touch_targets(
         raise InputDataError(f"`policy` must be one of {POLICIES}, got {policy!r}")
     if not point_std > 0:
         raise InputDataError(f"`point_std` must be > 0, got {point_std!r}")
+    if facing is not None and facing.shape != (b, 3):
+        raise ShapeError(f"`facing` must be (B, 3) with B = {b}, got {tuple(facing.shape)}")
     gens = None
     if policy == "random" and isinstance(generator, Sequence):
         gens = list(generator)
@@ -305,8 +306,6 @@ def touch_targets(
         ok &= (d <= reach * length) & (d >= min_reach)
 
     if facing is not None:
-        if facing.shape != (b, 3):
-            raise ShapeError(f"`facing` must be (B, 3) with B = {b}, got {tuple(facing.shape)}")
         ok &= (n * facing.to(**opts)[:, None]).sum(-1) <= -facing_cos
     if exclude is not None:
         if exclude.dim() != 3 or exclude.shape[0] != b or exclude.shape[-1] != 3:

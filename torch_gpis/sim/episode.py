@@ -1649,7 +1649,7 @@ class GraspEpisodes:
                            facing_cos=FACING_COS)  # fmt: skip
         for i in rows:
             env = self.envs[alive[i]]
-            faces = _faced(tt, i, facing[i])  # the first is the best-scoring one
+            faces = _faced(tt, i, facing[i])  # the first is the best ("before": all face)
             if env.touches_left == 0 or not bool(faces.any()):
                 potential = self._return_from_explore(potential, i, env, q_cmd, kin.pos[i, tip])
                 continue

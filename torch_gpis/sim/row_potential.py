@@ -82,12 +82,15 @@ class RowPotential(Potential):
             self._merged = concat_shapes(self.members)
         return self._merged
 
-    def _rows(self, name: str, x: torch.Tensor):
-        """``getattr(member, name)`` on each row of ``x`` `(B, M, d)`, concatenated."""
+    def _check_rows(self, x: torch.Tensor) -> None:
         if x.dim() != 3 or x.shape[0] != len(self.members):
             raise ShapeError(
                 f"`x` must have shape ({len(self.members)}, M, {self.dim}), got {tuple(x.shape)}"
             )
+
+    def _rows(self, name: str, x: torch.Tensor):
+        """``getattr(member, name)`` on each row of ``x`` `(B, M, d)`, concatenated."""
+        self._check_rows(x)
         merged = self._parametric()
         if merged is not None:
             return getattr(merged, name)(x)
@@ -121,10 +124,7 @@ class RowPotential(Potential):
         """
         if self._parametric() is not None:
             raise InputDataError("parametric members have no posterior covariance")
-        if x.dim() != 3 or x.shape[0] != len(self.members):
-            raise ShapeError(
-                f"`x` must have shape ({len(self.members)}, M, {self.dim}), got {tuple(x.shape)}"
-            )
+        self._check_rows(x)
         outs = []
         for i, m in enumerate(self.members):
             xi = x[i : i + 1]
