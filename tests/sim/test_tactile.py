@@ -91,14 +91,16 @@ def test_contacts_become_tactile_observations(loaded_pad):
     k = PADS.index("f3_distal_pad")
     assert r.mask[0].tolist() == [i == k for i in range(6)]
     # Pad model: the object's outward normal is the negated pad normal (the pad faces up, the
-    # cube's bottom face points down), the location lies on the pad's outer face (1 mm above
-    # its link frame) under the cube.
+    # cube's bottom face points down), the location lies on the pad's outer face (its link
+    # frame's height: the URDF's pad box lies below its frame) under the cube.
     # (1e-4: the loaded phalanx's motor gives a little, 1.2e-5 rad at 50 solver iterations)
     torch.testing.assert_close(r.normals[0, k], torch.tensor([0.0, 0.0, -1.0],
                                dtype=torch.float64), atol=1e-4, rtol=0)  # fmt: skip
     pos, _ = s.link_frame("f3_distal_pad")
-    torch.testing.assert_close(r.points[0, k, 2], torch.tensor(pos[2] + 0.001, dtype=torch.float64),
-                               atol=1e-9, rtol=0)  # fmt: skip
+    torch.testing.assert_close(r.points[0, k, 2], torch.tensor(pos[2], dtype=torch.float64),
+                               atol=1e-7, rtol=0)  # fmt: skip
+    # the simulator's contact is on the pad's face too, within the cube's resting penetration
+    assert abs(float(r.contact_points[0, k, 2]) - pos[2]) < 2e-4
     # The cube (2 cm) covers the pad's middle: the cell centroid is within a cell of the
     # simulator's exact contact point, which is kept only as a diagnostic.
     err = (r.points[0, k] - r.contact_points[0, k]).norm()
@@ -111,6 +113,42 @@ def test_contacts_become_tactile_observations(loaded_pad):
     torch.testing.assert_close(
         pad.point_cov[0, k], PAD_POINT_STD**2 * torch.eye(3, dtype=torch.float64)
     )
+
+
+def test_a_contact_past_the_pad_end_is_placed_in_its_end_cell():
+    """A cube resting on the phalanx's inner face past the pad's tip end (where the reach's
+    fingertip contacts are): the location is the end cell's centre on the phalanx's face,
+    within a few mm of the simulator's contact; the pad's last row was 11 mm away."""
+    robot = Robot()
+    s = Scene(ObjectSpec("box", position=(0.9, 0.4)), robot=robot)
+    try:
+        q = torch.zeros(robot.n_joints, dtype=torch.float64)
+        q[robot.joint_index("f3_distal_joint")] = -math.pi / 2
+        q[robot.joint_index("f1_proximal_joint")] = 1.2
+        q[robot.joint_index("f2_proximal_joint")] = 1.2
+        s.reset_robot(q)
+        s.command(q)
+        pos, rot = s.link_frame("f3_distal_pad")
+        # the pad spans x in [-25, 25] mm of its frame; the phalanx's face (2 mm lower) goes on
+        # to -36 mm at the fingertip: an 8 mm cube centred at -31 mm touches only that face
+        centre = pos + rot @ [-0.031, 0.0, -0.002 + 0.0041]
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.004] * 3,
+                                      physicsClientId=s.client)  # fmt: skip
+        s.object_id = pb.createMultiBody(baseMass=0.01, baseCollisionShapeIndex=col,
+                                         basePosition=centre.tolist(),
+                                         physicsClientId=s.client)  # fmt: skip
+        s.step(240)
+        r = read_tactile(s)
+        k = PADS.index("f3_distal_pad")
+        assert bool(r.mask[0, k])
+        local = (r.points[0, k].numpy() - pos) @ rot
+        assert local[0] == pytest.approx(-0.0305, abs=1e-4)  # halfway from -25 to -36 mm
+        assert local[2] == pytest.approx(-0.002, abs=1e-5)  # on the phalanx's face
+        exact = (r.contact_points[0, k].numpy() - pos) @ rot
+        assert exact[0] < -0.025  # the simulator's contact is past the pad indeed
+        assert float((r.points[0, k] - r.contact_points[0, k]).norm()) < 0.005
+    finally:
+        s.close()
 
 
 def test_stack_batches_readings(loaded_pad):

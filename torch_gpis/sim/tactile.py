@@ -14,15 +14,22 @@ columns across it), as the SDH's tactile matrices do, each cell's force over its
 Contacts for the GP come from the pad model alone (what the SDH's matrices and joint encoders
 give a real robot), never from the simulator's contact geometry:
 
-* *location*: the pressure-weighted centroid of the cell centres, on the pad's surface (the
-  pad's outer face, half its thickness above the link frame), mapped to the world by the pad's
-  link pose. That pose is the forward kinematics of the measured joint angles (PyBullet's link
-  state is exactly that computation; nothing of the object enters it). Its noise
-  (:data:`PAD_POINT_STD`) is the cell pitch's quantisation (``pitch / sqrt(12)``, 2.9 mm for
-  12 mm cells) plus the up to 3 mm between the phalanx's fingertip face and the pad.
+* *location*: the pressure-weighted centroid of the cell centres, on the pad's outer face,
+  mapped to the world by the pad's link pose. That pose is the forward kinematics of the
+  measured joint angles (PyBullet's link state is exactly that computation; nothing of the
+  object enters it). The sensor reaches past the pad to the ends of the phalanx's inner face,
+  as the SDH's matrices cover the fingertip: a contact beyond an end of the pad falls in an
+  *end cell* there (its centre halfway between the pad's end and the phalanx's, on the
+  phalanx's face). Most fingertip contacts are there: the reach puts the fingertip point,
+  3 mm past the pad and 8 mm short of the phalanx's end, on the surface, so the phalanx's end
+  corner touches first (``scripts/pad_model_error.py`` on development episodes: about half the
+  contacts, which the pad's last row placed 15-16 mm away). Its noise (:data:`PAD_POINT_STD`)
+  is the cells' quantisation (``pitch / sqrt(12)``, 2.9-3.5 mm for 10-12 mm rows) plus the
+  spread within an end cell.
 * *normal*: the object's outward normal at the contact is the negated pad normal (a pressed pad
-  lies flat against the surface); its noise (:data:`PAD_NORMAL_STD`) covers a curved surface
-  or an edge that touches a flat pad at an angle.
+  lies flat against the surface); its noise (:data:`PAD_NORMAL_STD`) covers a curved surface,
+  an edge or the phalanx's corner touching at an angle, measured against PyBullet's contact
+  normals.
 
 Both enter the GP as observation covariance (:func:`tactile_observations`). PyBullet's exact
 force-weighted contact point and contact normal are kept in the reading (``contact_points``,
@@ -44,8 +51,10 @@ from torch_gpis.sim.scene import Scene
 
 #: Location noise of a pad contact (metres, isotropic): cell quantisation plus fingertip offset.
 PAD_POINT_STD = 0.004
-#: Noise per component of the unit normal a pad reports (its own surface normal).
-PAD_NORMAL_STD = 0.15
+#: Noise per component of the unit normal a pad reports (its own surface normal): the RMS
+#: per-component error against PyBullet's contact normals over 168 contacts of 20 development
+#: episodes was 0.27-0.34 (0.15 before it was measured).
+PAD_NORMAL_STD = 0.3
 
 #: Depth below a pad's surface (metres) down to which contacts on its phalanx still count: the
 #: pad is 2 mm thick on the phalanx's inner face.
@@ -109,6 +118,48 @@ def _pad_sizes(boxes: list[tuple[float, float, float]]) -> list[tuple[float, flo
     return sizes
 
 
+def _box_corners(scene: Scene, link: int, frame_link: int) -> np.ndarray:
+    """Corners `(8, 3)` of ``link``'s collision box in ``frame_link``'s URDF frame."""
+    c = scene.client
+    shape = pb.getCollisionShapeData(scene.robot_id, link, physicsClientId=c)[0]
+    half = np.array(shape[3]) / 2
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+    # the collision frame is given relative to the link's inertial frame
+    s = pb.getLinkState(scene.robot_id, link, computeForwardKinematics=True, physicsClientId=c)
+    pos, orn = pb.multiplyTransforms(s[0], s[1], shape[5], shape[6])
+    rot = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
+    world = corners @ rot.T + np.array(pos)
+    f = pb.getLinkState(scene.robot_id, frame_link, computeForwardKinematics=True,
+                        physicsClientId=c)  # fmt: skip
+    frot = np.array(pb.getMatrixFromQuaternion(f[5])).reshape(3, 3)
+    return (world - np.array(f[4])) @ frot
+
+
+def _sensor_layout(scene: Scene, parents: list[int]) -> list[dict]:
+    """Per pad, in its link frame: its outer face's height and the end cells past its ends.
+
+    Keys: ``face``, the pad's outer face (``z``); ``lo`` and ``hi``, the centres along the
+    pad's long axis of the end cells past its negative and positive ends, halfway from the
+    pad's end to the phalanx's (None where the phalanx stops at the pad); ``depth``, the
+    phalanx's inner face (``z``), where the end cells lie. The pad is fixed to its phalanx, so
+    one computation per scene serves every reading.
+    """
+    out = []
+    for link, parent, dims in zip(scene.pad_links, parents, scene._pad_boxes, strict=True):
+        pad = _box_corners(scene, link, link)
+        phal = _box_corners(scene, parent, link)
+        axis = int(np.argmax(dims[:2]))
+        p_lo, p_hi = pad[:, axis].min(), pad[:, axis].max()
+        f_lo, f_hi = phal[:, axis].min(), phal[:, axis].max()
+        out.append({
+            "face": float(pad[:, 2].max()),
+            "depth": float(phal[:, 2].max()),
+            "lo": float((p_lo + f_lo) / 2) if f_lo < p_lo - 1e-4 else None,
+            "hi": float((p_hi + f_hi) / 2) if f_hi > p_hi + 1e-4 else None,
+        })  # fmt: skip
+    return out
+
+
 def _pad_boxes(scene: Scene) -> list[tuple[float, float, float]]:
     """The pads' collision box extents `(x, y, z)` in their link frames, pad order."""
     return [
@@ -154,6 +205,8 @@ def read_tactile(
             pb.getJointInfo(scene.robot_id, link, physicsClientId=scene.client)[16]
             for link in scene.pad_links
         ]
+    if not hasattr(scene, "_sensor_layout"):
+        scene._sensor_layout = _sensor_layout(scene, scene._pad_parent)
     if hand is None:
         hand = pb.getContactPoints(scene.robot_id, scene.object_id,
                                    physicsClientId=scene.client)  # fmt: skip
@@ -195,14 +248,20 @@ def read_tactile(
         r = np.minimum(np.maximum((u * rows).astype(int), 0), rows - 1)
         k = np.minimum(np.maximum((v * cols).astype(int), 0), cols - 1)
         np.add.at(cell[i], (r, k), fn / (length * width / (rows * cols)))
-        # The pad model: pressure-weighted centroid of the cell centres, on the pad surface.
-        w = cell[i] / cell[i].sum()
-        uc = ((np.arange(rows) + 0.5) / rows - 0.5) * length
-        vc = ((np.arange(cols) + 0.5) / cols - 0.5) * width
+        # The pad model: force-weighted centroid of the centres of the cells the contacts fall
+        # in: the pad's rows on its outer face, the end cells past its ends on the phalanx's.
+        lay = scene._sensor_layout[i]
+        uc = ((r + 0.5) / rows - 0.5) * length
+        zc = np.full(len(cps), lay["face"])
+        for end, beyond in (("lo", u < 0), ("hi", u > 1)):
+            if lay[end] is not None and beyond.any():
+                uc[beyond], zc[beyond] = lay[end], lay["depth"]
+        vc = ((k + 0.5) / cols - 0.5) * width
+        w = fn / force[i]
         loc = np.zeros(3)
-        loc[long_axis] = float(w.sum(1) @ uc)
-        loc[1 - long_axis] = float(w.sum(0) @ vc)
-        loc[2] = dims[2] / 2
+        loc[long_axis] = float(w @ uc)
+        loc[1 - long_axis] = float(w @ vc)
+        loc[2] = float(w @ zc)
         points[i] = origin + rot @ loc
         normals[i] = -rot[:, 2]
 
