@@ -25,9 +25,8 @@ from torch_gpis.sim.tactile import (  # noqa: E402
 MASS = 0.05  # kg
 
 
-@pytest.fixture(scope="module")
-def loaded_pad():
-    """Arm upright, thumb's distal phalanx bent to horizontal, a 2 cm cube resting on its pad."""
+def _pad_up() -> tuple[Robot, Scene]:
+    """Arm upright, the thumb's distal phalanx bent to horizontal, its pad facing up."""
     robot = Robot()
     s = Scene(ObjectSpec("box", position=(0.9, 0.4)), robot=robot)
     q = torch.zeros(robot.n_joints, dtype=torch.float64)
@@ -37,6 +36,13 @@ def loaded_pad():
     q[robot.joint_index("f2_proximal_joint")] = 1.2
     s.reset_robot(q)
     s.command(q)
+    return robot, s
+
+
+@pytest.fixture(scope="module")
+def loaded_pad():
+    """The thumb's distal pad facing up (``_pad_up``), a 2 cm cube resting on it."""
+    robot, s = _pad_up()
     pos, rot = s.link_frame("f3_distal_pad")
     col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.01] * 3, physicsClientId=s.client)
     cube = pb.createMultiBody(baseMass=MASS, baseCollisionShapeIndex=col,
@@ -119,15 +125,8 @@ def test_a_contact_past_the_pad_end_is_placed_in_its_end_cell():
     """A cube resting on the phalanx's inner face past the pad's tip end (where the reach's
     fingertip contacts are): the location is the end cell's centre on the phalanx's face,
     within a few mm of the simulator's contact; the pad's last row was 11 mm away."""
-    robot = Robot()
-    s = Scene(ObjectSpec("box", position=(0.9, 0.4)), robot=robot)
+    _, s = _pad_up()
     try:
-        q = torch.zeros(robot.n_joints, dtype=torch.float64)
-        q[robot.joint_index("f3_distal_joint")] = -math.pi / 2
-        q[robot.joint_index("f1_proximal_joint")] = 1.2
-        q[robot.joint_index("f2_proximal_joint")] = 1.2
-        s.reset_robot(q)
-        s.command(q)
         pos, rot = s.link_frame("f3_distal_pad")
         # the pad spans x in [-25, 25] mm of its frame; the phalanx's face (2 mm lower) goes on
         # to -36 mm at the fingertip: an 8 mm cube centred at -31 mm touches only that face
