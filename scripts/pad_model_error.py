@@ -26,9 +26,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pybullet as pb
 import torch
 
+from torch_gpis.control.robot import PADS
 from torch_gpis.sim import episode as ep
 from torch_gpis.sim.tactile import PAD_NORMAL_STD, PAD_POINT_STD, pad_geometry
 
@@ -39,22 +39,22 @@ class _Logged(ep.GraspEpisodes):
     """Episodes that log each new GP contact with the reading's exact diagnostic beside it."""
 
     log: list[dict]
+    pad_lengths: list[float]
 
     def _collect_touches(self, readings, alive):
         new = super()._collect_touches(readings, alive)
         for i, b in enumerate(alive):
             rd, env = readings[i], self.envs[b]
+            if new[i] and not self.pad_lengths:  # the same hand in every scene: read once
+                self.pad_lengths = [length for length, _ in pad_geometry(env.scene)]
             for p, _ in new[i]:
                 felt = rd.mask[0].tolist()
                 k = next(k for k in range(len(felt))
                          if felt[k] and np.allclose(rd.points[0, k].numpy(), p))  # fmt: skip
-                s = pb.getLinkState(env.scene.robot_id, env.scene.pad_links[k],
-                                    computeForwardKinematics=True,
-                                    physicsClientId=env.scene.client)  # fmt: skip
-                rot = np.array(pb.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+                origin, rot = env.scene.link_frame(PADS[k])
                 exact = rd.contact_points[0, k].numpy()
-                local = (exact - np.array(s[4])) @ rot
-                half = pad_geometry(env.scene)[k][0] / 2
+                local = (exact - origin) @ rot
+                half = self.pad_lengths[k] / 2
                 self.log.append({
                     "phase": PHASES.get(env.phase, str(env.phase)), "pad": k,
                     "point": p.tolist(), "normal": rd.normals[0, k].tolist(),
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     for s in specs:
         run = _Logged([ObjectSpec(s.object, position=s.position, yaw=s.yaw)], cfg, seeds=[s.seed])
-        run.log = []
+        run.log, run.pad_lengths = [], []
         run.run()
         rows += [{"object": s.object, **r} for r in run.log]
         print(f"{s.object}: {len(run.log)} contacts", flush=True)
