@@ -68,6 +68,19 @@ def _record(outcome, arrays) -> dict:
     return d
 
 
+def record_object(episode: dict) -> ObjectSpec:
+    """The object an episode record (or spec dict) places: kind, position, yaw and ``extra``."""
+    extra = episode.get("extra", {})
+    return ObjectSpec(
+        kind=episode["object"],
+        position=tuple(episode["position"]),
+        yaw=float(episode["yaw"]),
+        size=tuple(extra["size"]) if "size" in extra else None,
+        mass=extra.get("mass"),
+        friction=float(extra.get("friction", 0.8)),
+    )
+
+
 def run_episode_records(
     episodes: list[dict],
     record_data: bool = False,
@@ -94,19 +107,7 @@ def run_episode_records(
     sources = {SOURCE_ALIASES.get(e["shape_source"], e["shape_source"]) for e in episodes}
     if len(sources) != 1:
         raise InputDataError(f"a batch must share one shape source, got {sorted(sources)}")
-    objects = []
-    for e in episodes:
-        extra = e.get("extra", {})
-        objects.append(
-            ObjectSpec(
-                kind=e["object"],
-                position=tuple(e["position"]),
-                yaw=float(e["yaw"]),
-                size=tuple(extra["size"]) if "size" in extra else None,
-                mass=extra.get("mass"),
-                friction=float(extra.get("friction", 0.8)),
-            )
-        )
+    objects = [record_object(e) for e in episodes]
     try:
         config = EpisodeConfig(
             **{
