@@ -77,6 +77,23 @@ def test_collate_pads_sets_and_masks_them_through_two_workers(synthetic):
     assert sorted(seen) == sorted(r["episode_id"] for r in ds.records)
 
 
+def test_collate_pads_a_later_looks_rows_as_a_set_of_their_own():
+    """A replacing look's camera rows and prior points are sets; its tick and centre are not."""
+
+    def item(n):
+        return {"relook_cam_points": torch.ones(n, 3),
+                "relook_cam_normal_mask": torch.ones(n, dtype=torch.bool),
+                "relook_gp_prior_points": torch.ones(2 * n, 3), "relook_gp_center": torch.zeros(3),
+                "relook_tick": torch.tensor(n - 1), "cam_points": torch.zeros(4, 3)}  # fmt: skip
+
+    batch = collate_episodes([item(0), item(3)])
+    assert batch["relook_cam_points"].shape == (2, 3, 3)
+    assert batch["relook_cam_mask"].sum(1).tolist() == [0, 3]
+    assert batch["relook_prior_mask"].sum(1).tolist() == [0, 6]
+    assert batch["relook_gp_center"].shape == (2, 3) and batch["relook_tick"].tolist() == [-1, 2]
+    assert batch["cam_mask"].sum(1).tolist() == [4, 4]
+
+
 def test_split_by_object_never_shares_an_object(synthetic):
     root, _ = synthetic
     ds = GraspDataset([root / "a", root / "b"])

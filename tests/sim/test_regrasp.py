@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -214,10 +215,66 @@ def test_a_lost_lift_looks_again_and_reaches_on_the_fresh_estimate():
     # estimate the second attempt reached on
     assert np.linalg.norm(found.center.numpy()[:2] - pos[:2]) < 0.02
     assert np.allclose(ep.centers[0].numpy(), found.center.numpy())
-    # with record_data (its arrays describe the first look's GP) or relook=False: no second look
-    assert not EpisodeConfig(shape_source="camera+touch", record_data=True).relooks
+    # on by default, also with record_data (which records the fresh look); off with relook=False
+    assert EpisodeConfig(shape_source="camera+touch", record_data=True).relooks
     assert not EpisodeConfig(shape_source="camera+touch", relook=False).relooks
     assert EpisodeConfig(shape_source="camera+touch").relooks
+
+
+def test_a_recorded_relook_rebuilds_the_gp_and_the_scorer_inputs_of_the_last_lift(tmp_path):
+    """With ``record_data`` a lost lift still looks again, and the arrays record that look: the
+    GP rebuilt from them is the one the second lift used, and so are the scorer's inputs."""
+    from torch_gpis.control.grasp_scorer import GraspScorer, feature_names, grasp_features
+    from torch_gpis.evaluation.episode_gp import episode_posterior
+
+    torch.manual_seed(0)
+    model = GraspScorer(feature_names(), hidden=8, threshold=0.0).eval()  # accepts every grasp
+    model.save(tmp_path / "accept.pt")
+    fault = ForcedSlip(ticks=10)
+    cfg = EpisodeConfig(shape_source="camera+touch", attempts=2, record_data=True,
+                        scorer=str(tmp_path / "accept.pt"), **SHORT)  # fmt: skip
+    ep = _Looks([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(), fault=fault)
+    ep.looks = []
+    res = ep.run()
+    o, data = res.outcomes[0], res.data[0]
+    assert o.attempts[0]["reason"] == "lost the object during the lift" and len(ep.looks) == 1
+    found, pos = ep.looks[0]
+    assert data["relook_tick"] > 0 and data["relook_cam_points"].shape[0] > 20
+    np.testing.assert_allclose(data["relook_gp_center"], found.center.numpy(), atol=1e-6)
+    assert np.linalg.norm(data["relook_gp_center"][:2] - pos[:2]) < 0.02  # where it lies now
+    n_touch, n_free = int(data["relook_touch_start"]), int(data["relook_free_start"])
+    assert 0 < n_touch < data["touch_points"].shape[0]  # touches before and after the look
+    assert (data["touch_tick"][n_touch:] >= data["relook_tick"]).all()
+    assert (data["touch_tick"][:n_touch] <= data["relook_tick"]).all()
+    assert 0 <= n_free <= data["free_points"].shape[0]
+    assert (np.diff(data["free_tick"]) >= 0).all()  # the episode's tick, across attempts
+    # the rebuilt GP is the second lift's: its value at the lift-off contacts is the live one
+    m = data["lift_mask"]
+    assert m.sum() >= 2
+    x = torch.from_numpy(data["lift_points"]).double()[None]
+    live = torch.from_numpy(data["lift_f"][m]).double()
+    with torch.no_grad():
+        f = episode_posterior(data).mean(x)[0, m]
+        first = episode_posterior({**data, "relook_tick": np.array(-1)}).mean(x)[0, m]
+    torch.testing.assert_close(f, live, atol=1e-4, rtol=1e-4)
+    assert (first - live).abs().max() > 1e-3  # the first look's GP is another one
+    # the scorer's inputs from the arrays (as a GraspDataset item gives them) score the second
+    # closing as the live pre-lift check did
+    inputs = {k: torch.from_numpy(np.asarray(v))[None] for k, v in data.items()}
+    inputs["epsilon"] = torch.tensor([o.attempts[-1]["epsilon"]], dtype=torch.float32)
+    inputs["touch_observations"] = torch.tensor([float(o.touch_observations)])
+    score = float(model.score(inputs)[0])
+    assert score == pytest.approx(o.attempts[-1]["score"], abs=1e-6)
+    stale = {k: v for k, v in inputs.items() if not k.startswith("relook_")}
+    assert not torch.equal(grasp_features(stale)[0], grasp_features(inputs)[0])
+    # recording changes nothing the episode does: the same attempts without it
+    plain = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.0))],
+                          replace(cfg, record_data=False), robot=Robot(),
+                          fault=ForcedSlip(ticks=10)).run().outcomes[0]  # fmt: skip
+    assert plain.success == o.success and len(plain.attempts) == len(o.attempts)
+    for a, b in zip(plain.attempts, o.attempts, strict=True):
+        assert (a["reason"], a["ticks"], a["touches"]) == (b["reason"], b["ticks"], b["touches"])
+        np.testing.assert_allclose(a["contacts"], b["contacts"], atol=1e-9)
 
 
 def test_parametric_regrasps_a_lost_lift_on_a_fresh_fit():

@@ -67,7 +67,9 @@ def grasp_features(inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, li
 
     Args:
         inputs: The tensors of :data:`FEATURE_INPUTS`, each with a leading batch dimension
-            ``B`` (e.g. a collated GraspDataset batch).
+            ``B`` (e.g. a collated GraspDataset batch). A batch with ``relook_tick`` (recorded
+            data) takes ``relook_gp_*`` instead of ``gp_*`` where it is >= 0: a look that
+            replaced the estimate made the GP the lift used.
 
     Raises:
         InputDataError: A missing input or one of the wrong shape.
@@ -86,6 +88,11 @@ def grasp_features(inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, li
                 f"B = {batch[0] if batch else '?'}, got {tuple(v.shape)}"
             )
         b[key] = v
+    if "relook_tick" in inputs:  # recorded data: the lift's GP is a later look's where one was
+        again = torch.as_tensor(inputs["relook_tick"]).reshape(-1) >= 0
+        for key in ("gp_hyper", "gp_center", "gp_radius"):
+            later = torch.as_tensor(inputs[f"relook_{key}"]).to(b[key].dtype)
+            b[key] = torch.where(again.reshape(-1, *[1] * (b[key].dim() - 1)), later, b[key])
     dt = torch.float32 if not b["lift_points"].is_floating_point() else b["lift_points"].dtype
     m = b["lift_mask"].to(dt)
     c = b["gp_hyper"][:, 2:3].to(dt)

@@ -4,8 +4,10 @@ A ``--record-data`` episode stores every observation its GP was given: the camer
 their noise, the prior's points and the hyperparameters), the touches and the free-space points
 of missed guarded moves (docs/evaluation.md#episode-data). Conditioning on them again gives the
 posterior the episode had at lift-off, so a learning pipeline can query the estimate anywhere
-(its mean, gradient and variance at other points than the recorded contacts). Float32 storage
-keeps it equal to the episode's own to about 1e-5 in potential units.
+(its mean, gradient and variance at other points than the recorded contacts). After a look that
+replaced the estimate (a lost lift, an object the touches or a closing moved), that posterior
+is the look's (``relook_*``) conditioned on the touches and free space recorded since. Float32
+storage keeps it equal to the episode's own to about 1e-5 in potential units.
 
 :func:`explore_prefix` cuts a ``camera+explore`` episode's arrays to the first look plus its
 first ``k`` exploratory touches (their contacts and misses), so ``episode_posterior`` of the
@@ -55,6 +57,10 @@ def explore_prefix(data: dict, explore: dict, k: int) -> dict:
         keep = np.asarray(data[tick]) < cut
         for key in keys:
             out[key] = np.asarray(data[key])[keep]
+    # a look that replaced the estimate came after exploring (or a failed attempt): not in it
+    for key in ("relook_tick", "relook_touch_start", "relook_free_start"):
+        if key in out:
+            out[key] = np.array(-1, dtype=np.int32)
     return out
 
 
@@ -71,35 +77,44 @@ def episode_posterior(data: dict, dtype: torch.dtype = torch.float64) -> Posteri
     """
     if int(np.asarray(data.get("cam_points", np.zeros((0, 3)))).shape[0]) == 0:
         raise InputDataError("`data` holds no camera observations (a parametric episode?)")
+    # After a look that replaced the estimate, the GP is that look's and the observations
+    # recorded since (the rows before it describe a pose the object may have left).
+    relooked = int(np.asarray(data.get("relook_tick", -1))) >= 0
+    pre = "relook_" if relooked else ""
+    touch0 = int(np.asarray(data["relook_touch_start"])) if relooked else 0
+    free0 = int(np.asarray(data["relook_free_start"])) if relooked else 0
 
-    def t(key):
-        v = torch.as_tensor(np.asarray(data[key]))
+    def t(key, start=0):
+        a = np.asarray(data[key])
+        v = torch.as_tensor(a[start:] if start else a)
         return v if v.dtype == torch.bool else v.to(dtype)
 
-    ls, var, c = t("gp_hyper").tolist()
-    n = t("cam_points").shape[0]
+    ls, var, c = t(f"{pre}gp_hyper").tolist()
+    n = t(f"{pre}cam_points").shape[0]
     kw = {
-        "points": t("cam_points"),
-        "normals": t("cam_normals"),
-        "point_noise": t("cam_point_noise"),
-        "normal_noise": t("cam_normal_noise"),
+        "points": t(f"{pre}cam_points"),
+        "normals": t(f"{pre}cam_normals"),
+        "point_noise": t(f"{pre}cam_point_noise"),
+        "normal_noise": t(f"{pre}cam_normal_noise"),
         "mask": torch.ones(n, dtype=torch.bool),
-        "normal_mask": t("cam_normal_mask"),
-        "values": t("cam_values"),
+        "normal_mask": t(f"{pre}cam_normal_mask"),
+        "values": t(f"{pre}cam_values"),
         "normal_scale": c,
     }
-    est = CameraEstimate(kwargs=kw, prior_points=t("gp_prior_points"), length_scale=ls,
-                         variance=var, normal_scale=c, center=t("gp_center"),
+    est = CameraEstimate(kwargs=kw, prior_points=t(f"{pre}gp_prior_points"), length_scale=ls,
+                         variance=var, normal_scale=c, center=t(f"{pre}gp_center"),
                          half_extent=torch.zeros(3, dtype=dtype), top=0.0,
-                         radius=float(t("gp_radius")), n_points=n)  # fmt: skip
+                         radius=float(t(f"{pre}gp_radius")), n_points=n)  # fmt: skip
     post = batch_estimates([est])
     scale = torch.tensor([c], dtype=dtype)
-    if t("touch_points").shape[0]:
-        noise = {"point_noise": t("touch_point_noise")[None],
-                 "normal_noise": t("touch_normal_noise")[None]}  # fmt: skip
-        post = post.update(t("touch_points")[None], t("touch_normals")[None], normal_scale=scale,
-                           **noise)  # fmt: skip
-    if t("free_points").shape[0]:
-        post = post.update(t("free_points")[None], None, values=t("free_values")[None],
-                           point_noise=t("free_point_noise")[None], normal_scale=scale)  # fmt: skip
+    if t("touch_points", touch0).shape[0]:
+        noise = {"point_noise": t("touch_point_noise", touch0)[None],
+                 "normal_noise": t("touch_normal_noise", touch0)[None]}  # fmt: skip
+        post = post.update(t("touch_points", touch0)[None], t("touch_normals", touch0)[None],
+                           normal_scale=scale, **noise)  # fmt: skip
+    if t("free_points", free0).shape[0]:
+        post = post.update(t("free_points", free0)[None], None,
+                           values=t("free_values", free0)[None],
+                           point_noise=t("free_point_noise", free0)[None],
+                           normal_scale=scale)  # fmt: skip
     return post

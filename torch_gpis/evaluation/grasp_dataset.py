@@ -4,7 +4,8 @@ An item is one episode of an evaluation run with ``--record-data``: its outcome 
 ``episodes.jsonl`` and its arrays from the batch's sidecar
 (:mod:`torch_gpis.evaluation.episode_data`); the fields and their shapes are listed in
 docs/evaluation.md#episode-data. :func:`collate_episodes` pads the variable-length sets (camera
-observations, touches, free-space points, prior points) to the batch's longest and adds a mask
+observations, touches, free-space points, prior points, and a later look's camera rows and
+prior points) to the batch's longest and adds a mask
 per set, so ``DataLoader(dataset, batch_size=..., collate_fn=collate_episodes,
 num_workers=2)`` works. :func:`split_by_object` splits by object, never putting episodes of one
 object into two parts.
@@ -24,7 +25,8 @@ from torch_gpis.evaluation.dataset import load_episodes
 from torch_gpis.evaluation.episode_data import load_episode_data
 
 #: Variable-length sets: field-name prefix -> name of the set's mask `(B, N)` in a batch.
-SETS = {"cam_": "cam_mask", "touch_": "touch_mask", "free_": "free_mask", "gp_prior_": "prior_mask"}
+SETS = {"cam_": "cam_mask", "touch_": "touch_mask", "free_": "free_mask", "gp_prior_": "prior_mask",
+        "relook_cam_": "relook_cam_mask", "relook_gp_prior_": "relook_prior_mask"}  # fmt: skip
 #: Outcome fields of the record in an item: float32 scalars or vectors, NaN where None.
 RECORD_FIELDS = (
     "epsilon",

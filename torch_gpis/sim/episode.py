@@ -294,8 +294,8 @@ class EpisodeConfig:
             attempt reaches on that fresh estimate (the object may have moved);
             ``parametric``, whose fit learns nothing from a contact, looks again after any
             failed attempt (a closing that pressed nothing may have pushed the object). None:
-            on, except with ``record_data`` (its arrays describe the one GP an episode built
-            from its first look and its touches; a second look is not recorded yet).
+            on (also with ``record_data``, whose ``relook_*`` arrays keep the latest look that
+            replaced the estimate, docs/evaluation.md#episode-data).
         relook_moved: GP sources, with ``relook``: after a failed closing (not a lost lift)
             the camera looks again too, and the fresh estimate replaces the refined one only
             if its centre is more than this (m) from the current estimate's (the closing
@@ -504,8 +504,8 @@ class EpisodeConfig:
 
     @property
     def relooks(self) -> bool:
-        """``relook`` resolved: on unless ``record_data`` when None."""
-        return (not self.record_data) if self.relook is None else bool(self.relook)
+        """``relook`` resolved: on when None."""
+        return True if self.relook is None else bool(self.relook)
 
     @property
     def uses_grasp_sites(self) -> bool:
@@ -1725,6 +1725,7 @@ class GraspEpisodes:
                 replaced = moved > cfg.relook_moved
                 if replaced:
                     potential = potential.replaced(i, self._potential(i, found))
+                    self._record_camera(b, found, relook=True)
         rec["moved"], rec["replaced"] = moved, replaced
         self._choose_sites(i, self._drive(potential, [i]), q_cmd[i])
         return potential
@@ -2026,6 +2027,7 @@ class GraspEpisodes:
                 found = found if shift > cfg.relook_moved else None
             if found is not None:
                 potential = potential.replaced(i, self._potential(i, found))
+                self._record_camera(b, found, relook=True)
         env.log.append(self._attempt_record(env, env.given_up))
         for k, v in env.ticks.items():
             env.ticks_done[k] += v
@@ -2249,21 +2251,33 @@ class GraspEpisodes:
     # --------------------------------------------------- episode data (``record_data``)
     # Filled at a few places of the loop, each a single call; all no-ops unless
     # ``record_data``. Field names and shapes: docs/evaluation.md#episode-data.
-    def _record_camera(self, b: int, e) -> None:
-        """Episode ``b``'s camera observations, its GP's prior points and hyperparameters."""
+    def _record_camera(self, b: int, e, relook: bool = False) -> None:
+        """Episode ``b``'s camera observations, its GP's prior points and hyperparameters.
+
+        The first look fills ``cam_*`` and ``gp_*``. A later look that replaced the estimate
+        (``relook``) fills ``relook_cam_*`` and ``relook_gp_*`` (a later one overwrites them)
+        and ``relook_tick``, ``relook_touch_start``, ``relook_free_start``: the tick and the
+        touch and free-space rows recorded so far, which the fresh estimate no longer holds.
+        """
         if not self.config.record_data or self.config.shape_source == "parametric":
             return
-        kw, d = {k: v.cpu() for k, v in e.kwargs.items() if torch.is_tensor(v)}, self.envs[b].data
+        env = self.envs[b]
+        kw, d = {k: v.cpu() for k, v in e.kwargs.items() if torch.is_tensor(v)}, env.data
         n = kw["points"].shape[0]
         all_rows = torch.ones(n, dtype=torch.bool, device="cpu")
         rows = kw["mask"] if kw.get("mask") is not None else all_rows
+        pre = "relook_" if relook else ""
         for key in ("points", "normals", "point_noise", "normal_noise", "values"):
-            d[f"cam_{key}"] = kw[key][rows].numpy()
-        d["cam_normal_mask"] = kw["normal_mask"][rows].numpy()
-        d["gp_prior_points"] = e.prior_points.cpu().numpy()
-        d["gp_hyper"] = np.array([e.length_scale, e.variance, e.normal_scale])
-        d["gp_center"] = e.center.cpu().numpy()
-        d["gp_radius"] = np.array(e.radius)
+            d[f"{pre}cam_{key}"] = kw[key][rows].numpy()
+        d[f"{pre}cam_normal_mask"] = kw["normal_mask"][rows].numpy()
+        d[f"{pre}gp_prior_points"] = e.prior_points.cpu().numpy()
+        d[f"{pre}gp_hyper"] = np.array([e.length_scale, e.variance, e.normal_scale])
+        d[f"{pre}gp_center"] = e.center.cpu().numpy()
+        d[f"{pre}gp_radius"] = np.array(e.radius)
+        if relook:
+            d["relook_tick"] = np.array(sum(env.ticks.values()) + sum(env.ticks_done.values()))
+            d["relook_touch_start"] = np.array(len(d.get("touch_points", ())))
+            d["relook_free_start"] = np.array(len(d.get("free_points", ())))
 
     def _record(self, env: _Env, key: str, value) -> None:
         if self.config.record_data:
@@ -2291,7 +2305,9 @@ class GraspEpisodes:
             for key, v in (("free_points", pos[i]), ("free_values", values[i]),
                            ("free_point_noise", noise[i])):  # fmt: skip
                 env.data.setdefault(key, []).extend(v.cpu().numpy())
-            env.data.setdefault("free_tick", []).extend([sum(env.ticks.values())] * len(pos[i]))
+            # the episode's tick, as the touches' (the attempt's own restarts at each attempt)
+            tick = sum(env.ticks.values()) + sum(env.ticks_done.values())
+            env.data.setdefault("free_tick", []).extend([tick] * len(pos[i]))
 
     def _record_grasp(self, env: _Env, i: int, potential, rd: TactileReading) -> None:
         """The pad reading at lift-off and the estimate's features at its contact points."""
@@ -2325,6 +2341,12 @@ class GraspEpisodes:
             "lift_points": (p, 3), "lift_normals": (p, 3), "lift_mask": (p,),
             "lift_force": (p,), "lift_pressure": (p,), "lift_cells": (p, *CELLS),
             "lift_f": (p,), "lift_grad": (p, 3), "lift_var": (p,),
+            "relook_cam_points": (-1, 3), "relook_cam_normals": (-1, 3),
+            "relook_cam_point_noise": (-1,), "relook_cam_normal_noise": (-1, 3, 3),
+            "relook_cam_values": (-1,), "relook_cam_normal_mask": (-1,),
+            "relook_gp_prior_points": (-1, 3), "relook_gp_hyper": (3,), "relook_gp_center": (3,),
+            "relook_gp_radius": (), "relook_tick": (), "relook_touch_start": (),
+            "relook_free_start": (),
         }  # fmt: skip
         out = {}
         for key, shape in shapes.items():
@@ -2332,6 +2354,8 @@ class GraspEpisodes:
                 dtype, fill = np.bool_, False
             elif key in ("touch_pad", "touch_tick", "free_tick"):
                 dtype, fill = np.int32, 0
+            elif key.startswith("relook_") and key[7:] in ("tick", "touch_start", "free_start"):
+                dtype, fill = np.int32, -1  # -1: no look replaced the first one
             else:
                 dtype, fill = np.float32, np.nan
             v = env.data.get(key)
