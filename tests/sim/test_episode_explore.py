@@ -167,3 +167,35 @@ def test_pads_sampled_every_physics_step_feel_a_light_ball(sample):
         assert contacts == [True] and moved < 0.005
     else:
         assert contacts == [False] and moved > 0.02
+
+
+class _HandHeld:
+    """Fault hook: the hand's joints are held where the home pose has them, every tick (as a
+    finger the object blocks would be), so the hand never settles into ``explore_hand``."""
+
+    def __init__(self, limit: int = 4000) -> None:
+        self.ticks, self.limit = 0, limit
+
+    def __call__(self, tick, scenes) -> None:
+        import pybullet as pb
+
+        self.ticks += 1
+        if self.ticks > self.limit:  # a failure, not a test that never ends
+            raise RuntimeError(f"the episode ran past {self.limit} ticks")
+        s = scenes[0]
+        for j in s.joint_ids[7:]:
+            pb.resetJointState(s.robot_id, j, 0.0, physicsClientId=s.client)
+
+
+def test_exploring_goes_on_when_the_hand_never_settles():
+    """Waiting for the hand to settle before a touch ends after ``explore_ticks``: the
+    episode touches and finishes instead of waiting for ever (mesh 153 did, seed 21)."""
+    cfg = EpisodeConfig(shape_source="camera+explore", touches=2, explore_ticks=40, **SHORT)
+    fault = _HandHeld()
+    o = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.03))], cfg, robot=Robot(),
+                      fault=fault).run().outcomes[0]  # fmt: skip
+    rec = o.explore
+    assert rec is not None and "end_tick" in rec  # exploring ended, the grasp followed
+    assert len(rec["targets"]) >= 1  # a touch began although the hand never settled
+    assert rec["ticks"][0] > cfg.explore_ticks  # ... after the wait
+    assert o.ticks["explore"] < 10 * cfg.explore_ticks

@@ -212,7 +212,9 @@ class EpisodeConfig:
             ``contact_force`` or the tip is ``guard_margin`` past the estimate (a miss: free
             space at the tip); then it backs off to the start.
         explore_speed: Fingertip speed between touches (metres per tick).
-        explore_ticks: Tick limit of one touch (then it is given up).
+        explore_ticks: Tick limit of one touch (then it is given up), and of the wait for the
+            hand to settle into ``explore_hand`` before the next one (a finger the object
+            blocks never settles; the next touch or the end of exploring starts anyway).
         explore_clearance: Touch targets lie at least this high above the table (metres).
         explore_lift: Between touches the fingertip rises this far above the estimate's top
             (metres).
@@ -669,6 +671,7 @@ class _Env:
         self.explore: dict | None = None
         self.touch: dict | None = None
         self.touches_left = 0
+        self.explore_wait = 0  # ticks exploring waited for the hand to settle before a touch
         self.explore_frame: tuple | None = None  # hand points, tip, pad normal at the start
         self.touch_gen: torch.Generator | None = None  # touch_policy "random"
         self.felt: TactileReading | None = None  # explore_sample: the step that felt contact
@@ -1737,9 +1740,17 @@ class GraspEpisodes:
         """
         cfg = self.config
         # A new touch starts once the hand has settled into ``explore_hand`` (its joints move
-        # the fingertip the arm's IK positions).
+        # the fingertip the arm's IK positions), or after ``explore_ticks`` of waiting: a
+        # finger the object blocks never settles, and the episode would wait for ever.
         settled = (q_meas[:, 7:] - q_cmd[:, 7:]).abs().amax(-1) < 0.05
-        need = [i for i in rows if self.envs[alive[i]].touch is None and bool(settled[i])]
+        need = []
+        for i in rows:
+            env = self.envs[alive[i]]
+            if env.touch is None:
+                env.explore_wait += 1
+                if bool(settled[i]) or env.explore_wait > cfg.explore_ticks:
+                    need.append(i)
+                    env.explore_wait = 0
         if need:
             potential = self._next_touches(potential, need, alive, q_meas, q_cmd)
         tip = self._explore_tip()
