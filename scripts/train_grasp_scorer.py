@@ -156,7 +156,9 @@ def main() -> None:
     print(f"{'':28s} {'scorer':>8s} {'epsilon':>8s}")
     print(f"{f'{args.folds}-fold by object (all)':28s} {auc_m:8.3f} {auc_e:8.3f}"
           f"   difference {auc_m - auc_e:+.3f} [95 % bootstrap {lo:+.3f}, {hi:+.3f}]")  # fmt: skip
-    print(f"{f'80/20 split ({len(te_i)} test eps)':28s} {split_m:8.3f} {split_e:8.3f}")
+    held = int(yl[te_i].sum())  # a split with a handful of failures gives a noisy AUC
+    print(f"{f'80/20 split ({len(te_i)} test eps)':28s} {split_m:8.3f} {split_e:8.3f}"
+          f"   ({held} held, {len(te_i) - held} failed)")  # fmt: skip
     # the checkpoint: trained on every episode given (the AUCs above estimate it on new objects)
     model = train(x, y, names, args)
     model.save(
