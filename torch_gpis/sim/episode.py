@@ -682,6 +682,15 @@ class _Env:
         self.outcome: Outcome | None = None  # set when the episode ends
         self.arrays: dict | None = None  # record_data: the episode's arrays, when it ends
 
+    @property
+    def phase_ticks(self) -> int:
+        """Ticks counted by phase since the episode began (``ticks`` restarts each attempt).
+
+        The clock of the recorded ticks (touches, free space, explore records); ``tick``
+        counts the loop's ticks instead.
+        """
+        return sum(self.ticks.values()) + sum(self.ticks_done.values())
+
     def fail(self, reason: str) -> None:
         self.phase, self.reason = DONE, reason
         if self.scene is not None:
@@ -1675,7 +1684,7 @@ class GraspEpisodes:
             rec["normals"].append(n.tolist())
             rec["scores"].append(float(tt.scores[i, j]))
             rec["contacts"].append(False)
-            rec["ticks"].append(sum(env.ticks.values()) + sum(env.ticks_done.values()))
+            rec["ticks"].append(env.phase_ticks)
         return potential
 
     def _return_from_explore(
@@ -1711,7 +1720,7 @@ class GraspEpisodes:
         env.phase, env.touch = REACH, None
         rec = env.explore
         rec["touches"] = env.touches
-        rec["end_tick"] = sum(env.ticks.values()) + sum(env.ticks_done.values())
+        rec["end_tick"] = env.phase_ticks
         if rec["targets"]:  # what the touches taught: the variance at the targets now
             opts = {"dtype": q_cmd.dtype, "device": q_cmd.device}
             x = torch.zeros(len(self.slopes), len(rec["targets"]), 3, **opts)
@@ -2286,7 +2295,7 @@ class GraspEpisodes:
         d[f"{pre}gp_center"] = e.center.cpu().numpy()
         d[f"{pre}gp_radius"] = np.array(e.radius)
         if relook:
-            d["relook_tick"] = np.array(sum(env.ticks.values()) + sum(env.ticks_done.values()))
+            d["relook_tick"] = np.array(env.phase_ticks)
             d["relook_touch_start"] = np.array(len(d.get("touch_points", ())))
             d["relook_free_start"] = np.array(len(d.get("free_points", ())))
 
@@ -2301,7 +2310,7 @@ class GraspEpisodes:
             return
         _, _, kw = self._gp_kwargs(None, True, None, PAD_POINT_STD, PAD_NORMAL_STD)
         # every environment ticks once per control tick from tick 0 until it is done
-        tick = sum(env.ticks.values()) + sum(env.ticks_done.values())
+        tick = env.phase_ticks
         for key, v in (("touch_points", point), ("touch_normals", normal), ("touch_pad", pad),
                        ("touch_tick", tick), ("touch_point_noise", float(kw["point_noise"][i, 0])),
                        ("touch_normal_noise", float(kw["normal_noise"][i, 0]))):  # fmt: skip
@@ -2317,8 +2326,7 @@ class GraspEpisodes:
                            ("free_point_noise", noise[i])):  # fmt: skip
                 env.data.setdefault(key, []).extend(v.cpu().numpy())
             # the episode's tick, as the touches' (the attempt's own restarts at each attempt)
-            tick = sum(env.ticks.values()) + sum(env.ticks_done.values())
-            env.data.setdefault("free_tick", []).extend([tick] * len(pos[i]))
+            env.data.setdefault("free_tick", []).extend([env.phase_ticks] * len(pos[i]))
 
     def _record_grasp(self, env: _Env, i: int, potential, rd: TactileReading) -> None:
         """The pad reading at lift-off and the estimate's features at its contact points."""
@@ -2365,7 +2373,7 @@ class GraspEpisodes:
                 dtype, fill = np.bool_, False
             elif key in ("touch_pad", "touch_tick", "free_tick"):
                 dtype, fill = np.int32, 0
-            elif key.startswith("relook_") and key[7:] in ("tick", "touch_start", "free_start"):
+            elif key in ("relook_tick", "relook_touch_start", "relook_free_start"):
                 dtype, fill = np.int32, -1  # -1: no look replaced the first one
             else:
                 dtype, fill = np.float32, np.nan
