@@ -6,8 +6,9 @@ position, yaw, shape source and seed (the episode ids differ: the scorer is in `
 only pairs present in both count (an unfinished run compares its finished part). Printed: the
 success rates, the paired counts, the difference with a paired bootstrap interval, how often
 the scorer sent the hand back, and, when the run without the scorer has ``--record-data``, the
-checkpoint's ROC-AUC on its lifts beside epsilon's (objects the scorer never saw, if it was
-trained without them)::
+checkpoint's ROC-AUC on the paired episodes' lifts beside epsilon's (objects the scorer never
+saw, if it was trained without them): on each episode's last lift and, where it was recorded,
+on every attempt's lift (the grasps a pre-lift check judges)::
 
     python scripts/compare_scorer.py results/without results/with --scorer scorer.pt
 """
@@ -22,10 +23,10 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_grasp_scorer import pressed, roc_auc  # noqa: E402
+from train_grasp_scorer import every_lift, last_lifts, roc_auc  # noqa: E402
 
 from torch_gpis.control.grasp_scorer import load_grasp_scorer  # noqa: E402
-from torch_gpis.evaluation import GraspDataset, collate_episodes, load_episodes  # noqa: E402
+from torch_gpis.evaluation import GraspDataset, load_episodes  # noqa: E402
 
 
 def key(r: dict) -> tuple:
@@ -70,24 +71,27 @@ def main() -> None:
     if args.scorer is None:
         return
     ds = GraspDataset(args.without)
-    keep = [i for i in range(len(ds)) if ds.records[i].get("epsilon") is not None]
-    batch = collate_episodes([ds[i] for i in keep])
+    paired = set(both)  # the run without may hold more episodes (e.g. the scorer's training)
+    lifted = [i for i in range(len(ds)) if ds.records[i].get("epsilon") is not None]
+    keep = [i for i in lifted if key(ds.records[i]) in paired]
     model = load_grasp_scorer(args.scorer)
-    score = model.score(batch).numpy()
-    y = batch["success"].numpy().astype(bool)
-    eps = batch["epsilon"].numpy()
-    print(
-        f"\nROC-AUC on the lifts of the run without the scorer ({len(keep)} episodes, "
-        f"{int(y.sum())} lifted): scorer {roc_auc(score, y):.3f}, epsilon {roc_auc(eps, y):.3f}"
-    )
-    press = np.array([pressed(ds.records[i]) for i in keep])
-    if press.any() and not press.all():
-        print(f"  of them the {press.sum()} whose closing pressed a finger ({int(y[press].sum())} "
-              f"lifted): scorer {roc_auc(score[press], y[press]):.3f}, "
-              f"epsilon {roc_auc(eps[press], y[press]):.3f}")  # fmt: skip
-    print(f"share below the threshold {model.threshold:g}: {(score < model.threshold).mean():.1%}"
-          f" (success there {y[score < model.threshold].mean():.1%}, "
-          f"above {y[score >= model.threshold].mean():.1%})")  # fmt: skip
+    sets = [("last lift of each episode", last_lifts)]
+    if "lifts_attempt" in ds[keep[0]]:  # recorded with every attempt's lift
+        sets.append(("every lift of every attempt", every_lift))
+    print("\nROC-AUC on the run without the scorer (lifts, held of them: scorer, epsilon)")
+    for what, examples in sets:
+        for pressed_only in (False, True):
+            x, names, y, eps, _ = examples(ds, keep, pressed_only)
+            if names != model.names:
+                raise SystemExit("the checkpoint's features differ from grasp_features'")
+            with torch.no_grad():
+                score = torch.sigmoid(model(x)).numpy()
+            y = y.numpy().astype(bool)
+            low = score < model.threshold
+            label = what + (", closing pressed a finger" if pressed_only else "")
+            print(f"{label:52s} {len(y):4d} {int(y.sum()):4d}: {roc_auc(score, y):.3f} "
+                  f"{roc_auc(eps, y):.3f}; below {model.threshold:g}: {low.sum()} (held there "
+                  f"{y[low].mean():.1%}, above {y[~low].mean():.1%})")  # fmt: skip
 
 
 if __name__ == "__main__":

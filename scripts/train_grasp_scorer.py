@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from torch_gpis.control.grasp_scorer import GraspScorer, grasp_features
-from torch_gpis.evaluation import GraspDataset, collate_episodes, split_by_object
+from torch_gpis.evaluation import GraspDataset, collate_episodes, flatten_lifts, split_by_object
 from torch_gpis.sim.objects import resolve_objects
 
 
@@ -75,12 +75,39 @@ def predict(model: GraspScorer, x: torch.Tensor) -> np.ndarray:
         return torch.sigmoid(model(x)).numpy()
 
 
-def pressed(record: dict) -> bool:
-    """The lifted attempt's closing pressed a finger (else the check already sends it back)."""
+def pressed(record: dict, attempt: int | None = None) -> bool:
+    """The lifted attempt's closing pressed a finger (else the check already sends it back).
+
+    ``attempt``: the attempt's number (1 is the first); None: the episode's last attempt.
+    """
     attempts = record.get("grasp_attempts")
     if not attempts:  # a record from before regrasps: one closing
         return not record.get("closing_timed_out", True)
-    return attempts[-1].get("pressed", 0) > 0
+    return attempts[-1 if attempt is None else attempt - 1].get("pressed", 0) > 0
+
+
+def last_lifts(ds: GraspDataset, keep: list[int], pressed_only: bool):
+    """Features, labels, epsilons and objects of each kept episode's last lift."""
+    if pressed_only:
+        keep = [i for i in keep if pressed(ds.records[i])]
+    batch = collate_episodes([ds[i] for i in keep])
+    x, names = grasp_features(batch)
+    objects = [ds.objects[i] for i in keep]
+    return x, names, batch["success"], batch["epsilon"].numpy(), objects
+
+
+def every_lift(ds: GraspDataset, keep: list[int], pressed_only: bool):
+    """Features, labels (the lift held), epsilons and objects of every recorded lift."""
+    lifts = flatten_lifts(collate_episodes([ds[i] for i in keep]))
+    episode = [keep[int(e)] for e in lifts["episode"]]
+    rows = torch.ones(len(episode), dtype=torch.bool)
+    if pressed_only:
+        rows = torch.tensor([pressed(ds.records[e], int(a))
+                             for e, a in zip(episode, lifts["attempt"], strict=True)])  # fmt: skip
+    lifts = {k: v[rows] for k, v in lifts.items()}
+    x, names = grasp_features(lifts)
+    objects = [ds.objects[e] for e, r in zip(episode, rows.tolist(), strict=True) if r]
+    return x, names, lifts["held"], lifts["epsilon"].numpy(), objects
 
 
 def main() -> None:
@@ -105,6 +132,12 @@ def main() -> None:
         "(a closing that pressed nothing regrasps anyway, unless it was the last attempt)",
     )  # fmt: skip
     p.add_argument(
+        "--every-lift", action="store_true",
+        help="one example per lift of every attempt (recorded as lifts_*), labelled by whether "
+        "that lift held, instead of one per episode (its last lift and the episode's success): "
+        "the lifts a pre-lift check judges, lost lifts that a later attempt made good included",
+    )  # fmt: skip
+    p.add_argument(
         "--threshold", type=float, default=0.5,
         help="the episodes regrasp below this score (0.5 of the class-balanced model: a grasp "
         "worse than the training set's average lift)",
@@ -116,25 +149,23 @@ def main() -> None:
     excluded = set(resolve_objects(args.exclude_objects)) if args.exclude_objects else set()
     reached = [i for i in range(len(ds)) if ds.records[i].get("epsilon") is not None]
     keep = [i for i in reached if ds.objects[i] not in excluded]
-    if args.pressed_only:
-        keep = [i for i in keep if pressed(ds.records[i])]
-    batch = collate_episodes([ds[i] for i in keep])
-    x, names = grasp_features(batch)
-    y = batch["success"]
-    eps = batch["epsilon"].numpy()
-    objects = np.array([ds.objects[i] for i in keep])
-    print(f"{len(ds)} episodes, {len(keep)} reached the lift and are kept ({int(y.sum())} lifted), "
-          f"{len(set(objects))} objects, {x.shape[1]} features")  # fmt: skip
+    x, names, y, eps, objects = (every_lift if args.every_lift else last_lifts)(
+        ds, keep, args.pressed_only
+    )
+    objects = np.array(objects)
+    what = "lifts" if args.every_lift else "episodes"
+    print(f"{len(ds)} episodes, {len(keep)} reached the lift; {len(y)} {what} kept "
+          f"({int(y.sum())} held), {len(set(objects))} objects, {x.shape[1]} features")  # fmt: skip
     if not torch.isfinite(x).all():
         bad = [names[j] for j in torch.nonzero(~torch.isfinite(x).all(0)).flatten().tolist()]
         raise SystemExit(f"non-finite features: {bad}")
 
-    sub = torch.utils.data.Subset(ds, keep)
+    sub = range(len(y))  # the examples (split_by_object needs only their count and objects)
     folds = split_by_object(sub, (1 / args.folds,) * args.folds, args.seed, list(objects))
-    oof = np.full(len(keep), np.nan)
+    oof = np.full(len(y), np.nan)
     for part in folds:
         test = np.array(part.indices)
-        train_idx = np.setdiff1d(np.arange(len(keep)), test)
+        train_idx = np.setdiff1d(np.arange(len(y)), test)
         model = train(x[train_idx], y[train_idx], names, args)
         oof[test] = predict(model, x[test])
     yl = y.numpy().astype(bool)
@@ -142,7 +173,7 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     diffs = []
     for _ in range(args.bootstrap):
-        k = rng.integers(0, len(keep), len(keep))
+        k = rng.integers(0, len(y), len(y))
         diffs.append(roc_auc(oof[k], yl[k]) - roc_auc(eps[k], yl[k]))
     lo, hi = np.nanpercentile(diffs, [2.5, 97.5])
 
@@ -152,7 +183,7 @@ def main() -> None:
     split_m = roc_auc(predict(model, x[te_i]), yl[te_i])
     split_e = roc_auc(eps[te_i], yl[te_i])
 
-    print(f"\nROC-AUC of lift success on held-out objects ({len(keep)} episodes)")
+    print(f"\nROC-AUC of lift success on held-out objects ({len(y)} {what})")
     print(f"{'':28s} {'scorer':>8s} {'epsilon':>8s}")
     print(f"{f'{args.folds}-fold by object (all)':28s} {auc_m:8.3f} {auc_e:8.3f}"
           f"   difference {auc_m - auc_e:+.3f} [95 % bootstrap {lo:+.3f}, {hi:+.3f}]")  # fmt: skip
@@ -165,7 +196,7 @@ def main() -> None:
         args.out,
         auc={"cv_scorer": auc_m, "cv_epsilon": auc_e, "split_scorer": split_m,
              "split_epsilon": split_e},
-        objects=sorted(map(str, set(objects))), episodes=len(keep),
+        objects=sorted(map(str, set(objects))), examples=len(y), every_lift=args.every_lift,
         folders=[str(f) for f in args.folders],
     )  # fmt: skip
     if math.isnan(split_m):

@@ -11,6 +11,7 @@ from torch_gpis.errors import InputDataError
 from torch_gpis.evaluation import (
     GraspDataset,
     collate_episodes,
+    flatten_lifts,
     make_specs,
     run_evaluation,
     split_by_object,
@@ -92,6 +93,31 @@ def test_collate_pads_a_later_looks_rows_as_a_set_of_their_own():
     assert batch["relook_prior_mask"].sum(1).tolist() == [0, 6]
     assert batch["relook_gp_center"].shape == (2, 3) and batch["relook_tick"].tolist() == [-1, 2]
     assert batch["cam_mask"].sum(1).tolist() == [4, 4]
+
+
+def test_flatten_lifts_makes_every_recorded_lift_a_row():
+    """Episodes with 0, 2 and 1 lifts: three rows, in order, each pointing at its episode."""
+
+    def item(attempts, held):
+        n = len(attempts)
+        return {"lifts_attempt": torch.tensor(attempts, dtype=torch.int32),
+                "lifts_held": torch.tensor(held, dtype=torch.bool),
+                "lifts_lift_points": torch.arange(n * 18, dtype=torch.float32).reshape(n, 6, 3),
+                "lifts_epsilon": torch.full((n,), 0.1 * n),
+                "gp_center": torch.zeros(3)}  # fmt: skip
+
+    batch = collate_episodes([item([], []), item([1, 2], [False, True]), item([3], [False])])
+    assert batch["lifts_mask"].tolist() == [[False, False], [True, True], [True, False]]
+    rows = flatten_lifts(batch)
+    assert rows["episode"].tolist() == [1, 1, 2]
+    assert rows["attempt"].tolist() == [1, 2, 3]
+    assert rows["held"].tolist() == [False, True, False]
+    assert rows["lift_points"].shape == (3, 6, 3)
+    torch.testing.assert_close(rows["lift_points"][2], torch.arange(18.0).reshape(6, 3))
+    torch.testing.assert_close(rows["epsilon"], torch.tensor([0.2, 0.2, 0.1]))
+    assert "gp_center" not in rows and "mask" not in rows
+    with pytest.raises(InputDataError, match="lifts_mask"):
+        flatten_lifts(collate_episodes([{"gp_center": torch.zeros(3)}]))
 
 
 def test_split_by_object_never_shares_an_object(synthetic):

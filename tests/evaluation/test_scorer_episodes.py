@@ -25,6 +25,7 @@ from torch_gpis.evaluation import (  # noqa: E402
     EpisodeSpec,
     GraspDataset,
     collate_episodes,
+    flatten_lifts,
     run_evaluation,
 )
 
@@ -83,3 +84,14 @@ def test_live_features_equal_the_sidecars(run, name):
         assert item["lift_mask"].sum() >= 2
         col = dict(zip(feature_names(), stored[0].tolist(), strict=True))
         assert any(col[f"slope_ratio[{p}]"] > 0 for p in range(6))
+
+
+def test_every_lift_is_recorded_with_its_live_features(run):
+    """The rejected first closing never lifted: one recorded lift, the second attempt's."""
+    for name, n_attempts in (("reject", 2), ("accept", 1)):
+        rec, live, item, _ = run[name]
+        lifts = flatten_lifts(collate_episodes([item]))
+        assert lifts["attempt"].tolist() == [n_attempts]
+        assert lifts["held"].tolist() == [bool(rec["success"])]
+        torch.testing.assert_close(grasp_features(lifts)[0], live[-1], rtol=1e-6, atol=1e-6)
+        assert float(lifts["epsilon"][0]) == pytest.approx(rec["grasp_attempts"][-1]["epsilon"])

@@ -267,6 +267,18 @@ def test_a_recorded_relook_rebuilds_the_gp_and_the_scorer_inputs_of_the_last_lif
     assert score == pytest.approx(o.attempts[-1]["score"], abs=1e-6)
     stale = {k: v for k, v in inputs.items() if not k.startswith("relook_")}
     assert not torch.equal(grasp_features(stale)[0], grasp_features(inputs)[0])
+    # every lift is recorded with its own pre-lift inputs and whether it held: the lost first
+    # lift scores (and features) as the live check had it, on the first look's estimate
+    np.testing.assert_array_equal(data["lifts_attempt"], [1, 2])
+    np.testing.assert_array_equal(data["lifts_held"], [False, o.success])
+    lifts = {k[len("lifts_"):]: torch.from_numpy(v) for k, v in data.items()
+             if k.startswith("lifts_")}  # fmt: skip
+    scores = model.score(lifts)
+    for j in range(2):
+        assert float(scores[j]) == pytest.approx(o.attempts[j]["score"], abs=1e-6)
+    torch.testing.assert_close(grasp_features(lifts)[0][1], grasp_features(inputs)[0][0])
+    np.testing.assert_allclose(data["lifts_gp_center"][0], data["gp_center"], atol=1e-6)
+    np.testing.assert_allclose(data["lifts_gp_center"][1], data["relook_gp_center"], atol=1e-6)
     # recording changes nothing the episode does: the same attempts without it
     plain = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.0))],
                           replace(cfg, record_data=False), robot=Robot(),

@@ -8,7 +8,8 @@ observations, touches, free-space points, prior points, and a later look's camer
 prior points) to the batch's longest and adds a mask
 per set, so ``DataLoader(dataset, batch_size=..., collate_fn=collate_episodes,
 num_workers=2)`` works. :func:`split_by_object` splits by object, never putting episodes of one
-object into two parts.
+object into two parts. :func:`flatten_lifts` makes every recorded lift of a batch (each
+attempt's) a row of its own.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from torch_gpis.evaluation.episode_data import load_episode_data
 
 #: Variable-length sets: field-name prefix -> name of the set's mask `(B, N)` in a batch.
 SETS = {"cam_": "cam_mask", "touch_": "touch_mask", "free_": "free_mask", "gp_prior_": "prior_mask",
-        "relook_cam_": "relook_cam_mask", "relook_gp_prior_": "relook_prior_mask"}  # fmt: skip
+        "relook_cam_": "relook_cam_mask", "relook_gp_prior_": "relook_prior_mask",
+        "lifts_": "lifts_mask"}  # fmt: skip
 #: Outcome fields of the record in an item: float32 scalars or vectors, NaN where None.
 RECORD_FIELDS = (
     "epsilon",
@@ -148,6 +150,30 @@ def collate_episodes(items: list[dict]) -> dict:
     for prefix, n in lengths.items():
         t = torch.tensor(n)
         out[SETS[prefix]] = torch.arange(int(t.max()) if len(n) else 0)[None] < t[:, None]
+    return out
+
+
+def flatten_lifts(batch: dict) -> dict[str, torch.Tensor]:
+    """Every recorded lift of a collated batch as a row of its own.
+
+    An episode records each attempt that lifted (``lifts_*``, the inputs of
+    :func:`~torch_gpis.control.grasp_scorer.grasp_features` as its pre-lift check saw them,
+    ``lifts_attempt`` and ``lifts_held``). The ``L`` lifts of the batch's episodes become rows:
+
+    Returns:
+        The ``lifts_`` fields without the prefix, `(L, ...)` each (so ``grasp_features``
+        takes the dict as it is; ``held`` `(L,)` bool is the label, the attempt's lift held),
+        and ``episode`` `(L,)` int64, the batch row of each lift's episode.
+
+    Raises:
+        InputDataError: The batch has no ``lifts_mask`` (data recorded before the lifts were).
+    """
+    if "lifts_mask" not in batch:
+        raise InputDataError("`batch` has no recorded lifts (`lifts_mask`): record it again")
+    mask = batch["lifts_mask"]
+    out = {k[len("lifts_"):]: v[mask] for k, v in batch.items()
+           if k.startswith("lifts_") and k != "lifts_mask"}  # fmt: skip
+    out["episode"] = torch.nonzero(mask)[:, 0]
     return out
 
 

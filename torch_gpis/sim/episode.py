@@ -86,7 +86,7 @@ import torch
 
 from torch_gpis._validation import check_device
 from torch_gpis.control import ControllerConfig, ReachGraspController
-from torch_gpis.control.grasp_scorer import load_grasp_scorer
+from torch_gpis.control.grasp_scorer import FEATURE_INPUTS, load_grasp_scorer
 from torch_gpis.control.grasp_site import grasp_sites
 from torch_gpis.control.robot import FINGERS, PADS, Robot
 from torch_gpis.control.touch_targets import POLICIES as TOUCH_POLICIES
@@ -2345,6 +2345,13 @@ class GraspEpisodes:
             for key, v in (("lift_f", f), ("lift_grad", g), ("lift_var", var)):
                 d[key] = v[i].detach().cpu().numpy().copy()
                 d[key][off] = np.nan
+            # Every lift of every attempt, with what the pre-lift check saw then (the
+            # estimate of that attempt), so a scorer learns from lost lifts that a later
+            # attempt made good too; ``lifts_held`` is filled in when the episode ends.
+            eps = float(env.close_record.get("epsilon") or 0.0)
+            for key, v in self._scorer_inputs(rd, eps, potential, i).items():
+                d.setdefault(f"lifts_{key}", []).append(v[0].numpy())
+            d.setdefault("lifts_attempt", []).append(env.attempt)
 
     def _episode_data(self, env: _Env) -> dict[str, np.ndarray]:
         """Every field for every episode (empty sets, NaN where a phase was never reached)."""
@@ -2365,13 +2372,18 @@ class GraspEpisodes:
             "relook_cam_values": (-1,), "relook_cam_normal_mask": (-1,),
             "relook_gp_prior_points": (-1, 3), "relook_gp_hyper": (3,), "relook_gp_center": (3,),
             "relook_gp_radius": (), "relook_tick": (), "relook_touch_start": (),
-            "relook_free_start": (),
+            "relook_free_start": (), "lifts_attempt": (-1,), "lifts_held": (-1,),
+            **{f"lifts_{k}": (-1, *shape) for k, shape in FEATURE_INPUTS.items()},
         }  # fmt: skip
+        d = env.data
+        if "lifts_attempt" in d:  # only the final attempt's lift can have held
+            held = env.outcome is not None and env.outcome.success
+            d["lifts_held"] = [held and a == env.attempt for a in d["lifts_attempt"]]
         out = {}
         for key, shape in shapes.items():
-            if key.endswith("_mask"):
+            if key.endswith("_mask") or key == "lifts_held":
                 dtype, fill = np.bool_, False
-            elif key in ("touch_pad", "touch_tick", "free_tick"):
+            elif key in ("touch_pad", "touch_tick", "free_tick", "lifts_attempt"):
                 dtype, fill = np.int32, 0
             elif key in ("relook_tick", "relook_touch_start", "relook_free_start"):
                 dtype, fill = np.int32, -1  # -1: no look replaced the first one
