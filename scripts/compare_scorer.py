@@ -89,7 +89,7 @@ def main() -> None:
             y = y.numpy().astype(bool)
             low = score < model.threshold
             label = what + (", closing pressed a finger" if pressed_only else "")
-            print(f"{label:52s} {len(y):4d} {int(y.sum()):4d}: {roc_auc(score, y):.3f} "
+            print(f"{label:56s} {len(y):4d} {int(y.sum()):4d}: {roc_auc(score, y):.3f} "
                   f"{roc_auc(eps, y):.3f}; below {model.threshold:g}: {low.sum()} (held there "
                   f"{y[low].mean():.1%}, above {y[~low].mean():.1%})")  # fmt: skip
 

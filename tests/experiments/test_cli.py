@@ -269,3 +269,21 @@ def test_tip_variance_option_passes_through_only_when_given():
     # ... and reaches the episodes' config as a shared setting of the batch
     eps = [{"extra": {"tip_variance": True}}, {"extra": {"tip_variance": True}}]
     assert _shared_settings(eps) == {"tip_variance": True}
+
+
+def test_evaluate_only_runs_a_part_with_the_whole_lists_placements(tmp_path, capsys):
+    from torch_gpis.evaluation import load_episodes
+
+    common = ["evaluate", "--episode-fn", "tests.evaluation.synthetic:run_batch",
+              "--objects", "box,cylinder,ball", "--placements", "2", "--base-seed", "5",
+              "--shape-source", "parametric", "--no-progress"]  # fmt: skip
+    assert main([*common, "--out", str(tmp_path / "all")]) == 0
+    assert main([*common, "--only", "cylinder,ball", "--out", str(tmp_path / "part")]) == 0
+    whole = {r["episode_id"]: r for r in load_episodes(tmp_path / "all")}
+    part = load_episodes(tmp_path / "part")
+    assert sorted(r["object"] for r in part) == ["ball", "ball", "cylinder", "cylinder"]
+    for r in part:  # the same episodes (ids, placements) as in the run of the whole list
+        assert r["position"] == whole[r["episode_id"]]["position"]
+    with pytest.raises(SystemExit):
+        main([*common, "--only", "duck_vhacd.urdf", "--out", str(tmp_path / "none")])
+    assert "argument --only" in capsys.readouterr().err

@@ -44,6 +44,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="comma-separated: box, cylinder, ball, paper, .urdf/.obj/.stl files (also relative "
         "to pybullet_data), folders, ranges FOLDER:A-B such as random_urdfs:000-299",
     )  # fmt: skip
+    parser.add_argument(
+        "--only", type=_objects, default=None, metavar="OBJECTS",
+        help="run only these objects' episodes of --objects (same syntax; the placements stay "
+        "those of the whole --objects list, so a run of a part pairs with a run of the whole)",
+    )  # fmt: skip
     parser.add_argument("--placements", type=_args.positive_int, default=10,
                         help="placements per object")  # fmt: skip
     parser.add_argument(
@@ -117,6 +122,8 @@ def validate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     from torch_gpis.sim.batch import SOURCE_ALIASES
 
     check_scorer(parser, args, [SOURCE_ALIASES.get(s, s) for s in args.shape_source])
+    if args.only is not None and not set(args.only) & set(args.objects):
+        parser.error("argument --only: none of these objects is in --objects")
     _args.check_out(parser, "--out", args.out)
     if (args.out / RESULTS_NAME).exists() and not args.resume:
         parser.error(
@@ -153,6 +160,9 @@ def run(args: argparse.Namespace) -> int:
         base_seed=args.base_seed,
         extra=episode_options(args) or None,  # none given: the episode ids stay as before
     )
+    if args.only is not None:  # placements drawn over the whole list, then the part kept
+        only = set(args.only)
+        specs = [s for s in specs if s.object in only]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     records = run_evaluation(
