@@ -6,7 +6,8 @@ knew before lifting: the GP estimate's features at the pad contacts at lift-off 
 centre), the pad pressures and forces, the sensed epsilon quality, the touch count and the
 GP's hyperparameters; the episodes' pre-lift check (``--scorer``) computes the same features
 with the same function. Only episodes that reached the lift are used (the others never face
-the pre-lift check).
+the pre-lift check): by default each one's last lift, labelled by the episode's success; with
+``--every-lift`` every lift of every attempt (``lifts_*``), labelled by whether it held.
 
 Evaluation never shares an object between training and test: ``--folds`` folds by object give
 out-of-fold scores for every episode (ROC-AUC of the MLP beside epsilon alone, with a bootstrap
