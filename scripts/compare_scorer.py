@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_grasp_scorer import every_lift, last_lifts, roc_auc  # noqa: E402
 
 from torch_gpis.control.grasp_scorer import load_grasp_scorer  # noqa: E402
-from torch_gpis.evaluation import GraspDataset, load_episodes  # noqa: E402
+from torch_gpis.evaluation import GraspDataset, collate_episodes, load_episodes  # noqa: E402
 
 
 def key(r: dict) -> tuple:
@@ -75,13 +75,15 @@ def main() -> None:
     lifted = [i for i in range(len(ds)) if ds.records[i].get("epsilon") is not None]
     keep = [i for i in lifted if key(ds.records[i]) in paired]
     model = load_grasp_scorer(args.scorer)
+    batch = collate_episodes([ds[i] for i in keep])  # read once for every table row below
+    records, objects = [ds.records[i] for i in keep], [ds.objects[i] for i in keep]
     sets = [("last lift of each episode", last_lifts)]
-    if "lifts_attempt" in ds[keep[0]]:  # recorded with every attempt's lift
+    if "lifts_mask" in batch:  # recorded with every attempt's lift
         sets.append(("every lift of every attempt", every_lift))
     print("\nROC-AUC on the run without the scorer (lifts, held of them: scorer, epsilon)")
     for what, examples in sets:
         for pressed_only in (False, True):
-            x, names, y, eps, _ = examples(ds, keep, pressed_only)
+            x, names, y, eps, _ = examples(batch, records, objects, pressed_only)
             if names != model.names:
                 raise SystemExit("the checkpoint's features differ from grasp_features'")
             with torch.no_grad():

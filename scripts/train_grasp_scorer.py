@@ -87,28 +87,26 @@ def pressed(record: dict, attempt: int | None = None) -> bool:
     return attempts[-1 if attempt is None else attempt - 1].get("pressed", 0) > 0
 
 
-def last_lifts(ds: GraspDataset, keep: list[int], pressed_only: bool):
-    """Features, labels, epsilons and objects of each kept episode's last lift."""
-    if pressed_only:
-        keep = [i for i in keep if pressed(ds.records[i])]
-    batch = collate_episodes([ds[i] for i in keep])
+def last_lifts(batch: dict, records: list[dict], objects: list[str], pressed_only: bool):
+    """Features, labels, epsilons and objects of each collated episode's last lift."""
     x, names = grasp_features(batch)
-    objects = [ds.objects[i] for i in keep]
-    return x, names, batch["success"], batch["epsilon"].numpy(), objects
+    rows = [pressed(r) for r in records] if pressed_only else [True] * len(records)
+    keep = torch.tensor(rows, dtype=torch.bool)
+    kept = [o for o, r in zip(objects, rows, strict=True) if r]
+    return x[keep], names, batch["success"][keep], batch["epsilon"][keep].numpy(), kept
 
 
-def every_lift(ds: GraspDataset, keep: list[int], pressed_only: bool):
+def every_lift(batch: dict, records: list[dict], objects: list[str], pressed_only: bool):
     """Features, labels (the lift held), epsilons and objects of every recorded lift."""
-    lifts = flatten_lifts(collate_episodes([ds[i] for i in keep]))
-    episode = [keep[int(e)] for e in lifts["episode"]]
-    rows = torch.ones(len(episode), dtype=torch.bool)
-    if pressed_only:
-        rows = torch.tensor([pressed(ds.records[e], int(a))
-                             for e, a in zip(episode, lifts["attempt"], strict=True)])  # fmt: skip
-    lifts = {k: v[rows] for k, v in lifts.items()}
+    lifts = flatten_lifts(batch)
+    episode = lifts["episode"].tolist()
+    rows = [pressed(records[e], int(a)) if pressed_only else True
+            for e, a in zip(episode, lifts["attempt"], strict=True)]  # fmt: skip
+    keep = torch.tensor(rows, dtype=torch.bool)
+    lifts = {k: v[keep] for k, v in lifts.items()}
     x, names = grasp_features(lifts)
-    objects = [ds.objects[e] for e, r in zip(episode, rows.tolist(), strict=True) if r]
-    return x, names, lifts["held"], lifts["epsilon"].numpy(), objects
+    kept = [objects[e] for e, r in zip(episode, rows, strict=True) if r]
+    return x, names, lifts["held"], lifts["epsilon"].numpy(), kept
 
 
 def main() -> None:
@@ -150,8 +148,9 @@ def main() -> None:
     excluded = set(resolve_objects(args.exclude_objects)) if args.exclude_objects else set()
     reached = [i for i in range(len(ds)) if ds.records[i].get("epsilon") is not None]
     keep = [i for i in reached if ds.objects[i] not in excluded]
+    batch = collate_episodes([ds[i] for i in keep])
     x, names, y, eps, objects = (every_lift if args.every_lift else last_lifts)(
-        ds, keep, args.pressed_only
+        batch, [ds.records[i] for i in keep], [ds.objects[i] for i in keep], args.pressed_only
     )
     objects = np.array(objects)
     what = "lifts" if args.every_lift else "episodes"

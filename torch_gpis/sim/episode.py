@@ -2336,20 +2336,15 @@ class GraspEpisodes:
         for key in ("points", "normals", "mask", "force", "pressure", "cells"):
             d[f"lift_{key}"] = getattr(rd, key)[0].numpy().copy()
         if self.config.shape_source != "parametric":
-            x = torch.zeros(len(self._alive), *rd.points.shape[1:], dtype=rd.points.dtype,
-                            device=self.device)  # fmt: skip
-            x[i] = rd.points[0].to(self.device)
-            f, g = potential.mean_and_grad(x)
-            var = potential.variance(x)
-            off = ~rd.mask[0].numpy()  # no contact: no feature (the point is a placeholder)
-            for key, v in (("lift_f", f), ("lift_grad", g), ("lift_var", var)):
-                d[key] = v[i].detach().cpu().numpy().copy()
-                d[key][off] = np.nan
-            # Every lift of every attempt, with what the pre-lift check saw then (the
+            # What the pre-lift check sees (row i's own GP at the contacts, NaN without
+            # contact): the last lift's lift_f/grad/var, and every lift of every attempt (the
             # estimate of that attempt), so a scorer learns from lost lifts that a later
             # attempt made good too; ``lifts_held`` is filled in when the episode ends.
             eps = float(env.close_record.get("epsilon") or 0.0)
-            for key, v in self._scorer_inputs(rd, eps, potential, i).items():
+            inputs = self._scorer_inputs(rd, eps, potential, i)
+            for key in ("lift_f", "lift_grad", "lift_var"):
+                d[key] = inputs[key][0].numpy().copy()
+            for key, v in inputs.items():
                 d.setdefault(f"lifts_{key}", []).append(v[0].numpy())
             d.setdefault("lifts_attempt", []).append(env.attempt)
 
@@ -2375,10 +2370,10 @@ class GraspEpisodes:
             "relook_free_start": (), "lifts_attempt": (-1,), "lifts_held": (-1,),
             **{f"lifts_{k}": (-1, *shape) for k, shape in FEATURE_INPUTS.items()},
         }  # fmt: skip
-        d = env.data
-        if "lifts_attempt" in d:  # only the final attempt's lift can have held
+        data = dict(env.data)
+        if "lifts_attempt" in data:  # only the final attempt's lift can have held
             held = env.outcome is not None and env.outcome.success
-            d["lifts_held"] = [held and a == env.attempt for a in d["lifts_attempt"]]
+            data["lifts_held"] = [held and a == env.attempt for a in data["lifts_attempt"]]
         out = {}
         for key, shape in shapes.items():
             if key.endswith("_mask") or key == "lifts_held":
@@ -2389,11 +2384,11 @@ class GraspEpisodes:
                 dtype, fill = np.int32, -1  # -1: no look replaced the first one
             else:
                 dtype, fill = np.float32, np.nan
-            v = env.data.get(key)
+            v = data.get(key)
             if v is None:
                 v = np.full([0 if n < 0 else n for n in shape], fill, dtype=dtype)
             out[key] = np.asarray(v, dtype=dtype).reshape(shape)
-        out["grasped"] = np.array("lift_points" in env.data)
+        out["grasped"] = np.array("lift_points" in data)
         return out
 
 
