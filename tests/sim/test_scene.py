@@ -120,3 +120,45 @@ def test_pads_get_torsional_friction_and_the_other_links_none(robot):
                 assert (lateral, spinning) == pytest.approx((0.5, 0.0))
     finally:
         s.close()
+
+
+def _rollout(robot, obj: ObjectSpec) -> tuple[np.ndarray, Scene]:
+    """Object pose and joints after a commanded move of 300 steps (the scene closed)."""
+    s = Scene(obj, robot=robot)
+    q = robot.home().clone()
+    q[1] += 0.3
+    q[robot.joint_index("knuckle_joint")] = 0.5
+    s.command(q)
+    s.step(300)
+    out = np.concatenate([*s.object_pose(), s.joint_positions().numpy()])
+    s.close()
+    return out, s
+
+
+def test_a_reused_client_gives_the_physics_of_a_fresh_one(robot, monkeypatch):
+    """A closed scene's DIRECT client serves the next scene; its world is reset bit for bit."""
+    import pybullet as pb
+
+    from torch_gpis.sim import scene as scene_mod
+
+    objs = [ObjectSpec("box", (0.55, 0.02), 0.3), ObjectSpec("ball", (0.5, -0.05))]
+    monkeypatch.setattr(scene_mod, "_FREE_CLIENTS", [])
+    monkeypatch.setattr(scene_mod, "MAX_FREE_CLIENTS", 0)  # every scene on a new client
+    fresh = [_rollout(robot, o)[0] for o in objs]
+    assert scene_mod._FREE_CLIENTS == []
+    monkeypatch.setattr(scene_mod, "MAX_FREE_CLIENTS", 64)
+    first, s = _rollout(robot, objs[1])  # leaves a ball's world on the free client
+    (c,) = scene_mod._FREE_CLIENTS
+    reused = [_rollout(robot, o)[0] for o in objs]
+    assert scene_mod._FREE_CLIENTS == [c]  # the same client served both
+    for a, b in zip(fresh, reused, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(first, fresh[1])
+    s.close()  # twice: nothing happens, the free client stays once
+    assert scene_mod._FREE_CLIENTS == [c] and s.client == -1
+    with pytest.raises(pb.error):
+        s.object_pose()  # a closed scene no longer reaches any world
+    pb.disconnect(c)
+    s2 = Scene(objs[0], robot=robot)  # the disconnected free client is skipped: a new one
+    assert scene_mod._FREE_CLIENTS == [] and pb.isConnected(s2.client)
+    s2.close()

@@ -178,6 +178,23 @@ class SceneConfig:
     rest_spin: float = 0.02
 
 
+#: DIRECT clients of closed scenes, for the next scene of this process: connecting and
+#: disconnecting cost about 25 ms, a tenth of a parametric episode's non-stepping time, and
+#: every scene resets its world first (the same physics bit for bit, tests/sim/test_scene.py).
+_FREE_CLIENTS: list[int] = []
+#: At most this many are kept (a batch of B slots uses B at a time).
+MAX_FREE_CLIENTS = 64
+
+
+def _direct_client() -> int:
+    """A DIRECT client: a free one that is still connected, else a new one."""
+    while _FREE_CLIENTS:
+        c = _FREE_CLIENTS.pop()
+        if pb.isConnected(c):
+            return c
+    return pb.connect(pb.DIRECT)
+
+
 def _quat_yaw(yaw: float) -> tuple[float, float, float, float]:
     return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
@@ -213,7 +230,8 @@ class Scene:
         self.config = config if config is not None else SceneConfig()
         self.robot = robot if robot is not None else Robot(urdf_path)
         path = Path(urdf_path) if urdf_path is not None else self.robot.urdf_path or DEFAULT_URDF
-        self.client = pb.connect(pb.GUI if gui else pb.DIRECT)
+        self._gui = gui
+        self.client = pb.connect(pb.GUI) if gui else _direct_client()
         if self.client < 0:
             raise RuntimeError("PyBullet could not connect (is a GUI already open?)")
         try:
@@ -407,9 +425,18 @@ class Scene:
         return np.array(pos), np.array(orn)
 
     def close(self) -> None:
-        """Disconnect the client (safe to call twice)."""
+        """Release the client (safe to call twice).
+
+        A DIRECT client goes to the next scene of this process, which resets its world; this
+        scene's calls fail afterwards, as after a disconnect.
+        """
+        c, self.client = self.client, -1
         try:
-            if pb.isConnected(self.client):
-                pb.disconnect(self.client)
+            if c < 0 or not pb.isConnected(c):
+                return
+            if self._gui or len(_FREE_CLIENTS) >= MAX_FREE_CLIENTS:
+                pb.disconnect(c)
+            else:
+                _FREE_CLIENTS.append(c)
         except pb.error:
             pass
