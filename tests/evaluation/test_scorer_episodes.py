@@ -2,7 +2,8 @@
 
 Two balls, each with a scorer checkpoint that reaches the worker process by path (the
 episode's ``extra``): one that rejects every grasp (threshold above 1), with two attempts (the
-first closing is reopened and regrasped, the second lifts anyway: no attempt left), and one
+first closing is reopened and regrasped, the second lifts anyway: no attempt left), the same
+with one attempt and one rejection that uses none (the same two closings), and one
 that accepts every grasp (threshold 0). The features each episode computed live at its last
 pre-lift check must equal those computed from its stored sidecar by the same function (what
 training sees), and so must the score.
@@ -44,6 +45,9 @@ def run(tmp_path_factory):
         EpisodeSpec("ball", (0.55, 0.0), 0.0, "camera+touch", 1,
                     extra={"scorer": str(root / "reject.pt"), "attempts": 2}),
         EpisodeSpec("ball", (0.55, 0.0), 0.0, "camera+touch", 1,
+                    extra={"scorer": str(root / "reject.pt"), "attempts": 1,
+                           "scorer_rejections": 1}),
+        EpisodeSpec("ball", (0.55, 0.0), 0.0, "camera+touch", 1,
                     extra={"scorer": str(root / "accept.pt")}),
     ]  # fmt: skip
     options = {"config": SHORT, "reference": str(root / "ref"), "capture_features": True}
@@ -53,7 +57,7 @@ def run(tmp_path_factory):
     ds = GraspDataset(root / "out")
     by_id = {r["episode_id"]: r for r in recs}
     out = {}
-    for name, s in zip(("reject", "accept"), specs, strict=True):
+    for name, s in zip(("reject", "free", "accept"), specs, strict=True):
         ref = pickle.loads((root / "ref" / f"{s.episode_id}.pkl").read_bytes())
         item = next(it for it in ds if it["episode_id"] == s.episode_id)
         out[name] = (by_id[s.episode_id], ref["live_features"], item, root / f"{name}.pt")
@@ -69,6 +73,19 @@ def test_a_rejected_grasp_is_reopened_and_regrasped(run):
     assert len(live) == 2 and not torch.equal(live[0], live[1])  # another grasp the 2nd time
     (only,) = run["accept"][0]["grasp_attempts"]  # accepted: one attempt
     assert "low grasp score" not in str(only["reason"])
+
+
+def test_a_free_rejection_regrasps_without_using_an_attempt(run):
+    """One attempt and one free rejection: the closings of two attempts, the same episode."""
+    rec, live, _, _ = run["free"]
+    ref, ref_live, _, _ = run["reject"]
+    first, last = rec["grasp_attempts"]
+    assert first["reason"].startswith("low grasp score")  # free: the episode went on
+    assert last["reason"] == rec["failure_reason"]  # the second was rejected too, but lifted
+    assert [a["attempt"] for a in rec["grasp_attempts"]] == [1, 2]
+    assert rec["success"] == ref["success"]
+    for a, b in zip(live, ref_live, strict=True):  # the same grasps as with two attempts
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", ["reject", "accept"])

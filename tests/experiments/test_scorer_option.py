@@ -24,6 +24,8 @@ def checkpoint(tmp_path):
         (["grasp", "--scorer", "CK"], "needs GP shape sources"),  # parametric by default
         (["evaluate", "--scorer", "CK"], "needs GP shape sources"),  # parametric among them
         (["evaluate", "--shape-source", "gp", "--scorer", "JUNK"], "not a checkpoint"),
+        (["evaluate", "--shape-source", "gp", "--scorer-rejections", "1"], "needs --scorer"),
+        (["evaluate", "--shape-source", "gp", "--scorer", "CK", "--scorer-rejections", "-1"], "-1"),
     ],
 )
 def test_bad_scorer_is_a_usage_error(argv, message, checkpoint, tmp_path, capsys):
@@ -58,3 +60,20 @@ def test_evaluate_passes_the_absolute_path_to_the_episodes(checkpoint, monkeypat
     eps[1]["extra"] = {}
     with pytest.raises(InputDataError, match="scorer"):
         _shared_settings(eps)
+
+
+def test_scorer_rejections_reach_the_episodes(checkpoint):
+    from torch_gpis.sim.batch import _shared_settings
+    from torch_gpis.sim.episode import EpisodeConfig
+
+    argv = ["evaluate", "--shape-source", "camera+touch", "--scorer", str(checkpoint),
+            "--scorer-rejections", "2"]  # fmt: skip
+    args = build_parser("evaluate").parse_args(argv)
+    options = episode_options(args)
+    assert options["scorer_rejections"] == 2
+    specs = make_specs(["box"], 1, ["camera+touch"], 1, ((0.45, 0.65), (-0.1, 0.1)),
+                       extra=options)  # fmt: skip
+    settings = _shared_settings([s.to_dict() for s in specs])
+    assert EpisodeConfig(shape_source="camera+touch", **settings).scorer_rejections == 2
+    with pytest.raises(InputDataError, match="scorer_rejections"):
+        EpisodeConfig(shape_source="camera+touch", scorer_rejections=-1)

@@ -113,6 +113,11 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
         "are left (GP shape sources only)",
     )  # fmt: skip
     parser.add_argument(
+        "--scorer-rejections", type=_args.nonnegative_int, default=None, metavar="N",
+        help="with --scorer: the first N closings per episode that the scorer rejects are "
+        "regrasped without using an attempt (a rejected grasp never lifted; default 0)",
+    )  # fmt: skip
+    parser.add_argument(
         "--grasp-site", action=argparse.BooleanOptionalAction, default=None,
         help="aim the fingertips at grasp sites chosen from the estimate: beside a flat object "
         "across its smallest horizontal extent, at mid-height (EpisodeConfig.grasp_site; "
@@ -127,14 +132,17 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
 
 def episode_options(args: argparse.Namespace) -> dict:
     """The given episode options (``--attempts`` ... ``--grasp-site``, ``--tip-variance``)."""
-    keys = ("attempts", "touches", "touch_policy", "scorer", "grasp_site", "tip_variance")
+    keys = ("attempts", "touches", "touch_policy", "scorer", "scorer_rejections", "grasp_site",
+            "tip_variance")  # fmt: skip
     return {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
 
 
 def check_scorer(parser: argparse.ArgumentParser, args: argparse.Namespace, sources) -> None:
-    """``parser.error`` if ``--scorer`` is given with the parametric source (it has no GP)."""
+    """``parser.error`` for ``--scorer`` with parametric (no GP), or rejections without it."""
     if getattr(args, "scorer", None) is not None and "parametric" in sources:
         parser.error("argument --scorer: needs GP shape sources (parametric has no GP)")
+    if getattr(args, "scorer_rejections", None) is not None and args.scorer is None:
+        parser.error("argument --scorer-rejections: needs --scorer")
 
 
 def _objects(text: str) -> list[str]:
@@ -249,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
             "attempts": config.max_attempts,
             "touches": config.touches,
             "scorer": config.scorer,
+            "scorer_rejections": config.scorer_rejections,
             "lift_height": config.lift_height,
             "hold_time": config.hold_time,
             "control_dt": config.control_dt,

@@ -12,8 +12,9 @@ on ``slots`` (docs/episodes.md#continuous-batching). Per-episode options may be 
 ``extra``: ``size``, ``mass``, ``friction``; episode settings shared by the call: ``attempts``
 (:attr:`EpisodeConfig.attempts`), ``touches`` (:attr:`EpisodeConfig.touches`), ``touch_policy``
 (:attr:`EpisodeConfig.touch_policy`), ``grasp_site`` (:attr:`EpisodeConfig.grasp_site`),
-``tip_variance`` (:attr:`EpisodeConfig.tip_variance`) and ``scorer``
-(:attr:`EpisodeConfig.scorer`, a checkpoint path that every worker loads itself). The outcome's
+``tip_variance`` (:attr:`EpisodeConfig.tip_variance`), ``scorer``
+(:attr:`EpisodeConfig.scorer`, a checkpoint path that every worker loads itself) and
+``scorer_rejections`` (:attr:`EpisodeConfig.scorer_rejections`). The outcome's
 per-attempt records (:attr:`Outcome.attempts`) are returned as ``grasp_attempts``: the
 evaluation runner's own ``attempts`` field counts its tries of a queue. ``device``
 (:attr:`EpisodeConfig.device`) is where a worker runs the episodes' torch work; the evaluation
@@ -37,10 +38,11 @@ ARRAYS_KEY = "_arrays"
 
 
 #: ``extra`` keys that set EpisodeConfig fields (the same for every episode of a batch).
-SHARED_SETTINGS = ("attempts", "touches", "scorer", "touch_policy", "grasp_site", "tip_variance")
+SHARED_SETTINGS = ("attempts", "touches", "scorer", "scorer_rejections", "touch_policy",
+                   "grasp_site", "tip_variance")  # fmt: skip
 #: Their types (JSON gives them back as plain values).
-_SETTING_TYPES = {"attempts": int, "touches": int, "scorer": str, "touch_policy": str,
-                  "grasp_site": bool, "tip_variance": bool}  # fmt: skip
+_SETTING_TYPES = {"attempts": int, "touches": int, "scorer": str, "scorer_rejections": int,
+                  "touch_policy": str, "grasp_site": bool, "tip_variance": bool}  # fmt: skip
 
 
 def _shared_settings(episodes: list[dict]) -> dict:

@@ -308,6 +308,10 @@ class EpisodeConfig:
             closing whose grasp scores below the checkpoint's threshold counts as failed and
             is retried (item *regrasp* of docs/episodes.md), from what the robot knows before
             lifting (docs/evaluation.md#a-learned-grasp-scorer). None: no such check.
+        scorer_rejections: With ``scorer``: this many closings per episode that the scorer
+            alone rejects are retried without using an attempt (a rejected grasp has not
+            lifted, so the object is where it was: only a lift risks it). The retry still
+            has an attempt record of its own. 0: every rejection uses an attempt.
         grasp_site: Every reach (the first and each regrasp's, and the one after exploring)
             aims the fingertips at grasp sites chosen from the estimate
             (:func:`~torch_gpis.control.grasp_site.grasp_sites`: beside the object across its
@@ -431,6 +435,7 @@ class EpisodeConfig:
     relook: bool | None = None
     relook_moved: float | None = 0.01
     scorer: str | None = None
+    scorer_rejections: int = 0
     grasp_site: bool | None = None
     site_clearance: float = 0.025
     site_spacing: float = 0.05
@@ -497,6 +502,10 @@ class EpisodeConfig:
         if not (math.isfinite(self.tip_variance_scale) and self.tip_variance_scale > 0):
             raise InputDataError(
                 f"`tip_variance_scale` must be > 0 (metres), got {self.tip_variance_scale!r}"
+            )
+        if not (isinstance(self.scorer_rejections, int) and self.scorer_rejections >= 0):
+            raise InputDataError(
+                f"`scorer_rejections` must be an int >= 0, got {self.scorer_rejections!r}"
             )
         if self.scorer is not None:
             if self.shape_source == "parametric":
@@ -652,6 +661,7 @@ class _Env:
         # Regrasp bookkeeping: ``ticks`` counts the current attempt, ``ticks_done`` the
         # earlier ones; ``log`` holds one record per finished attempt.
         self.attempt = 1
+        self.free_rejections = 0  # scorer rejections that did not use an attempt
         self.sites = False  # the current attempt's reach aims at grasp sites
         self.log: list[dict] = []
         self.ticks_done = {p: 0 for p in TICKED}
@@ -690,6 +700,10 @@ class _Env:
         counts the loop's ticks instead.
         """
         return sum(self.ticks.values()) + sum(self.ticks_done.values())
+
+    def attempts_allowed(self, cfg: EpisodeConfig) -> int:
+        """``max_attempts`` plus the scorer rejections that did not use an attempt."""
+        return cfg.max_attempts + self.free_rejections
 
     def fail(self, reason: str) -> None:
         self.phase, self.reason = DONE, reason
@@ -1358,7 +1372,7 @@ class GraspEpisodes:
             if bool(settled.all()) or timeout:
                 env.closing_timed_out = not bool(passed.any())
                 why = self._closing_failed(env, rd, passed, potential, i)
-                if why is not None and env.attempt < cfg.max_attempts:
+                if why is not None and env.attempt < env.attempts_allowed(cfg):
                     t.regrasp.append((i, why))
                     t.actuate.append(i)
                     return
@@ -1877,6 +1891,8 @@ class GraspEpisodes:
             env.close_record["score"] = score
             if why is None and score < scorer.threshold:
                 why = f"low grasp score ({score:.2f})"
+                if env.free_rejections < cfg.scorer_rejections:
+                    env.free_rejections += 1
         return why
 
     def _scorer_inputs(self, rd: TactileReading, eps: float, potential, i: int) -> dict:
@@ -1918,7 +1934,7 @@ class GraspEpisodes:
         or fewer fingers press than ``min(2, pressing then)``, ``slip_ticks`` ticks in a row.
         """
         cfg = self.config
-        if env.attempt >= cfg.max_attempts:
+        if env.attempt >= env.attempts_allowed(cfg):
             return False
         force = float(rd.force[0].sum())
         pressing = int((rd.finger_pressure()[0] >= cfg.slip_pressure).sum())
