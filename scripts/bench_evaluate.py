@@ -8,7 +8,10 @@
   controller and the rest (perception, IK, pads, bookkeeping), timed by wrapping those calls
   (no profiler: its per-call cost would inflate the Python parts); and the ceiling PyBullet
   stepping puts on the ratio (B = 1 wall time / stepping time: the stepping of an episode costs
-  the same at any B, only the rest can be batched away).
+  the same at any B, only the rest can be batched away); and the non-stepping time split as
+  ``N_B = W + T / B`` (from B = 1 and 8) into the part per world ``W``, which no batching
+  amortises, and the part per tick and batch ``T``, with the best ratio left if ``W`` were only
+  PyBullet's own non-stepping calls.
 
 Usage: python scripts/bench_evaluate.py [--episodes 24] [--shape-source parametric] [--device cpu]
        [--batches 1 4 8 16]
@@ -148,6 +151,21 @@ def main() -> None:
     print(
         f"in-process B = 8 / B = 1: {t1 / t8:.2f}x; ceiling with only the stepping left "
         f"(B = 1 wall / B = 8 stepping): {t1 / s8:.2f}x"
+    )
+    # Split the non-stepping time N_B = W + T / B: W per world (pads, looks, scene building,
+    # grasp quality: no batching amortises it), T per tick and batch (controller, kinematics)
+    n1, n8 = (t1 - parts[1]["stepping"]) / len(sp), (t8 - s8) / len(sp)
+    per_tick = max((n1 - n8) * 8 / 7, 0.0)
+    per_world = n1 - per_tick
+    p_ep = s8 / len(sp)
+    pb_only = parts[8].get("other PyBullet", 0.0) / len(sp)
+    best = (p_ep + pb_only + per_tick) / (p_ep + pb_only + per_tick / 8)
+    print(
+        f"non-stepping per episode: {per_world:.3f} s per world (does not batch), "
+        f"{per_tick:.3f} s per tick at B = 1 (batches); in-process B = 8 / B = 1 if only "
+        f"PyBullet's own non-stepping calls ({pb_only:.3f} s) were left per world: {best:.2f}x; "
+        f"1.6x needs the batched work at B = 1 to be at least 0.75 x stepping "
+        f"({0.75 * p_ep:.3f} s) even with nothing left per world"
     )
     # end to end, the worker's start-up (process, imports) is paid once at every B
     e2e1 = len(sp) / rates[1]
