@@ -59,7 +59,8 @@ def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
 def train(x: torch.Tensor, y: torch.Tensor, names: list[str], args) -> GraspScorer:
     torch.manual_seed(args.seed)
     mean, std = x.mean(0), x.std(0).clamp_min(1e-6)
-    model = GraspScorer(names, args.hidden, mean, std, threshold=args.threshold)
+    model = GraspScorer(names, args.hidden, mean, std, threshold=args.threshold,
+                        ignore=args.ignore_features)  # fmt: skip
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     pos = y.float().mean().clamp(1e-3, 1 - 1e-3)
     loss_fn = nn.BCEWithLogitsLoss(pos_weight=(1 - pos) / pos)
@@ -141,7 +142,14 @@ def main() -> None:
         help="the episodes regrasp below this score (0.5 of the class-balanced model: a grasp "
         "worse than the training set's average lift)",
     )  # fmt: skip
+    p.add_argument(
+        "--ignore-features", default="", metavar="NAMES",
+        help="comma-separated features the scorer must not use, names or per-pad stems (e.g. "
+        "touches,contacts: counts that grow with every regrasp and so stand for the attempt "
+        "number in last-lift labels)",
+    )  # fmt: skip
     args = p.parse_args()
+    args.ignore_features = [k for k in args.ignore_features.split(",") if k]
     torch.set_num_threads(1)
 
     ds = GraspDataset(args.folders)
@@ -154,8 +162,10 @@ def main() -> None:
     )
     objects = np.array(objects)
     what = "lifts" if args.every_lift else "episodes"
+    ignored = f" ({', '.join(args.ignore_features)} ignored)" if args.ignore_features else ""
     print(f"{len(ds)} episodes, {len(keep)} reached the lift; {len(y)} {what} kept "
-          f"({int(y.sum())} held), {len(set(objects))} objects, {x.shape[1]} features")  # fmt: skip
+          f"({int(y.sum())} held), {len(set(objects))} objects, {x.shape[1]} features"
+          f"{ignored}")  # fmt: skip
     if not torch.isfinite(x).all():
         bad = [names[j] for j in torch.nonzero(~torch.isfinite(x).all(0)).flatten().tolist()]
         raise SystemExit(f"non-finite features: {bad}")
@@ -197,7 +207,7 @@ def main() -> None:
         auc={"cv_scorer": auc_m, "cv_epsilon": auc_e, "split_scorer": split_m,
              "split_epsilon": split_e},
         objects=sorted(map(str, set(objects))), examples=len(y), every_lift=args.every_lift,
-        folders=[str(f) for f in args.folders],
+        folders=[str(f) for f in args.folders], ignore=args.ignore_features,
     )  # fmt: skip
     if math.isnan(split_m):
         print("(the test split has one class only: its AUC is undefined)")

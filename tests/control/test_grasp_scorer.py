@@ -102,3 +102,23 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
                 "threshold": 0.5}, tmp_path / "old.pt")  # fmt: skip
     with pytest.raises(InputDataError, match="other features"):
         load_grasp_scorer(tmp_path / "old.pt")
+
+
+def test_ignored_features_change_nothing_and_survive_the_checkpoint(tmp_path):
+    names = grasp_features(grasp())[1]
+    torch.manual_seed(1)
+    model = GraspScorer(names, hidden=8, ignore=["touches", "distance"]).eval()
+    assert model.keep.sum() == 68 - 1 - 6
+    g = grasp()
+    moved = {**g, "touch_observations": g["touch_observations"] + 40,
+             "lift_f": g["lift_f"] + 0.01}  # fmt: skip
+    torch.testing.assert_close(model.score(moved), model.score(g))  # ignored: no effect
+    other = {**g, "lift_force": g["lift_force"] + 5.0}
+    assert not torch.allclose(model.score(other), model.score(g))  # a kept feature matters
+    model.save(tmp_path / "i.pt")
+    back = load_grasp_scorer(tmp_path / "i.pt")
+    assert back.ignore == ["touches", "distance"]
+    torch.testing.assert_close(back.score(moved), model.score(g))
+    assert "keep" not in back.state_dict()  # old checkpoints (no `ignore`) still load
+    with pytest.raises(InputDataError, match="ignore"):
+        GraspScorer(names, ignore=["tuches"])

@@ -139,6 +139,14 @@ class GraspScorer(nn.Module):
         hidden: Hidden layer width.
         mean, std: Standardisation of the features `(F,)` (default 0 and 1).
         threshold: Scores below it fail the pre-lift check.
+        ignore: Features the model must not use, as names (``"touches"``, ``"distance[2]"``)
+            or per-pad stems (``"distance"``: all six pads); their standardised columns are
+            zeroed, so the checkpoint keeps the width and names of :func:`grasp_features`.
+            E.g. the counts that grow with every regrasp (``"touches"``), which a model
+            trained on episodes' last lifts can learn as a stand-in for the attempt number.
+
+    Raises:
+        InputDataError: ``ignore`` names a feature :func:`grasp_features` does not give.
     """
 
     def __init__(
@@ -148,10 +156,20 @@ class GraspScorer(nn.Module):
         mean: torch.Tensor | None = None,
         std: torch.Tensor | None = None,
         threshold: float = 0.5,
+        ignore: tuple[str, ...] | list[str] = (),
     ) -> None:
         super().__init__()
         n = len(names)
         self.names, self.hidden, self.threshold = list(names), int(hidden), float(threshold)
+        self.ignore = [str(k) for k in ignore]
+        stems = [k.split("[")[0] for k in self.names]
+        unknown = [k for k in self.ignore if k not in self.names and k not in stems]
+        if unknown:
+            raise InputDataError(f"`ignore`: no features named {unknown} (see feature_names())")
+        keep = [float(k not in self.ignore and st not in self.ignore)
+                for k, st in zip(self.names, stems, strict=True)]  # fmt: skip
+        # not saved in the state dict: rebuilt from the checkpoint's `ignore` list
+        self.register_buffer("keep", torch.tensor(keep), persistent=False)
         self.register_buffer("mean", torch.zeros(n) if mean is None else mean.float().clone())
         self.register_buffer("std", torch.ones(n) if std is None else std.float().clone())
         self.net = nn.Sequential(
@@ -161,7 +179,7 @@ class GraspScorer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Logits `(B,)` of features `(B, F)`."""
-        return self.net((x - self.mean) / self.std).squeeze(-1)
+        return self.net((x - self.mean) / self.std * self.keep).squeeze(-1)
 
     @torch.no_grad()
     def score(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -174,7 +192,8 @@ class GraspScorer(nn.Module):
     def save(self, path: str | os.PathLike, **meta) -> None:
         """Write the checkpoint (plus JSON-ready ``meta``, e.g. the held-out AUCs)."""
         torch.save({"format": FORMAT, "state_dict": self.state_dict(), "features": self.names,
-                    "hidden": self.hidden, "threshold": self.threshold, "meta": meta},
+                    "hidden": self.hidden, "threshold": self.threshold, "ignore": self.ignore,
+                    "meta": meta},
                    path)  # fmt: skip
 
 
@@ -205,6 +224,7 @@ def _load(path: str, mtime: int) -> GraspScorer:  # one load per file version an
             f"`scorer`: {path!r} was trained on other features ({len(ck['features'])}, "
             f"grasp_features gives {len(expected)}); train it again"
         )
-    model = GraspScorer(ck["features"], ck["hidden"], threshold=ck["threshold"])
+    model = GraspScorer(ck["features"], ck["hidden"], threshold=ck["threshold"],
+                        ignore=ck.get("ignore", ()))  # fmt: skip
     model.load_state_dict(ck["state_dict"])
     return model.eval()
