@@ -200,6 +200,12 @@ def main() -> None:
     held = int(yl[te_i].sum())  # a split with a handful of failures gives a noisy AUC
     print(f"{f'80/20 split ({len(te_i)} test eps)':28s} {split_m:8.3f} {split_e:8.3f}"
           f"   ({held} held, {len(te_i) - held} failed)")  # fmt: skip
+    # the threshold: a grasp sent back is worth it only where those below it rarely held
+    print(f"\nout-of-fold scores below a threshold ({yl.mean():.1%} of all held)")
+    for t in (0.1, 0.2, 0.3, 0.4, 0.5):
+        low = oof < t
+        rate = f"{yl[low].mean():.1%}" if low.any() else "-"
+        print(f"  below {t:.1f}: {int(low.sum()):4d} {what}, held there {rate}")
     # the checkpoint: trained on every episode given (the AUCs above estimate it on new objects)
     model = train(x, y, names, args)
     model.save(
