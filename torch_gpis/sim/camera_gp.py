@@ -16,16 +16,20 @@ Steps (:func:`camera_estimate`):
    the front half of a round object); the height from the top of the points to the table.
 3. **Symmetric completion** of the unseen back (:func:`mirror_completion`, after Bohg et al.,
    "Mind the gap"): the seen points turned by 180 degrees about the vertical axis through the
-   centre, with inflated noise, so touches and real points overrule them.
+   centre, with inflated noise, so touches and real points overrule them. A mirrored point
+   where the depth image saw through (:func:`seen_free`: a thin object seen end-on, its
+   centre pushed back, is mirrored onto visible table) is dropped.
 4. **Hyperparameters** from the library's estimator (:func:`torch_gpis.gp.estimator.
    estimate_shape`: marginal likelihood, the one slope rule ``normal_scale = mean_slope(3)
    sqrt(s2) / l``) on the completed points, with the stereo noise given (fitted, a one-sided
    view's noise absorbs the missing back).
 5. **Prior mean**: the bounded ellipsoid (:func:`torch_gpis.gp.prior_mean.fit_ellipsoid`) of
-   the completed points, with the unit-slope distance (its slope is the normals' slope across
-   every axis: the radial form is several times too steep across a flat object, and the GP
-   then rings into a phantom lobe above it), so the unseen back is neither hollow nor
-   unbounded.
+   the completed points and their footprint (the upward-facing points dropped onto the
+   table: the object rests there, and the ellipsoid of a flat object's top alone is a thin
+   sheet that leaves the estimate hollow), with the unit-slope distance (its slope is the
+   normals' slope across every axis: the radial form is several times too steep across a flat
+   object, and the GP then rings into a phantom lobe above it), so the unseen back is neither
+   hollow nor unbounded.
 6. **Free space** as positive value observations (``f = tanh(normal_scale * distance)``, the
    distance to the nearest seen or mirrored point, an upper bound of the distance to the
    surface, in the prior's bounded form, with 30 % noise): points 1.5, 4 and 8 cm in front of
@@ -33,7 +37,13 @@ Steps (:func:`camera_estimate`):
    points along the rays just past the silhouette (pixels that saw the table behind the
    object) at the object's depths (only those within ``FREE_RANGE`` of the seen points are
    kept); and a grid 1 cm below the table plane, valued at that 1 cm (the object rests on the
-   table: under its footprint the unseen bottom is that close).
+   table: under its footprint the unseen bottom is that close); and the space around the
+   object the camera saw through (:func:`seen_free`), on a grid 0.75 cm apart within 4 cm of
+   the seen and mirrored points (``CARVE_*``): without it the GP rings into lobes several
+   centimetres wide beside a long, thin object, where neither of the ray rules reaches. Such
+   a point's distance is also at most its distance to the nearest place the object may be
+   (:func:`maybe_object`: hidden from the camera, or seen on the object): near the unseen
+   lower half of a round object the nearest seen point is much further than the surface.
 
 The result is a :class:`CameraEstimate`; batching pads the observations of ``B`` views into
 one posterior with per-member hyperparameters (:func:`batch_estimates`).
@@ -68,6 +78,21 @@ FREE_RANGE = 0.09
 RAY_OFFSETS = ((0.015, 1), (0.04, 2), (0.08, 3))
 #: Depth of the free-space grid under the table (metres).
 TABLE_DEPTH = 0.01
+#: Free space the depth image shows (:func:`seen_free`): candidate points on a grid of this step
+#: (metres) over the box of the seen and mirrored points, widened by ``CARVE_PAD`` on every
+#: side, from ``CARVE_LOW`` above the table to ``CARVE_PAD`` above the top; those the camera
+#: saw through are kept, at most ``CARVE_POINTS`` (the voxel rule). Beside a long, thin object
+#: the GP otherwise rings into lobes several centimetres wide on the table, where neither the
+#: near-ray nor the silhouette points reach.
+CARVE_STEP = 0.0075
+CARVE_PAD = 0.04
+CARVE_LOW = 0.005
+CARVE_POINTS = 400
+#: A point is seen free when the depth image, at its pixel and the 8 around it, sees at least
+#: this much (metres) beyond it: the stereo depth error at the table is a few millimetres.
+CARVE_MARGIN = 0.01
+#: Points whose normal's vertical component exceeds this face up (the prior's footprint).
+UP_NORMAL = 0.5
 #: Observation rows (one per point, three more per normal) of a member up to which the camera
 #: GP is one dense posterior; beyond it the rows go through LocalGPIS (local experts,
 #: docs/model.md). 6000 rows are a 0.3 GB float64 factor and ~5 s of one core per member.
@@ -195,6 +220,88 @@ def mirror_completion(
     )
 
 
+def _look_up(points: torch.Tensor, frame: Frame, camera: CameraConfig):
+    """What the image saw at points `(N, 3)`, each `(N,)`.
+
+    In view, the point's depth, the nearest depth seen at its pixel and the 8 around it, and
+    its pixel's segmentation label.
+    """
+    h, w = frame.depth.shape
+    cam = camera.stereo_camera(points.dtype, points.device)
+    p = cam.to_camera(points)
+    z = p[:, 2]
+    ahead = z > camera.near
+    zs = torch.where(ahead, z, torch.ones_like(z))
+    col = torch.floor(camera.focal_length * p[:, 0] / zs + w / 2).to(torch.int64)
+    row = torch.floor(camera.focal_length * p[:, 1] / zs + h / 2).to(torch.int64)
+    ok = ahead & (col >= 1) & (col < w - 1) & (row >= 1) & (row < h - 1)
+    # the nearest depth of each 3 x 3 neighbourhood: a point beside a silhouette edge is free
+    # only when no pixel around its own saw something in front of it
+    d = np.pad(frame.depth, 1, mode="edge")
+    near = np.min([d[i : i + h, j : j + w] for i in range(3) for j in range(3)], axis=0)
+    r, c = row.clamp(0, h - 1), col.clamp(0, w - 1)
+    seen = torch.as_tensor(near, dtype=points.dtype, device=points.device)[r, c]
+    label = torch.as_tensor(frame.segmentation, device=points.device)[r, c]
+    return ok, z, seen, label
+
+
+def seen_free(
+    points: torch.Tensor, frame: Frame, camera: CameraConfig, margin: float = CARVE_MARGIN
+) -> torch.Tensor:
+    """Which points `(N, 3)` the camera saw through, `(N,)` bool.
+
+    A point is free space when the depth image, at the pixel it projects to and the 8 around
+    it, reads at least ``margin`` beyond the point's own depth: the ray to whatever the camera
+    saw there (table, object or nothing) passed through it. Points outside the image or behind
+    the camera are not seen free.
+    """
+    ok, z, seen, _ = _look_up(points, frame, camera)
+    return ok & (seen > z + margin)
+
+
+def maybe_object(
+    points: torch.Tensor,
+    frame: Frame,
+    body: int,
+    camera: CameraConfig,
+    margin: float = CARVE_MARGIN,
+) -> torch.Tensor:
+    """Which points `(N, 3)` may be the object's, `(N,)` bool.
+
+    Those hidden (the image saw something in front of them, or they are out of view) and those
+    within ``margin`` of the depth of a pixel of ``body``. A point just over the seen table is
+    neither seen free nor the object's.
+    """
+    ok, z, seen, label = _look_up(points, frame, camera)
+    return ~ok | (seen < z - margin) | ((seen - z).abs() <= margin) & (label == body)
+
+
+def _select(obs: Observations, keep: torch.Tensor) -> Observations:
+    return Observations(**{k: getattr(obs, k)[keep] for k in obs.__dataclass_fields__})
+
+
+def _carve_candidates(points: torch.Tensor, table_height: float, top: float) -> torch.Tensor:
+    """Grid points `(M, 3)` over the box of ``points`` (see :data:`CARVE_STEP`)."""
+    opts = {"dtype": points.dtype, "device": points.device}
+    lo, hi = points[:, :2].min(0).values - CARVE_PAD, points[:, :2].max(0).values + CARVE_PAD
+    axes = [torch.arange(float(lo[k]), float(hi[k]) + 1e-9, CARVE_STEP, **opts) for k in (0, 1)]
+    axes.append(torch.arange(table_height + CARVE_LOW, top + CARVE_PAD + 1e-9, CARVE_STEP, **opts))
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def _with_footprint(obs: Observations, table_height: float) -> torch.Tensor:
+    """The points `(N + K, 3)` and the ``K`` upward-facing ones dropped onto the table.
+
+    The object rests on the table: the ellipsoid prior fitted to the points a view sees
+    (mostly on the top) is a thin sheet under the top of a flat object, and the estimate comes
+    out hollow between the top and the table. Dropped points make it span the height.
+    """
+    up = obs.normals[:, 2] > UP_NORMAL
+    low = obs.points[up].clone()
+    low[:, 2] = table_height
+    return torch.cat([obs.points, low])
+
+
 def free_space(points: torch.Tensor, values: torch.Tensor) -> Observations:
     """Value observations `(K, 3)` of free space: ``f = values`` with ``FREE_NOISE`` noise."""
     k = points.shape[0]
@@ -256,6 +363,8 @@ def camera_estimate(
     max_points: int = 300,
     normal_std: float = 0.3,
     fit_points: int = 64,
+    carve: bool = True,
+    footprint: bool = True,
 ) -> CameraEstimate:
     """The class-free estimate of one view (see the module docs).
 
@@ -268,6 +377,11 @@ def camera_estimate(
         max_points: Budget of real stereo points (the voxel rule picks them).
         normal_std: Noise per component of the depth-image normals.
         fit_points: Observations the hyperparameter fit uses (voxel rule again).
+        carve: Use the space the camera saw through (:func:`seen_free`): drop mirrored points
+            there and add free points around the object (steps 3 and 6).
+        footprint: Fit the prior to the points and their footprint on the table (step 5).
+            Both are on by default; off, they measure what they add
+            (``scripts/camera_similarity.py``).
 
     Returns:
         A :class:`CameraEstimate`.
@@ -275,12 +389,16 @@ def camera_estimate(
     dt, dev = obs.points.dtype, obs.points.device
     opts = {"dtype": dt, "device": dev}
     idx = voxel_subsample(obs.points, max_points)
-    sub = Observations(**{k: getattr(obs, k)[idx] for k in obs.__dataclass_fields__})
+    sub = _select(obs, idx)
     eye = torch.tensor(camera.eye, **opts)
     # object_points keeps pixels whose +-2 pixel normal stencil lies on the object
     rim = 2.0 * float((obs.points - eye).norm(dim=-1).mean()) / camera.focal_length
     center, half, top = centre_and_size(obs.points, eye, table_height, rim)
     back = mirror_completion(sub, center)
+    # A guess where the camera saw through (the table or the object beyond it) is wrong: a
+    # thin object seen end-on, with its centre pushed back, would be mirrored onto the table.
+    if carve:
+        back = _select(back, ~seen_free(back.points, frame, camera))
     both = fuse(sub, back)
     # Stereo noise as given: the RMS location std of the real points.
     point_std = float(sub.point_cov.diagonal(dim1=-2, dim2=-1).sum(-1).mean().div(3).sqrt())
@@ -307,12 +425,24 @@ def camera_estimate(
     d0, d1 = float(depth.min()), float(depth.max()) + 2 * float(half[0])
     fp.append(_silhouette_rays(frame, body, camera, table_height, np.linspace(d0, d1, 3),
                                stride=6, device=dev))  # fmt: skip
+    bound = [torch.full((p.shape[0],), math.inf, **opts) for p in fp]
+    if carve:  # around the object, the space the camera saw through
+        cand = _carve_candidates(both.points, table_height, top)
+        free_c = seen_free(cand, frame, camera)
+        near = torch.cdist(cand, both.points).min(-1).values
+        carved = cand[free_c & (near > CARVE_STEP) & (near < CARVE_PAD)]
+        carved = carved[voxel_subsample(carved, CARVE_POINTS, voxel=CARVE_STEP)]
+        # The object lies where it may be (hidden or seen), so a carved point is at least as
+        # far from its surface as from the nearest such place: below the bound above.
+        blocked = torch.cat([cand[maybe_object(cand, frame, body, camera)], both.points])
+        bound.append(torch.cdist(carved, blocked).min(-1).values)
+        fp.append(carved)
     fp = torch.cat(fp)
     # A free point's distance to the surface is at most its distance to the nearest seen (or
     # mirrored) point; that distance is the value's estimate, in the bounded form of the prior
     # mean (``tanh(c d)``: ``c d`` near the surface, the bias 1 far away). Points further than
     # FREE_RANGE say nothing the prior mean does not say.
-    dist = torch.cdist(fp, both.points).min(-1).values
+    dist = torch.minimum(torch.cdist(fp, both.points).min(-1).values, torch.cat(bound))
     keep = dist < FREE_RANGE
     fp, fv = fp[keep], torch.tanh(c * dist[keep])
     # Nothing below the table: a grid TABLE_DEPTH under it around the footprint. The object
@@ -329,7 +459,7 @@ def camera_estimate(
     kwargs = fuse(both, free).as_kwargs(normal_scale=c)
     return CameraEstimate(
         kwargs=kwargs,
-        prior_points=both.points,
+        prior_points=_with_footprint(both, table_height) if footprint else both.points,
         length_scale=ls,
         variance=var,
         normal_scale=c,
