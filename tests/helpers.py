@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
 import torch
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
 # One table of tolerances per dtype (float32 checks are looser by design, see the docs).
 TOL = {
@@ -124,3 +130,11 @@ def fibonacci_sphere(n: int, dtype=torch.float64) -> torch.Tensor:
     return torch.stack(
         [torch.cos(theta) * torch.sin(phi), torch.sin(theta) * torch.sin(phi), torch.cos(phi)], -1
     )
+
+
+def load_script(name: str) -> ModuleType:
+    """The module of ``scripts/<name>.py`` (scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -2,24 +2,19 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
+
+from tests.helpers import load_script
 
 pytest.importorskip("pybullet")
 pytest.importorskip("trimesh")
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "camera_similarity.py"
-
 
 def _script():
-    spec = importlib.util.spec_from_file_location("camera_similarity", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("camera_similarity")
 
 
 def test_the_ball_seen_once_in_every_variant_and_a_rerun_skips_it(tmp_path, capsys):

@@ -2,22 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
 
-pytest.importorskip("pybullet")
+from tests.helpers import load_script
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "pad_model_error.py"
+pytest.importorskip("pybullet")
 
 
 def test_pad_contacts_are_within_the_sensor_geometry_of_the_exact_ones(tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("pad_model_error", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("pad_model_error")
     out = tmp_path / "err.json"
     assert mod.main(["--objects", "random_urdfs:003-003", "--touches", "1", "--out", str(out)]) == 0
     res = json.loads(out.read_text())

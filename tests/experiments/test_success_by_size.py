@@ -2,25 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-pytest.importorskip("pybullet")
+from tests.helpers import load_script
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "success_by_size.py"
+pytest.importorskip("pybullet")
 
 
 @pytest.fixture(scope="module")
 def mod():
-    spec = importlib.util.spec_from_file_location("success_by_size", SCRIPT)
-    m = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(m)
-    return m
+    return load_script("success_by_size")
 
 
 def _record(obj, yaw=0.0, size=None, success=True, reasons=(None,), eid="e"):
@@ -50,10 +45,7 @@ def test_a_ball_is_as_wide_as_high(mod):
 
 def test_a_mesh_matches_its_convex_hulls_placed_by_the_similarity_script(mod):
     """The same settled hulls, placed by scripts/touch_similarity.py's own transform chain."""
-    sim_spec = importlib.util.spec_from_file_location("touch_similarity", SCRIPT.with_name(
-        "touch_similarity.py"))  # fmt: skip
-    sim = importlib.util.module_from_spec(sim_spec)
-    sim_spec.loader.exec_module(sim)
+    sim = load_script("touch_similarity")
     from torch_gpis.sim.batch import record_object
 
     rec = _record("random_urdfs/003/003.urdf", 0.7)

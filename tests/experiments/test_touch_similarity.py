@@ -2,24 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from tests.helpers import load_script
+
 pytest.importorskip("pybullet")
 pytest.importorskip("matplotlib")
 pytest.importorskip("trimesh")
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "touch_similarity.py"
-
 
 def _script():
-    spec = importlib.util.spec_from_file_location("touch_similarity", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("touch_similarity")
 
 
 def _fake_run(folder: Path, touches: int, policy: str, successes: list[bool]) -> Path:
