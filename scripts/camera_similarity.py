@@ -20,7 +20,8 @@ figure (docs/experiments.md).
 
 Writes ``--out`` (JSON lines, one per object, as each finishes; a rerun skips the objects
 there) and prints per variant the median, mean, 10th percentile and the count below 0.3, and
-per variant against ``plain`` how many objects got better and worse by more than 0.02.
+against ``plain`` how many objects got better and worse by more than 0.02. ``--shard K N``
+measures a part of the list; the parts' files concatenated and run again print the whole table.
 
 Example (the development set's first 150 objects)::
 
@@ -119,6 +120,8 @@ def summary(rows: list[dict]) -> str:
     """The table printed: per variant its distribution over the objects that were seen."""
     lines = [f"{len(rows)} objects, {sum('reason' in r for r in rows)} not seen"]
     rows = [r for r in rows if "reason" not in r]
+    if not rows:
+        return lines[0]
     base = np.array([r["plain"] for r in rows])
     for name in VARIANTS:
         v = np.array([r[name] for r in rows])
@@ -143,12 +146,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--base-seed", type=int, default=71)
     parser.add_argument("--out", default="camera_similarity.jsonl")
     parser.add_argument("--resolution", type=int, default=48, help="grid cells per axis")
+    parser.add_argument(
+        "--shard", type=int, nargs=2, default=(0, 1), metavar=("K", "N"),
+        help="measure every N-th object from the K-th (placements stay those of the whole list)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     if args.resolution < 8:
         parser.error("--resolution must be >= 8")
+    k, n = args.shard
+    if not 0 <= k < n:
+        parser.error(f"--shard needs 0 <= K < N, got {k} {n}")
     torch.set_num_threads(1)
     specs = make_specs(resolve_objects(args.objects), 1, ["camera+explore"], 1,
                        (REACHABLE_X, REACHABLE_Y), base_seed=args.base_seed)  # fmt: skip
+    specs = specs[k::n]
     out = Path(args.out)
     rows = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
     done = {r["object"] for r in rows}

@@ -33,6 +33,11 @@ def test_the_ball_seen_once_in_every_variant_and_a_rerun_skips_it(tmp_path, caps
     assert "1 objects, 0 not seen" in printed and "full" in printed
     assert mod.main(argv) == 0  # nothing left to measure: the file is unchanged
     assert len(out.read_text().splitlines()) == 1
+    other = tmp_path / "shard.jsonl"  # the second of two shards of a one-object list is empty
+    assert mod.main([*argv[:-1], str(other), "--shard", "1", "2"]) == 0
+    assert not other.exists() and "0 objects" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        mod.main([*argv, "--shard", "2", "2"])
 
 
 def test_a_primitive_truth_is_its_own_shape_where_it_settled():
