@@ -280,6 +280,14 @@ def _select(obs: Observations, keep: torch.Tensor) -> Observations:
     return Observations(**{k: getattr(obs, k)[keep] for k in obs.__dataclass_fields__})
 
 
+def _nearest(a: torch.Tensor, b: torch.Tensor, rows: int = 32768) -> torch.Tensor:
+    """Distance `(M,)` from each of ``a`` `(M, 3)` to the nearest of ``b`` `(K, 3)`.
+
+    In blocks of ``rows`` rows: the carving grid of a large object has 10^5 points.
+    """
+    return torch.cat([torch.cdist(x, b).min(-1).values for x in a.split(rows)])
+
+
 def _carve_candidates(points: torch.Tensor, table_height: float, top: float) -> torch.Tensor:
     """Grid points `(M, 3)` over the box of ``points`` (see :data:`CARVE_STEP`)."""
     opts = {"dtype": points.dtype, "device": points.device}
@@ -429,13 +437,13 @@ def camera_estimate(
     if carve:  # around the object, the space the camera saw through
         cand = _carve_candidates(both.points, table_height, top)
         free_c = seen_free(cand, frame, camera)
-        near = torch.cdist(cand, both.points).min(-1).values
+        near = _nearest(cand, both.points)
         carved = cand[free_c & (near > CARVE_STEP) & (near < CARVE_PAD)]
         carved = carved[voxel_subsample(carved, CARVE_POINTS, voxel=CARVE_STEP)]
         # The object lies where it may be (hidden or seen), so a carved point is at least as
         # far from its surface as from the nearest such place: below the bound above.
         blocked = torch.cat([cand[maybe_object(cand, frame, body, camera)], both.points])
-        bound.append(torch.cdist(carved, blocked).min(-1).values)
+        bound.append(_nearest(carved, blocked))
         fp.append(carved)
     fp = torch.cat(fp)
     # A free point's distance to the surface is at most its distance to the nearest seen (or
