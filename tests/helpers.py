@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import importlib.util
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
 
+import pytest
 import torch
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
@@ -138,3 +142,20 @@ def load_script(name: str) -> ModuleType:
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+@contextmanager
+def plain_camera_estimate() -> Iterator[None]:
+    """Episodes with the camera GP as it was before it used the free space around the object.
+
+    For scenario tests whose placement was found for that estimate's geometry (a first look
+    whose best targets lie on a top, a reach that bumps a box): they test a mechanism of the
+    episodes, not the estimate, and keep their scene (``camera_estimate(carve=False,
+    footprint=False)``).
+    """
+    from torch_gpis.sim import camera_gp, episode
+
+    plain = functools.partial(camera_gp.camera_estimate, carve=False, footprint=False)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(episode, "camera_estimate", plain)
+        yield

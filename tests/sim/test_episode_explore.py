@@ -10,6 +10,7 @@ import torch
 
 pytest.importorskip("pybullet")
 
+from tests.helpers import plain_camera_estimate  # noqa: E402
 from torch_gpis.control.robot import Robot  # noqa: E402
 from torch_gpis.errors import InputDataError  # noqa: E402
 from torch_gpis.sim.episode import PHASES, EpisodeConfig, GraspEpisodes  # noqa: E402
@@ -118,7 +119,8 @@ def test_the_pad_filter_before_the_choice_explores_what_the_first_one_gave_up():
     for where, policy in (("after", "variance"), ("before", "integrated")):
         cfg = EpisodeConfig(shape_source="camera+explore", touches=2, touch_policy=policy,
                             explore_pad_filter=where, **short)  # fmt: skip
-        got[where] = GraspEpisodes([spec], cfg, robot=robot, seeds=[21000]).run().outcomes[0]
+        with plain_camera_estimate():  # a first look whose best targets lie on the top
+            got[where] = GraspEpisodes([spec], cfg, robot=robot, seeds=[21000]).run().outcomes[0]
     assert got["after"].explore["targets"] == [] and got["after"].ticks["explore"] == 0
     rec = got["before"].explore
     assert 1 <= len(rec["targets"]) <= 2 and got["before"].ticks["explore"] > 0
@@ -158,7 +160,8 @@ def test_pads_sampled_every_physics_step_feel_a_light_ball(sample):
     # nothing while the tip pushed the ball centimetres on (then recorded a miss).
     cfg = EpisodeConfig(shape_source="camera+explore", touches=1, explore_sample=sample, **SHORT)
     spec = ObjectSpec("ball", position=(0.508169, 0.118875), yaw=3.109641)
-    res = GraspEpisodes([spec], cfg, robot=Robot(), seeds=[149000]).run()
+    with plain_camera_estimate():  # the touch that pushes the ball was found on this look
+        res = GraspEpisodes([spec], cfg, robot=Robot(), seeds=[149000]).run()
     phase, obj = res.trajectory["phase"][:, 0], res.trajectory["object"][:, 0]
     ex = np.flatnonzero(phase == EXPLORE)
     moved = np.linalg.norm(obj[ex] - obj[0], axis=-1).max()

@@ -12,6 +12,7 @@ import torch
 
 pb = pytest.importorskip("pybullet")
 
+from tests.helpers import plain_camera_estimate  # noqa: E402
 from torch_gpis.control.robot import Robot  # noqa: E402
 from torch_gpis.errors import InputDataError  # noqa: E402
 from torch_gpis.sim.episode import PHASES, EpisodeConfig, GraspEpisodes  # noqa: E402
@@ -52,8 +53,9 @@ def slipped():
     # chaotic in the physics settings; 15 ticks tip it over at 50 solver iterations).
     fault = ForcedSlip(ticks=10)
     cfg = EpisodeConfig(shape_source="camera+touch", attempts=3, site_regrasp=True, **SHORT)
-    res = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(),
-                        fault=fault).run()  # fmt: skip
+    with plain_camera_estimate():  # the retreat's straight 6 cm was measured on this reach
+        res = GraspEpisodes([ObjectSpec("box", position=(0.55, 0.0))], cfg, robot=Robot(),
+                            fault=fault).run()  # fmt: skip
     return fault, res
 
 
@@ -371,7 +373,8 @@ def test_a_gp_source_keeps_its_refined_estimate_when_the_object_stayed():
         return orig(b, i, potential)
 
     ep._restart = restart
-    o = ep.run().outcomes[0]
+    with plain_camera_estimate():  # a first closing that presses nothing and leaves the box
+        o = ep.run().outcomes[0]
     assert o.attempts[0]["reason"] == "no finger pressed"
     assert len(ep.looks) == 1
     found, pos = ep.looks[0]
