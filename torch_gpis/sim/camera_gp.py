@@ -255,8 +255,7 @@ def seen_free(
     saw there (table, object or nothing) passed through it. Points outside the image or behind
     the camera are not seen free.
     """
-    ok, z, seen, _ = _look_up(points, frame, camera)
-    return ok & (seen > z + margin)
+    return _free(_look_up(points, frame, camera), margin)
 
 
 def maybe_object(
@@ -272,7 +271,16 @@ def maybe_object(
     within ``margin`` of the depth of a pixel of ``body``. A point just over the seen table is
     neither seen free nor the object's.
     """
-    ok, z, seen, label = _look_up(points, frame, camera)
+    return _maybe(_look_up(points, frame, camera), body, margin)
+
+
+def _free(look, margin: float = CARVE_MARGIN) -> torch.Tensor:
+    ok, z, seen, _ = look
+    return ok & (seen > z + margin)
+
+
+def _maybe(look, body: int, margin: float = CARVE_MARGIN) -> torch.Tensor:
+    ok, z, seen, label = look
     return ~ok | (seen < z - margin) | ((seen - z).abs() <= margin) & (label == body)
 
 
@@ -436,13 +444,14 @@ def camera_estimate(
     bound = [torch.full((p.shape[0],), math.inf, **opts) for p in fp]
     if carve:  # around the object, the space the camera saw through
         cand = _carve_candidates(both.points, table_height, top)
-        free_c = seen_free(cand, frame, camera)
+        look = _look_up(cand, frame, camera)  # one projection for both questions below
+        free_c = _free(look)
         near = _nearest(cand, both.points)
         carved = cand[free_c & (near > CARVE_STEP) & (near < CARVE_PAD)]
         carved = carved[voxel_subsample(carved, CARVE_POINTS, voxel=CARVE_STEP)]
         # The object lies where it may be (hidden or seen), so a carved point is at least as
         # far from its surface as from the nearest such place: below the bound above.
-        blocked = torch.cat([cand[maybe_object(cand, frame, body, camera)], both.points])
+        blocked = torch.cat([cand[_maybe(look, body)], both.points])
         bound.append(_nearest(carved, blocked))
         fp.append(carved)
     fp = torch.cat(fp)
