@@ -4,12 +4,18 @@ from torch.func import grad, hessian, jacfwd, vmap
 
 from tests.helpers import TOL, randn
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.gp.kernels import Matern52, SquaredExponential, TwoScaleSquaredExponential
+from torch_gpis.gp.kernels import (
+    Matern52,
+    SquaredExponential,
+    TwoScaleMatern52,
+    TwoScaleSquaredExponential,
+)
 
 KERNELS = (
     lambda: SquaredExponential(length_scale=0.7, variance=1.3),
     lambda: Matern52(length_scale=0.9, variance=0.8),
     lambda: TwoScaleSquaredExponential(0.9, 1.1, short_ratio=0.35, short_weight=0.4),
+    lambda: TwoScaleMatern52(0.9, 1.1, short_ratio=0.35, short_weight=0.4),
 )
 
 
@@ -150,15 +156,19 @@ def test_mean_terms_expanded_hessian_equals_direct_differences(d, dtype, which):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_two_scale_is_the_sum_of_its_parts(dtype):
-    """Values, derivative blocks and the expanded order-2 mean terms of the two-scale kernel
-    equal those of its two squared exponentials added, with batched hyperparameters."""
+@pytest.mark.parametrize(
+    ("two_scale", "short_part"),
+    [(TwoScaleSquaredExponential, SquaredExponential), (TwoScaleMatern52, Matern52)],
+)
+def test_two_scale_is_the_sum_of_its_parts(dtype, two_scale, short_part):
+    """Values, derivative blocks and the order-2 mean terms of a two-scale kernel equal those
+    of its long squared exponential and its short part added, with batched hyperparameters."""
     ls = torch.tensor([0.6, 1.4], dtype=dtype)
     rho = torch.tensor([0.3, 0.5], dtype=dtype)
     w = torch.tensor([0.2, 0.7], dtype=dtype)
-    kernel = TwoScaleSquaredExponential(ls, 1.3, short_ratio=rho, short_weight=w)
+    kernel = two_scale(ls, 1.3, short_ratio=rho, short_weight=w)
     long = SquaredExponential(ls, 1.3 * (1 - w))
-    short = SquaredExponential(ls * rho, 1.3 * w)
+    short = short_part(ls * rho, 1.3 * w)
     assert kernel.batch_shape == (2,)
     x1 = (randn(2, 5, 3, seed=60) + 20.0).to(dtype)
     x2 = (randn(2, 4, 3, seed=61) + 20.0).to(dtype)

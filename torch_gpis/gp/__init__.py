@@ -8,6 +8,7 @@ from torch_gpis.gp.kernels import (
     Matern52,
     SquaredExponential,
     StationaryKernel,
+    TwoScaleMatern52,
     TwoScaleSquaredExponential,
 )
 from torch_gpis.gp.local import LocalGPIS, LocalPosterior
@@ -27,6 +28,7 @@ __all__ = [
     "Posterior",
     "ShapeFit",
     "SquaredExponential",
+    "TwoScaleMatern52",
     "TwoScaleSquaredExponential",
     "StationaryKernel",
     "estimate_shape",

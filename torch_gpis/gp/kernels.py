@@ -590,6 +590,29 @@ class SquaredExponential(StationaryKernel):
         return out
 
 
+_RHO_MIN = 1e-9  # Matérn's rho floor
+
+
+def _matern52_profile(s: torch.Tensor, ls: torch.Tensor, order: int) -> list[torch.Tensor]:
+    """``[m, m_1, ..., m_order]``: the Matérn 5/2 profile and its derivatives in ``s = |r|^2``.
+
+    ``rho = sqrt(5 s) / l`` is clamped from below at 1e-9 so ``m_3 ~ 1 / rho`` stays finite.
+    """
+    c2 = 5.0 / ls.square()
+    rho = torch.sqrt(c2 * s.clamp_min(0.0) + _RHO_MIN**2)
+    e = torch.exp(-rho)
+    out = [(1.0 + rho + rho.square() / 3.0) * e]
+    if order >= 1:
+        out.append(-(c2 / 6.0) * (1.0 + rho) * e)
+    if order >= 2:
+        out.append((c2.square() / 12.0) * e)
+    if order >= 3:
+        out.append(-(c2**3 / 24.0) * e / rho)
+    if order >= 4:
+        raise ValueError("Matern52 provides derivatives up to order 3")
+    return out
+
+
 class Matern52(StationaryKernel):
     """Matérn 5/2 kernel ``s2 (1 + rho + rho^2/3) exp(-rho)``, ``rho = sqrt(5) |r| / l``.
 
@@ -600,23 +623,9 @@ class Matern52(StationaryKernel):
     below so the product stays finite).
     """
 
-    _rho_min = 1e-9
-
     def radial(self, s: torch.Tensor, ls: torch.Tensor, order: int) -> list[torch.Tensor]:
         """Closed forms of ``d^n/ds^n`` of the Matérn 5/2 profile."""
-        c2 = 5.0 / ls.square()
-        rho = torch.sqrt(c2 * s.clamp_min(0.0) + self._rho_min**2)
-        e = torch.exp(-rho)
-        out = [(1.0 + rho + rho.square() / 3.0) * e]
-        if order >= 1:
-            out.append(-(c2 / 6.0) * (1.0 + rho) * e)
-        if order >= 2:
-            out.append((c2.square() / 12.0) * e)
-        if order >= 3:
-            out.append(-(c2**3 / 24.0) * e / rho)
-        if order >= 4:
-            raise ValueError("Matern52 provides derivatives up to order 3")
-        return out
+        return _matern52_profile(s, ls, order)
 
 
 class TwoScaleSquaredExponential(StationaryKernel):
@@ -749,4 +758,42 @@ class TwoScaleSquaredExponential(StationaryKernel):
         return [p + q for p, q in zip(one, two, strict=True)]
 
 
-__all__ = ["Matern52", "SquaredExponential", "StationaryKernel", "TwoScaleSquaredExponential"]
+class TwoScaleMatern52(TwoScaleSquaredExponential):
+    """A long squared exponential for the body plus a short Matérn 5/2 for the detail.
+
+    ``k = s2 [(1 - w) exp(-|r|^2 / (2 l^2)) + w m(|r| / (rho l))]`` with the Matérn 5/2
+    profile ``m`` of :class:`Matern52`; same hyperparameters and constraints as
+    :class:`TwoScaleSquaredExponential`. The short part is only twice mean-square
+    differentiable, so the posterior mean can bend at a crease where the smooth short
+    exponential has to round it. Its Hessian terms take the direct differences (Matérn's
+    ``psi_3`` diverges at ``r = 0``; see :class:`Matern52`).
+    """
+
+    def radial(self, s: torch.Tensor, ls: torch.Tensor, order: int) -> list[torch.Tensor]:
+        """``psi_n = (1 - w) c_1^n exp(c_1 s) + w m_n(s; rho l)``."""
+        c1, c2, w = self._parts(ls)
+        short = _matern52_profile(s, (-0.5 / c2).sqrt(), order)
+        a = (1.0 - w) * torch.exp(c1 * s)
+        out = [a + w * short[0]]
+        for n in range(1, order + 1):
+            a = a * c1
+            out.append(a + w * short[n])
+        return out
+
+    def slope_length(self) -> torch.Tensor:
+        """``1 / sqrt((1 - w) / l^2 + (5 / 3) w / (rho l)^2)``: gradient variance ``s2 / l_g^2``."""
+        rho, w = self.short_ratio, self.short_weight
+        return self.length_scale / ((1.0 - w) + (5.0 / 3.0) * w / rho.square()).sqrt()
+
+    def mean_terms(self, xq, x, av, ag, order: int, *, direct: bool = False) -> list[torch.Tensor]:
+        """As :meth:`StationaryKernel.mean_terms` (order 2 takes the direct differences)."""
+        return StationaryKernel.mean_terms(self, xq, x, av, ag, order, direct=direct)
+
+
+__all__ = [
+    "Matern52",
+    "SquaredExponential",
+    "StationaryKernel",
+    "TwoScaleMatern52",
+    "TwoScaleSquaredExponential",
+]
