@@ -35,11 +35,14 @@ def test_similarity_after_each_touch_for_every_policy(tmp_path, capsys):
             _fake_run(tmp_path / "b", 4, "variance", [True, True]),
             _fake_run(tmp_path / "c", 2, "random", [False, False])]  # fmt: skip
     # object 003 stands 9 cm tall: its unseen sides have reachable targets
+    # two of the three policies: one active against random is what the table pairs (the
+    # integrated policy's targets are tested in tests/control and tests/sim)
     argv = ["--objects", "random_urdfs:003-003", "--base-seed", "21", "--touches", "2",
+            "--policies", "variance", "random",
             "--resolution", "12", "--out", str(out), "--runs", *map(str, runs)]  # fmt: skip
     assert mod.main(argv) == 0
     rows = [json.loads(line) for line in (out / "objects.jsonl").read_text().splitlines()]
-    assert [r["policy"] for r in rows] == ["variance", "integrated", "random"]
+    assert [r["policy"] for r in rows] == ["variance", "random"]
     for r in rows:
         assert len(r["similarity"]) == 3 and all(-1 < s <= 1 for s in r["similarity"])
         # the rebuilt GPs take the touches' rows in order, never fewer with more touches
@@ -50,18 +53,18 @@ def test_similarity_after_each_touch_for_every_policy(tmp_path, capsys):
         grew = r["touch_rows"][-1] + r["free_rows"][-1]
         assert grew >= 1  # each touch ends in contact rows or a miss
     # all start from the same first look (same object, placement and camera seed)
-    assert rows[0]["similarity"][0] == rows[1]["similarity"][0] == rows[2]["similarity"][0]
+    assert rows[0]["similarity"][0] == rows[1]["similarity"][0]
     table = json.loads((out / "touch_similarity.json").read_text())
     assert table["similarity"]["variance"]["n"] == 1
-    for row in rows[:2]:  # each active policy against random, per k
-        diff = [v - r for v, r in zip(row["similarity"], rows[2]["similarity"], strict=True)]
-        pair = table["paired"][row["policy"]]
-        assert pair["n"] == 1 and pair["mean_difference"] == diff
-    assert table["similarity"]["random"]["median"] == rows[2]["similarity"]
+    # the active policy against random, per k
+    diff = [v - r for v, r in zip(rows[0]["similarity"], rows[1]["similarity"], strict=True)]
+    pair = table["paired"]["variance"]
+    assert pair["n"] == 1 and pair["mean_difference"] == diff
+    assert table["similarity"]["random"]["median"] == rows[1]["similarity"]
     assert table["success"] == {"variance": {"2": 0.5, "4": 1.0}, "random": {"2": 0.0}}
     png = out / "touch_similarity.png"
     assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 10_000
-    assert "objects: variance 1, integrated 1, random 1" in capsys.readouterr().out
-    # a rerun finds the three lines and runs nothing
+    assert "objects: variance 1, random 1" in capsys.readouterr().out
+    # a rerun finds the two lines and runs nothing
     assert mod.main(argv) == 0
-    assert len((out / "objects.jsonl").read_text().splitlines()) == 3
+    assert len((out / "objects.jsonl").read_text().splitlines()) == 2
