@@ -94,6 +94,22 @@ def _kernel_class(name: str) -> type[StationaryKernel]:
     return seen[name]
 
 
+def _restore_raw(kernel: StationaryKernel, values: dict, raw: dict) -> None:
+    """Put back the stored raw hyperparameters that map to the stored values exactly.
+
+    A value's round trip through its constraint (``transform(inverse(v))``) may move it by an
+    ulp; the saved raw tensor gives back the original bit for bit whenever the rebuilt kernel's
+    constraint (the default) is the one it was saved under, which the exact match checks.
+    """
+    params = dict(kernel.named_parameters())
+    for name, r in raw.items():
+        hyper = name.removeprefix("raw_")
+        con = getattr(kernel, f"{hyper}_constraint", None)
+        if name in params and con is not None and hyper in values:
+            if r.shape == params[name].shape and torch.equal(con.transform(r), values[hyper]):
+                params[name].data = r.clone()
+
+
 class _ObservationBlock:
     """One validated block of observations (the rows one condition/update call adds).
 
@@ -318,8 +334,10 @@ class Posterior(Potential):
         Kernel constraints are not stored (they matter for fitting, not for prediction); the
         prior mean must be a constant or an :class:`~torch_gpis.gp.prior_mean.EllipsoidMean`.
         """
+        raw = {k: v.detach() for k, v in self.kernel.named_parameters() if k.startswith("raw_")}
         return {
             "kernel": {"class": type(self.kernel).__name__, **self.kernel.hyper_state()},
+            "kernel_raw": raw,
             "prior_mean": _prior_state(self.prior_mean),
             "blocks": [{k: v.detach() for k, v in b.state().items()} for b in self.blocks],
             "chol": [r.detach() for r in self.chol.rows],
@@ -331,6 +349,7 @@ class Posterior(Potential):
         """Rebuild a posterior from :meth:`state_dict` (predicts exactly what the original did)."""
         spec = state["kernel"]
         kernel = _kernel_class(spec["class"])(**{k: v for k, v in spec.items() if k != "class"})
+        _restore_raw(kernel, spec, state.get("kernel_raw", {}))
         return cls(
             kernel,
             _prior_from_state(state["prior_mean"]),
