@@ -11,6 +11,7 @@ pytest.importorskip("pybullet")
 pytest.importorskip("matplotlib")
 
 from torch_gpis.cli import main  # noqa: E402
+from torch_gpis.evaluation import explore_plot  # noqa: E402
 from torch_gpis.sim import episode  # noqa: E402
 
 # the grasp after the one touch is cut short: this is about the outputs
@@ -21,6 +22,9 @@ SHORT = {"hold_time": 0.1, "max_reach_ticks": 5, "max_close_ticks": 5, "lift_tim
 def test_grasp_writes_the_estimate_before_and_after_exploring(tmp_path, monkeypatch):
     monkeypatch.setattr(episode, "EpisodeConfig",
                         functools.partial(episode.EpisodeConfig, **SHORT))  # fmt: skip
+    # coarser slices: the posterior variance on 4 x 60^2 points is most of this test's time
+    coarse = functools.partial(explore_plot.plot_exploration, resolution=24)
+    monkeypatch.setattr(explore_plot, "plot_exploration", coarse)
     out = tmp_path / "out"
     argv = ["grasp", "--shape-source", "camera+explore", "--touches", "1", "--attempts", "1",
             "--touch-policy", "random", "--position", "0.55", "0.03", "--yaw", "0.4",
