@@ -166,14 +166,15 @@ def test_config_bounds_the_points_only_length_scale_and_fits_report_convergence(
 
 
 def test_fit_shape_defaults_and_estimate_shape_unchanged():
-    """fit_shape takes the two-scale kernel with normals and Matern 5/2 without; estimate_shape
-    keeps its single squared exponential, and an explicit keyword overrides the defaults."""
+    """fit_shape takes the two-scale kernel (a short Matérn 5/2) with normals and Matern 5/2
+    without; estimate_shape keeps its single squared exponential, and an explicit keyword
+    overrides the defaults."""
     from torch_gpis.gp.estimator import FIT_SHAPE_DEFAULTS
-    from torch_gpis.gp.kernels import Matern52, SquaredExponential, TwoScaleSquaredExponential
+    from torch_gpis.gp.kernels import Matern52, SquaredExponential, TwoScaleMatern52
 
     p, n = _ellipsoid_points(30)
     kw = {"steps": 5, "fit_points": 24}
-    assert type(fit_shape(p, n, **kw).kernel) is TwoScaleSquaredExponential
+    assert type(fit_shape(p, n, **kw).kernel) is TwoScaleMatern52
     assert type(fit_shape(p, None, **kw).kernel) is Matern52
     assert type(estimate_shape(p, n, **kw).posterior.kernel) is SquaredExponential
     post = fit_shape(p, n, kernel_class=SquaredExponential, **kw)

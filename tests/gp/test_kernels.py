@@ -4,6 +4,7 @@ from torch.func import grad, hessian, jacfwd, vmap
 
 from tests.helpers import TOL, randn
 from torch_gpis.errors import InputDataError, ShapeError
+from torch_gpis.gp.constraints import Interval
 from torch_gpis.gp.kernels import (
     Matern52,
     SquaredExponential,
@@ -203,6 +204,11 @@ def test_two_scale_bad_hyperparameters():
         TwoScaleSquaredExponential(short_ratio=1.5)
     with pytest.raises(InputDataError, match="short_weight"):
         TwoScaleSquaredExponential(short_weight=0.0)
+    # the short Matérn keeps at least 1 % of the variance unless told otherwise
+    TwoScaleSquaredExponential(short_weight=0.005)
+    with pytest.raises(InputDataError, match="short_weight"):
+        TwoScaleMatern52(short_weight=0.005)
+    TwoScaleMatern52(short_weight=0.005, short_weight_constraint=Interval(0.001, 0.999))
 
 
 def test_matern_hessian_keeps_direct_path():

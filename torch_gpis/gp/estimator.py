@@ -63,7 +63,7 @@ from torch_gpis.gp.kernels import (
     Matern52,
     SquaredExponential,
     StationaryKernel,
-    TwoScaleSquaredExponential,
+    TwoScaleMatern52,
 )
 from torch_gpis.gp.prior_mean import fit_ellipsoid
 
@@ -379,13 +379,14 @@ def _pseudo_posterior(x, n, mask, center, kernel, c_u, ps_u, ns, cfg) -> Posteri
 
 
 #: The keywords :func:`fit_shape` gives :func:`estimate_shape` unless told otherwise, keyed by
-#: whether normals are given. With normals, the two-scale kernel with its long length scale at
-#: most one RMS radius; from points only, Matérn 5/2 (a squared exponential through dense
-#: surface points overshoots inside the object). Both measured better than estimate_shape's
-#: single squared exponential on the benchmark's meshes (docs/experiments.md).
+#: whether normals are given. With normals, a long squared exponential plus a short Matérn 5/2
+#: (:class:`TwoScaleMatern52`; a short squared exponential rounds creases and its share runs
+#: to its bound at density), the long length scale at most one RMS radius; from points only,
+#: Matérn 5/2 (a squared exponential through dense surface points overshoots inside the
+#: object). Measured on the benchmark's meshes (docs/experiments.md).
 FIT_SHAPE_DEFAULTS: dict[bool, dict] = {
     True: {
-        "kernel_class": TwoScaleSquaredExponential,
+        "kernel_class": TwoScaleMatern52,
         "config": EstimatorConfig(max_length_scale=1.0),
     },
     False: {"kernel_class": Matern52},
@@ -399,9 +400,9 @@ def fit_shape(points: torch.Tensor, normals: torch.Tensor | None = None, **kwarg
     implies) come from the marginal likelihood in normalised coordinates, so the answer is the
     same up to scale for objects in metres or in units; the interior is kept solid by a shaped
     prior mean (see the module docs and :func:`estimate_shape` for the keywords). Unless given,
-    the kernel and the config are those of :data:`FIT_SHAPE_DEFAULTS` (a two-scale squared
-    exponential with normals, Matérn 5/2 without); ``estimate_shape`` alone keeps the single
-    squared exponential.
+    the kernel and the config are those of :data:`FIT_SHAPE_DEFAULTS` (a long squared
+    exponential plus a short Matérn 5/2 with normals, Matérn 5/2 without); ``estimate_shape``
+    alone keeps the single squared exponential.
 
     Args:
         points: Surface points `(..., N, d)`.

@@ -645,8 +645,12 @@ class TwoScaleSquaredExponential(StationaryKernel):
         length_scale_constraint: As for :class:`StationaryKernel`.
         variance_constraint: As for :class:`StationaryKernel`.
         short_ratio_constraint: Default ``Interval(0.02, 0.98, log=True)``.
-        short_weight_constraint: Default ``Interval(0.001, 0.999)`` (a logit scale).
+        short_weight_constraint: Default ``Interval(0.001, 0.999)`` (a logit scale;
+            :class:`TwoScaleMatern52`'s starts at 0.01).
     """
+
+    #: Bounds of the default ``short_weight_constraint``.
+    short_weight_bounds: tuple[float, float] = (0.001, 0.999)
 
     def __init__(
         self,
@@ -667,7 +671,9 @@ class TwoScaleSquaredExponential(StationaryKernel):
             variance_constraint=variance_constraint,
         )
         self.short_ratio_constraint = short_ratio_constraint or Interval(0.02, 0.98, log=True)
-        self.short_weight_constraint = short_weight_constraint or Interval(0.001, 0.999)
+        self.short_weight_constraint = short_weight_constraint or Interval(
+            *self.short_weight_bounds
+        )
         self._set("short_ratio", short_ratio, self.short_ratio_constraint)
         self._set("short_weight", short_weight, self.short_weight_constraint)
 
@@ -767,7 +773,14 @@ class TwoScaleMatern52(TwoScaleSquaredExponential):
     differentiable, so the posterior mean can bend at a crease where the smooth short
     exponential has to round it. Its Hessian terms take the direct differences (Matérn's
     ``psi_3`` diverges at ``r = 0``; see :class:`Matern52`).
+
+    The short share ``w`` is kept at 0.01 or more by default: with dense points the likelihood
+    has a second optimum where the short part shrinks to a nugget below the points' spacing
+    and its share runs to the bound, which leaves one smooth scale that rounds every crease
+    (docs/experiments.md).
     """
+
+    short_weight_bounds = (0.01, 0.999)
 
     def radial(self, s: torch.Tensor, ls: torch.Tensor, order: int) -> list[torch.Tensor]:
         """``psi_n = (1 - w) c_1^n exp(c_1 s) + w m_n(s; rho l)``."""
