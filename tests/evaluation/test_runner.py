@@ -270,8 +270,21 @@ def test_queue_mode_resume_after_sigkill_equals_uninterrupted(tmp_path):
     assert outcomes(load_episodes(out)) == outcomes(load_episodes(ref_out))
 
 
-def test_ray_queues_match_local_queues(tmp_path):
-    pytest.importorskip("ray")
+@pytest.fixture(scope="module")
+def ray_session():
+    """One local Ray instance with 2 CPUs, shared by the Ray tests after the first.
+
+    The runner takes it as a user's own instance and leaves it running (it keeps at most
+    ``workers`` tasks in flight either way); test_ray_backend_matches_local runs without it,
+    so the runner's own start and shutdown stay tested.
+    """
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_queues_match_local_queues(tmp_path, ray_session):
     sp = specs(2)
     local = run_evaluation(sp, QUEUE_FN, tmp_path / "local", batch_size=2, workers=2,
                            progress=False)  # fmt: skip
@@ -281,10 +294,10 @@ def test_ray_queues_match_local_queues(tmp_path):
     assert {r["batch_size"] for r in ray_} == {2}
 
 
-def test_ray_queue_killed_halfway_keeps_its_streamed_records(tmp_path):
+def test_ray_queue_killed_halfway_keeps_its_streamed_records(tmp_path, request):
     # On Ray too a queue's records stream back as its episodes end: a worker killed halfway
     # through its queue loses only the unfinished episodes, which run again.
-    pytest.importorskip("ray")
+    request.getfixturevalue("ray_session")
     marker = tmp_path / "marker"
     sp = specs(2, extra={"hang_marker": str(marker), "hang": 120})  # 6 per shape source
 
@@ -299,9 +312,9 @@ def test_ray_queue_killed_halfway_keeps_its_streamed_records(tmp_path):
 
 
 @pytest.mark.parametrize("backend", ["local", "ray"])
-def test_the_device_reaches_every_worker(tmp_path, backend):
+def test_the_device_reaches_every_worker(tmp_path, backend, request):
     if backend == "ray":
-        pytest.importorskip("ray")
+        request.getfixturevalue("ray_session")
     sp = specs(2)
     recs = run_evaluation(sp, QUEUE_FN, tmp_path, batch_size=4, workers=2, backend=backend,
                           progress=False, device="cpu")  # fmt: skip
