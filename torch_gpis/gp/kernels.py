@@ -768,11 +768,11 @@ class TwoScaleMatern52(TwoScaleSquaredExponential):
     """A long squared exponential for the body plus a short Matérn 5/2 for the detail.
 
     ``k = s2 [(1 - w) exp(-|r|^2 / (2 l^2)) + w m(|r| / (rho l))]`` with the Matérn 5/2
-    profile ``m`` of :class:`Matern52`; same hyperparameters and constraints as
-    :class:`TwoScaleSquaredExponential`. The short part is only twice mean-square
-    differentiable, so the posterior mean can bend at a crease where the smooth short
-    exponential has to round it. Its Hessian terms take the direct differences (Matérn's
-    ``psi_3`` diverges at ``r = 0``; see :class:`Matern52`).
+    profile ``m`` of :class:`Matern52`; the hyperparameters and constraints of
+    :class:`TwoScaleSquaredExponential`, but for the share's floor (below). The short part
+    is only twice mean-square differentiable, so the posterior mean can bend at a crease
+    where the smooth short exponential has to round it. Its Hessian terms take the direct
+    differences (Matérn's ``psi_3`` diverges at ``r = 0``; see :class:`Matern52`).
 
     The short share ``w`` is kept at 0.01 or more by default: with dense points the likelihood
     has a second optimum where the short part shrinks to a nugget below the points' spacing
