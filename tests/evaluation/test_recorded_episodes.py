@@ -22,7 +22,7 @@ from torch_gpis.evaluation.grasp_dataset import RECORD_FIELDS  # noqa: E402
 from torch_gpis.geometry.grasp_quality import epsilon_quality  # noqa: E402
 from torch_gpis.sim.episode import CLOSURE_TOL, EpisodeConfig  # noqa: E402
 
-SHORT = {"lift_time": 0.5, "hold_time": 0.3}
+SHORT = {"lift_time": 0.5, "hold_time": 0.3, "gp_max_points": 80}
 
 
 @pytest.fixture(scope="module")

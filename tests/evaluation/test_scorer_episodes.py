@@ -30,7 +30,7 @@ from torch_gpis.evaluation import (  # noqa: E402
     run_evaluation,
 )
 
-SHORT = {"lift_time": 0.5, "hold_time": 0.3}
+SHORT = {"lift_time": 0.5, "hold_time": 0.3, "gp_max_points": 80}
 
 
 @pytest.fixture(scope="module")
