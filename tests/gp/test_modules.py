@@ -120,3 +120,20 @@ def test_estimator_posterior_with_ellipsoid_prior_round_trips():
     loaded = Posterior.from_state_dict(torch.load(buf))
     xq = 0.04 * randn(6, 3, seed=11)
     torch.testing.assert_close(loaded.mean_grad_hess(xq), post.mean_grad_hess(xq), atol=0, rtol=0)
+
+
+def test_state_dict_keeps_raw_values_only_under_the_constraint_they_were_saved_with():
+    """Raw hyperparameters come back bit for bit under the default constraint; saved under
+    another one they do not map to the stored values and the values rebuild the kernel."""
+    x, n = randn(8, 3, seed=20), _unit(randn(8, 3, seed=21))
+    xq = randn(5, 3, seed=22)
+    for con, exact in ((None, True), (Interval(0.1, 2.0, log=True), False)):
+        kernel = SquaredExponential(0.7, 1.3, length_scale_constraint=con)
+        post = GPIS(kernel).condition(x, n)
+        state = post.state_dict()
+        loaded = Posterior.from_state_dict(state)
+        raw = loaded.kernel.raw_length_scale
+        assert torch.equal(raw, state["kernel_raw"]["raw_length_scale"]) is exact
+        assert loaded.kernel.length_scale_constraint == Positive()
+        torch.testing.assert_close(loaded.kernel.length_scale, post.kernel.length_scale, **F64)
+        torch.testing.assert_close(loaded.mean(xq), post.mean(xq), **F64)
