@@ -6,7 +6,7 @@ import torch
 from tests.helpers import TOL, autograd_grad_hess, gen
 from torch_gpis import fit_shape
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.gp.estimator import estimate_shape
+from torch_gpis.gp.estimator import EstimatorConfig, estimate_shape
 from torch_gpis.gp.prior_mean import EllipsoidMean, fit_ellipsoid
 from torch_gpis.shapes import Sphere
 
@@ -146,7 +146,6 @@ def test_bad_input_names_the_argument():
 
 
 def test_config_bounds_the_points_only_length_scale_and_fits_report_convergence():
-    from torch_gpis.gp.estimator import EstimatorConfig
 
     p, _ = _ellipsoid_points(40)
     default = estimate_shape(p, None)
@@ -189,3 +188,22 @@ def test_fit_shape_defaults_and_estimate_shape_unchanged():
     torch.testing.assert_close(
         fit.posterior.mean(0.05 * q), unit.posterior.mean(q), atol=1e-8, rtol=1e-6
     )
+
+
+def test_fit_shape_with_normals_fits_on_up_to_96_observations():
+    """With normals the likelihood sees 96 of the observations (the single scale's 48 fit a
+    one-sided view worse), unless the caller names another count."""
+    from torch_gpis.gp.estimator import FIT_SHAPE_DEFAULTS
+
+    p, n = _ellipsoid_points(120)
+    defaults = {**FIT_SHAPE_DEFAULTS[True], "steps": 3}
+    q = torch.randn(8, 3, generator=gen(9), dtype=torch.float64)
+    ref = estimate_shape(p, n, **defaults).posterior.mean(q)
+    cfg = FIT_SHAPE_DEFAULTS[True]["config"]
+    named = {**defaults, "fit_points": 96}
+    torch.testing.assert_close(estimate_shape(p, n, **named).posterior.mean(q), ref, rtol=0, atol=0)
+    assert not torch.equal(
+        estimate_shape(p, n, **{**named, "fit_points": 48}).posterior.mean(q), ref
+    )
+    assert cfg.fit_points == 96 and EstimatorConfig().fit_points == 48
+    torch.testing.assert_close(fit_shape(p, n, steps=3).mean(q), ref, rtol=0, atol=0)

@@ -381,13 +381,15 @@ def _pseudo_posterior(x, n, mask, center, kernel, c_u, ps_u, ns, cfg) -> Posteri
 #: The keywords :func:`fit_shape` gives :func:`estimate_shape` unless told otherwise, keyed by
 #: whether normals are given. With normals, a long squared exponential plus a short Matérn 5/2
 #: (:class:`TwoScaleMatern52`; a short squared exponential rounds creases and its share runs
-#: to its bound at density), the long length scale at most one RMS radius; from points only,
-#: Matérn 5/2 (a squared exponential through dense surface points overshoots inside the
-#: object). Measured on the benchmark's meshes (docs/experiments.md).
+#: to its bound at density), the long length scale at most one RMS radius, and the likelihood
+#: on up to 96 observations (from one side 96 fit clearly better than 48 or 64; with normals
+#: all around the count makes no difference); from points only, Matérn 5/2 (a squared
+#: exponential through dense surface points overshoots inside the object). Measured on the
+#: benchmark's meshes (docs/experiments.md).
 FIT_SHAPE_DEFAULTS: dict[bool, dict] = {
     True: {
         "kernel_class": TwoScaleMatern52,
-        "config": EstimatorConfig(max_length_scale=1.0),
+        "config": EstimatorConfig(max_length_scale=1.0, fit_points=96),
     },
     False: {"kernel_class": Matern52},
 }
