@@ -6,6 +6,9 @@ Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50
        python scripts/bench_poisson.py --fit-from DIR [DIR ...] --out DIR  (fit the calibration)
        python scripts/bench_poisson.py --recalibrate [--calibration JSON] --out DIR
        python scripts/bench_poisson.py --time-fit 400 [--threads 1]   (seconds of one fit)
+``--kernel NAME`` (a kernel class of ``torch_gpis.gp.kernels``) and ``--fit-points N`` give
+``fit_shape`` another kernel or likelihood subset than its defaults (``FIT_SHAPE_DEFAULTS``), in
+every mode, for --time-fit too: the variants of docs/experiments.md, run from the repository.
 Needs the optional benchmark dependency open3d (pip install open3d, or the `bench` extra)
 besides the mesh, sim and viz extras (not for --tune, --fit-from and --time-fit).
 ``--device cuda`` runs the GP (fits, grid fields, inside tests and measures) there; the surface
@@ -78,6 +81,7 @@ from torch_gpis.geometry.calibration import (
     reliability,
 )
 from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
+from torch_gpis.gp import kernels
 from torch_gpis.gp.estimator import estimate_shape, fit_shape
 
 
@@ -419,16 +423,38 @@ def print_rows(rows) -> None:
         print_row(r)
 
 
+def fit_options(kernel: str | None, fit_points: int | None) -> dict:
+    """``fit_shape``'s keywords for --kernel and --fit-points (empty: its defaults)."""
+    out: dict = {}
+    if kernel is not None:
+        cls = getattr(kernels, kernel, None)
+        if not (isinstance(cls, type) and issubclass(cls, kernels.StationaryKernel)):
+            raise SystemExit(f"--kernel: {kernel!r} is no kernel class of torch_gpis.gp.kernels")
+        out["kernel_class"] = cls
+    if fit_points is not None:
+        if fit_points < 1:
+            raise SystemExit(f"--fit-points must be positive, got {fit_points}")
+        out["fit_points"] = fit_points
+    return out
+
+
 def time_fit(
-    n: int, size: float, threads: int, repeats: int = 5, device: torch.device | None = None
+    n: int,
+    size: float,
+    threads: int,
+    repeats: int = 5,
+    device: torch.device | None = None,
+    options: dict | None = None,
 ) -> None:
     """Seconds of one ``fit_shape`` (and the old default) of ``n`` points with normals.
 
     Prints the wall-clock time and the process's CPU time (what the fit would take on idle
     cores: on shared cores the wall clock also counts the waits for them) with the load average
     of the run. With more than one thread the CPU time adds the threads up. The points are
-    drawn on the CPU and fitted on ``device`` (default cpu).
+    drawn on the CPU and fitted on ``device`` (default cpu); ``options`` are ``fit_shape``'s
+    keywords (:func:`fit_options`).
     """
+    options = options or {}
     device = torch.device("cpu") if device is None else device
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(threads)
@@ -437,7 +463,11 @@ def time_fit(
     pts, nrm = sample_mesh_surface([mesh], n, generator=torch.Generator().manual_seed(0))
     pts, nrm = pts[0].to(device), nrm[0].to(device)
     times = {}
-    for name, fn in (("fit_shape", fit_shape), ("old default", estimate_shape)):
+
+    def fit(p, nr):
+        return fit_shape(p, nr, **options)
+
+    for name, fn in (("fit_shape", fit), ("old default", estimate_shape)):
         fn(pts, nrm)  # warm-up
         wall, cpu = [], []
         for _ in range(repeats):
@@ -503,6 +533,16 @@ def main() -> None:
     )
     ap.add_argument("--threads", type=int, default=2, help="torch threads of --time-fit")
     ap.add_argument(
+        "--kernel", default=None, help="fit_shape's kernel class (default: FIT_SHAPE_DEFAULTS)"
+    )
+    ap.add_argument(
+        "--fit-points",
+        type=int,
+        default=None,
+        help="observations of fit_shape's likelihood (default: FIT_SHAPE_DEFAULTS, 96 with "
+        "normals, 48 without)",
+    )
+    ap.add_argument(
         "--device",
         type=device_arg,
         default=torch.device("cpu"),
@@ -510,8 +550,9 @@ def main() -> None:
     )
     args = ap.parse_args()
     dev = args.device
+    options = fit_options(args.kernel, args.fit_points)
     if args.time_fit:
-        time_fit(args.time_fit, args.size, args.threads, device=dev)
+        time_fit(args.time_fit, args.size, args.threads, device=dev, options=options)
         return
     if args.fit_from:
         fit_from(args)
@@ -559,7 +600,7 @@ def main() -> None:
                 nr = nrm if with_normals else None
                 sync(dev)
                 t0 = time.perf_counter()
-                post = fit_shape(pts, nr)
+                post = fit_shape(pts, nr, **options)
                 sync(dev)
                 t_fit = (time.perf_counter() - t0) / args.repeats
                 t0 = time.perf_counter()
