@@ -60,6 +60,7 @@ import os
 import statistics
 import time
 from dataclasses import asdict
+from functools import partial
 
 import numpy as np
 import torch
@@ -463,11 +464,7 @@ def time_fit(
     pts, nrm = sample_mesh_surface([mesh], n, generator=torch.Generator().manual_seed(0))
     pts, nrm = pts[0].to(device), nrm[0].to(device)
     times = {}
-
-    def fit(p, nr):
-        return fit_shape(p, nr, **options)
-
-    for name, fn in (("fit_shape", fit), ("old default", estimate_shape)):
+    for name, fn in (("fit_shape", partial(fit_shape, **options)), ("old default", estimate_shape)):
         fn(pts, nrm)  # warm-up
         wall, cpu = [], []
         for _ in range(repeats):

@@ -6,7 +6,7 @@ import torch
 from tests.helpers import TOL, autograd_grad_hess, gen
 from torch_gpis import fit_shape
 from torch_gpis.errors import InputDataError, ShapeError
-from torch_gpis.gp.estimator import EstimatorConfig, estimate_shape
+from torch_gpis.gp.estimator import FIT_SHAPE_DEFAULTS, EstimatorConfig, estimate_shape
 from torch_gpis.gp.prior_mean import EllipsoidMean, fit_ellipsoid
 from torch_gpis.shapes import Sphere
 
@@ -146,7 +146,6 @@ def test_bad_input_names_the_argument():
 
 
 def test_config_bounds_the_points_only_length_scale_and_fits_report_convergence():
-
     p, _ = _ellipsoid_points(40)
     default = estimate_shape(p, None)
     tight = estimate_shape(p, None, config=EstimatorConfig(points_only_max_length_scale=0.3))
@@ -168,7 +167,6 @@ def test_fit_shape_defaults_and_estimate_shape_unchanged():
     """fit_shape takes the two-scale kernel (a short Matérn 5/2) with normals and Matern 5/2
     without; estimate_shape keeps its single squared exponential, and an explicit keyword
     overrides the defaults."""
-    from torch_gpis.gp.estimator import FIT_SHAPE_DEFAULTS
     from torch_gpis.gp.kernels import Matern52, SquaredExponential, TwoScaleMatern52
 
     p, n = _ellipsoid_points(30)
@@ -193,8 +191,6 @@ def test_fit_shape_defaults_and_estimate_shape_unchanged():
 def test_fit_shape_with_normals_fits_on_up_to_96_observations():
     """With normals the likelihood sees 96 of the observations (the single scale's 48 fit a
     one-sided view worse), unless the caller names another count."""
-    from torch_gpis.gp.estimator import FIT_SHAPE_DEFAULTS
-
     p, n = _ellipsoid_points(120)
     defaults = {**FIT_SHAPE_DEFAULTS[True], "steps": 3}
     q = torch.randn(8, 3, generator=gen(9), dtype=torch.float64)
