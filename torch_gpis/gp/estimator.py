@@ -44,6 +44,13 @@ What it does, batched over the leading dimensions:
    (``EstimatorConfig.points_only_max_length_scale``; the optimum runs up to the bound, so
    this *is* the length scale without normals; measurements: docs/experiments.md).
 
+4. **Free space** (``free_points``, optional): points a depth sensor saw through are value
+   observations ``tanh(normal_scale * distance) > 0`` (:mod:`torch_gpis.gp.free_space`), added
+   to the fitted posterior by one update. From one side the fit otherwise claims a blob beside
+   and behind the seen half of a thin object that no surface point contradicts (a rod of
+   2 x 10 x 2 cm: similarity -4 from its seen half, -0.2 to -0.7 with 200 free points of the
+   view; docs/experiments.md).
+
 Scale of noise arguments: ``point_std`` is in the caller's length unit (metres), ``normal_std``
 is per component of the unit normal; each is fitted when given as ``None``.
 """
@@ -54,10 +61,17 @@ from dataclasses import dataclass, field
 
 import torch
 
-from torch_gpis._validation import check_floating, check_mask, check_min_dim, check_normals
-from torch_gpis.errors import InputDataError
+from torch_gpis._validation import (
+    check_floating,
+    check_mask,
+    check_min_dim,
+    check_normals,
+    check_same_device_dtype,
+)
+from torch_gpis.errors import InputDataError, ShapeError
 from torch_gpis.gp.constraints import Interval, Positive
 from torch_gpis.gp.fit import FitConfig, FitResult, condition_tied, fit_hyperparameters, mean_slope
+from torch_gpis.gp.free_space import add_free_space, free_space_values, nearest_distance
 from torch_gpis.gp.gpis import GPIS, Posterior
 from torch_gpis.gp.kernels import (
     Matern52,
@@ -146,6 +160,8 @@ class ShapeFit:
             fits one after the other.
         iterations: Adam steps of each fit (one or two entries).
         converged: Whether each fit stopped on its tolerance rather than its step cap.
+        free_used: `(..., K)` bool, the free points the posterior is conditioned on (those whose
+            value it fell short of), or None without ``free_points``.
     """
 
     posterior: Posterior
@@ -159,6 +175,7 @@ class ShapeFit:
     history: list[float] = field(default_factory=list)
     iterations: list[int] = field(default_factory=list)
     converged: list[bool] = field(default_factory=list)
+    free_used: torch.Tensor | None = None
 
 
 def _check(points, normals, mask):
@@ -173,6 +190,45 @@ def _check(points, normals, mask):
     if normals is not None:
         check_normals(normals, points)
     return mask
+
+
+def _check_free(free_points, free_mask, free_distance, points):
+    """Validated free points `(..., K, d)`, their mask and distance bounds (inf: none)."""
+    check_floating("free_points", free_points)
+    check_min_dim("free_points", free_points, 2, "(..., K, d)")
+    check_same_device_dtype("free_points", free_points, "points", points)
+    batch, d = points.shape[:-2], points.shape[-1]
+    if free_points.shape[-1] != d or free_points.shape[-2] < 1:
+        shape = tuple(free_points.shape)
+        raise ShapeError(f"`free_points` must have shape (..., K, {d}) with K >= 1, got {shape}")
+    lead = batch + free_points.shape[-2:-1]
+    try:
+        free_points = torch.broadcast_to(free_points, lead + (d,))
+    except RuntimeError as exc:
+        raise ShapeError(
+            f"`free_points` of shape {tuple(free_points.shape)} does not fit the points' batch "
+            f"{tuple(batch)}"
+        ) from exc
+    free_mask = check_mask("free_mask", free_mask, lead, free_points)
+    if not bool(torch.isfinite(free_points).logical_or(~free_mask.unsqueeze(-1)).all()):
+        raise InputDataError("`free_points` holds NaN or inf at unmasked entries")
+    if free_distance is None:
+        return free_points, free_mask, torch.full(lead, torch.inf, **_opts(points))
+    check_floating("free_distance", free_distance)
+    check_same_device_dtype("free_distance", free_distance, "points", points)
+    try:
+        free_distance = torch.broadcast_to(free_distance, lead)
+    except RuntimeError as exc:
+        raise ShapeError(
+            f"`free_distance` of shape {tuple(free_distance.shape)} does not fit {tuple(lead)}"
+        ) from exc
+    if bool(((free_distance <= 0) | free_distance.isnan()).logical_and(free_mask).any()):
+        raise InputDataError("`free_distance` must be > 0 (or inf: no bound) at unmasked entries")
+    return free_points, free_mask, free_distance
+
+
+def _opts(t: torch.Tensor) -> dict:
+    return {"dtype": t.dtype, "device": t.device}
 
 
 def _subset(points, normals, mask, m: int):
@@ -214,6 +270,9 @@ def estimate_shape(
     lr: float | None = None,
     length_scale: float | None = None,
     config: EstimatorConfig | None = None,
+    free_points: torch.Tensor | None = None,
+    free_mask: torch.Tensor | None = None,
+    free_distance: torch.Tensor | None = None,
 ) -> ShapeFit:
     """Fit the GP's hyperparameters to surface points (and normals) and condition on them.
 
@@ -233,6 +292,17 @@ def estimate_shape(
         length_scale: Initial length scale relative to the points' RMS radius (default
             ``config.init_length_scale``).
         config: An :class:`EstimatorConfig` (the tuned constants).
+        free_points: Points `(..., K, d)` a sensor saw through, so outside the object (a depth
+            camera's rays in front of what they hit and past the silhouette), or None. After
+            the fit, each is a value observation ``tanh(normal_scale * distance)`` with
+            ``distance`` the smaller of its distance to the nearest real point and
+            ``free_distance``, taken where the posterior falls short of it
+            (:mod:`torch_gpis.gp.free_space`); they add up to ``K`` rows to the posterior and
+            do not enter the hyperparameter fit.
+        free_mask: `(..., K)` bool, True for real free points (padding False).
+        free_distance: `(..., K)` what the sensor knows of the free points' distances to the
+            surface besides the points, e.g. the distance to the nearest place its image leaves
+            possible for the object (a lower bound; inf for nothing), or None.
 
     Returns:
         A :class:`ShapeFit`.
@@ -249,6 +319,11 @@ def estimate_shape(
     if not isinstance(steps, int) or steps < 0:
         raise ValueError(f"`steps` must be a non-negative int, got {steps!r}")
     mask = _check(points, normals, mask)
+    used = None
+    if free_points is not None:
+        free = _check_free(free_points, free_mask, free_distance, points)
+    elif free_mask is not None or free_distance is not None:
+        raise InputDataError("`free_mask` and `free_distance` need `free_points`")
     batch, d = points.shape[:-2], points.shape[-1]
     opts = {"dtype": points.dtype, "device": points.device}
     w = mask.to(points.dtype).unsqueeze(-1)
@@ -323,6 +398,8 @@ def estimate_shape(
         else:
             prior = 1.0 if tau is None else fit_ellipsoid(x, mask, tau * scale)
             post = condition_tied(kern, prior, x, n, ps * scale, ns, cfg.min_value_noise, mask=mask)
+        if free_points is not None:
+            post, used = _with_free_space(post, x, mask, c / scale, *free)
     return ShapeFit(
         posterior=post,
         length_scale=ls * scale,
@@ -335,7 +412,19 @@ def estimate_shape(
         history=[h for f in fits for h in f.history],
         iterations=[f.iterations for f in fits],
         converged=[f.converged for f in fits],
+        free_used=used,
     )
+
+
+def _with_free_space(post, x, mask, c_u, free, free_mask, bound):
+    """``post`` conditioned on free space (:func:`~torch_gpis.gp.free_space.add_free_space`).
+
+    ``c_u`` is the slope in the caller's unit `(...)`; ``bound`` the given distance bounds.
+    """
+    free = torch.where(free_mask.unsqueeze(-1), free, x[..., :1, :])  # padding: finite, inert
+    dist = torch.minimum(nearest_distance(free, x, mask), bound)
+    values = free_space_values(dist, c_u.unsqueeze(-1))
+    return add_free_space(post, free, values, free_mask)
 
 
 def _pseudo_posterior(x, n, mask, center, kernel, c_u, ps_u, ns, cfg) -> Posterior:

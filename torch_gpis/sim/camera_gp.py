@@ -58,6 +58,7 @@ import numpy as np
 import torch
 
 from torch_gpis.gp.estimator import estimate_shape, mean_slope
+from torch_gpis.gp.free_space import free_space_noise, free_space_values
 from torch_gpis.gp.gpis import GPIS, Posterior
 from torch_gpis.gp.kernels import SquaredExponential
 from torch_gpis.gp.local import LocalGPIS
@@ -65,9 +66,6 @@ from torch_gpis.gp.prior_mean import fit_ellipsoid
 from torch_gpis.sensing import Observations, fuse
 from torch_gpis.sim.camera import CameraConfig, Frame
 
-#: Relative noise (std / value) of a free-space value observation: the distance to the surface
-#: is only bounded below by the ray geometry.
-FREE_NOISE = 0.3
 #: Free points further than this from every seen point are dropped (metres).
 FREE_RANGE = 0.09
 #: Free points along every seen point's camera ray, this far in front of it (metres), and the
@@ -319,7 +317,10 @@ def _with_footprint(obs: Observations, table_height: float) -> torch.Tensor:
 
 
 def free_space(points: torch.Tensor, values: torch.Tensor) -> Observations:
-    """Value observations `(K, 3)` of free space: ``f = values`` with ``FREE_NOISE`` noise."""
+    """Value observations `(K, 3)` of free space: ``f = values``.
+
+    The noise is :func:`~torch_gpis.gp.free_space.free_space_noise`'s (relative, 30 %).
+    """
     k = points.shape[0]
     opts = {"dtype": points.dtype, "device": points.device}
     z = torch.zeros(k, 3, **opts)
@@ -328,7 +329,7 @@ def free_space(points: torch.Tensor, values: torch.Tensor) -> Observations:
     return Observations(
         points=points,
         point_cov=torch.zeros(k, 3, 3, **opts),
-        point_noise=(FREE_NOISE * values).square() + 1e-4,
+        point_noise=free_space_noise(values),
         normals=up,
         normal_noise=torch.eye(3, **opts).expand(k, 3, 3).clone(),
         mask=torch.ones(k, dtype=torch.bool, device=points.device),
@@ -461,7 +462,7 @@ def camera_estimate(
     # FREE_RANGE say nothing the prior mean does not say.
     dist = torch.minimum(torch.cdist(fp, both.points).min(-1).values, torch.cat(bound))
     keep = dist < FREE_RANGE
-    fp, fv = fp[keep], torch.tanh(c * dist[keep])
+    fp, fv = fp[keep], free_space_values(dist[keep], c)
     # Nothing below the table: a grid TABLE_DEPTH under it around the footprint. The object
     # rests on the table, so under the footprint its unseen bottom is TABLE_DEPTH away (the
     # nearest seen point, on the top, would claim the object's height).
