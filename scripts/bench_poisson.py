@@ -1,7 +1,8 @@
 """fit_shape against Open3D's screened Poisson reconstruction, with the GP's calibration.
 
 Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50 100 200 400]
-           [--modes normals points one-sided] [--repeats 3] [--out DIR] [--calibration JSON]
+           [--modes normals points one-sided one-sided-free] [--repeats 3] [--out DIR]
+           [--calibration JSON]
        python scripts/bench_poisson.py --tune [--out DIR]     (the GP's grid fields only)
        python scripts/bench_poisson.py --fit-from DIR [DIR ...] --out DIR  (fit the calibration)
        python scripts/bench_poisson.py --recalibrate [--calibration JSON] --out DIR
@@ -21,6 +22,9 @@ draw (all draws of a count are one batch for the GP), from the same surface poin
 * ``gp``: ``fit_shape(points, normals)`` (modes ``normals`` and ``one-sided``) or
   ``fit_shape(points)`` (``points``); ``one-sided``: the points and normals of the half of the
   surface that faces one random viewing direction per draw (:func:`one_sided_sample`);
+  ``one-sided-free`` (``one-sided-points-free`` without normals): the same, and the free space
+  a depth image from that direction shows (``free_points``, :func:`seen_free_space`; Poisson
+  cannot use it and gets the one-sided points alone);
 * ``old``: ``estimate_shape`` with its defaults (the single squared exponential that
   ``fit_shape`` used before), similarity only (skip with --no-old);
 * ``poisson``: Open3D's screened Poisson from the same points and true face normals, its octree
@@ -84,6 +88,7 @@ from torch_gpis.geometry.calibration import (
 from torch_gpis.geometry.mesh import load_pybullet_mesh, sample_mesh_surface
 from torch_gpis.gp import kernels
 from torch_gpis.gp.estimator import estimate_shape, fit_shape
+from torch_gpis.gp.free_space import nearest_distance
 
 
 def _rnd(*ids: int) -> list[str]:
@@ -100,7 +105,16 @@ MODES = {
     "points": (False, False),
     "one-sided": (True, True),
     "one-sided-points": (False, True),
+    "one-sided-free": (True, True),
+    "one-sided-points-free": (False, True),
 }
+#: the modes whose GP also gets the free space its view saw (:func:`seen_free_space`)
+FREE_MODES = ("one-sided-free", "one-sided-points-free")
+#: seen_free_space's depth image: pixel (and depth step) and padding around the object, and
+#: the band of free points kept (distance to the nearest seen point), all relative to --size;
+#: how many free points the GP gets per draw
+FREE_PIXEL, FREE_PAD, FREE_BAND = 0.04, 0.3, (0.04, 0.4)
+FREE_POINTS = 200
 
 
 def _open3d():
@@ -166,7 +180,8 @@ def one_sided_sample(mesh, repeats: int, n: int, generator: torch.Generator):
 
     One direction ``v`` per draw (uniform on the sphere); area-uniform surface points with
     ``normal . v > 0`` are kept: the half of the object a camera at ``v`` sees (self-occlusion
-    not modelled). Returns points and normals `(repeats, n, 3)`.
+    not modelled). Returns points and normals `(repeats, n, 3)` and the directions
+    `(repeats, 3)`.
     """
     v = torch.randn(repeats, 3, generator=generator)
     v = v / v.norm(dim=-1, keepdim=True)
@@ -179,7 +194,72 @@ def one_sided_sample(mesh, repeats: int, n: int, generator: torch.Generator):
         k *= 2
     idx = torch.sort((~seen).to(torch.int8), dim=-1, stable=True).indices[:, :n]
     take = idx.unsqueeze(-1).expand(-1, -1, 3)
-    return torch.gather(pts, 1, take), torch.gather(nrm, 1, take)
+    return torch.gather(pts, 1, take), torch.gather(nrm, 1, take), v
+
+
+def _view_frame(v: torch.Tensor) -> torch.Tensor:
+    """A rotation `(3, 3)` whose last row is the unit direction ``v`` `(3,)`."""
+    a = torch.tensor([1.0, 0.0, 0.0]) if abs(float(v[0])) < 0.9 else torch.tensor([0.0, 1.0, 0.0])
+    e1 = torch.linalg.cross(v, a.to(v))
+    e1 = e1 / e1.norm()
+    return torch.stack([e1, torch.linalg.cross(v, e1), v])
+
+
+def seen_free_space(mesh, v: torch.Tensor, seen: torch.Tensor, size: float, generator):
+    """The free space an orthographic depth camera looking along ``-v`` sees of ``mesh``.
+
+    The simulated sensor is a depth image of ``FREE_PIXEL`` pixels over the object's outline
+    padded by ``FREE_PAD``, rendered from the mesh (a camera at ``v`` far away): every point in
+    front of a pixel's first hit, or on a ray that misses, is free. What the GP gets is only
+    what that image shows: ``FREE_POINTS`` free points drawn uniformly among those between
+    ``FREE_BAND`` of the nearest seen point, each with the distance to the nearest place the
+    image leaves possible for the object (at or behind a first hit: a lower bound of its
+    distance to the surface) as ``free_distance``.
+
+    Args:
+        mesh: The watertight ``trimesh.Trimesh``.
+        v: Viewing directions `(R, 3)` (unit, from the object towards the camera).
+        seen: The view's surface points `(R, n, 3)` given to the GP.
+        size: The object's size (the scale of the constants).
+        generator: Draws the free points.
+
+    Returns:
+        Free points `(R, K, 3)`, their distance bounds `(R, K)` and mask `(R, K)` (draws with
+        fewer candidates than ``K`` are padded).
+    """
+    import trimesh
+
+    h = FREE_PIXEL * size
+    out = []
+    for r in range(v.shape[0]):
+        rot = _view_frame(v[r].to(torch.float64))
+        verts = torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float64) @ rot.T
+        view = trimesh.Trimesh(verts.numpy(), np.asarray(mesh.faces), process=False)
+        lo, hi = verts.min(0).values - FREE_PAD * size, verts.max(0).values + FREE_PAD * size
+        axes = [
+            torch.arange(float(lo[k]), float(hi[k]) + h, h, dtype=torch.float64) for k in range(3)
+        ]
+        cells = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)  # (X, Y, Z, 3)
+        hit = inside(view, cells.reshape(-1, 3)).reshape(cells.shape[:-1])
+        # the camera looks down -z from above: everything at or below a column's first hit
+        # from the top is hidden (or the object); a column without a hit is free throughout
+        z = torch.arange(cells.shape[2])
+        top = torch.where(hit, z, -1).amax(-1, keepdim=True)  # (X, Y, 1)
+        hidden = z <= top
+        free = cells[~hidden] @ rot  # back to the object's frame
+        blocked = cells[hidden] @ rot
+        near = nearest_distance(free, seen[r].to(free))
+        band = free[(near >= FREE_BAND[0] * size) & (near <= FREE_BAND[1] * size)]
+        pick = torch.randperm(band.shape[0], generator=generator)[:FREE_POINTS]
+        pts = band[pick]
+        out.append((pts, nearest_distance(pts, blocked)))
+    k = max(p.shape[0] for p, _ in out)
+    pts = torch.zeros(v.shape[0], k, 3, dtype=torch.float64)
+    bound = torch.full((v.shape[0], k), math.inf, dtype=torch.float64)
+    mask = torch.zeros(v.shape[0], k, dtype=torch.bool)
+    for r, (p, b) in enumerate(out):
+        pts[r, : p.shape[0]], bound[r, : p.shape[0]], mask[r, : p.shape[0]] = p, b, True
+    return pts, bound, mask
 
 
 def estimated_normals(o3d, pts: np.ndarray) -> dict[str, np.ndarray]:
@@ -256,6 +336,8 @@ def _short(name: str) -> str:
 
 
 def _key(mode: str, n: int) -> tuple[str, int]:
+    # the free modes take their view's maps: maps fitted on free-space fields of the tuning
+    # meshes calibrated worse, there (leave one mesh out) and on the reported meshes
     normals, one_sided = MODES[mode]
     return calibration_key(normals, n, one_sided)
 
@@ -301,7 +383,9 @@ def fit_from(args) -> None:
 
     Writes ``calibration.json`` (for --calibration; copied to the package it becomes
     ``FIT_SHAPE_CALIBRATION``) into --out and prints, per calibration key, the ECE of each
-    mesh's cells under the maps fitted on the other meshes (median over the draws).
+    mesh's cells under the maps fitted on the other meshes (median over the draws). Keys the
+    runs do not cover keep the maps of --calibration (default the package's), so a run of one
+    view refits that view's maps alone.
     """
     torch.set_default_dtype(torch.float64)
     cells = _cells(args.fit_from)
@@ -320,12 +404,27 @@ def fit_from(args) -> None:
         ok = sum(x <= 0.05 for x in e)
         print(f"  {mode:10} {n:4d}: {max(e):.3f} {np.mean(e):.3f} {ok}/{len(e)}")
     maps = _fit_maps(cells)
+    if args.calibration is None:
+        base = FIT_SHAPE_CALIBRATION
+    else:
+        with open(args.calibration) as fh:
+            base = load_calibration_maps(fh.read())
+    kept = sorted(set(base) - set(maps))
+    if kept:
+        print(f"kept from {args.calibration or 'the package'}: {' '.join(map(str, kept))}")
+    maps = dict(sorted({**{k: base[k] for k in kept}, **maps}.items()))
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "calibration.json"), "w") as fh:
-        calib = {f"{v}/{b}": asdict(c) for (v, b), c in maps.items()}
-        json.dump({"meshes": meshes, "calibration": calib}, fh, indent=1)
+        fh.write(maps_json(meshes, maps))
     print(f"wrote {os.path.join(args.out, 'calibration.json')}: the package's maps are this file,")
     print(f"  copied to torch_gpis/geometry/{MAPS_FILE}")
+
+
+def maps_json(meshes, maps) -> str:
+    """The ``calibration.json`` text of ``maps``: one line per map (diffs stay readable)."""
+    lines = [f'  "{v}/{b}": {json.dumps(asdict(c))}' for (v, b), c in maps.items()]
+    body = ",\n".join(lines)
+    return f'{{\n "meshes": {json.dumps(meshes)},\n "calibration": {{\n{body}\n }}\n}}\n'
 
 
 def calibrated_measures(mean, var, truth, near, cal, dist) -> dict:
@@ -490,7 +589,10 @@ def main() -> None:
     ap.add_argument("--counts", nargs="+", type=int, default=[25, 50, 100, 200, 400])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument(
-        "--modes", nargs="+", default=["normals", "points", "one-sided"], choices=list(MODES)
+        "--modes",
+        nargs="+",
+        default=["normals", "points", "one-sided", "one-sided-free"],
+        choices=list(MODES),
     )
     ap.add_argument("--size", type=float, default=0.1)
     ap.add_argument("--resolution", type=int, default=36)
@@ -586,18 +688,26 @@ def main() -> None:
             gen = torch.Generator().manual_seed(args.seed + n)
             both = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
             both = tuple(t.to(dev) for t in both)
-            side = None
+            side = free_seen = None
+            oracle = {}  # Poisson per (normals, one-sided): the free modes share the points
             for mode in args.modes:
                 with_normals, one_sided = MODES[mode]
                 if one_sided and side is None:
                     gen_side = torch.Generator().manual_seed(args.seed + n + 7919)
-                    side = one_sided_sample(mesh, args.repeats, n, gen_side)
+                    *side, views = one_sided_sample(mesh, args.repeats, n, gen_side)
                     side = tuple(t.to(dev) for t in side)
+                free = {}
+                if mode in FREE_MODES:
+                    if free_seen is None:
+                        gen_free = torch.Generator().manual_seed(args.seed + n + 104729)
+                        free_seen = seen_free_space(mesh, views, side[0].cpu(), args.size, gen_free)
+                    fp, fd, fm = (t.to(dev) for t in free_seen)
+                    free = {"free_points": fp, "free_distance": fd, "free_mask": fm}
                 pts, nrm = side if one_sided else both
                 nr = nrm if with_normals else None
                 sync(dev)
                 t0 = time.perf_counter()
-                post = fit_shape(pts, nr, **options)
+                post = fit_shape(pts, nr, **options, **free)
                 sync(dev)
                 t_fit = (time.perf_counter() - t0) / args.repeats
                 t0 = time.perf_counter()
@@ -612,11 +722,13 @@ def main() -> None:
                 sim_gp = similarity_from_inside(mean < 0, truth)
                 sim_old = None
                 if not args.no_old:
-                    old = estimate_shape(pts, nr).posterior
+                    old = estimate_shape(pts, nr, **free).posterior
                     sim_old = similarity_from_inside(old.mean(grid) < 0, truth)
                 pois = []
-                if o3d is not None:
-                    pois = [
+                if o3d is not None and MODES[mode] in oracle:
+                    pois = oracle[MODES[mode]]  # the same points (free space is the GP's alone)
+                elif o3d is not None:
+                    pois = oracle[MODES[mode]] = [
                         poisson_oracle(
                             o3d,
                             pts[r].cpu().numpy(),
@@ -701,7 +813,14 @@ def _count_axis(ax, counts) -> None:
     ax.set_xlabel("points")
 
 
-STYLES = {"normals": "-", "points": "--", "one-sided": ":", "one-sided-points": "-."}
+STYLES = {
+    "normals": "-",
+    "points": "--",
+    "one-sided": ":",
+    "one-sided-points": "-.",
+    "one-sided-free": (0, (5, 1)),
+    "one-sided-points-free": (0, (3, 1, 1, 1, 1, 1)),
+}
 
 
 def plot(rows, args, path: str) -> None:
@@ -717,9 +836,18 @@ def plot(rows, args, path: str) -> None:
             sel = [r for r in rows if r["mesh"] == m and r["mode"] == mode]
             ns = [r["n"] for r in sel]
             gp = [np.median(r["sim_gp"]) for r in sel]
-            ax.plot(ns, gp, "C0" + STYLES[mode], marker="o", label=f"fit_shape, {mode}")
+            ax.plot(
+                ns, gp, color="C0", linestyle=STYLES[mode], marker="o", label=f"fit_shape, {mode}"
+            )
             po = [np.median(r["sim_poisson"]) for r in sel]
-            ax.plot(ns, po, "C3" + STYLES[mode], marker="s", label=f"oracle Poisson, {mode}")
+            ax.plot(
+                ns,
+                po,
+                color="C3",
+                linestyle=STYLES[mode],
+                marker="s",
+                label=f"oracle Poisson, {mode}",
+            )
         _count_axis(ax, args.counts)
         ax.set_title(m)
         lows = [np.nanmin([np.median(r["sim_gp"]), np.median(r["sim_poisson"])]) for r in rows]
@@ -738,7 +866,9 @@ def plot(rows, args, path: str) -> None:
                 sel = [r for r in rows if r["mesh"] == m and r["mode"] == mode]
                 ys = [np.median(r[key]) for r in sel]
                 ns = [r["n"] for r in sel]
-                ax.plot(ns, ys, f"C{i}" + STYLES[mode], marker="o", label=f"{m}, {mode}")
+                ax.plot(
+                    ns, ys, color=f"C{i}", linestyle=STYLES[mode], marker="o", label=f"{m}, {mode}"
+                )
         _count_axis(ax, args.counts)
         ax.set_title(label)
         ax.grid(alpha=0.3)

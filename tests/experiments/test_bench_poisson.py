@@ -26,3 +26,73 @@ def test_fit_options_name_a_kernel_and_a_subset_that_fit_shape_takes():
     for kernel, n in (("NoSuchKernel", None), ("Constraint", None), (None, 0)):
         with pytest.raises(SystemExit, match="--kernel|--fit-points"):
             mod.fit_options(kernel, n)
+
+
+def test_seen_free_space_is_what_an_orthographic_depth_image_shows_of_a_ball():
+    """Viewed from +z, a ball of radius 5 cm: every free point is outside the ball and seen
+    (above its upper half or beside its outline), in the band of the seen points, and its
+    bound is at most its distance to the ball (plus two pixels: the image is a grid)."""
+    import trimesh
+
+    mod = load_script("bench_poisson")
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    v = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], dtype=torch.float64)
+    u = torch.randn(2, 80, 3, generator=gen(1), dtype=torch.float64)
+    u = u / u.norm(dim=-1, keepdim=True)
+    seen = 0.05 * torch.where((u * v[:, None]).sum(-1, keepdim=True) < 0, -u, u)
+    pts, bound, mask = mod.seen_free_space(ball, v, seen, 0.1, gen(2))
+    assert pts.shape == (2, mod.FREE_POINTS, 3) and bool(mask.all())
+    h = mod.FREE_PIXEL * 0.1
+    for r in range(2):
+        p = pts[r]
+        depth = (p * v[r]).sum(-1)  # towards the camera
+        across = (p - depth[:, None] * v[r]).norm(dim=-1)
+        assert bool(((across > 0.05 - h) | (depth > 0)).all())  # seen
+        dist = p.norm(dim=-1) - 0.05
+        assert bool((dist > 0).all())  # outside
+        assert bool((bound[r] > 0).all()) and bool((bound[r] <= dist + 2 * h).all())
+        near = torch.cdist(p, seen[r]).min(-1).values
+        lo, hi = mod.FREE_BAND
+        assert bool((near >= lo * 0.1 - 1e-12).all()) and bool((near <= hi * 0.1 + 1e-12).all())
+        # beside the outline at the ball's depth and behind it: the image shows those free too
+        assert bool(((across > 0.05) & (depth < 0)).any())
+
+
+def test_fit_from_refits_the_views_it_has_and_keeps_the_package_maps_of_the_others(tmp_path):
+    import argparse
+    import json
+
+    from torch_gpis.geometry.calibration import (
+        FIT_SHAPE_CALIBRATION,
+        MAPS_FILE,
+        load_calibration_maps,
+    )
+    from torch_gpis.geometry.calibration import __file__ as calibration_file
+
+    mod = load_script("bench_poisson")
+    # the package file is what maps_json writes of the package's maps, byte for byte
+    with open(calibration_file.replace("calibration.py", MAPS_FILE)) as fh:
+        text = fh.read()
+    meshes = json.loads(text)["meshes"]
+    assert mod.maps_json(meshes, dict(sorted(FIT_SHAPE_CALIBRATION.items()))) == text
+    # one run of one view at 200 points (free space; its maps are one-sided's): only that key
+    g = gen(3)
+    mean = torch.randn(3, 600, generator=g, dtype=torch.float64)
+    field = {"mean": mean, "var": torch.rand(3, 600, generator=g, dtype=torch.float64) + 0.1,
+             "truth": mean + 0.5 * torch.randn(3, 600, generator=g, dtype=torch.float64) < 0,
+             "dist": torch.rand(3, 600, generator=g, dtype=torch.float64)}  # fmt: skip
+    field["near"] = field["truth"]
+    for name in ("rndA", "rndB"):
+        run = tmp_path / name
+        run.mkdir()
+        torch.save({f"{name}/200/one-sided-free": field}, run / "fields.pt")
+    args = argparse.Namespace(
+        fit_from=[str(tmp_path / "rndA"), str(tmp_path / "rndB")],
+        out=str(tmp_path / "out"),
+        calibration=None,
+    )
+    mod.fit_from(args)
+    maps = load_calibration_maps((tmp_path / "out" / "calibration.json").read_text())
+    assert set(maps) == set(FIT_SHAPE_CALIBRATION)
+    for key, cal in FIT_SHAPE_CALIBRATION.items():
+        assert (maps[key] == cal) == (key != ("one-sided", 141))  # refitted: one-sided/141
