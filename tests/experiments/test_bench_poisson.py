@@ -91,7 +91,11 @@ def test_fit_from_refits_the_views_it_has_and_keeps_the_package_maps_of_the_othe
         out=str(tmp_path / "out"),
         calibration=None,
     )
-    mod.fit_from(args)
+    dtype = torch.get_default_dtype()
+    try:
+        mod.fit_from(args)  # the script's entry point sets the default dtype to float64
+    finally:
+        torch.set_default_dtype(dtype)
     maps = load_calibration_maps((tmp_path / "out" / "calibration.json").read_text())
     assert set(maps) == set(FIT_SHAPE_CALIBRATION)
     for key, cal in FIT_SHAPE_CALIBRATION.items():
