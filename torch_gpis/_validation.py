@@ -126,6 +126,20 @@ def broadcast_shapes(*shapes) -> torch.Size:
         raise ShapeError(f"shapes {[tuple(s) for s in shapes]} do not broadcast") from exc
 
 
+def broadcast_arg(name: str, t: torch.Tensor, shape) -> torch.Tensor:
+    """``t`` broadcast to ``shape`` (a view).
+
+    Raises:
+        ShapeError: Naming ``name``, when it does not broadcast.
+    """
+    try:
+        return torch.broadcast_to(t, shape)
+    except RuntimeError as exc:
+        raise ShapeError(
+            f"`{name}` of shape {tuple(t.shape)} does not broadcast to {tuple(shape)}"
+        ) from exc
+
+
 def check_mask(name: str, mask, lead: torch.Size, like: torch.Tensor) -> torch.Tensor:
     """A bool mask broadcast to ``lead`` on ``like``'s device (all True when ``mask`` is None)."""
     if mask is None:
@@ -134,12 +148,7 @@ def check_mask(name: str, mask, lead: torch.Size, like: torch.Tensor) -> torch.T
         raise ArgumentTypeError(f"`{name}` must be a bool tensor of shape {tuple(lead)}")
     if mask.device != like.device:
         raise DeviceDtypeError(f"`{name}` is on {mask.device} but the data is on {like.device}")
-    try:
-        return torch.broadcast_to(mask, lead)
-    except RuntimeError as exc:
-        raise ShapeError(
-            f"`{name}` of shape {tuple(mask.shape)} does not fit {tuple(lead)}"
-        ) from exc
+    return broadcast_arg(name, mask, lead)
 
 
 def check_normals(normals: torch.Tensor, points: torch.Tensor) -> None:

@@ -62,6 +62,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torch_gpis._validation import (
+    broadcast_arg,
     check_floating,
     check_mask,
     check_min_dim,
@@ -202,13 +203,7 @@ def _check_free(free_points, free_mask, free_distance, points):
         shape = tuple(free_points.shape)
         raise ShapeError(f"`free_points` must have shape (..., K, {d}) with K >= 1, got {shape}")
     lead = batch + free_points.shape[-2:-1]
-    try:
-        free_points = torch.broadcast_to(free_points, lead + (d,))
-    except RuntimeError as exc:
-        raise ShapeError(
-            f"`free_points` of shape {tuple(free_points.shape)} does not fit the points' batch "
-            f"{tuple(batch)}"
-        ) from exc
+    free_points = broadcast_arg("free_points", free_points, lead + (d,))
     free_mask = check_mask("free_mask", free_mask, lead, free_points)
     if not bool(torch.isfinite(free_points).logical_or(~free_mask.unsqueeze(-1)).all()):
         raise InputDataError("`free_points` holds NaN or inf at unmasked entries")
@@ -216,12 +211,7 @@ def _check_free(free_points, free_mask, free_distance, points):
         return free_points, free_mask, torch.full(lead, torch.inf, **_opts(points))
     check_floating("free_distance", free_distance)
     check_same_device_dtype("free_distance", free_distance, "points", points)
-    try:
-        free_distance = torch.broadcast_to(free_distance, lead)
-    except RuntimeError as exc:
-        raise ShapeError(
-            f"`free_distance` of shape {tuple(free_distance.shape)} does not fit {tuple(lead)}"
-        ) from exc
+    free_distance = broadcast_arg("free_distance", free_distance, lead)
     if bool(((free_distance <= 0) | free_distance.isnan()).logical_and(free_mask).any()):
         raise InputDataError("`free_distance` must be > 0 (or inf: no bound) at unmasked entries")
     return free_points, free_mask, free_distance

@@ -33,6 +33,7 @@ from torch import nn
 
 from torch_gpis._validation import (
     as_tensor,
+    broadcast_arg,
     check_floating,
     check_mask,
     check_min_dim,
@@ -315,13 +316,7 @@ def _raw_std(name: str, value, batch, opts) -> torch.Tensor:
     t = as_tensor(name, value, torch.empty((), **opts))
     if not bool(torch.isfinite(t).all()) or bool((t <= 0).any()):
         raise InputDataError(f"`{name}` must be finite and > 0, got {value}")
-    try:
-        t = torch.broadcast_to(t, batch)
-    except RuntimeError as exc:
-        raise ShapeError(
-            f"`{name}` of shape {tuple(t.shape)} does not broadcast to {batch}"
-        ) from exc
-    return t.log().detach().clone()
+    return broadcast_arg(name, t, batch).log().detach().clone()
 
 
 __all__ = [

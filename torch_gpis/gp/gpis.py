@@ -26,6 +26,7 @@ from torch import nn
 
 from torch_gpis._validation import (
     as_tensor,
+    broadcast_arg,
     broadcast_shapes,
     check_floating,
     check_mask,
@@ -552,12 +553,7 @@ def _noise(name: str, value, shape: torch.Size, like: torch.Tensor) -> torch.Ten
     t = as_tensor(name, value, like)
     if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
         raise InputDataError(f"`{name}` must be finite and >= 0, got {value}")
-    try:
-        return torch.broadcast_to(t, shape)
-    except RuntimeError as exc:
-        raise ShapeError(
-            f"`{name}` of shape {tuple(t.shape)} does not broadcast to {tuple(shape)}"
-        ) from exc
+    return broadcast_arg(name, t, shape)
 
 
 def _make_obs(
