@@ -203,3 +203,39 @@ def test_fit_shape_with_normals_fits_on_up_to_96_observations():
     )
     assert cfg.fit_points == 96 and EstimatorConfig().fit_points == 48
     torch.testing.assert_close(fit_shape(p, n, steps=3).mean(q), ref, rtol=0, atol=0)
+
+
+def test_fit_shape_bounds_the_length_scale_of_normals_from_one_side():
+    """Normals from one side (their mean far from zero) get the points-only bound of half the
+    RMS radius; all round nothing changes; a batch of both kinds equals the loop."""
+    from dataclasses import replace
+
+    from torch_gpis.gp.estimator import _one_sided
+
+    p, n = _ellipsoid_points(400)
+    up = n[:, 2] > 0
+    p1, n1 = p[up][:80], n[up][:80]  # the half a camera above sees
+    pa, na = p[:80], n[:80]
+    cfg = FIT_SHAPE_DEFAULTS[True]["config"]
+    off = replace(cfg, one_sided_max_length_scale=None)
+    kw = {"kernel_class": FIT_SHAPE_DEFAULTS[True]["kernel_class"], "steps": 10}
+    assert _one_sided(torch.stack([n1, na]), torch.ones(2, 80, dtype=torch.bool), cfg).tolist() == [
+        True,
+        False,
+    ]
+    one = estimate_shape(p1, n1, config=cfg, **kw)
+    assert float(one.length_scale / one.scale) <= 0.5 + 1e-9
+    free = estimate_shape(p1, n1, config=off, steps=60, kernel_class=kw["kernel_class"])
+    assert float(free.length_scale / free.scale) > 0.6  # unbounded it runs long (the reason)
+    q = torch.randn(20, 3, generator=gen(9), dtype=torch.float64)
+    around = estimate_shape(pa, na, config=cfg, **kw)
+    assert torch.equal(
+        around.posterior.mean(q), estimate_shape(pa, na, config=off, **kw).posterior.mean(q)
+    )
+    both = estimate_shape(torch.stack([p1, pa]), torch.stack([n1, na]), config=cfg, **kw)
+    assert len(both.iterations) == 4  # fitted both ways
+    got = both.posterior.mean(q.expand(2, -1, -1))
+    torch.testing.assert_close(got[0], one.posterior.mean(q))
+    torch.testing.assert_close(got[1], around.posterior.mean(q))
+    # estimate_shape's own default (the episodes' camera GP) has no such bound
+    assert EstimatorConfig().one_sided_max_length_scale is None

@@ -1,6 +1,7 @@
 """Free space as value observations, alone and through estimate_shape / fit_shape."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -8,7 +9,7 @@ import torch
 from tests.helpers import gen
 from torch_gpis import fit_shape
 from torch_gpis.errors import DeviceDtypeError, InputDataError, ShapeError
-from torch_gpis.gp.estimator import estimate_shape
+from torch_gpis.gp.estimator import FIT_SHAPE_DEFAULTS, estimate_shape
 from torch_gpis.gp.free_space import (
     FREE_NOISE,
     FREE_NOISE_FLOOR,
@@ -145,7 +146,10 @@ def test_free_space_carves_what_a_one_sided_view_of_a_thin_rod_saw_through():
     free = q[_rod_seen(q) & (_rod_level(q) > 1.2) & (_rod_level(q) < 60)][:300]
     g = 0.065 * (2 * torch.rand(8000, 3, generator=gen(7), dtype=torch.float64) - 1)
     truth, seen = _rod_level(g) < 1, _rod_seen(g)
-    est = {k: fit_shape(p, n, steps=20, **kw).mean(g) < 0 for k, kw in
+    # without fit_shape's bound on one-sided length scales, which alone takes this bulge back
+    # (10 cells), so that the test sees what the free space does
+    off = replace(FIT_SHAPE_DEFAULTS[True]["config"], one_sided_max_length_scale=None)
+    est = {k: fit_shape(p, n, steps=20, config=off, **kw).mean(g) < 0 for k, kw in
            (("without", {}), ("with", {"free_points": free}))}  # fmt: skip
     bulge = {k: int((e & ~truth & seen).sum()) for k, e in est.items()}
     # measured: 481 -> 37 cells (the rod has 106), behind it 244 -> 135

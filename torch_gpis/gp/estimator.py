@@ -42,7 +42,10 @@ What it does, batched over the leading dimensions:
    surface values prefers ever longer length scales (a smooth residual that overshoots: the
    estimate swells beyond the points). The fit then bounds ``l`` by half the RMS radius
    (``EstimatorConfig.points_only_max_length_scale``; the optimum runs up to the bound, so
-   this *is* the length scale without normals; measurements: docs/experiments.md).
+   this *is* the length scale without normals; measurements: docs/experiments.md). Normals
+   from one side leave it as unidentified (the long scale runs to its bound, and the estimate
+   swells behind the seen half); ``fit_shape`` recognises them by their mean, far from zero,
+   and bounds ``l`` the same way (``EstimatorConfig.one_sided_max_length_scale``).
 
 4. **Free space** (``free_points``, optional): points a depth sensor saw through are value
    observations ``tanh(normal_scale * distance) > 0`` (:mod:`torch_gpis.gp.free_space`), added
@@ -106,6 +109,14 @@ class EstimatorConfig:
             they are guesses, so they must bend to the real observations.
         fit_points: Observations per member in the likelihood (an evenly spread subset keeps
             a step at milliseconds; the final posterior uses all of them).
+        one_sided_max_length_scale: Upper end with normals from one side, or None for
+            ``max_length_scale`` always. From one side the likelihood runs the length scale to
+            its bound (0.6-1.0 RMS radii on the tuning meshes) and the estimate swells behind
+            the seen half; ``fit_shape`` bounds it as from points only (docs/experiments.md).
+        one_sided_resultant: Normals count as one-sided when the length of their mean exceeds
+            this and ``2.6 / sqrt(N)`` (all round it is about ``1 / sqrt(N)``: at most 0.42 at
+            25 points and 0.32 at 50 in the benchmark's draws; from one side about 0.5, at
+            least 0.38).
         max_iterations: Adam steps per fit at most. On 48 points a fit settles (``rtol``)
             after 35-150 steps; running the first fit past 60 steps costs the ``"pseudo"``
             and ``"none"`` remedies up to 0.02 similarity on the bunny (the default
@@ -126,6 +137,8 @@ class EstimatorConfig:
     min_value_noise: float = 1e-4
     pseudo_noise: float = 0.05
     fit_points: int = 48
+    one_sided_max_length_scale: float | None = None
+    one_sided_resultant: float = 0.35
     max_iterations: int = 60
     lr: float = 0.1
     rtol: float = 1e-4
@@ -159,7 +172,9 @@ class ShapeFit:
         scale: RMS distance of the points from it `(...)`.
         history: Negative log marginal likelihood (summed over the batch) per Adam step, both
             fits one after the other.
-        iterations: Adam steps of each fit (one or two entries).
+        iterations: Adam steps of each fit (one or two entries; twice that for a batch whose
+            members' normals are one-sided for some and all round for others, fitted both
+            ways).
         converged: Whether each fit stopped on its tolerance rather than its step cap.
         free_used: `(..., K)` bool, the free points the posterior is conditioned on (those whose
             value it fell short of), or None without ``free_points``.
@@ -336,18 +351,6 @@ def estimate_shape(
     ps_given = None if point_std is None else torch.as_tensor(point_std, **opts) / scale
     ps0, fit_ps = _std_arg(ps_given, cfg.init_point_std, batch, opts)
     ns0, fit_ns = _std_arg(normal_std, 0.1, batch, opts)
-    # from points alone the likelihood prefers ever longer, smoother fits (nothing fixes the
-    # slope), which overshoot beyond the points: bound l by half the object's RMS radius there
-    upper = cfg.max_length_scale if normals is not None else cfg.points_only_max_length_scale
-    bounds = Interval(cfg.min_length_scale, upper, log=True)
-    # the start must lie inside the open interval: a start at a bound begins just inside it
-    lo, hi = bounds.lower * (1 + 1e-6), bounds.upper * (1 - 1e-6)
-    kernel = kernel_class(
-        length_scale=min(max(float(length_scale), lo), hi),
-        variance=1.0,
-        length_scale_constraint=bounds,
-        variance_constraint=Positive(log=True),
-    )
     fit_cfg = FitConfig(**{**cfg.fit_config().__dict__, "max_iterations": steps, "lr": lr})
 
     def fit(kern: StationaryKernel, prior, ps, ns) -> FitResult:
@@ -364,10 +367,20 @@ def estimate_shape(
             config=fit_cfg,
         )
 
-    res = fit(kernel, 1.0, ps0, ns0)
-    fits = [res]
-    tau = None
-    if remedy == "ellipsoid":
+    def fit_all(upper: float) -> tuple[list[FitResult], torch.Tensor | None]:
+        """Both fits with ``l`` at most ``upper`` RMS radii; the ellipsoid's slope length."""
+        bounds = Interval(cfg.min_length_scale, upper, log=True)
+        # the start must lie inside the open interval: a start at a bound begins just inside it
+        lo, hi = bounds.lower * (1 + 1e-6), bounds.upper * (1 - 1e-6)
+        kernel = kernel_class(
+            length_scale=min(max(float(length_scale), lo), hi),
+            variance=1.0,
+            length_scale_constraint=bounds,
+            variance_constraint=Positive(log=True),
+        )
+        res = fit(kernel, 1.0, ps0, ns0)
+        if remedy != "ellipsoid":
+            return [res], None
         # Second fit: l, s2 and noise *with* the shaped mean, whose slope length is frozen at
         # the first fit's 1 / normal_scale (capped at the RMS radius: from points alone the
         # slope is not identified). Hyperparameters of the constant-bias model do not suit the
@@ -375,14 +388,33 @@ def estimate_shape(
         # the ellipsoid's misfit extrapolates wildly (bunny, 200 points: similarity -3.5).
         # Left free, the frozen slope would run to the flat optimum f = 0.
         tau = torch.minimum(1.0 / res.normal_scale, torch.ones_like(res.normal_scale))
-        res = fit(res.kernel, fit_ellipsoid(p_sub, m_sub, tau), res.point_std, res.normal_std)
-        fits.append(res)
+        last = fit(res.kernel, fit_ellipsoid(p_sub, m_sub, tau), res.point_std, res.normal_std)
+        return [res, last], tau
+
+    # from points alone the likelihood prefers ever longer, smoother fits (nothing fixes the
+    # slope), which overshoot beyond the points: bound l by half the object's RMS radius there
+    if normals is None:
+        fits, tau = fit_all(cfg.points_only_max_length_scale)
+        hyper = _hyper(fits[-1], tau)
+    else:
+        # normals from one side leave the long scale as unidentified (it runs to the bound)
+        one = _one_sided(n, mask, cfg)
+        if not bool(one.any()):
+            fits, tau = fit_all(cfg.max_length_scale)
+            hyper = _hyper(fits[-1], tau)
+        elif bool(one.all()):
+            fits, tau = fit_all(cfg.one_sided_max_length_scale)
+            hyper = _hyper(fits[-1], tau)
+        else:  # a batch of both kinds: fit both ways, each member takes its own
+            fits, tau = fit_all(cfg.max_length_scale)
+            fits_one, tau_one = fit_all(cfg.one_sided_max_length_scale)
+            hyper = _merge(one, _hyper(fits[-1], tau), _hyper(fits_one[-1], tau_one))
+            fits = fits + fits_one
 
     with torch.no_grad():
-        ls, s2, c = res.length_scale, res.variance, res.normal_scale
-        ps, ns = res.point_std, res.normal_std
+        ls, s2, c, ps, ns, tau = (hyper[k] for k in ("ls", "s2", "c", "ps", "ns", "tau"))
         # the posterior in the caller's coordinates: every length times the RMS radius
-        kern = kernel_class(length_scale=ls * scale, variance=s2, **res.kernel.scale_free_hyper())
+        kern = kernel_class(length_scale=ls * scale, variance=s2, **hyper["free"])
         if remedy == "pseudo":
             post = _pseudo_posterior(x, n, mask, center, kern, c / scale, ps * scale, ns, cfg)
         else:
@@ -404,6 +436,42 @@ def estimate_shape(
         converged=[f.converged for f in fits],
         free_used=used,
     )
+
+
+def _one_sided(normals: torch.Tensor, mask: torch.Tensor, cfg: EstimatorConfig) -> torch.Tensor:
+    """Bool `(...)`: the members whose normals come from one side.
+
+    Over a closed surface the normals average to zero, so the mean of ``N`` normals drawn all
+    round has a length of about ``1 / sqrt(N)``, below ``2.6 / sqrt(N)`` in 99 % of draws even
+    when they all lie on one axis (a flat box); from one side it is about 0.5. A member is
+    one-sided when the length exceeds both that and ``cfg.one_sided_resultant``; none is when
+    ``cfg.one_sided_max_length_scale`` is None.
+    """
+    if cfg.one_sided_max_length_scale is None:
+        return torch.zeros(mask.shape[:-1], dtype=torch.bool, device=mask.device)
+    w = mask.to(normals.dtype).unsqueeze(-1)
+    count = w.sum(-2)
+    length = ((normals * w).sum(-2) / count).norm(dim=-1)
+    return length > torch.clamp(2.6 / count.squeeze(-1).sqrt(), min=cfg.one_sided_resultant)
+
+
+def _hyper(res: FitResult, tau) -> dict:
+    """The fitted values the posterior is built from (normalised units)."""
+    return {"ls": res.length_scale, "s2": res.variance, "c": res.normal_scale,
+            "ps": res.point_std, "ns": res.normal_std, "tau": tau,
+            "free": res.kernel.scale_free_hyper()}  # fmt: skip
+
+
+def _merge(pick: torch.Tensor, a: dict, b: dict) -> dict:
+    """Per member ``b``'s values where ``pick`` `(...)` is True, else ``a``'s."""
+
+    def where(u, v):
+        return torch.where(pick, v, u)
+
+    out = {k: where(a[k], b[k]) for k in ("ls", "s2", "c", "ps", "ns")}
+    out["tau"] = None if a["tau"] is None else where(a["tau"], b["tau"])
+    out["free"] = {k: where(v, b["free"][k]) for k, v in a["free"].items()}
+    return out
 
 
 def _with_free_space(post, x, mask, c_u, free, free_mask, bound):
@@ -460,15 +528,18 @@ def _pseudo_posterior(x, n, mask, center, kernel, c_u, ps_u, ns, cfg) -> Posteri
 #: The keywords :func:`fit_shape` gives :func:`estimate_shape` unless told otherwise, keyed by
 #: whether normals are given. With normals, a long squared exponential plus a short Matérn 5/2
 #: (:class:`TwoScaleMatern52`; a short squared exponential rounds creases and its share runs
-#: to its bound at density), the long length scale at most one RMS radius, and the likelihood
-#: on up to 96 observations (from one side 96 fit clearly better than 48 or 64; with normals
-#: all around the count makes no difference); from points only, Matérn 5/2 (a squared
+#: to its bound at density), the long length scale at most one RMS radius (half of one when
+#: the normals come from one side), and the likelihood on up to 96 observations (from one side
+#: 96 fit clearly better than 48 or 64; with normals all around the count makes no
+#: difference); from points only, Matérn 5/2 (a squared
 #: exponential through dense surface points overshoots inside the object). Measured on the
 #: benchmark's meshes (docs/experiments.md).
 FIT_SHAPE_DEFAULTS: dict[bool, dict] = {
     True: {
         "kernel_class": TwoScaleMatern52,
-        "config": EstimatorConfig(max_length_scale=1.0, fit_points=96),
+        "config": EstimatorConfig(
+            max_length_scale=1.0, fit_points=96, one_sided_max_length_scale=0.5
+        ),
     },
     False: {"kernel_class": Matern52},
 }
