@@ -20,9 +20,9 @@ Variants, all on the same objects and the same observation sequence:
 normals read as gradients of magnitude ``m_d / l`` (the prior's mean slope) with the slope's
 spread added along the normal as noise. Observations enter by :meth:`Posterior.update` (the
 Cholesky factor grows by block rows). ``--source mesh`` has no true prior, so each count calls
-:func:`torch_gpis.fit_shape` (hyperparameters from the marginal likelihood, batched) at a
-schedule of counts; its variants are ``touch``, ``points`` and ``touch, no remedy`` (constant
-bias: the hollow shell).
+:func:`torch_gpis.gp.estimator.estimate_shape` (hyperparameters from the marginal likelihood,
+batched; its own defaults, not ``fit_shape``'s) at a schedule of counts; its variants are
+``touch``, ``points`` and ``touch, no remedy`` (constant bias: the hollow shell).
 
 Outputs in ``--out``: ``summary.json`` (quantiles 5/50/95 % per count and variant, rewritten after
 every count), ``fig5.png`` (object, estimates and observed points at several counts),
