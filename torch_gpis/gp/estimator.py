@@ -51,8 +51,8 @@ What it does, batched over the leading dimensions:
    observations ``tanh(normal_scale * distance) > 0`` (:mod:`torch_gpis.gp.free_space`), added
    to the fitted posterior by one update. From one side the fit otherwise claims a blob beside
    and behind the seen half of a thin object that no surface point contradicts (a rod of
-   2 x 10 x 2 cm: similarity -4 from its seen half, -0.2 to -0.7 with 200 free points of the
-   view; docs/experiments.md).
+   2 x 10 x 2 cm from 50-400 points: similarity 0.04-0.16 from its seen half, 0.25-0.42 with
+   200 free points of the view; docs/experiments.md).
 
 Scale of noise arguments: ``point_std`` is in the caller's length unit (metres), ``normal_std``
 is per component of the unit normal; each is fitted when given as ``None``.
