@@ -414,7 +414,7 @@ def estimate_shape(
     with torch.no_grad():
         ls, s2, c, ps, ns, tau = (hyper[k] for k in ("ls", "s2", "c", "ps", "ns", "tau"))
         # the posterior in the caller's coordinates: every length times the RMS radius
-        kern = kernel_class(length_scale=ls * scale, variance=s2, **hyper["free"])
+        kern = kernel_class(length_scale=ls * scale, variance=s2, **hyper["unitless"])
         if remedy == "pseudo":
             post = _pseudo_posterior(x, n, mask, center, kern, c / scale, ps * scale, ns, cfg)
         else:
@@ -459,7 +459,7 @@ def _hyper(res: FitResult, tau) -> dict:
     """The fitted values the posterior is built from (normalised units)."""
     return {"ls": res.length_scale, "s2": res.variance, "c": res.normal_scale,
             "ps": res.point_std, "ns": res.normal_std, "tau": tau,
-            "free": res.kernel.scale_free_hyper()}  # fmt: skip
+            "unitless": res.kernel.scale_free_hyper()}  # fmt: skip
 
 
 def _merge(pick: torch.Tensor, a: dict, b: dict) -> dict:
@@ -470,7 +470,7 @@ def _merge(pick: torch.Tensor, a: dict, b: dict) -> dict:
 
     out = {k: where(a[k], b[k]) for k in ("ls", "s2", "c", "ps", "ns")}
     out["tau"] = None if a["tau"] is None else where(a["tau"], b["tau"])
-    out["free"] = {k: where(v, b["free"][k]) for k, v in a["free"].items()}
+    out["unitless"] = {k: where(v, b["unitless"][k]) for k, v in a["unitless"].items()}
     return out
 
 
