@@ -68,6 +68,7 @@ from functools import partial
 
 import numpy as np
 import torch
+from torch.nn.utils.rnn import pad_sequence
 
 from torch_gpis._optional import pyplot
 from torch_gpis.experiments._args import device as device_arg
@@ -253,12 +254,9 @@ def seen_free_space(mesh, v: torch.Tensor, seen: torch.Tensor, size: float, gene
         pick = torch.randperm(band.shape[0], generator=generator)[:FREE_POINTS]
         pts = band[pick]
         out.append((pts, nearest_distance(pts, blocked)))
-    k = max(p.shape[0] for p, _ in out)
-    pts = torch.zeros(v.shape[0], k, 3, dtype=torch.float64)
-    bound = torch.full((v.shape[0], k), math.inf, dtype=torch.float64)
-    mask = torch.zeros(v.shape[0], k, dtype=torch.bool)
-    for r, (p, b) in enumerate(out):
-        pts[r, : p.shape[0]], bound[r, : p.shape[0]], mask[r, : p.shape[0]] = p, b, True
+    pts = pad_sequence([p for p, _ in out], batch_first=True)
+    bound = pad_sequence([b for _, b in out], batch_first=True, padding_value=math.inf)
+    mask = pad_sequence([torch.ones(len(p), dtype=torch.bool) for p, _ in out], batch_first=True)
     return pts, bound, mask
 
 

@@ -223,17 +223,14 @@ def _check_free(free_points, free_mask, free_distance, points):
     if not bool(torch.isfinite(free_points).logical_or(~free_mask.unsqueeze(-1)).all()):
         raise InputDataError("`free_points` holds NaN or inf at unmasked entries")
     if free_distance is None:
-        return free_points, free_mask, torch.full(lead, torch.inf, **_opts(points))
+        inf = torch.full(lead, torch.inf, dtype=points.dtype, device=points.device)
+        return free_points, free_mask, inf
     check_floating("free_distance", free_distance)
     check_same_device_dtype("free_distance", free_distance, "points", points)
     free_distance = broadcast_arg("free_distance", free_distance, lead)
     if bool(((free_distance <= 0) | free_distance.isnan()).logical_and(free_mask).any()):
         raise InputDataError("`free_distance` must be > 0 (or inf: no bound) at unmasked entries")
     return free_points, free_mask, free_distance
-
-
-def _opts(t: torch.Tensor) -> dict:
-    return {"dtype": t.dtype, "device": t.device}
 
 
 def _subset(points, normals, mask, m: int):
@@ -392,24 +389,18 @@ def estimate_shape(
         return [res, last], tau
 
     # from points alone the likelihood prefers ever longer, smoother fits (nothing fixes the
-    # slope), which overshoot beyond the points: bound l by half the object's RMS radius there
-    if normals is None:
-        fits, tau = fit_all(cfg.points_only_max_length_scale)
-        hyper = _hyper(fits[-1], tau)
-    else:
-        # normals from one side leave the long scale as unidentified (it runs to the bound)
-        one = _one_sided(n, mask, cfg)
-        if not bool(one.any()):
-            fits, tau = fit_all(cfg.max_length_scale)
-            hyper = _hyper(fits[-1], tau)
-        elif bool(one.all()):
-            fits, tau = fit_all(cfg.one_sided_max_length_scale)
-            hyper = _hyper(fits[-1], tau)
-        else:  # a batch of both kinds: fit both ways, each member takes its own
-            fits, tau = fit_all(cfg.max_length_scale)
-            fits_one, tau_one = fit_all(cfg.one_sided_max_length_scale)
-            hyper = _merge(one, _hyper(fits[-1], tau), _hyper(fits_one[-1], tau_one))
-            fits = fits + fits_one
+    # slope), which overshoot beyond the points: bound l by half the object's RMS radius there;
+    # normals from one side leave the long scale as unidentified (it runs to the bound), so
+    # their members get a bound of their own (a batch of both kinds is fitted both ways)
+    upper = cfg.max_length_scale if normals is not None else cfg.points_only_max_length_scale
+    one = _one_sided(n, mask, cfg)
+    fits, hyper = [], None
+    for bound, members in ((upper, ~one), (cfg.one_sided_max_length_scale, one)):
+        if bool(members.any()):
+            run, tau = fit_all(bound)
+            h = _hyper(run[-1], tau)
+            hyper = h if hyper is None else _merge(members, hyper, h)
+            fits += run
 
     with torch.no_grad():
         ls, s2, c, ps, ns, tau = (hyper[k] for k in ("ls", "s2", "c", "ps", "ns", "tau"))
@@ -438,8 +429,8 @@ def estimate_shape(
     )
 
 
-def _one_sided(normals: torch.Tensor, mask: torch.Tensor, cfg: EstimatorConfig) -> torch.Tensor:
-    """Bool `(...)`: the members whose normals come from one side.
+def _one_sided(normals: torch.Tensor | None, mask: torch.Tensor, cfg) -> torch.Tensor:
+    """Bool `(...)`: the members whose normals come from one side (none without normals).
 
     Over a closed surface the normals average to zero, so the mean of ``N`` normals drawn all
     round has a length of about ``1 / sqrt(N)``, below ``2.6 / sqrt(N)`` in 99 % of draws even
@@ -447,7 +438,7 @@ def _one_sided(normals: torch.Tensor, mask: torch.Tensor, cfg: EstimatorConfig) 
     one-sided when the length exceeds both that and ``cfg.one_sided_resultant``; none is when
     ``cfg.one_sided_max_length_scale`` is None.
     """
-    if cfg.one_sided_max_length_scale is None:
+    if normals is None or cfg.one_sided_max_length_scale is None:
         return torch.zeros(mask.shape[:-1], dtype=torch.bool, device=mask.device)
     w = mask.to(normals.dtype).unsqueeze(-1)
     count = w.sum(-2)

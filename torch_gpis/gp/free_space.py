@@ -51,17 +51,20 @@ def free_space_noise(values: torch.Tensor) -> torch.Tensor:
 
 
 def nearest_distance(
-    points: torch.Tensor, sites: torch.Tensor, mask: torch.Tensor | None = None
+    points: torch.Tensor,
+    sites: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    block: int = 2048,
 ) -> torch.Tensor:
     """Distance `(..., K)` from each of ``points`` `(..., K, d)` to the nearest of ``sites``.
 
     ``sites`` is `(..., N, d)`; ``mask`` `(..., N)` marks the real ones (padding is never
-    nearest). The pairwise distances are formed in blocks of the points, so memory stays
+    nearest). The pairwise distances are formed in blocks of ``block`` points, so memory stays
     ``O(block * N)`` per batch member.
     """
     out = []
-    for i in range(0, points.shape[-2], 2048):
-        dist = torch.cdist(points[..., i : i + 2048, :], sites)
+    for i in range(0, points.shape[-2], block):
+        dist = torch.cdist(points[..., i : i + block, :], sites)
         if mask is not None:
             dist = dist.masked_fill(~mask.unsqueeze(-2), torch.inf)
         out.append(dist.min(-1).values)

@@ -58,7 +58,7 @@ import numpy as np
 import torch
 
 from torch_gpis.gp.estimator import estimate_shape, mean_slope
-from torch_gpis.gp.free_space import free_space_noise, free_space_values
+from torch_gpis.gp.free_space import free_space_noise, free_space_values, nearest_distance
 from torch_gpis.gp.gpis import GPIS, Posterior
 from torch_gpis.gp.kernels import SquaredExponential
 from torch_gpis.gp.local import LocalGPIS
@@ -286,14 +286,6 @@ def _select(obs: Observations, keep: torch.Tensor) -> Observations:
     return Observations(**{k: getattr(obs, k)[keep] for k in obs.__dataclass_fields__})
 
 
-def _nearest(a: torch.Tensor, b: torch.Tensor, rows: int = 32768) -> torch.Tensor:
-    """Distance `(M,)` from each of ``a`` `(M, 3)` to the nearest of ``b`` `(K, 3)`.
-
-    In blocks of ``rows`` rows: the carving grid of a large object has 10^5 points.
-    """
-    return torch.cat([torch.cdist(x, b).min(-1).values for x in a.split(rows)])
-
-
 def _carve_candidates(points: torch.Tensor, table_height: float, top: float) -> torch.Tensor:
     """Grid points `(M, 3)` over the box of ``points`` (see :data:`CARVE_STEP`)."""
     opts = {"dtype": points.dtype, "device": points.device}
@@ -447,13 +439,14 @@ def camera_estimate(
         cand = _carve_candidates(both.points, table_height, top)
         look = _look_up(cand, frame, camera)  # one projection for both questions below
         free_c = _free(look)
-        near = _nearest(cand, both.points)
+        # blocks of 32768 rows: the carving grid of a large object has 10^5 points
+        near = nearest_distance(cand, both.points, block=32768)
         carved = cand[free_c & (near > CARVE_STEP) & (near < CARVE_PAD)]
         carved = carved[voxel_subsample(carved, CARVE_POINTS, voxel=CARVE_STEP)]
         # The object lies where it may be (hidden or seen), so a carved point is at least as
         # far from its surface as from the nearest such place: below the bound above.
         blocked = torch.cat([cand[_maybe(look, body)], both.points])
-        bound.append(_nearest(carved, blocked))
+        bound.append(nearest_distance(carved, blocked, block=32768))
         fp.append(carved)
     fp = torch.cat(fp)
     # A free point's distance to the surface is at most its distance to the nearest seen (or
