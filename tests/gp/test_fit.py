@@ -138,3 +138,21 @@ def test_fit_bad_arguments():
         fit_hyperparameters(x, config=FitConfig(max_iterations=-1))
     with pytest.raises(TypeError, match="kernel"):
         fit_hyperparameters(x, kernel="rbf")
+
+
+def test_loo_objective_recovers_length_scale_and_raises_its_own_objective():
+    """Fitting the leave-one-out density instead finds the same length scales (prior draws)."""
+    x = torch.rand(2, 120, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 3
+    ls_true = torch.tensor([0.3, 0.8], dtype=torch.float64)
+    y = torch.stack([sample_prior(x[i], float(ls_true[i]), 1.0, 1e-4, seed=i) for i in range(2)])
+    c0 = mean_slope(2) * math.sqrt(0.5) / 0.5
+    kw = {"values": y, "kernel": SquaredExponential(0.5, 0.5, **LOG), "point_std": 0.1 / c0}
+    start = fit_hyperparameters(x, config=FitConfig(max_iterations=0), **kw)
+    res = fit_hyperparameters(x, config=FitConfig(max_iterations=80, objective="loo"), **kw)
+    torch.testing.assert_close(res.length_scale, ls_true, rtol=0.25, atol=0)
+    assert res.history[-1] == pytest.approx(-float(res.posterior.loo_log_predictive().sum()), 1e-3)
+    assert float(res.posterior.loo_log_predictive().sum()) > float(
+        start.posterior.loo_log_predictive().sum()
+    )
+    with pytest.raises(InputDataError, match="objective"):
+        FitConfig(objective="cv")

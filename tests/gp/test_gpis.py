@@ -1,3 +1,4 @@
+import math
 import warnings
 
 import pytest
@@ -462,3 +463,43 @@ def test_shaped_prior_mean_keeps_long_object_solid():
         assert bool((post.mean(pts + 0.003 * nrm) > 0).all())
     inner = [float((p.mean(pts - 0.003 * nrm) < 0).double().mean()) for p in (hollow, solid)]
     assert inner[1] >= inner[0] >= 0.9
+
+
+def _loo_reference(K: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Sum over rows of log N(y_i; mean, var) of the GP refitted without row i (dense)."""
+    total = torch.zeros((), dtype=K.dtype)
+    n = K.shape[-1]
+    for i in range(n):
+        keep = torch.arange(n) != i
+        k = K[i, keep]
+        sol = torch.linalg.solve(K[keep][:, keep], torch.stack([y[keep], k], -1))
+        mean, var = k @ sol[:, 0], K[i, i] - k @ sol[:, 1]
+        total = total - 0.5 * torch.log(2 * math.pi * var) - 0.5 * (y[i] - mean) ** 2 / var
+    return total
+
+
+@pytest.mark.parametrize("with_normals", [False, True])
+def test_loo_log_predictive_equals_refitting_without_each_row(with_normals):
+    d, N = 2, 6
+    x, n = problem(d, N=N, seed=50)
+    n = n if with_normals else None
+    kernel = SquaredExponential(0.9, 1.1)
+    noise = torch.linspace(1e-3, 4e-3, N, dtype=torch.float64)
+    post = GPIS(kernel, 1.0).condition(x, n, point_noise=noise, normal_noise=2e-2, normal_scale=1.5)
+    K = kernel.cov(x, x if n is not None else None, x, x if n is not None else None)
+    rows = torch.cat([noise, torch.full((N * d,), 2e-2, dtype=torch.float64)])[: K.shape[-1]]
+    y = torch.full((N,), -1.0, dtype=torch.float64)
+    if n is not None:
+        y = torch.cat([y, 1.5 * n.flatten()])
+    ref = _loo_reference(K + torch.diag(rows), y)
+    torch.testing.assert_close(post.loo_log_predictive(), ref, **F64)
+    # padding rows add nothing, batched like the rest
+    xp = torch.cat([x, randn(2, d, seed=51)]).expand(2, N + 2, d)
+    mask = torch.ones(2, N + 2, dtype=torch.bool)
+    mask[:, N:] = False
+    npad = None if n is None else torch.cat([n, unit(randn(2, d, seed=52))]).expand(2, N + 2, d)
+    noise_p = torch.cat([noise, torch.full((2,), 1e-3, dtype=torch.float64)])
+    padded = GPIS(kernel, 1.0).condition(
+        xp, npad, point_noise=noise_p, normal_noise=2e-2, normal_scale=1.5, mask=mask
+    )
+    torch.testing.assert_close(padded.loo_log_predictive(), ref.expand(2), **F64)

@@ -42,7 +42,9 @@ What it does, batched over the leading dimensions:
    surface values prefers ever longer length scales (a smooth residual that overshoots: the
    estimate swells beyond the points). The fit then bounds ``l`` by half the RMS radius
    (``EstimatorConfig.points_only_max_length_scale``; the optimum runs up to the bound, so
-   this *is* the length scale without normals; measurements: docs/experiments.md). Normals
+   this *is* the length scale without normals; the leave-one-out objective runs as far, and
+   a per-draw oracle choice of the length scale would gain under 0.01 on average:
+   docs/experiments.md). Normals
    from one side leave it as unidentified (the long scale runs to its bound, and the estimate
    swells behind the seen half); ``fit_shape`` recognises them by their mean, far from zero,
    and bounds ``l`` the same way (``EstimatorConfig.one_sided_max_length_scale``).
@@ -125,6 +127,9 @@ class EstimatorConfig:
         rtol: Relative change of the loss below which a fit counts as settled (with
             ``patience`` such steps in a row it stops before the cap).
         patience: Settled steps in a row before a fit stops.
+        objective: What each fit maximises, ``"marginal"`` (the log marginal likelihood) or
+            ``"loo"`` (the leave-one-out log predictive density; from points only it runs the
+            length scale as far, docs/experiments.md).
     """
 
     min_length_scale: float = 0.05
@@ -143,6 +148,7 @@ class EstimatorConfig:
     lr: float = 0.1
     rtol: float = 1e-4
     patience: int = 5
+    objective: str = "marginal"
 
     def fit_config(self) -> FitConfig:
         """The :class:`~torch_gpis.gp.fit.FitConfig` of each fit."""
@@ -154,6 +160,7 @@ class EstimatorConfig:
             min_point_std=self.min_point_std,
             min_normal_std=self.min_normal_std,
             min_value_noise=self.min_value_noise,
+            objective=self.objective,
         )
 
 

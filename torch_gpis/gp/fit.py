@@ -20,7 +20,9 @@ model ties the noise and the slope to the kernel:
 Every parameter is unconstrained underneath and mapped smoothly (the kernel's constraints,
 :mod:`torch_gpis.gp.constraints`; the noise as ``sqrt(exp(2 raw) + floor^2)``), so no bound
 has a zero gradient. Adam runs until the loss changes by less than ``rtol`` (relative) for
-``patience`` steps in a row, or ``max_iterations`` steps.
+``patience`` steps in a row, or ``max_iterations`` steps. ``FitConfig(objective="loo")`` puts
+the leave-one-out log predictive density of the observations in place of the marginal
+likelihood (the Jacobian kept).
 """
 
 from __future__ import annotations
@@ -44,6 +46,10 @@ from torch_gpis.gp.constraints import Positive
 from torch_gpis.gp.gpis import GPIS, Posterior
 from torch_gpis.gp.kernels import SquaredExponential, StationaryKernel
 from torch_gpis.potential import Potential
+
+#: The fitter's objectives: the log marginal likelihood, or the leave-one-out log predictive
+#: density of the observations (:meth:`~torch_gpis.gp.gpis.Posterior.loo_log_predictive`).
+OBJECTIVES = ("marginal", "loo")
 
 
 def mean_slope(d: int) -> float:
@@ -80,6 +86,9 @@ class FitConfig:
         min_normal_std: Floor of the noise per normal component, same reason.
         min_value_noise: Floor of the value-noise variance in units of ``f`` (the bias is 1):
             without it a vanishing slope would make the values exact (see the module docs).
+        objective: ``"marginal"``, the log marginal likelihood, or ``"loo"``, the sum of the
+            leave-one-out log predictive densities of the rows (``O(n^3)`` per step for the
+            inverse; both with the normals' Jacobian).
     """
 
     max_iterations: int = 200
@@ -89,8 +98,11 @@ class FitConfig:
     min_point_std: float = 1e-4
     min_normal_std: float = 1e-3
     min_value_noise: float = 1e-4
+    objective: str = "marginal"
 
     def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise InputDataError(f"`objective` must be one of {OBJECTIVES}, got {self.objective!r}")
         if not isinstance(self.max_iterations, int) or self.max_iterations < 0:
             raise InputDataError(f"`max_iterations` must be an int >= 0, got {self.max_iterations}")
         if not isinstance(self.patience, int) or self.patience < 1:
@@ -270,7 +282,11 @@ def fit_hyperparameters(
             **kw,
         )
         c = normal_scale(kern, d)
-        return -(post.log_marginal_likelihood() + n_grad * c.log()).sum()
+        if cfg.objective == "loo":
+            fit = post.loo_log_predictive()
+        else:
+            fit = post.log_marginal_likelihood()
+        return -(fit + n_grad * c.log()).sum()
 
     history: list[float] = []
     converged, calm = False, 0

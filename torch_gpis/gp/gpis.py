@@ -505,6 +505,22 @@ class Posterior(Potential):
         logdet = self.chol.logdet_half()
         return fit - logdet - 0.5 * self.num_observations * math.log(2 * math.pi)
 
+    def loo_log_predictive(self) -> torch.Tensor:
+        """Sum of the leave-one-out log predictive densities of the rows used, `batch_shape`.
+
+        Row ``i`` held out is predicted ``N(y_i - a_i / q_i, 1 / q_i)`` from the others, with
+        ``a = K^-1 y`` and ``q_i = (K^-1)_ii`` (Rasmussen & Williams, Sec. 5.4.2; GPyTorch's
+        ``LeaveOneOutPseudoLikelihood``). One inverse of the factor: ``O(n^3)``, so meant for
+        the fitter's subsets. Differentiable like :meth:`log_marginal_likelihood`.
+        """
+        n = self.chol.n
+        eye = torch.eye(n, dtype=self.dtype, device=self.device)
+        inv = self.chol.solve(eye.expand(self.chol.batch_shape + (n, n)))  # L^-1
+        q = inv.square().sum(-2)  # diag of K^-1 = L^-T L^-1
+        rows = torch.cat([b.row_mask for b in self.blocks], -1).expand(self._y.shape)
+        log_p = 0.5 * q.log() - 0.5 * self.alpha.square() / q - 0.5 * math.log(2 * math.pi)
+        return (log_p * rows).sum(-1)
+
     # ------------------------------------------------------------------------------------
     # incremental update
     def update(
