@@ -7,6 +7,8 @@ Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50
        python scripts/bench_poisson.py --fit-from DIR [DIR ...] --out DIR  (fit the calibration)
        python scripts/bench_poisson.py --recalibrate [--calibration JSON] --out DIR
        python scripts/bench_poisson.py --time-fit 400 [--threads 1]   (seconds of one fit)
+``--point-noise S`` and ``--normal-noise S`` give both methods noisy observations instead of
+exact surface samples (:func:`add_sensor_noise`; the free space stays rendered from the mesh).
 ``--kernel NAME`` (a kernel class of ``torch_gpis.gp.kernels``) and ``--fit-points N`` give
 ``fit_shape`` another kernel or likelihood subset than its defaults (``FIT_SHAPE_DEFAULTS``), in
 every mode, for --time-fit too: the variants of docs/experiments.md, run from the repository.
@@ -196,6 +198,20 @@ def one_sided_sample(mesh, repeats: int, n: int, generator: torch.Generator):
     idx = torch.sort((~seen).to(torch.int8), dim=-1, stable=True).indices[:, :n]
     take = idx.unsqueeze(-1).expand(-1, -1, 3)
     return torch.gather(pts, 1, take), torch.gather(nrm, 1, take), v
+
+
+def add_sensor_noise(
+    pts: torch.Tensor, nrm: torch.Tensor, point_std: float, normal_std: float, generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points `(..., n, 3)` moved by N(0, point_std^2) per coordinate (in the points' unit) and
+    unit normals perturbed by N(0, normal_std^2) per component, then renormalised: what a real
+    sensor gives instead of exact surface samples. Both methods get the same noisy data."""
+    if point_std > 0:
+        pts = pts + point_std * torch.randn(pts.shape, generator=generator, dtype=pts.dtype)
+    if normal_std > 0:
+        nrm = nrm + normal_std * torch.randn(nrm.shape, generator=generator, dtype=nrm.dtype)
+        nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return pts, nrm
 
 
 def _view_frame(v: torch.Tensor) -> torch.Tensor:
@@ -640,6 +656,18 @@ def main() -> None:
         "normals, 48 without)",
     )
     ap.add_argument(
+        "--point-noise",
+        type=float,
+        default=0.0,
+        help="std of the points' noise per coordinate, relative to --size (default 0: exact)",
+    )
+    ap.add_argument(
+        "--normal-noise",
+        type=float,
+        default=0.0,
+        help="std per component of the unit normals' noise, renormalised (default 0: exact)",
+    )
+    ap.add_argument(
         "--device",
         type=device_arg,
         default=torch.device("cpu"),
@@ -647,6 +675,8 @@ def main() -> None:
     )
     args = ap.parse_args()
     dev = args.device
+    if args.point_noise < 0 or args.normal_noise < 0:
+        raise SystemExit("--point-noise and --normal-noise must be >= 0")
     options = fit_options(args.kernel, args.fit_points)
     if args.time_fit:
         time_fit(args.time_fit, args.size, args.threads, device=dev, options=options)
@@ -670,6 +700,7 @@ def main() -> None:
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
+    noise = (args.point_noise * args.size, args.normal_noise)
 
     rows, fields = [], {}
     print(f"device {dev} (the GP; Open3D on cpu), float64, 1 thread")
@@ -685,6 +716,8 @@ def main() -> None:
         for n in args.counts:
             gen = torch.Generator().manual_seed(args.seed + n)
             both = sample_mesh_surface([mesh] * args.repeats, n, generator=gen)
+            gen_noise = torch.Generator().manual_seed(args.seed + n + 31337)
+            both = add_sensor_noise(*both, *noise, gen_noise)
             both = tuple(t.to(dev) for t in both)
             side = free_seen = None
             oracle = {}  # Poisson per (normals, one-sided): the free modes share the points
@@ -693,6 +726,7 @@ def main() -> None:
                 if one_sided and side is None:
                     gen_side = torch.Generator().manual_seed(args.seed + n + 7919)
                     *side, views = one_sided_sample(mesh, args.repeats, n, gen_side)
+                    side = add_sensor_noise(*side, *noise, gen_noise)
                     side = tuple(t.to(dev) for t in side)
                 free = {}
                 if mode in FREE_MODES:

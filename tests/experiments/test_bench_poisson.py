@@ -100,3 +100,18 @@ def test_fit_from_refits_the_views_it_has_and_keeps_the_package_maps_of_the_othe
     assert set(maps) == set(FIT_SHAPE_CALIBRATION)
     for key, cal in FIT_SHAPE_CALIBRATION.items():
         assert (maps[key] == cal) == (key != ("one-sided", 141))  # refitted: one-sided/141
+
+
+def test_sensor_noise_has_the_asked_spread_keeps_unit_normals_and_none_is_exact():
+    mod = load_script("bench_poisson")
+    u = torch.randn(4, 2000, 3, generator=gen(5), dtype=torch.float64)
+    n = u / u.norm(dim=-1, keepdim=True)
+    p = 0.05 * n
+    same = mod.add_sensor_noise(p, n, 0.0, 0.0, gen(6))
+    assert torch.equal(same[0], p) and torch.equal(same[1], n)
+    q, m = mod.add_sensor_noise(p, n, 1e-3, 0.1, gen(6))
+    assert float((q - p).std()) == pytest.approx(1e-3, rel=0.05)
+    torch.testing.assert_close(m.norm(dim=-1), torch.ones(4, 2000, dtype=torch.float64))
+    # the angle is about the tangential noise's length (Rayleigh): 0.1 sqrt(pi / 2) on average
+    angle = torch.arccos((m * n).sum(-1).clamp(-1, 1))
+    assert float(angle.mean()) == pytest.approx(0.1 * (torch.pi / 2) ** 0.5, rel=0.1)
