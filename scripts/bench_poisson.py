@@ -8,7 +8,8 @@ Usage: python scripts/bench_poisson.py [--meshes bunny duck ...] [--counts 25 50
        python scripts/bench_poisson.py --recalibrate [--calibration JSON] --out DIR
        python scripts/bench_poisson.py --time-fit 400 [--threads 1]   (seconds of one fit)
 ``--point-noise S`` and ``--normal-noise S`` give both methods noisy observations instead of
-exact surface samples (:func:`add_sensor_noise`; the free space stays rendered from the mesh).
+exact surface samples (:func:`add_sensor_noise`; the free space stays rendered from the mesh);
+``--tell-noise`` gives ``fit_shape`` those noise levels (:func:`told_noise`).
 ``--kernel NAME`` (a kernel class of ``torch_gpis.gp.kernels``) and ``--fit-points N`` give
 ``fit_shape`` another kernel or likelihood subset than its defaults (``FIT_SHAPE_DEFAULTS``), in
 every mode, for --time-fit too: the variants of docs/experiments.md, run from the repository.
@@ -212,6 +213,19 @@ def add_sensor_noise(
         nrm = nrm + normal_std * torch.randn(nrm.shape, generator=generator, dtype=nrm.dtype)
         nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     return pts, nrm
+
+
+def told_noise(point_std: float, normal_std: float) -> dict:
+    """``fit_shape``'s noise keywords for a user who knows the sensor's noise (--tell-noise).
+
+    The points' noise is given rather than fitted (from surface points it is not identified:
+    the likelihood explains it as shape; docs/experiments.md); the normals' is combined in
+    variance with the default 0.1, which stands for the model's own mismatch, not a sensor's.
+    """
+    out = {"normal_std": math.hypot(0.1, normal_std)}
+    if point_std > 0:
+        out["point_std"] = point_std
+    return out
 
 
 def _view_frame(v: torch.Tensor) -> torch.Tensor:
@@ -668,6 +682,12 @@ def main() -> None:
         help="std per component of the unit normals' noise, renormalised (default 0: exact)",
     )
     ap.add_argument(
+        "--tell-noise",
+        action="store_true",
+        help="give fit_shape the sensor's noise (point_std; normal_std combined with its 0.1) "
+        "instead of fitting the points' noise",
+    )
+    ap.add_argument(
         "--device",
         type=device_arg,
         default=torch.device("cpu"),
@@ -678,6 +698,8 @@ def main() -> None:
     if args.point_noise < 0 or args.normal_noise < 0:
         raise SystemExit("--point-noise and --normal-noise must be >= 0")
     options = fit_options(args.kernel, args.fit_points)
+    if args.tell_noise:
+        options.update(told_noise(args.point_noise * args.size, args.normal_noise))
     if args.time_fit:
         time_fit(args.time_fit, args.size, args.threads, device=dev, options=options)
         return

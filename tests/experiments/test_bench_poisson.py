@@ -115,3 +115,14 @@ def test_sensor_noise_has_the_asked_spread_keeps_unit_normals_and_none_is_exact(
     # the angle is about the tangential noise's length (Rayleigh): 0.1 sqrt(pi / 2) on average
     angle = torch.arccos((m * n).sum(-1).clamp(-1, 1))
     assert float(angle.mean()) == pytest.approx(0.1 * (torch.pi / 2) ** 0.5, rel=0.1)
+
+
+def test_told_noise_gives_fit_shape_the_sensor_noise_it_then_keeps():
+    mod = load_script("bench_poisson")
+    assert mod.told_noise(0.0, 0.0) == {"normal_std": pytest.approx(0.1)}
+    kw = mod.told_noise(2e-3, 0.3)
+    assert kw["point_std"] == 2e-3 and kw["normal_std"] == pytest.approx((0.01 + 0.09) ** 0.5)
+    u = torch.randn(40, 3, generator=gen(7), dtype=torch.float64)
+    p = 0.05 * u / u.norm(dim=-1, keepdim=True)
+    fit = estimate_shape(p, None, steps=3, **{**FIT_SHAPE_DEFAULTS[False], **kw})
+    torch.testing.assert_close(fit.point_std, torch.tensor(2e-3, dtype=torch.float64))
