@@ -125,4 +125,6 @@ def test_told_noise_gives_fit_shape_the_sensor_noise_it_then_keeps():
     u = torch.randn(40, 3, generator=gen(7), dtype=torch.float64)
     p = 0.05 * u / u.norm(dim=-1, keepdim=True)
     fit = estimate_shape(p, None, steps=3, **{**FIT_SHAPE_DEFAULTS[False], **kw})
-    torch.testing.assert_close(fit.point_std, torch.tensor(2e-3, dtype=torch.float64))
+    # the given noise, combined in variance with fit_shape's floor from points only
+    floor = FIT_SHAPE_DEFAULTS[False]["config"].min_point_std * fit.scale
+    torch.testing.assert_close(fit.point_std, torch.hypot(torch.tensor(2e-3).double(), floor))

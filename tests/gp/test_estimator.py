@@ -239,3 +239,38 @@ def test_fit_shape_bounds_the_length_scale_of_normals_from_one_side():
     torch.testing.assert_close(got[1], around.posterior.mean(q))
     # estimate_shape's own default (the episodes' camera GP) has no such bound
     assert EstimatorConfig().one_sided_max_length_scale is None
+
+
+def test_points_only_noise_floor_and_the_prior_slope_keep_noisy_dense_points_solid():
+    """Noisy surface points (a 4 cm ball, 1.2 mm noise, 400 points): the fitted noise would run
+    to nothing and the fit interpolate the noise as shape; fit_shape's floor (2 % of the RMS
+    radius) and the ellipsoid's slope in the value noise keep the estimate close to the ball."""
+    from torch_gpis.geometry import grid_points, similarity_from_inside
+    from torch_gpis.gp.fit import FitConfig
+
+    g = torch.Generator().manual_seed(11)
+    u = torch.randn(2, 400, 3, generator=g, dtype=torch.float64)
+    p = 0.04 * u / u.norm(dim=-1, keepdim=True)
+    p = p + 1.2e-3 * torch.randn(p.shape, generator=g, dtype=torch.float64)
+    grid, _, _ = grid_points(-0.05, 0.05, 24, dim=3, dtype=torch.float64)
+    truth = grid.norm(dim=-1) < 0.04
+
+    def sim(fit):
+        return similarity_from_inside(fit.posterior.mean(grid.expand(2, -1, -1)) < 0, truth)
+
+    default = estimate_shape(p, None, **FIT_SHAPE_DEFAULTS[False])
+    floor = FIT_SHAPE_DEFAULTS[False]["config"].min_point_std
+    assert floor == 0.02 and bool((default.point_std >= floor * default.scale - 1e-12).all())
+    bare = estimate_shape(
+        p, None, kernel_class=FIT_SHAPE_DEFAULTS[False]["kernel_class"]
+    )  # the fitter's own tiny floor
+    assert bool((bare.point_std < 0.2 * floor * bare.scale).all())  # the noise is not seen
+    s_default, s_bare = sim(default), sim(bare)
+    assert bool((s_default > s_bare + 0.05).all()), (s_default, s_bare)
+    # the value noise of a location noise uses the steeper of the kernel's and the prior's slope
+    tau = default.posterior.prior_mean.tau
+    c = torch.maximum(default.normal_scale, 1.0 / tau)
+    expect = (c * default.point_std).square() + FitConfig().min_value_noise
+    torch.testing.assert_close(
+        default.posterior.blocks[0].value_noise, expect[:, None].expand(2, 400)
+    )

@@ -104,6 +104,9 @@ class EstimatorConfig:
         init_length_scale: Start of ``l`` (the middle of the interval on the log scale).
         init_point_std: Start of the fitted location noise.
         min_point_std: Floor of the location noise, keeps nearly coincident points well posed.
+            ``fit_shape`` raises it to 0.02 from points only: there the likelihood explains a
+            sensor's noise as shape (the fitted noise runs to this floor on noisy points too),
+            and the interpolated noise wrecks the estimate at density (docs/experiments.md).
         min_normal_std: Floor of the noise per normal component, same reason.
         min_value_noise: Floor of the value-noise variance (units of ``f``, the bias is 1):
             without it a vanishing slope makes the values exact.
@@ -357,7 +360,7 @@ def estimate_shape(
     ns0, fit_ns = _std_arg(normal_std, 0.1, batch, opts)
     fit_cfg = FitConfig(**{**cfg.fit_config().__dict__, "max_iterations": steps, "lr": lr})
 
-    def fit(kern: StationaryKernel, prior, ps, ns) -> FitResult:
+    def fit(kern: StationaryKernel, prior, ps, ns, min_slope=None) -> FitResult:
         return fit_hyperparameters(
             p_sub,
             n_sub,
@@ -369,6 +372,7 @@ def estimate_shape(
             learn_normal_std=fit_ns,
             mask=m_sub,
             config=fit_cfg,
+            min_slope=min_slope,
         )
 
     def fit_all(upper: float) -> tuple[list[FitResult], torch.Tensor | None]:
@@ -392,7 +396,12 @@ def estimate_shape(
         # the ellipsoid's misfit extrapolates wildly (bunny, 200 points: similarity -3.5).
         # Left free, the frozen slope would run to the flat optimum f = 0.
         tau = torch.minimum(1.0 / res.normal_scale, torch.ones_like(res.normal_scale))
-        last = fit(res.kernel, fit_ellipsoid(p_sub, m_sub, tau), res.point_std, res.normal_std)
+        prior = fit_ellipsoid(p_sub, m_sub, tau)
+        # a given noise goes in as given (the fitter adds its floor once); a fitted one starts
+        # where the first fit ended
+        ps = res.point_std if fit_ps else ps0
+        ns = res.normal_std if fit_ns else ns0
+        last = fit(res.kernel, prior, ps, ns, _prior_slope(tau, normals))
         return [res, last], tau
 
     # from points alone the likelihood prefers ever longer, smoother fits (nothing fixes the
@@ -417,7 +426,10 @@ def estimate_shape(
             post = _pseudo_posterior(x, n, mask, center, kern, c / scale, ps * scale, ns, cfg)
         else:
             prior = 1.0 if tau is None else fit_ellipsoid(x, mask, tau * scale)
-            post = condition_tied(kern, prior, x, n, ps * scale, ns, cfg.min_value_noise, mask=mask)
+            slope = None if tau is None else _prior_slope(tau * scale, normals)
+            post = condition_tied(
+                kern, prior, x, n, ps * scale, ns, cfg.min_value_noise, slope, mask=mask
+            )
         if free_points is not None:
             post, used = _with_free_space(post, x, mask, c / scale, *free)
     return ShapeFit(
@@ -434,6 +446,18 @@ def estimate_shape(
         converged=[f.converged for f in fits],
         free_used=used,
     )
+
+
+def _prior_slope(tau: torch.Tensor, normals) -> torch.Tensor | None:
+    """The ellipsoid's slope on its surface, ``1 / tau`` `(...)`, from points only; else None.
+
+    From points only the slope ``c`` tied to the kernel is not identified and the ellipsoid's
+    slope length is capped at the RMS radius, so the prior can be steeper than ``c``: a point's
+    location noise then moves ``f`` by the prior's slope, and ``c`` would understate it (noisy
+    points at density were interpolated as shape; docs/experiments.md). With normals ``tau``
+    is ``1 / c`` of the first fit, so nothing changes.
+    """
+    return 1.0 / tau if normals is None else None
 
 
 def _one_sided(normals: torch.Tensor | None, mask: torch.Tensor, cfg) -> torch.Tensor:
@@ -530,7 +554,9 @@ def _pseudo_posterior(x, n, mask, center, kernel, c_u, ps_u, ns, cfg) -> Posteri
 #: the normals come from one side), and the likelihood on up to 96 observations (from one side
 #: 96 fit clearly better than 48 or 64; with normals all around the count makes no
 #: difference); from points only, Matérn 5/2 (a squared
-#: exponential through dense surface points overshoots inside the object). Measured on the
+#: exponential through dense surface points overshoots inside the object) and location noise of
+#: at least 2 % of the RMS radius (surface points alone do not identify their noise, and a fit
+#: that interpolates a sensor's noise as shape falls apart at density). Measured on the
 #: benchmark's meshes (docs/experiments.md).
 FIT_SHAPE_DEFAULTS: dict[bool, dict] = {
     True: {
@@ -539,7 +565,7 @@ FIT_SHAPE_DEFAULTS: dict[bool, dict] = {
             max_length_scale=1.0, fit_points=96, one_sided_max_length_scale=0.5
         ),
     },
-    False: {"kernel_class": Matern52},
+    False: {"kernel_class": Matern52, "config": EstimatorConfig(min_point_std=0.02)},
 }
 
 

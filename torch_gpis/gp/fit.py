@@ -151,6 +151,18 @@ def _std(raw: torch.Tensor, floor: float) -> torch.Tensor:
     return (raw.exp().square() + floor**2).sqrt()
 
 
+def value_slope(c: torch.Tensor, min_slope: torch.Tensor | None) -> torch.Tensor:
+    """The slope `(...)` that turns a point's location noise into value noise.
+
+    It is the tied slope ``c``, or ``min_slope`` where that is larger (None: ``c``). A point
+    off the surface by ``delta`` along the normal has ``f`` about ``|grad f| delta``.
+    With a shaped prior mean steeper than the kernel's slope (the points-only ellipsoid, whose
+    slope is not tied to ``c``), ``|grad f|`` is the prior's, and ``c`` would understate the
+    noise.
+    """
+    return c if min_slope is None else torch.maximum(c, min_slope.to(c))
+
+
 def condition_tied(
     kernel: StationaryKernel,
     prior_mean,
@@ -159,6 +171,7 @@ def condition_tied(
     point_std: torch.Tensor,
     normal_std: torch.Tensor,
     min_value_noise: float = FitConfig.min_value_noise,
+    min_slope: torch.Tensor | None = None,
     **condition_kwargs,
 ) -> Posterior:
     """Condition with the noise and slope tied to the kernel as the fitter models them.
@@ -171,14 +184,18 @@ def condition_tied(
         point_std: Location noise `(...)` in the points' unit.
         normal_std: Noise per normal component `(...)`.
         min_value_noise: Floor of the value-noise variance (units of ``f``).
+        min_slope: `(...)` or None: the slope that turns location noise into value noise is
+            at least this (1 / length unit), e.g. a shaped prior mean's slope at its surface
+            where it is steeper than the kernel's tied slope (see :func:`value_slope`).
         **condition_kwargs: ``mask``, ``normal_mask``, ``values`` of :meth:`GPIS.condition`.
 
     Returns:
         The :class:`Posterior`.
     """
     c = normal_scale(kernel, points.shape[-1]).to(points.dtype)
+    cv = value_slope(c, min_slope)
     kw = {
-        "point_noise": ((c * point_std).square() + min_value_noise).unsqueeze(-1),
+        "point_noise": ((cv * point_std).square() + min_value_noise).unsqueeze(-1),
         "normal_scale": c,
         **condition_kwargs,
     }
@@ -201,6 +218,7 @@ def fit_hyperparameters(
     normal_mask: torch.Tensor | None = None,
     values: torch.Tensor | None = None,
     config: FitConfig | None = None,
+    min_slope: torch.Tensor | None = None,
 ) -> FitResult:
     """Fit the kernel's length scale and variance (and the noise) by maximum likelihood.
 
@@ -223,6 +241,8 @@ def fit_hyperparameters(
         normal_mask: `(..., N)` bool, True where the normal is observed.
         values: Observed values `(..., N)` (default 0: surface points).
         config: A :class:`FitConfig`.
+        min_slope: `(...)` lower bound of the slope that turns location noise into value noise
+            (:func:`value_slope`), or None for the tied slope.
 
     Returns:
         A :class:`FitResult`.
@@ -279,6 +299,7 @@ def fit_hyperparameters(
             _std(raw_ps, cfg.min_point_std),
             _std(raw_ns, cfg.min_normal_std),
             cfg.min_value_noise,
+            min_slope,
             **kw,
         )
         c = normal_scale(kern, d)
@@ -309,7 +330,9 @@ def fit_hyperparameters(
     kern.requires_grad_(False).zero_grad(set_to_none=True)
     with torch.no_grad():
         ps, ns = _std(raw_ps, cfg.min_point_std), _std(raw_ns, cfg.min_normal_std)
-        post = condition_tied(kern, prior_mean, points, normals, ps, ns, cfg.min_value_noise, **kw)
+        post = condition_tied(
+            kern, prior_mean, points, normals, ps, ns, cfg.min_value_noise, min_slope, **kw
+        )
         c = normal_scale(kern, d)
     return FitResult(
         posterior=post,
@@ -319,7 +342,7 @@ def fit_hyperparameters(
         normal_scale=c,
         point_std=ps.detach(),
         normal_std=ns.detach(),
-        point_noise=((c * ps).square() + cfg.min_value_noise).detach(),
+        point_noise=((value_slope(c, min_slope) * ps).square() + cfg.min_value_noise).detach(),
         normal_noise=(c * ns).square().detach(),
         history=history,
         iterations=len(history),
@@ -342,4 +365,5 @@ __all__ = [
     "fit_hyperparameters",
     "mean_slope",
     "normal_scale",
+    "value_slope",
 ]
