@@ -397,10 +397,12 @@ def estimate_shape(
         # Left free, the frozen slope would run to the flat optimum f = 0.
         tau = torch.minimum(1.0 / res.normal_scale, torch.ones_like(res.normal_scale))
         prior = fit_ellipsoid(p_sub, m_sub, tau)
-        # a given noise goes in as given (the fitter adds its floor once); a fitted one starts
-        # where the first fit ended
-        ps = res.point_std if fit_ps else ps0
-        ns = res.normal_std if fit_ns else ns0
+        # A given noise goes in as given, so the fitter adds its floor once (from points only,
+        # where the floor is 2 % of the radius); a fitted one starts where the first fit ended.
+        # With normals the floors (1e-4, 1e-3) are negligible and the first fit's value is
+        # passed on as before: the episodes' camera GP stays bit for bit.
+        ps = ps0 if normals is None and not fit_ps else res.point_std
+        ns = ns0 if normals is None and not fit_ns else res.normal_std
         last = fit(res.kernel, prior, ps, ns, _prior_slope(tau, normals))
         return [res, last], tau
 
