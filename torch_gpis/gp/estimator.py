@@ -579,8 +579,10 @@ def fit_shape(points: torch.Tensor, normals: torch.Tensor | None = None, **kwarg
     same up to scale for objects in metres or in units; the interior is kept solid by a shaped
     prior mean (see the module docs and :func:`estimate_shape` for the keywords). Unless given,
     the kernel and the config are those of :data:`FIT_SHAPE_DEFAULTS` (a long squared
-    exponential plus a short Matérn 5/2 with normals, Matérn 5/2 without); ``estimate_shape``
-    alone keeps the single squared exponential.
+    exponential plus a short Matérn 5/2 with normals; Matérn 5/2 without, the points' noise at
+    least 2 % of their RMS radius); ``estimate_shape`` alone keeps the single squared
+    exponential. Give a sensor's noise as ``point_std`` (and ``normal_std``): surface points do
+    not reveal their own noise.
 
     Args:
         points: Surface points `(..., N, d)`.
