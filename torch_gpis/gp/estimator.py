@@ -456,8 +456,10 @@ def _prior_slope(tau: torch.Tensor, normals) -> torch.Tensor | None:
     From points only the slope ``c`` tied to the kernel is not identified and the ellipsoid's
     slope length is capped at the RMS radius, so the prior can be steeper than ``c``: a point's
     location noise then moves ``f`` by the prior's slope, and ``c`` would understate it (noisy
-    points at density were interpolated as shape; docs/experiments.md). With normals ``tau``
-    is ``1 / c`` of the first fit, so nothing changes.
+    points at density were interpolated as shape; docs/experiments.md). With normals the
+    normals fix the slope, and the rule is left out (``tau`` is ``1 / c`` of the first fit
+    unless that exceeds the RMS radius), so those fits, and the episodes' camera GP, stay as
+    they were.
     """
     return 1.0 / tau if normals is None else None
 
