@@ -92,6 +92,17 @@ def test_a_failing_environment_does_not_stop_the_batch(robot):
     assert np.isnan(res.trajectory["object"][-1, 0]).all()
 
 
+def test_an_object_that_falls_through_the_table_ends_the_episode_with_that_reason(robot):
+    # a 6 mm cube falls through the table while it settles: the camera would see no pixel of
+    # it, and "perception failed" would hide why
+    specs = [ObjectSpec("random_urdfs/168/168.urdf", position=(0.55, 0.0))]
+    res = GraspEpisodes(specs, EpisodeConfig(shape_source="camera+explore", **SHORT),
+                        robot=robot).run()  # fmt: skip
+    out = res.outcomes[0]
+    assert not out.success
+    assert out.reason.startswith("the object did not come to rest on the table"), out.reason
+
+
 def test_nan_state_is_a_recorded_failure(robot):
     def fault(tick, scenes):
         if tick == 2:

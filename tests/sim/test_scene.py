@@ -11,7 +11,7 @@ pytest.importorskip("pybullet")
 from tests.helpers import gen  # noqa: E402
 from torch_gpis.control.robot import Robot  # noqa: E402
 from torch_gpis.errors import InputDataError  # noqa: E402
-from torch_gpis.sim.scene import ObjectSpec, Scene, SceneConfig  # noqa: E402
+from torch_gpis.sim.scene import ObjectSpec, Scene, SceneConfig, on_table  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -91,8 +91,52 @@ def test_pybullet_data_urdf_object_is_dropped_onto_the_table(robot):
         torch.testing.assert_close(torch.from_numpy(s.object_pose()[0][:2]),
                                    torch.tensor([0.55, 0.0], dtype=torch.float64),
                                    atol=0.02, rtol=0)  # fmt: skip
+        assert s.settled_on_table
     finally:
         s.close()
+
+
+def test_on_table_needs_the_base_over_the_table_and_not_below_its_top():
+    assert on_table([0.55, 0.0, 0.03], 0.0)
+    assert on_table([0.55, 0.0, -0.015], 0.0)  # sunk a little into it: still resting on it
+    assert not on_table([0.55, 0.0, -0.5], 0.0)  # fell through
+    assert not on_table([1.5, 0.0, 0.03], 0.0)  # beside the table
+    assert not on_table([0.55, 0.7, 0.03], 0.0)
+    assert on_table([0.55, 0.0, 0.73], 0.72)  # a raised table
+
+
+@pytest.mark.parametrize(
+    "kind, where",
+    [
+        ("random_urdfs/168/168.urdf", "through"),  # a 6 mm cube: thinner than Bullet's margin
+        ("soccerball.urdf", "off"),  # a 1 m ball rolls off the table
+    ],
+)
+def test_an_object_that_does_not_rest_on_the_table_is_flagged(robot, kind, where):
+    s = Scene(ObjectSpec(kind, position=(0.55, 0.0)), robot=robot)
+    try:
+        assert not s.settled_on_table
+        pos = s.object_start[0]
+        if where == "through":
+            assert pos[2] < -0.1 and abs(pos[0] - 0.55) < 0.05
+        else:
+            assert not (0.22 <= pos[0] <= 1.02 and -0.5 <= pos[1] <= 0.5) or pos[2] < -0.1
+    finally:
+        s.close()
+
+
+def test_an_object_file_pybullet_cannot_load_names_the_file(robot, tmp_path):
+    import pybullet as pb
+
+    urdf = tmp_path / "broken.urdf"
+    urdf.write_text(
+        '<?xml version="1.0"?><robot name="broken"><link name="base_link">'
+        '<inertial><mass value="0.1"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" '
+        'iyz="0" izz="1e-4"/></inertial><collision><geometry>'
+        '<mesh filename="no_such_mesh.obj"/></geometry></collision></link></robot>'
+    )
+    with pytest.raises(pb.error, match="broken.urdf"):
+        Scene(ObjectSpec(str(urdf), position=(0.55, 0.0)), robot=robot)
 
 
 def test_bad_object_specs_name_the_argument():

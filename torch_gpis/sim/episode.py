@@ -99,7 +99,7 @@ from torch_gpis.sim.camera import CameraConfig, Frame, observe, render
 from torch_gpis.sim.camera_gp import batch_estimates, camera_estimate, free_space
 from torch_gpis.sim.perception import SHAPE_SOURCES, TOUCH_SOURCES, fit_parametric
 from torch_gpis.sim.row_potential import RowPotential
-from torch_gpis.sim.scene import TABLE_X, TABLE_Y, ObjectSpec, Scene, SceneConfig
+from torch_gpis.sim.scene import ObjectSpec, Scene, SceneConfig, on_table
 from torch_gpis.sim.standoff import StandoffPotential
 from torch_gpis.sim.tactile import (
     PAD_NORMAL_STD,
@@ -892,6 +892,11 @@ class GraspEpisodes:
         except pb.error as exc:
             env.fail(f"simulator failed to build the scene: {exc}")
             return None
+        if not env.scene.settled_on_table:
+            z = env.scene.object_start[0][2] - cfg.scene.table_height
+            env.fail(f"the object did not come to rest on the table (it fell off or through it "
+                     f"while settling; its base ends {z:+.2f} m from the table top)")  # fmt: skip
+            return None
         home = robot.home()
         try:
             o, frame = self._observe_parked(b, self.seeds[b])
@@ -1199,10 +1204,7 @@ class GraspEpisodes:
                 pos_now[i] = pos
                 if not (torch.isfinite(q_i).all() and np.isfinite(pos).all()):
                     env.fail("NaN in the simulated state")
-                elif (
-                    not (TABLE_X[0] <= pos[0] <= TABLE_X[1] and TABLE_Y[0] <= pos[1] <= TABLE_Y[1])
-                    or pos[2] < cfg.scene.table_height - 0.02
-                ):
+                elif not on_table(pos, cfg.scene.table_height):
                     lifted = env.phase in (LIFT, HOLD)
                     env.fail(
                         "object dropped and fell off the table"

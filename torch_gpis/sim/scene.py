@@ -63,6 +63,20 @@ TABLE_Y = (-0.5, 0.5)
 REACHABLE_X = (0.45, 0.65)
 REACHABLE_Y = (-0.15, 0.15)
 TABLE_THICKNESS = 0.04
+#: How far an object's base may lie below the table top and still count as on the table
+#: (metres; Bullet's contacts let a resting body sink by millimetres).
+ON_TABLE_TOLERANCE = 0.02
+
+
+def on_table(position, table_height: float) -> bool:
+    """Whether an object's base ``position`` `(3,)` is over the table and not below its top.
+
+    False for an object that fell off the table or through it (a body thinner than Bullet's
+    contact margin can).
+    """
+    x, y, z = (float(v) for v in position[:3])
+    over = TABLE_X[0] <= x <= TABLE_X[1] and TABLE_Y[0] <= y <= TABLE_Y[1]
+    return over and z >= table_height - ON_TABLE_TOLERANCE
 
 
 @dataclass
@@ -216,6 +230,10 @@ class Scene:
         joint_ids: PyBullet joint index of every URDF joint in ``robot.urdf_joint_names`` order.
         link_ids: Link name -> PyBullet link index.
         pad_links: PyBullet link indices of the six tactile pads (``robot.PADS`` order).
+        object_start: The object's position `(3,)` and quaternion `(4,)` after settling.
+        settled_on_table: Whether it came to rest on the table (:func:`on_table`); an object
+            too large for the table rolls off it, one thinner than Bullet's contact margin
+            falls through it.
     """
 
     def __init__(
@@ -288,6 +306,8 @@ class Scene:
         self.place_robot(self.robot.home(like=torch.zeros((), dtype=torch.float64)))
         self._settle()
         self.object_start = self.object_pose()
+        #: False when the object did not come to rest on the table while it settled.
+        self.settled_on_table = on_table(self.object_start[0], cfg.table_height)
 
     def _settle(self) -> None:
         """Step until the object rests on the table (``settle_time`` to ``max_settle_time``)."""
@@ -348,22 +368,12 @@ class Scene:
                            spinningFriction=2e-3)  # fmt: skip
         else:
             path = o.resolve_path()
-            if path.suffix.lower() == ".urdf":
-                body = self._call(pb.loadURDF, str(path), basePosition=[x, y, top + 0.5],
-                                  baseOrientation=quat)  # fmt: skip
-                if o.mass is not None:
-                    self._call(pb.changeDynamics, body, -1, mass=o.mass)
-            else:
-                scale = [o.size[0]] * 3 if o.size else [1.0] * 3
-                col = self._call(pb.createCollisionShape, pb.GEOM_MESH, fileName=str(path),
-                                 meshScale=scale)  # fmt: skip
-                vis = self._call(pb.createVisualShape, pb.GEOM_MESH, fileName=str(path),
-                                 meshScale=scale, rgbaColor=[0.2, 0.3, 0.9, 1])  # fmt: skip
-                body = self._call(
-                    pb.createMultiBody, baseMass=o.mass or 0.2, baseCollisionShapeIndex=col,
-                    baseVisualShapeIndex=vis, basePosition=[x, y, top + 0.5],
-                    baseOrientation=quat,
-                )  # fmt: skip
+            try:
+                body = self._load_file(path, [x, y, top + 0.5], quat)
+            except pb.error as exc:
+                # PyBullet's own message names neither the file nor the cause (printed to its
+                # log, e.g. a mesh or collision file the URDF names that is not there)
+                raise pb.error(f"cannot load the object {o.kind!r} ({path}): {exc}") from exc
             # Drop it onto the table: shift so that its lowest point touches the top.
             lo, _ = self._call(pb.getAABB, body, -1)
             pos, orn = self._call(pb.getBasePositionAndOrientation, body)
@@ -371,6 +381,25 @@ class Scene:
                        [pos[0], pos[1], pos[2] - (lo[2] - top) + 1e-4], orn)  # fmt: skip
         self._call(pb.changeDynamics, body, -1, lateralFriction=o.friction)
         return body
+
+    def _load_file(self, path: Path, position: list[float], quat) -> int:
+        """The body of an object file: a URDF as it is, a mesh scaled by ``size``."""
+        o = self.obj
+        if path.suffix.lower() == ".urdf":
+            body = self._call(pb.loadURDF, str(path), basePosition=position,
+                              baseOrientation=quat)  # fmt: skip
+            if o.mass is not None:
+                self._call(pb.changeDynamics, body, -1, mass=o.mass)
+            return body
+        scale = [o.size[0]] * 3 if o.size else [1.0] * 3
+        col = self._call(pb.createCollisionShape, pb.GEOM_MESH, fileName=str(path),
+                         meshScale=scale)  # fmt: skip
+        vis = self._call(pb.createVisualShape, pb.GEOM_MESH, fileName=str(path),
+                         meshScale=scale, rgbaColor=[0.2, 0.3, 0.9, 1])  # fmt: skip
+        return self._call(
+            pb.createMultiBody, baseMass=o.mass or 0.2, baseCollisionShapeIndex=col,
+            baseVisualShapeIndex=vis, basePosition=position, baseOrientation=quat,
+        )  # fmt: skip
 
     # ------------------------------------------------------------------------------ joints
     def _urdf_angles(self, q: torch.Tensor) -> list[float]:
