@@ -125,6 +125,30 @@ def test_an_object_that_does_not_rest_on_the_table_is_flagged(robot, kind, where
         s.close()
 
 
+def test_a_mesh_far_from_its_files_origin_rests_where_it_was_placed(robot, tmp_path):
+    # a 4 x 6 x 8 cm box whose vertices lie 30 cm from the file's origin (as pybullet_data's
+    # toys/*.obj do): the body's frame, its centre of mass, must be the box's centre
+    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    verts = corners * [0.04, 0.06, 0.08] + [0.3, -0.2, 0.25]
+    faces = [(1, 3, 4, 2), (5, 6, 8, 7), (1, 2, 6, 5), (3, 7, 8, 4), (1, 5, 7, 3), (2, 4, 8, 6)]
+    obj = tmp_path / "offset_box.obj"
+    obj.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in verts)
+                   + "".join("f " + " ".join(map(str, f)) + "\n" for f in faces))  # fmt: skip
+    import pybullet as pb
+
+    s = Scene(ObjectSpec(str(obj), position=(0.55, 0.05)), robot=robot)
+    try:
+        assert s.settled_on_table
+        pos = s.object_start[0]
+        np.testing.assert_allclose(pos, [0.55, 0.05, 0.04], atol=0.005)
+        lo, hi = pb.getAABB(s.object_id, -1, physicsClientId=s.client)
+        np.testing.assert_allclose((np.array(lo) + hi) / 2, pos, atol=0.003)
+        s.step(240)  # a second later it has not moved: its mass is inside its footprint
+        np.testing.assert_allclose(s.object_pose()[0], pos, atol=1e-3)
+    finally:
+        s.close()
+
+
 def test_an_object_file_pybullet_cannot_load_names_the_file(robot, tmp_path):
     import pybullet as pb
 

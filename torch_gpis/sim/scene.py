@@ -392,10 +392,20 @@ class Scene:
                 self._call(pb.changeDynamics, body, -1, mass=o.mass)
             return body
         scale = [o.size[0]] * 3 if o.size else [1.0] * 3
-        col = self._call(pb.createCollisionShape, pb.GEOM_MESH, fileName=str(path),
-                         meshScale=scale)  # fmt: skip
-        vis = self._call(pb.createVisualShape, pb.GEOM_MESH, fileName=str(path),
-                         meshScale=scale, rgbaColor=[0.2, 0.3, 0.9, 1])  # fmt: skip
+        mesh = {"fileName": str(path), "meshScale": scale}
+        # A mesh file's vertices need not surround its origin (pybullet_data's toys/*.obj lie
+        # 15-30 cm from it), and the body's frame, its centre of mass, is that origin: the
+        # object would rest on the table with its mass far outside it and tumble. So the
+        # shapes are shifted to put the centre of the mesh's box at the body's frame.
+        probe = self._call(pb.createCollisionShape, pb.GEOM_MESH, **mesh)
+        body = self._call(pb.createMultiBody, baseMass=0, baseCollisionShapeIndex=probe)
+        lo, hi = self._call(pb.getAABB, body, -1)
+        self._call(pb.removeBody, body)
+        shift = [-(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
+        col = self._call(pb.createCollisionShape, pb.GEOM_MESH, collisionFramePosition=shift,
+                         **mesh)  # fmt: skip
+        vis = self._call(pb.createVisualShape, pb.GEOM_MESH, visualFramePosition=shift,
+                         rgbaColor=[0.2, 0.3, 0.9, 1], **mesh)  # fmt: skip
         return self._call(
             pb.createMultiBody, baseMass=o.mass or 0.2, baseCollisionShapeIndex=col,
             baseVisualShapeIndex=vis, basePosition=position, baseOrientation=quat,
