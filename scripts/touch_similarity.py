@@ -74,6 +74,10 @@ def true_shape(spec, scene_config=None):
     parts = []
     for shape in shapes:
         scale, fname = np.array(shape[3]), shape[4].decode()
+        if not Path(fname).is_file():
+            # a mesh object (not a URDF) is one shape made from its file, which PyBullet's
+            # shape data does not name
+            fname = str(spec.resolve_path())
         local = np.eye(4)
         local[:3, :3] = np.array(pb.getMatrixFromQuaternion(shape[6])).reshape(3, 3)
         local[:3, 3] = shape[5]

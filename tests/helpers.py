@@ -136,6 +136,19 @@ def fibonacci_sphere(n: int, dtype=torch.float64) -> torch.Tensor:
     )
 
 
+def box_obj(path: Path, size=(0.04, 0.06, 0.08), offset=(0.3, -0.2, 0.25)) -> Path:
+    """Write a box mesh ``size`` (metres) whose corner lies at ``offset`` from the file's origin.
+
+    pybullet_data's ``toys/*.obj`` lie that far from their origins too.
+    """
+    verts = [[o + s * c for o, s, c in zip(offset, size, (x, y, z), strict=True)]
+             for x in (0, 1) for y in (0, 1) for z in (0, 1)]  # fmt: skip
+    faces = [(1, 3, 4, 2), (5, 6, 8, 7), (1, 2, 6, 5), (3, 7, 8, 4), (1, 5, 7, 3), (2, 4, 8, 6)]
+    path.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in verts)
+                    + "".join("f " + " ".join(map(str, f)) + "\n" for f in faces))  # fmt: skip
+    return path
+
+
 def load_script(name: str) -> ModuleType:
     """The module of ``scripts/<name>.py`` (scripts are not a package)."""
     spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import load_script
+from tests.helpers import box_obj, load_script
 
 pytest.importorskip("pybullet")
 pytest.importorskip("matplotlib")
@@ -68,3 +68,16 @@ def test_similarity_after_each_touch_for_every_policy(tmp_path, capsys):
     # a rerun finds the two lines and runs nothing
     assert mod.main(argv) == 0
     assert len((out / "objects.jsonl").read_text().splitlines()) == 2
+
+
+def test_true_shape_of_a_mesh_object_is_its_box_where_it_rests(tmp_path):
+    # PyBullet's shape data names no file for a mesh object (not a URDF): the spec's file is
+    # read, at the shape's frame (the mesh is recentred on its box, Scene)
+    from torch_gpis.sim.scene import ObjectSpec
+
+    obj = box_obj(tmp_path / "box.obj")
+    parts = _script().true_shape(ObjectSpec(str(obj), position=(0.55, 0.05)))
+    assert len(parts) == 1
+    lo, hi = parts[0].bounds
+    assert lo == pytest.approx([0.53, 0.02, 0.0], abs=3e-3)
+    assert hi == pytest.approx([0.57, 0.08, 0.08], abs=3e-3)

@@ -8,7 +8,7 @@ import torch
 
 pytest.importorskip("pybullet")
 
-from tests.helpers import gen  # noqa: E402
+from tests.helpers import box_obj, gen  # noqa: E402
 from torch_gpis.control.robot import Robot  # noqa: E402
 from torch_gpis.errors import InputDataError  # noqa: E402
 from torch_gpis.sim.scene import ObjectSpec, Scene, SceneConfig, on_table  # noqa: E402
@@ -128,12 +128,7 @@ def test_an_object_that_does_not_rest_on_the_table_is_flagged(robot, kind, where
 def test_a_mesh_far_from_its_files_origin_rests_where_it_was_placed(robot, tmp_path):
     # a 4 x 6 x 8 cm box whose vertices lie 30 cm from the file's origin (as pybullet_data's
     # toys/*.obj do): the body's frame, its centre of mass, must be the box's centre
-    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
-    verts = corners * [0.04, 0.06, 0.08] + [0.3, -0.2, 0.25]
-    faces = [(1, 3, 4, 2), (5, 6, 8, 7), (1, 2, 6, 5), (3, 7, 8, 4), (1, 5, 7, 3), (2, 4, 8, 6)]
-    obj = tmp_path / "offset_box.obj"
-    obj.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in verts)
-                   + "".join("f " + " ".join(map(str, f)) + "\n" for f in faces))  # fmt: skip
+    obj = box_obj(tmp_path / "offset_box.obj")
     import pybullet as pb
 
     s = Scene(ObjectSpec(str(obj), position=(0.55, 0.05)), robot=robot)
