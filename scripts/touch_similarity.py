@@ -51,14 +51,44 @@ SHORT = {"hold_time": 0.1, "max_reach_ticks": 5, "max_close_ticks": 5, "lift_tim
          "lift_height": 0.01, "attempts": 1, "guard_retries": 0}  # fmt: skip
 
 
-def true_shape(spec, scene_config=None):
-    """The object's true shape: convex hulls `list[trimesh.Trimesh]` in the world, settled.
+def _shape_meshes(shape, spec) -> list:
+    """The convex solids `list[trimesh.Trimesh]` of one PyBullet collision shape, in its frame.
 
-    PyBullet collides a dynamic mesh object as the convex hulls of its mesh's parts; a point
-    is inside when it is inside one of them. Primitives are not supported (use a mesh).
+    ``shape`` is a row of ``getCollisionShapeData``: a URDF's primitive (box: full extents;
+    sphere: radius; cylinder and capsule: length, radius) or mesh (the file's parts, scaled).
     """
     import pybullet as pb
     import trimesh
+
+    kind, dims = shape[2], np.array(shape[3])
+    if kind == pb.GEOM_BOX:
+        return [trimesh.creation.box(extents=dims)]
+    if kind == pb.GEOM_SPHERE:
+        return [trimesh.creation.icosphere(subdivisions=4, radius=dims[0])]
+    if kind == pb.GEOM_CYLINDER:
+        return [trimesh.creation.cylinder(radius=dims[1], height=dims[0], sections=64)]
+    if kind == pb.GEOM_CAPSULE:
+        return [trimesh.creation.capsule(height=dims[0], radius=dims[1], count=[32, 32])]
+    if kind != pb.GEOM_MESH:
+        raise InputDataError(f"`spec`: {spec.kind!r} has a collision shape of PyBullet type {kind}")
+    fname = shape[4].decode()
+    if not Path(fname).is_file():
+        # a mesh object (not a URDF) is one shape made from its file, which PyBullet's shape
+        # data does not name
+        fname = str(spec.resolve_path())
+    loaded = trimesh.load(fname, force="scene", process=False)
+    return [trimesh.Trimesh(np.asarray(g.vertices) * dims, g.faces).convex_hull
+            for g in loaded.geometry.values()]  # fmt: skip
+
+
+def true_shape(spec, scene_config=None):
+    """The object's true shape: convex hulls `list[trimesh.Trimesh]` in the world, settled.
+
+    PyBullet collides a dynamic mesh object as the convex hulls of its mesh's parts, and a
+    URDF's primitives (boxes, spheres, cylinders, capsules) as they are; a point is inside when
+    it is inside one of them. The paper's primitives are not supported (use a mesh).
+    """
+    import pybullet as pb
 
     from torch_gpis.sim.scene import Scene
 
@@ -73,20 +103,13 @@ def true_shape(spec, scene_config=None):
         scene.close()
     parts = []
     for shape in shapes:
-        scale, fname = np.array(shape[3]), shape[4].decode()
-        if not Path(fname).is_file():
-            # a mesh object (not a URDF) is one shape made from its file, which PyBullet's
-            # shape data does not name
-            fname = str(spec.resolve_path())
         local = np.eye(4)
         local[:3, :3] = np.array(pb.getMatrixFromQuaternion(shape[6])).reshape(3, 3)
         local[:3, 3] = shape[5]
         world = np.eye(4)
         world[:3, :3] = np.array(pb.getMatrixFromQuaternion(quat)).reshape(3, 3)
         world[:3, 3] = pos
-        loaded = trimesh.load(fname, force="scene", process=False)
-        for geom in loaded.geometry.values():
-            m = trimesh.Trimesh(np.asarray(geom.vertices) * scale, geom.faces).convex_hull
+        for m in _shape_meshes(shape, spec):
             m.apply_transform(world @ local)
             parts.append(m)
     lo = np.min([p.bounds[0] for p in parts], 0)

@@ -81,3 +81,16 @@ def test_true_shape_of_a_mesh_object_is_its_box_where_it_rests(tmp_path):
     lo, hi = parts[0].bounds
     assert lo == pytest.approx([0.53, 0.02, 0.0], abs=3e-3)
     assert hi == pytest.approx([0.57, 0.08, 0.08], abs=3e-3)
+
+
+@pytest.mark.parametrize(
+    "kind, volume", [("block.urdf", 0.1 * 0.018 * 0.018), ("sphere_small.urdf", 4.18879 * 0.03**3)]
+)
+def test_true_shape_of_a_urdf_primitive_is_that_primitive(kind, volume):
+    # pybullet_data's block and sphere_small collide as a box and a sphere, not as meshes
+    from torch_gpis.sim.scene import ObjectSpec
+
+    parts = _script().true_shape(ObjectSpec(kind, position=(0.55, 0.0), yaw=0.4))
+    assert len(parts) == 1
+    assert parts[0].volume == pytest.approx(volume, rel=0.01)
+    assert parts[0].bounds[0][2] == pytest.approx(0.0, abs=2e-3)  # resting on the table
