@@ -401,6 +401,7 @@ class Scene:
         body = self._call(pb.createMultiBody, baseMass=0, baseCollisionShapeIndex=probe)
         lo, hi = self._call(pb.getAABB, body, -1)
         self._call(pb.removeBody, body)
+        self._call(pb.removeCollisionShape, probe)
         shift = [-(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
         col = self._call(pb.createCollisionShape, pb.GEOM_MESH, collisionFramePosition=shift,
                          **mesh)  # fmt: skip
