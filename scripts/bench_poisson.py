@@ -73,6 +73,7 @@ import numpy as np
 import torch
 from torch.nn.utils.rnn import pad_sequence
 
+from torch_gpis._masks import true_first
 from torch_gpis._optional import pyplot
 from torch_gpis.experiments._args import device as device_arg
 from torch_gpis.geometry import grid_points, inside, similarity_from_inside
@@ -196,7 +197,7 @@ def one_sided_sample(mesh, repeats: int, n: int, generator: torch.Generator):
         if bool((seen.sum(-1) >= n).all()):
             break
         k *= 2
-    idx = torch.sort((~seen).to(torch.int8), dim=-1, stable=True).indices[:, :n]
+    idx = true_first(seen)[:, :n]
     take = idx.unsqueeze(-1).expand(-1, -1, 3)
     return torch.gather(pts, 1, take), torch.gather(nrm, 1, take), v
 

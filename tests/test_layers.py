@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "torch_gpis"
 #: Lowest first; a module may import its own layer and the ones below.
 LAYERS = [
-    {"errors", "_validation", "_optional", "potential"},
+    {"errors", "_validation", "_optional", "_masks", "potential"},
     {"sensing"},
     {"gp"},
     {"shapes"},

@@ -66,6 +66,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from torch_gpis._masks import true_first
 from torch_gpis._validation import (
     broadcast_arg,
     check_floating,
@@ -245,7 +246,7 @@ def _check_free(free_points, free_mask, free_distance, points):
 
 def _subset(points, normals, mask, m: int):
     """Evenly spread ``m`` of each member's real observations (masked when it has fewer)."""
-    order = torch.sort((~mask).to(torch.int8), dim=-1, stable=True).indices  # real ones first
+    order = true_first(mask)
     n = mask.sum(-1, keepdim=True)  # (..., 1)
     k = torch.arange(m, device=points.device)
     pick = torch.where(n >= m, k * n // m, torch.minimum(k, n - 1))  # (..., m)

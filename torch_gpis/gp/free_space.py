@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import torch
 
+from torch_gpis._masks import true_first
 from torch_gpis.gp.gpis import Posterior
 
 #: Relative noise (std / value) of a free-space value observation.
@@ -101,7 +102,7 @@ def add_free_space(
     if m == 0:
         return posterior, short
     # those points first, padded to the largest count of the batch (the padding masked)
-    order = torch.sort((~short).to(torch.int8), dim=-1, stable=True).indices[..., :m]
+    order = true_first(short)[..., :m]
     pts = torch.gather(points, -2, order.unsqueeze(-1).expand(order.shape + points.shape[-1:]))
     val = torch.gather(values, -1, order)
     post = posterior.update(

@@ -48,6 +48,7 @@ import math
 
 import torch
 
+from torch_gpis._masks import true_first
 from torch_gpis._validation import (
     broadcast_shapes,
     check_floating,
@@ -273,7 +274,7 @@ class LocalGPIS:
         n = int(keep.sum(-1).max())
         if n == 0:
             return None, keep
-        idx = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)[:, :n]
+        idx = true_first(keep)[:, :n]
         sub = data.take(idx, keep.gather(1, idx))
         if n <= self.coarse_dense_max:
             gp = self._cell_gp(data, batch, torch.arange(B, device=data.x.device))
