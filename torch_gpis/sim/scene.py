@@ -400,8 +400,8 @@ class Scene:
         probe = self._call(pb.createCollisionShape, pb.GEOM_MESH, **mesh)
         body = self._call(pb.createMultiBody, baseMass=0, baseCollisionShapeIndex=probe)
         lo, hi = self._call(pb.getAABB, body, -1)
+        # (the probe's shape stays until the world is reset: PyBullet refuses to remove it)
         self._call(pb.removeBody, body)
-        self._call(pb.removeCollisionShape, probe)
         shift = [-(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
         col = self._call(pb.createCollisionShape, pb.GEOM_MESH, collisionFramePosition=shift,
                          **mesh)  # fmt: skip
